@@ -1,0 +1,54 @@
+"""The ``qad`` command line: one entry point, subcommands registered from ``qad.commands``.
+
+Exit codes: 0 success, 2 bad arguments or bad data (a one-line message), 1 anything else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+from .errors import QadError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line and exit 2, as argparse does, but without the usage dump
+        self.exit(2, f"qad: error: {message} (see `{self.prog} --help`)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="qad", description="qad: train, distil, evaluate and deploy VLN agents "
+                     "(Query, Align, and Distill).")
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"qad {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    from . import commands
+
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"{commands.__name__}.{info.name}")
+        if hasattr(module, "register"):
+            module.register(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except QadError as exc:
+        print(f"qad: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("qad: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,44 @@
+"""Where qad keeps derived files, and how a data root is resolved."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+
+def cache_dir() -> Path:
+    """qad's cache directory: $QAD_CACHE, else ~/.cache/qad. Created on demand."""
+    root = Path(os.environ.get("QAD_CACHE", Path.home() / ".cache" / "qad")).expanduser()
+    root.mkdir(parents=True, exist_ok=True)
+    return root
+
+
+def root_key(data_root: str | os.PathLike) -> str:
+    """A short stable key for a data root (its resolved path), for per-root cache folders."""
+    resolved = str(Path(data_root).resolve())
+    digest = hashlib.sha1(resolved.encode()).hexdigest()[:10]
+    return f"{Path(resolved).name}-{digest}"
+
+
+def root_cache(data_root: str | os.PathLike) -> Path:
+    """The cache folder of one data root (graph distances, built features)."""
+    path = cache_dir() / "roots" / root_key(data_root)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write a file so that readers never see a partial one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
