@@ -96,6 +96,19 @@ class ScanGraph:
                 raise ValueError(f"{self.viewpoints[b]} is unreachable from {self.viewpoints[a]} in {self.scan}")
             node = prev
 
+    @property
+    def hops(self) -> np.ndarray:
+        """Hop counts of the shortest paths ``[N, N]`` (-1 when unreachable), computed on first use."""
+        cached = self.__dict__.get("_hops")
+        if cached is None:
+            n = len(self.viewpoints)
+            rows = [i for i, nbrs in enumerate(self.adjacency) for _ in nbrs]
+            cols = [j for nbrs in self.adjacency for j in nbrs]
+            mat = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+            h = shortest_path(mat, method="D", directed=False, unweighted=True)
+            cached = self.__dict__["_hops"] = np.where(np.isfinite(h), h, -1).astype(np.int32)
+        return cached
+
     def neighbors(self, viewpoint: str) -> list[str]:
         return [self.viewpoints[j] for j in self.adjacency[self.idx(viewpoint)]]
 

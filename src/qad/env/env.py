@@ -1,0 +1,146 @@
+"""NavEnv: batched navigation on connectivity graphs with per-viewpoint features (no simulator).
+
+An action is ``None`` (STOP) or a target viewpoint: a neighbour, or any viewpoint the agent has
+observed, reached along the graph's shortest path; every hop is recorded in the trajectory, with
+the heading set to the direction of travel. Each action counts one decision step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..data.annotations import Episode
+from ..data.geometry import heading_elevation, wrap_angle
+from ..data.graph import GraphStore, ScanGraph
+
+
+@dataclass(frozen=True)
+class CandidateObs:
+    """A navigable neighbour as seen by the agent: angles relative to its heading (radians)."""
+
+    viewpoint: str
+    index: int
+    view_index: int
+    rel_heading: float
+    rel_elevation: float
+    distance: float
+
+
+@dataclass
+class Observation:
+    """What one agent sees at its current viewpoint. ``view_feats`` is ``[36, D]`` (None without features)."""
+
+    instr_id: str
+    scan: str
+    viewpoint: str
+    index: int
+    heading: float
+    elevation: float
+    position: np.ndarray
+    view_feats: np.ndarray | None
+    candidates: list[CandidateObs]
+    step: int
+    done: bool
+
+
+@dataclass
+class AgentState:
+    episode: Episode
+    graph: ScanGraph
+    node: int
+    heading: float
+    elevation: float = 0.0
+    step: int = 0
+    done: bool = False
+    stopped: bool = False
+    trajectory: list[list] = field(default_factory=list)
+    visited: list[int] = field(default_factory=list)
+
+
+class NavEnv:
+    """Batched environment: ``reset(episodes)``, ``observe()``, ``step(targets)``.
+
+    ``features`` is anything with ``get(scan, viewpoint) -> [36, D]`` (a FeatureStore) or None.
+    """
+
+    def __init__(self, graphs: GraphStore, features=None, max_steps: int = 15):
+        self.graphs = graphs
+        self.features = features
+        self.max_steps = max_steps
+        self.agents: list[AgentState] = []
+
+    def __len__(self) -> int:
+        return len(self.agents)
+
+    def reset(self, episodes: list[Episode]) -> list[Observation]:
+        self.agents = []
+        for ep in episodes:
+            graph = self.graphs[ep.scan]
+            node = graph.idx(ep.start)
+            agent = AgentState(ep, graph, node, float(ep.heading) % (2 * math.pi))
+            agent.trajectory.append([ep.start, agent.heading, 0.0])
+            agent.visited.append(node)
+            self.agents.append(agent)
+        return self.observe()
+
+    def observe(self) -> list[Observation]:
+        return [self._observe(a) for a in self.agents]
+
+    def _observe(self, a: AgentState) -> Observation:
+        g = a.graph
+        cands = [
+            CandidateObs(c.viewpoint, g.index[c.viewpoint], c.view_index, wrap_angle(c.heading - a.heading),
+                         c.elevation - a.elevation, c.distance)
+            for c in g.candidates_idx(a.node)
+        ]
+        vp = g.viewpoints[a.node]
+        feats = self.features.get(a.episode.scan, vp) if self.features is not None else None
+        return Observation(a.episode.instr_id, a.episode.scan, vp, a.node, a.heading, a.elevation,
+                           g.positions[a.node], feats, cands, a.step, a.done)
+
+    def step(self, targets: list[str | int | None]) -> list[Observation]:
+        """Apply one action per agent (ignored for finished agents); return new observations.
+
+        A target is None (STOP), a viewpoint id or a node index of the agent's scan.
+        """
+        if len(targets) != len(self.agents):
+            raise ValueError(f"got {len(targets)} actions for {len(self.agents)} agents")
+        for a, target in zip(self.agents, targets):
+            if a.done:
+                continue
+            if target is None:
+                a.done = a.stopped = True
+                continue
+            dest = a.graph.idx(target) if isinstance(target, str) else int(target)
+            self._move(a, dest)
+            a.step += 1
+            if a.step >= self.max_steps:
+                a.done = True
+        return self.observe()
+
+    def _move(self, a: AgentState, dest: int) -> None:
+        g = a.graph
+        path = g.path_idx(a.node, dest)
+        for prev, nxt in zip(path, path[1:]):
+            heading, _ = heading_elevation(g.positions[nxt] - g.positions[prev])
+            a.heading = float(heading)
+            a.trajectory.append([g.viewpoints[nxt], a.heading, 0.0])
+        a.node = dest
+        a.visited.append(dest)
+
+    def teleport_walk(self, b: int, dest: int) -> None:
+        """Walk agent ``b`` to ``dest`` after the episode ended (e.g. to its best stop node); TL counts it."""
+        a = self.agents[b]
+        if dest != a.node:
+            self._move(a, dest)
+
+    def trajectories(self) -> list[dict]:
+        """Predictions in the submission format."""
+        return [{"instr_id": a.episode.instr_id, "trajectory": [list(t) for t in a.trajectory]} for a in self.agents]
+
+    @property
+    def all_done(self) -> bool:
+        return all(a.done for a in self.agents)

@@ -1,0 +1,66 @@
+"""Training configuration: one dataclass for pretraining, fine-tuning and distillation runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import ConfigError
+
+
+@dataclass
+class TrainConfig:
+    """Hyper-parameters of one run (saved as ``train_config.json`` in the run directory)."""
+
+    dataset: str = "r2r"
+    iters: int = 1000
+    batch_size: int = 8
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    warmup_iters: int = 100
+    grad_clip: float = 5.0
+    train_alg: str = "dagger"        # "dagger" (teacher forcing x ml_weight + sampled rollout) or "imitation"
+    ml_weight: float = 0.2
+    max_steps: int = 15
+    val_every: int = 200
+    val_splits: tuple[str, ...] = ("val_seen", "val_unseen")
+    val_max_episodes: int | None = None   # evaluate on a fixed prefix of each split (None: all)
+    checkpoint_every: int | None = None   # also write last/ every N iterations (default: at validation)
+    log_every: int = 10
+    seed: int = 0
+    blind: bool = False                   # blank every instruction (the instruction-blind control)
+    train_split: str = "train"
+    # distillation (fine-tuning stage)
+    distill_alpha: float = 0.5            # L_D = alpha * NTD + (1 - alpha) * KL
+    distill_weight: float = 1.0           # weight of L_D beside the student's own loss
+    ntd_weighting: str = "adaptive"       # "adaptive" (paper) or "uniform"
+    ntd_branches: tuple[str, ...] = ("local", "global")
+    use_ntd: bool = True
+    use_kl: bool = True
+    # pretraining
+    pretrain_tasks: dict[str, float] = field(default_factory=lambda: {"mlm": 1.0, "sap": 1.0})
+    mask_prob: float = 0.15
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "<config>") -> "TrainConfig":
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise ConfigError(f"{source}: unknown training option(s) {', '.join(unknown)}")
+        kwargs = {k: tuple(v) if isinstance(v, list) and isinstance(getattr(cls(), k), tuple) else v
+                  for k, v in data.items()}
+        return cls(**kwargs)
+
+    def save(self, path: str | Path) -> None:
+        from ..paths import atomic_write_text
+
+        atomic_write_text(path, json.dumps(self.to_dict(), indent=1))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TrainConfig":
+        return cls.from_dict(json.loads(Path(path).read_text()), str(path))

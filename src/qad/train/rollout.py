@@ -1,0 +1,150 @@
+"""One rollout loop for training and inference: the environment steps, the maps grow, the model scores.
+
+Modes: ``teacher`` (follow the expert, supervise with it: teacher forcing), ``sample`` (act with
+sampled actions, supervise every visited state with the expert: DAgger), ``argmax`` (greedy
+inference; an agent that never stops ends at the visited node of highest stop probability, and that
+walk counts in its trajectory). ``followers`` (e.g. a frozen distillation teacher) are run on exactly
+the states the driving model visits; their outputs are returned beside the driver's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..data.annotations import Episode
+from ..env.env import NavEnv, Observation
+from ..env.expert import ExpertPolicy
+from ..models.map import TopoMap, global_batch, local_positions, pano_batch
+
+IGNORE = -100
+
+
+@dataclass
+class StepRecord:
+    """What one decision step produced: the driver's outputs, each follower's, the labels ``[B]`` and
+    which agents were still acting ``active [B]``."""
+
+    outputs: object
+    follower_outputs: list
+    labels: torch.Tensor
+    active: torch.Tensor
+
+
+@dataclass
+class RolloutResult:
+    trajectories: list[dict]
+    steps: list[StepRecord] = field(default_factory=list)
+    stop_nodes: list[str] = field(default_factory=list)
+
+
+def encode_instructions(episodes: list[Episode], tokenizer, device) -> tuple[torch.Tensor, torch.Tensor]:
+    for ep in episodes:
+        if ep.token_ids is None:
+            ep.token_ids = tokenizer.encode(ep.instruction)
+    ids, mask = tokenizer.pad([ep.token_ids for ep in episodes])
+    return torch.from_numpy(ids).to(device), torch.from_numpy(mask).to(device)
+
+
+class _Track:
+    """A model and its own maps (node embeddings come from that model's panorama encoder)."""
+
+    def __init__(self, model, episodes, env: NavEnv, txt_ids, txt_mask):
+        self.model = model
+        self.maps = [TopoMap(a.graph, a.node) for a in env.agents]
+        self.txt_embeds = model.encode_text(txt_ids, txt_mask)
+        self.txt_mask = txt_mask
+
+    def step(self, obs: list[Observation], active: list[bool]):
+        from ..models import NavInputs
+
+        model = self.model
+        pano = pano_batch(obs, device=self.txt_mask.device)
+        view_embeds = model.encode_panorama(pano.feats, pano.loc, pano.nav_types, pano.mask)
+        for b, o in enumerate(obs):
+            if active[b]:
+                nv, nc = pano.n_views[b], len(pano.cand_nodes[b])
+                self.maps[b].update(o.index, o.step, view_embeds[b, :nv].mean(0), pano.cand_nodes[b],
+                                    view_embeds[b, :nc])
+        cur = [o.index for o in obs]
+        heads = [o.heading for o in obs]
+        gb = global_batch(self.maps, cur, heads, view_embeds.shape[-1], device=view_embeds.device)
+        cand_idx = torch.zeros(pano.mask.shape, dtype=torch.long, device=view_embeds.device)
+        for b, cands in enumerate(pano.cand_nodes):
+            row = {n: i + 1 for i, n in enumerate(gb.nodes[b])}
+            if cands:
+                cand_idx[b, : len(cands)] = torch.tensor([row[c] for c in cands])
+        inputs = NavInputs(
+            txt_embeds=self.txt_embeds, txt_mask=self.txt_mask,
+            view_embeds=view_embeds, view_mask=pano.mask, nav_types=pano.nav_types,
+            local_pos=local_positions(self.maps, cur, heads, pano), cand_gmap_idx=cand_idx,
+            gmap_embeds=gb.embeds, gmap_mask=gb.mask, gmap_visited=gb.visited, gmap_step_ids=gb.step_ids,
+            gmap_pos=gb.pos, gmap_dists=gb.dists,
+        )
+        return model.navigate(inputs), gb
+
+
+def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = "argmax",
+            expert: ExpertPolicy | None = None, followers=(), generator: torch.Generator | None = None
+            ) -> RolloutResult:
+    """Run one batch of episodes to the end. Labels are expert actions as map-row indices (0 = STOP)."""
+    if mode not in ("teacher", "sample", "argmax"):
+        raise ValueError(f"unknown rollout mode {mode!r}")
+    if mode != "argmax" and expert is None:
+        expert = ExpertPolicy("path" if mode == "teacher" else "spl")
+    device = next(model.parameters()).device
+    obs = env.reset(episodes)
+    txt_ids, txt_mask = encode_instructions(episodes, tokenizer, device)
+    track = _Track(model, episodes, env, txt_ids, txt_mask)
+    with torch.no_grad():
+        follower_tracks = [_Track(f, episodes, env, txt_ids, txt_mask) for f in followers]
+    result = RolloutResult(trajectories=[])
+    B = len(episodes)
+    while not env.all_done:
+        active = [not a.done for a in env.agents]
+        out, gb = track.step(obs, active)
+        with torch.no_grad():
+            f_outs = [ft.step(obs, active)[0] for ft in follower_tracks]
+        logits = out.fused_logits
+        labels = torch.full((B,), IGNORE, dtype=torch.long, device=device)
+        targets: list[int | None] = [None] * B
+        probs = torch.softmax(logits.detach().float(), dim=-1)
+        if mode == "sample":
+            choice = torch.multinomial(probs, 1, generator=generator).squeeze(1).tolist()
+        else:
+            choice = probs.argmax(-1).tolist()
+        for b, a in enumerate(env.agents):
+            if not active[b]:
+                continue
+            rows = gb.nodes[b]
+            track.maps[b].stop_probs[a.node] = float(probs[b, 0])
+            if expert is not None:
+                target = expert(a.graph, a.episode, a.node, a.step, track.maps[b].frontier())
+                labels[b] = 0 if target is None else rows.index(target) + 1
+            if mode == "teacher":
+                targets[b] = None if int(labels[b]) == 0 else rows[int(labels[b]) - 1]
+            else:
+                k = choice[b]
+                targets[b] = None if k == 0 else rows[k - 1]
+        result.steps.append(StepRecord(out, f_outs, labels, torch.tensor(active, device=device)))
+        obs = env.step(targets)
+    for b, a in enumerate(env.agents):
+        if mode == "argmax" and not a.stopped:
+            sp = track.maps[b].stop_probs
+            best = max(sp, key=sp.get) if sp else a.node
+            env.teleport_walk(b, best)
+        result.stop_nodes.append(a.graph.viewpoints[a.node])
+    result.trajectories = env.trajectories()
+    return result
+
+
+def imitation_loss(result: RolloutResult, batch_size: int) -> torch.Tensor:
+    """Cross-entropy of the fused scores against the expert labels, summed over steps, per episode."""
+    total = None
+    for step in result.steps:
+        loss = F.cross_entropy(step.outputs.fused_logits.float(), step.labels, ignore_index=IGNORE, reduction="sum")
+        total = loss if total is None else total + loss
+    return total / batch_size

@@ -1,0 +1,295 @@
+"""The training loop shared by pretraining, fine-tuning and distillation.
+
+A run directory holds ``train_config.json``, ``log.jsonl`` (one JSON object per logged iteration or
+validation), ``tb/`` (TensorBoard), ``last/`` (the resumable checkpoint), ``best/`` (the best by the task's
+selection metric on val_unseen) and ``preds/<split>_iter<N>.json`` (predictions of every validation).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..data.annotations import Episode, load_episodes
+from ..data.graph import GraphStore
+from ..env.env import NavEnv
+from ..errors import ConfigError
+from .checkpoint import load_checkpoint, save_checkpoint
+from .config import TrainConfig
+from .distributed import average_gradients, barrier, gather_lists, init_from_env, shard
+from .rollout import rollout
+from .tasks import get_task
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+class EpisodeSampler:
+    """Deterministic epochs of shuffled batches; its position is part of the checkpoint."""
+
+    def __init__(self, n: int, batch_size: int, seed: int):
+        if n == 0:
+            raise ConfigError("no training episodes")
+        self.n, self.batch_size, self.seed = n, batch_size, seed
+        self.epoch, self.pos = 0, 0
+        self._perm = self._permutation()
+
+    def _permutation(self) -> np.ndarray:
+        return np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
+
+    def next(self) -> list[int]:
+        out = []
+        while len(out) < self.batch_size:
+            if self.pos >= self.n:
+                self.epoch, self.pos = self.epoch + 1, 0
+                self._perm = self._permutation()
+            take = min(self.batch_size - len(out), self.n - self.pos)
+            out.extend(self._perm[self.pos: self.pos + take].tolist())
+            self.pos += take
+        return out
+
+    def state(self) -> dict:
+        return {"epoch": self.epoch, "pos": self.pos}
+
+    def load(self, state: dict) -> None:
+        self.epoch, self.pos = state["epoch"], state["pos"]
+        self._perm = self._permutation()
+
+
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (no_decay if p.ndim < 2 or "norm" in name.lower() or name.endswith(".bias") else decay).append(p)
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.98))
+
+    def lr_lambda(it: int) -> float:
+        if it < cfg.warmup_iters:
+            return (it + 1) / max(1, cfg.warmup_iters)
+        return max(0.0, (cfg.iters - it) / max(1, cfg.iters - cfg.warmup_iters))
+
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
+
+
+@dataclass
+class Data:
+    """Everything a run reads: graphs, features, tokenizer, episodes per split."""
+
+    root: Path
+    graphs: GraphStore
+    features: object
+    tokenizer: object
+    splits: dict[str, list[Episode]]
+    objects: object = None
+
+
+def load_data(root, dataset: str, splits, blind: bool = False, tokenizer_path=None) -> Data:
+    from ..data.feature_builder import ensure_features
+    from ..data.features import FeatureStore, ObjectFeatureStore
+    from ..data.text import load_tokenizer
+
+    root = Path(root)
+    graphs = GraphStore(root)
+    paths = ensure_features(root)
+    features = FeatureStore(paths.views)
+    tokenizer = load_tokenizer(tokenizer_path)
+    loaded = {}
+    for split in dict.fromkeys(splits):
+        eps = load_episodes(root, dataset, split, graphs)
+        if blind:
+            for ep in eps:
+                ep.instruction, ep.token_ids = "", None
+        for scan in {e.scan for e in eps}:
+            features.check_covers(scan, graphs[scan].viewpoints)
+        loaded[split] = eps
+    objects = ObjectFeatureStore(paths.objects) if get_task(dataset).grounding and Path(paths.objects).exists() else None
+    return Data(root, graphs, features, tokenizer, loaded, objects)
+
+
+def evaluate_split(model, data: Data, split: str, batch_size: int = 16, max_steps: int = 15,
+                   max_episodes: int | None = None, rank: int = 0, world: int = 1):
+    """Greedy rollouts on a split; returns (summary, per_episode, predictions) gathered over ranks."""
+    from ..eval.metrics import score_episode, summarize
+
+    episodes = data.splits[split][:max_episodes] if max_episodes else data.splits[split]
+    mine = shard(episodes, rank, world)
+    was_training = model.training
+    model.eval()
+    env = NavEnv(data.graphs, data.features, max_steps=max_steps)
+    preds, scores = [], []
+    with torch.no_grad():
+        for start in range(0, len(mine), batch_size):
+            batch = mine[start: start + batch_size]
+            res = rollout(model, env, batch, data.tokenizer, mode="argmax")
+            for ep, traj in zip(batch, res.trajectories):
+                preds.append(traj)
+                if ep.has_goal:
+                    s = score_episode(data.graphs[ep.scan], ep, [t[0] for t in traj["trajectory"]])
+                    scores.append(dict(s, instr_id=ep.instr_id))
+    model.train(was_training)
+    preds, scores = gather_lists(preds), gather_lists(scores)
+    summary = summarize(scores) if scores else {}
+    return summary, scores, preds
+
+
+StepFn = Callable[[list[Episode], int], tuple[torch.Tensor, dict]]
+
+
+class Trainer:
+    """Runs ``cfg.iters`` iterations of ``step_fn`` with validation, logging and exact resume."""
+
+    def __init__(self, model, cfg: TrainConfig, data: Data, out_dir, device: str = "cpu",
+                 step_fn: StepFn | None = None, resume: bool = False, progress: bool = True):
+        self.model, self.cfg, self.data, self.device = model, cfg, data, device
+        self.out = Path(out_dir)
+        self.rank, self.world = init_from_env(device)
+        self.task = get_task(cfg.dataset)
+        self.step_fn = step_fn or self.finetune_step
+        self.progress = progress
+        self.env = NavEnv(data.graphs, data.features, max_steps=cfg.max_steps)
+        self.train_eps = data.splits[cfg.train_split]
+        if cfg.batch_size % self.world:
+            raise ConfigError(f"batch size {cfg.batch_size} does not split over {self.world} processes")
+        self.sampler = EpisodeSampler(len(self.train_eps), cfg.batch_size, cfg.seed)
+        self.optimizer, self.scheduler = make_optimizer(model, cfg)
+        self.gen = torch.Generator().manual_seed(cfg.seed + 1)
+        self.iter, self.best = 0, None
+        if resume:
+            self._resume()
+        elif self.rank == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+            cfg.save(self.out / "train_config.json")
+        self._tb = None
+
+    # ----------------------------------------------------------------- steps
+    def finetune_step(self, batch: list[Episode], it: int) -> tuple[torch.Tensor, dict]:
+        """Imitation (teacher forcing x ml_weight) plus, for DAgger, a sampled rollout supervised by the expert."""
+        from .rollout import imitation_loss
+
+        logs, loss = {}, 0.0
+        n = len(batch) * self.world
+        if self.cfg.ml_weight > 0 or self.cfg.train_alg == "imitation":
+            w = 1.0 if self.cfg.train_alg == "imitation" else self.cfg.ml_weight
+            res = rollout(self.model, self.env, batch, self.data.tokenizer, mode="teacher")
+            tf = imitation_loss(res, n) * self.world
+            loss = loss + w * tf
+            logs["loss_tf"] = float(tf)
+        if self.cfg.train_alg == "dagger":
+            res = rollout(self.model, self.env, batch, self.data.tokenizer, mode="sample", generator=self.gen)
+            dg = imitation_loss(res, n) * self.world
+            loss = loss + dg
+            logs["loss_dagger"] = float(dg)
+        return loss, logs
+
+    # ----------------------------------------------------------------- loop
+    def train(self) -> dict:
+        cfg = self.cfg
+        bar = None
+        if self.progress and self.rank == 0:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.iters, initial=self.iter, desc=f"train {self.out.name}", unit="it", dynamic_ncols=True)
+        t0 = time.time()
+        while self.iter < cfg.iters:
+            self.model.train()
+            idx = self.sampler.next()
+            batch = shard([self.train_eps[i] for i in idx], self.rank, self.world)
+            loss, logs = self.step_fn(batch, self.iter)
+            self.optimizer.zero_grad(set_to_none=True)
+            if torch.is_tensor(loss) and loss.requires_grad:
+                loss.backward()
+            average_gradients(self.model)
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+            self.optimizer.step()
+            self.scheduler.step()
+            self.iter += 1
+            logs = dict(logs, loss=float(loss), lr=self.scheduler.get_last_lr()[0])
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{logs['loss']:.3f}")
+            if self.iter % cfg.log_every == 0 or self.iter == cfg.iters:
+                self.log(dict(logs, iter=self.iter, elapsed=round(time.time() - t0, 2)))
+            validated = False
+            if cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == cfg.iters):
+                self.validate()
+                validated = True
+            if validated or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0):
+                self.save("last")
+        if bar is not None:
+            bar.close()
+        if self._tb is not None:
+            self._tb.close()
+        return {"iter": self.iter, "best": self.best}
+
+    def validate(self) -> dict:
+        cfg = self.cfg
+        results = {}
+        for split in cfg.val_splits:
+            if split not in self.data.splits:
+                continue
+            summary, _, preds = evaluate_split(self.model, self.data, split, max_steps=cfg.max_steps,
+                                               max_episodes=cfg.val_max_episodes, rank=self.rank, world=self.world)
+            results[split] = summary
+            if self.rank == 0:
+                from ..paths import atomic_write_text
+
+                atomic_write_text(self.out / "preds" / f"{split}_iter{self.iter}.json", json.dumps(preds))
+        self.log({"iter": self.iter, **{f"{s}/{k}": v for s, m in results.items() for k, v in m.items()}})
+        sel = results.get("val_unseen") or next(iter(results.values()), None)
+        if sel:
+            score = [float(sel.get(k, 0.0)) for k in self.task.select_keys]
+            if self.best is None or score > self.best["score"]:
+                self.best = {"iter": self.iter, "score": score, "metrics": sel}
+                self.save("best")
+        return results
+
+    # ----------------------------------------------------------------- state
+    def log(self, record: dict) -> None:
+        if self.rank != 0:
+            return
+        with open(self.out / "log.jsonl", "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+        try:
+            if self._tb is None:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self._tb = SummaryWriter(str(self.out / "tb"))
+            for k, v in record.items():
+                if k != "iter" and isinstance(v, (int, float)) and math.isfinite(v):
+                    self._tb.add_scalar(k, v, record["iter"])
+        except ImportError:
+            pass
+
+    def save(self, name: str) -> None:
+        barrier()
+        if self.rank == 0:
+            state = {"iter": self.iter, "sampler": self.sampler.state(), "scheduler": self.scheduler.state_dict(),
+                     "best": self.best, "train_config": self.cfg.to_dict()}
+            save_checkpoint(self.out / name, self.model, self.optimizer, state, {"rng.sample": self.gen.get_state()})
+        barrier()
+
+    def _resume(self) -> None:
+        last = self.out / "last"
+        state, extra = load_checkpoint(last, self.optimizer)
+        from ..models import load_weights
+
+        load_weights(self.model, last)
+        self.iter = state["iter"]
+        self.sampler.load(state["sampler"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.best = state["best"]
+        if "rng.sample" in extra:
+            self.gen.set_state(extra["rng.sample"])
