@@ -64,3 +64,20 @@ class TrainConfig:
     @classmethod
     def load(cls, path: str | Path) -> "TrainConfig":
         return cls.from_dict(json.loads(Path(path).read_text()), str(path))
+
+
+PRETRAIN_TASKS = ("mlm", "sap", "og")
+
+
+def parse_task_mix(items) -> dict[str, float]:
+    """``["mlm=1", "sap=2"]`` -> ``{"mlm": 1.0, "sap": 2.0}`` (a bare name weighs 1)."""
+    tasks = {}
+    for item in items:
+        name, _, ratio = item.partition("=")
+        if name not in PRETRAIN_TASKS:
+            raise ConfigError(f"--tasks: unknown task {name!r} ({', '.join(PRETRAIN_TASKS)})")
+        try:
+            tasks[name] = float(ratio or 1.0)
+        except ValueError:
+            raise ConfigError(f"--tasks: bad ratio in {item!r}") from None
+    return tasks

@@ -151,8 +151,10 @@ class Trainer:
     """Runs ``cfg.iters`` iterations of ``step_fn`` with validation, logging and exact resume."""
 
     def __init__(self, model, cfg: TrainConfig, data: Data, out_dir, device: str = "cpu",
-                 step_fn: StepFn | None = None, resume: bool = False, progress: bool = True):
+                 step_fn: StepFn | None = None, resume: bool = False, progress: bool = True,
+                 extra_modules: dict[str, torch.nn.Module] | None = None):
         self.model, self.cfg, self.data, self.device = model, cfg, data, device
+        self.extra_modules = torch.nn.ModuleDict(extra_modules or {})
         self.out = Path(out_dir)
         self.rank, self.world = init_from_env(device)
         self.task = get_task(cfg.dataset)
@@ -163,7 +165,8 @@ class Trainer:
         if cfg.batch_size % self.world:
             raise ConfigError(f"batch size {cfg.batch_size} does not split over {self.world} processes")
         self.sampler = EpisodeSampler(len(self.train_eps), cfg.batch_size, cfg.seed)
-        self.optimizer, self.scheduler = make_optimizer(model, cfg)
+        self.trained = torch.nn.ModuleList([model, self.extra_modules])
+        self.optimizer, self.scheduler = make_optimizer(self.trained, cfg)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)
         self.iter, self.best = 0, None
         if resume:
@@ -210,9 +213,9 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
             if torch.is_tensor(loss) and loss.requires_grad:
                 loss.backward()
-            average_gradients(self.model)
+            average_gradients(self.trained)
             if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+                torch.nn.utils.clip_grad_norm_(self.trained.parameters(), cfg.grad_clip)
             self.optimizer.step()
             self.scheduler.step()
             self.iter += 1
@@ -278,18 +281,20 @@ class Trainer:
         if self.rank == 0:
             state = {"iter": self.iter, "sampler": self.sampler.state(), "scheduler": self.scheduler.state_dict(),
                      "best": self.best, "train_config": self.cfg.to_dict()}
-            save_checkpoint(self.out / name, self.model, self.optimizer, state, {"rng.sample": self.gen.get_state()})
+            extra = {"rng.sample": self.gen.get_state()}
+            extra.update({f"module.{k}": v.detach().cpu().clone() for k, v in self.extra_modules.state_dict().items()})
+            save_checkpoint(self.out / name, self.model, self.optimizer, state, extra)
         barrier()
 
     def _resume(self) -> None:
         last = self.out / "last"
-        state, extra = load_checkpoint(last, self.optimizer)
-        from ..models import load_weights
-
-        load_weights(self.model, last)
+        state, extra = load_checkpoint(last, self.optimizer)  # the model itself was built from last/
         self.iter = state["iter"]
         self.sampler.load(state["sampler"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.best = state["best"]
         if "rng.sample" in extra:
             self.gen.set_state(extra["rng.sample"])
+        modules = {k[len("module."):]: v for k, v in extra.items() if k.startswith("module.")}
+        if modules or len(self.extra_modules):
+            self.extra_modules.load_state_dict(modules, strict=True)

@@ -1,0 +1,33 @@
+"""``qad baseline``: write a model-free agent's predictions (shortest, random or stop) for a split."""
+
+from __future__ import annotations
+
+from .common import add_data_args, add_run_args, resolve_data_root
+
+
+def register(subparsers) -> None:
+    from ..eval.baselines import AGENTS
+
+    p = subparsers.add_parser("baseline", help="write the predictions of a shortest/random/stop agent",
+                              description="Write a baseline agent's trajectories in the submission format "
+                              "(see `qad evaluate`). random: a seeded walk of 3-7 moves.")
+    p.add_argument("--agent", required=True, choices=AGENTS, help="which baseline agent")
+    add_data_args(p)
+    p.add_argument("--out", required=True, metavar="FILE", help="predictions JSON to write")
+    add_run_args(p)
+    p.set_defaults(func=handler)
+
+
+def handler(args) -> int:
+    from ..data.annotations import load_episodes
+    from ..data.graph import GraphStore
+    from ..eval.baselines import run_baseline
+    from ..eval.evaluator import write_predictions
+
+    root = resolve_data_root(args.data_root)
+    graphs = GraphStore(root)
+    episodes = load_episodes(root, args.dataset, args.split, graphs)
+    records = run_baseline(args.agent, graphs, episodes, seed=args.seed)
+    write_predictions(args.out, records)
+    print(f"wrote {len(records)} {args.agent} predictions to {args.out}")
+    return 0

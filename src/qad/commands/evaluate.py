@@ -1,0 +1,50 @@
+"""``qad evaluate``: score a submission file on a split and print the metric table."""
+
+from __future__ import annotations
+
+import json
+
+from .common import add_data_args, resolve_data_root
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("evaluate", help="score a predictions file (submission format) on a split",
+                              description="Score [{instr_id, trajectory: [[vp, heading, elevation], ...]}] "
+                              "against a split: TL NE SR OSR SPL nDTW sDTW CLS (+ RGS RGSPL on REVERIE/SOON).")
+    add_data_args(p)
+    p.add_argument("--preds", required=True, metavar="FILE", help="predictions JSON in the submission format")
+    p.add_argument("--out", metavar="JSON", default=None, help="write the summary and per-episode scores here")
+    p.add_argument("--only-present", action="store_true",
+                   help="score only the episodes that have a prediction (default: all are required)")
+    p.set_defaults(func=handler)
+
+
+def format_table(summary: dict) -> str:
+    """Two aligned lines: metric names and values (rates x100, lengths in metres)."""
+    from ..eval.metrics import GROUNDING_KEYS, NAV_KEYS
+
+    labels = {"tl": "TL", "ne": "NE", "sr": "SR", "osr": "OSR", "spl": "SPL", "ndtw": "nDTW", "sdtw": "sDTW",
+              "cls": "CLS", "rgs": "RGS", "rgspl": "RGSPL"}
+    keys = [k for k in NAV_KEYS + GROUNDING_KEYS if k in summary]
+    head = " ".join(f"{labels[k]:>7}" for k in keys)
+    values = " ".join(f"{summary[k]:7.2f}" for k in keys)
+    return f"{head}\n{values}"
+
+
+def handler(args) -> int:
+    from ..data.annotations import load_episodes
+    from ..data.graph import GraphStore
+    from ..eval.evaluator import evaluate, load_predictions
+    from ..paths import atomic_write_text
+
+    root = resolve_data_root(args.data_root)
+    graphs = GraphStore(root)
+    predictions = load_predictions(args.preds)
+    episodes = load_episodes(root, args.dataset, args.split, graphs)
+    result = evaluate(graphs, episodes, predictions, only_present=args.only_present)
+    print(f"{args.dataset} {args.split}: {result['summary']['num_episodes']} episodes")
+    print(format_table(result["summary"]))
+    if args.out:
+        atomic_write_text(args.out, json.dumps(result, indent=1))
+        print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,82 @@
+"""Reference agents that need no model, writing the submission format.
+
+- ``shortest``: the graph's shortest path from the start to the nearest goal (an oracle; on
+  REVERIE/SOON it also predicts the target object).
+- ``random``: a random walk of a uniformly drawn number of moves in 3..7; each move goes to a
+  uniformly chosen neighbour, excluding the viewpoint just left unless it is the only one. It is
+  seeded per episode from ``(seed, instr_id)``, so a subset of a split gets the same walks.
+- ``stop``: stays at the start.
+
+Each trajectory begins with ``[start, episode.heading, 0]``; every move adds ``[viewpoint,
+heading of travel, 0]``.
+"""
+
+from __future__ import annotations
+
+import random
+from typing import TYPE_CHECKING, Mapping
+
+import numpy as np
+
+from ..data.geometry import heading_elevation
+from ..errors import ConfigError
+
+if TYPE_CHECKING:
+    from ..data.annotations import Episode
+    from ..data.graph import ScanGraph
+
+AGENTS = ("shortest", "random", "stop")
+RANDOM_MOVES = (3, 7)
+
+
+def shortest_route(graph: ScanGraph, episode: Episode) -> list[str]:
+    """Shortest path start -> nearest goal (ties: the first goal listed), both ends included."""
+    if not episode.goals:
+        raise ConfigError(f"episode {episode.instr_id} has no goal: the shortest agent needs goals "
+                          "(a test split?)")
+    goal = min(episode.goals, key=lambda g: graph.distance(episode.start, g))
+    return graph.path(episode.start, goal)
+
+
+def random_route(graph: ScanGraph, episode: Episode, seed: int) -> list[str]:
+    rng = random.Random(f"{seed}/{episode.instr_id}")
+    route = [graph.idx(episode.start)]
+    for _ in range(rng.randint(*RANDOM_MOVES)):
+        options = graph.adjacency[route[-1]]
+        if len(route) > 1 and len(options) > 1:
+            options = [j for j in options if j != route[-2]]
+        if not options:
+            break
+        route.append(rng.choice(options))
+    return [graph.viewpoints[i] for i in route]
+
+
+def route_trajectory(graph: ScanGraph, route: list[str], start_heading: float) -> list[list]:
+    """``[[viewpoint, heading, elevation], ...]``: start heading first, then the direction of travel."""
+    idx = [graph.idx(vp) for vp in route]
+    headings, _ = heading_elevation(graph.positions[idx[1:]] - graph.positions[idx[:-1]])
+    steps = [[route[0], float(start_heading), 0.0]]
+    steps += [[vp, float(h), 0.0] for vp, h in zip(route[1:], np.atleast_1d(headings))]
+    return steps
+
+
+def baseline_prediction(agent: str, graph: ScanGraph, episode: Episode, seed: int = 0) -> dict:
+    """One submission record of ``agent`` on ``episode``."""
+    if agent == "shortest":
+        route = shortest_route(graph, episode)
+    elif agent == "random":
+        route = random_route(graph, episode, seed)
+    elif agent == "stop":
+        route = [episode.start]
+    else:
+        raise ConfigError(f"unknown baseline agent {agent!r}; choose from {', '.join(AGENTS)}")
+    record = {"instr_id": episode.instr_id, "trajectory": route_trajectory(graph, route, episode.heading)}
+    if agent == "shortest" and episode.obj_id is not None:
+        record["pred_objid"] = episode.obj_id
+    return record
+
+
+def run_baseline(agent: str, graphs: Mapping[str, ScanGraph], episodes: list[Episode], seed: int = 0
+                 ) -> list[dict]:
+    """Submission records of ``agent`` for every episode, in episode order."""
+    return [baseline_prediction(agent, graphs[ep.scan], ep, seed) for ep in episodes]

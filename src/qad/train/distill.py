@@ -1,0 +1,93 @@
+"""Navigation-aware Token-adaptive Distillation (NTD) and policy KL (paper, "Distill").
+
+For one branch and step, with teacher/student queries ``q_t, q_s`` of shape ``[B, K, d]``:
+``S = norm(q_t) norm(q_s)^T`` (K x K), ``m = diag(S)``, ``s = 1 - sigmoid(m)``, weights
+``w = s / (sum_k s + eps)`` (no gradient), and ``NTD = sum_k w_k ||q_s[k] - q_t[k]||^2``.
+Summed over the steps of an episode and both branches; averaged over episodes.
+
+Teacher and student queries must have the same width: a student narrower than its teacher gets a
+learned linear projection of its queries (``QueryProjection``), applied before both the weights and
+the distance; it is trained with the student and dropped at export.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..errors import ConfigError
+
+MASK_VALUE = -1e6
+
+
+def ntd_weights(q_teacher: torch.Tensor, q_student: torch.Tensor, eps: float = 1e-6,
+                weighting: str = "adaptive") -> torch.Tensor:
+    """Slot weights ``[B, K]`` summing to ~1 per row: poorly aligned slots weigh more (no gradient)."""
+    with torch.no_grad():
+        if weighting == "uniform":
+            k = q_teacher.shape[-2]
+            return torch.full(q_teacher.shape[:-1], 1.0 / k, device=q_teacher.device, dtype=q_teacher.dtype)
+        if weighting != "adaptive":
+            raise ConfigError(f"unknown NTD weighting {weighting!r} (adaptive or uniform)")
+        m = (F.normalize(q_teacher, dim=-1) * F.normalize(q_student, dim=-1)).sum(-1)   # diag(S)
+        s = 1.0 - torch.sigmoid(m)
+        return s / (s.sum(-1, keepdim=True) + eps)
+
+
+def ntd_loss(q_teacher: torch.Tensor, q_student: torch.Tensor, weighting: str = "adaptive",
+             active: torch.Tensor | None = None) -> torch.Tensor:
+    """Weighted squared L2 between same-index slots, summed over slots: ``[B]`` (0 where not active)."""
+    if q_teacher.shape != q_student.shape:
+        raise ConfigError(f"teacher queries {tuple(q_teacher.shape)} and student queries "
+                          f"{tuple(q_student.shape)} differ: use a QueryProjection or equal K and width")
+    q_teacher = q_teacher.detach()
+    w = ntd_weights(q_teacher, q_student, weighting=weighting)
+    per = (w * (q_student - q_teacher).pow(2).sum(-1)).sum(-1)
+    return per if active is None else per * active.to(per.dtype)
+
+
+def policy_kl(teacher_logits: torch.Tensor, student_logits: torch.Tensor, valid: torch.Tensor,
+              active: torch.Tensor | None = None, temperature: float = 1.0) -> torch.Tensor:
+    """``KL(pi_T || pi_S)`` over the valid actions ``[B, A]``: ``[B]``, finite under any masking."""
+    t = teacher_logits.detach().float().masked_fill(~valid, MASK_VALUE) / temperature
+    s = student_logits.float().masked_fill(~valid, MASK_VALUE) / temperature
+    p_t = torch.softmax(t, -1)
+    kl = (p_t * (torch.log_softmax(t, -1) - torch.log_softmax(s, -1))).masked_fill(~valid, 0.0).sum(-1)
+    kl = kl * temperature ** 2
+    return kl if active is None else kl * active.to(kl.dtype)
+
+
+class QueryProjection(nn.Module):
+    """Maps student queries ``[B, K, d_s]`` to the teacher's width ``d_t`` for NTD."""
+
+    def __init__(self, d_student: int, d_teacher: int):
+        super().__init__()
+        self.proj = nn.Linear(d_student, d_teacher)
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        return self.proj(q)
+
+
+def distillation_terms(student_steps, teacher_steps, weighting: str = "adaptive",
+                       branches=("local", "global"), projection: nn.Module | None = None):
+    """Summed NTD and policy KL over the steps of a rollout, per episode ``[B]`` each.
+
+    ``student_steps``/``teacher_steps``: per step ``(NavOutputs, active [B])`` pairs on the same states.
+    """
+    ntd = kl = None
+    for (s_out, active), (t_out, _) in zip(student_steps, teacher_steps):
+        step_ntd = 0.0
+        for branch in branches:
+            q_s, q_t = getattr(s_out, f"q_{branch}"), getattr(t_out, f"q_{branch}")
+            if q_s is None or q_t is None:
+                raise ConfigError(f"NTD needs {branch} navigable queries from both teacher and student "
+                                  "(the dense variant and use_nqg=False have none)")
+            if projection is not None:
+                q_s = projection(q_s)
+            step_ntd = step_ntd + ntd_loss(q_t, q_s, weighting, active)
+        valid = s_out.fused_mask & t_out.fused_mask
+        step_kl = policy_kl(t_out.fused_logits, s_out.fused_logits, valid, active)
+        ntd = step_ntd if ntd is None else ntd + step_ntd
+        kl = step_kl if kl is None else kl + step_kl
+    return ntd, kl

@@ -1,0 +1,150 @@
+"""From command-line arguments to runs: build configs and models, load data, train, predict."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from ..errors import ConfigError
+from ..paths import atomic_write_text
+from .config import TrainConfig, parse_task_mix
+from .tasks import get_task
+
+
+def model_config(spec: str):
+    """A preset name or a model config JSON file."""
+    from ..models import NavigatorConfig, get_config
+
+    if spec.endswith(".json") or Path(spec).is_file():
+        return NavigatorConfig.from_json_file(spec)
+    return get_config(spec)
+
+
+def checkpoint_dir(run: str | Path, prefer: str = "best") -> Path:
+    run = Path(run)
+    for name in (prefer, "best", "last"):
+        if (run / name / "model.safetensors").exists():
+            return run / name
+    if (run / "model.safetensors").exists():
+        return run
+    raise ConfigError(f"{run}: no checkpoint (best/ or last/ with model.safetensors)")
+
+
+def train_config_from_args(args, stage: str) -> TrainConfig:
+    out = Path(args.out)
+    if args.resume:
+        if not (out / "train_config.json").exists():
+            raise ConfigError(f"--resume {out}: no train_config.json there")
+        return TrainConfig.load(out / "train_config.json")
+    base = TrainConfig.load(args.train_config).to_dict() if args.train_config else {}
+    task = get_task(args.dataset)
+    base.setdefault("max_steps", task.max_steps)
+    base.update(dataset=args.dataset, iters=args.iters, seed=args.seed)
+    for flag, key in (("batch_size", "batch_size"), ("lr", "lr"), ("val_every", "val_every"),
+                      ("val_max_episodes", "val_max_episodes")):
+        if getattr(args, flag, None) is not None:
+            base[key] = getattr(args, flag)
+    if getattr(args, "alg", None):
+        base["train_alg"] = args.alg
+    if args.blind:
+        base["blind"] = True
+    if getattr(args, "tasks", None):
+        base["pretrain_tasks"] = parse_task_mix(args.tasks)
+    return TrainConfig.from_dict(base, "command line")
+
+
+def build_model(args, out: Path, device: str):
+    from ..models import Navigator
+
+    if args.resume:
+        return Navigator.from_pretrained(out / "last").to(device)
+    if args.init:
+        src = checkpoint_dir(args.init)
+        model = Navigator.from_pretrained(src)
+        return model.to(device)
+    return Navigator(model_config(args.config)).to(device)
+
+
+def write_run_info(out: Path, args, stage: str, data_root: Path) -> None:
+    info = {"stage": stage, "data_root": str(data_root.resolve()), "dataset": args.dataset,
+            "config": getattr(args, "config", None), "init": getattr(args, "init", None),
+            "command": " ".join(sys.argv), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    atomic_write_text(out / "run.json", json.dumps(info, indent=1))
+
+
+def train_from_args(args, stage: str = "train", step_factory=None, modules_fn=None, model=None) -> dict:
+    """Run one training stage into ``args.out``; ``step_factory(trainer) -> step_fn`` selects the stage's
+    losses, ``modules_fn(model) -> {name: module}`` adds trained modules (heads, projections)."""
+    from ..commands.common import resolve_data_root
+    from .trainer import Trainer, load_data, seed_everything
+
+    out = Path(args.out)
+    cfg = train_config_from_args(args, stage)
+    if args.resume:
+        if not (out / "last").exists():
+            raise ConfigError(f"--resume {out}: no last/ checkpoint there")
+        data_root = Path(json.loads((out / "run.json").read_text())["data_root"])
+    else:
+        data_root = resolve_data_root(args.data_root)
+        if (out / "last").exists():
+            raise ConfigError(f"{out} already holds a run: pass --resume to continue it or choose another --out")
+    seed_everything(cfg.seed)
+    device = args.device
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError("--device cuda: no CUDA device is available")
+    if args.resume:
+        from ..models import Navigator
+
+        model = Navigator.from_pretrained(out / "last").to(device)
+    elif model is None:
+        model = build_model(args, out, device)
+    data = load_data(data_root, cfg.dataset, [cfg.train_split, *cfg.val_splits], blind=cfg.blind)
+    trainer = Trainer(model, cfg, data, out, device=device, resume=args.resume,
+                      progress=not getattr(args, "no_progress", False),
+                      extra_modules=modules_fn(model) if modules_fn else None)
+    if step_factory is not None:
+        trainer.step_fn = step_factory(trainer)
+    if trainer.rank == 0 and not args.resume:
+        write_run_info(out, args, stage, data_root)
+    t0 = time.time()
+    summary = trainer.train()
+    summary["seconds"] = round(time.time() - t0, 1)
+    if trainer.rank == 0:
+        best = summary["best"]
+        msg = f"{stage}: {summary['iter']} iterations in {summary['seconds']:.0f} s; run in {out}"
+        if best:
+            m = best["metrics"]
+            msg += f"; best at iter {best['iter']}: SR {m.get('sr', 0):.2f} SPL {m.get('spl', 0):.2f} (val_unseen)"
+        print(msg, flush=True)
+    return summary
+
+
+def load_run_model(run: str | Path, prefer: str = "best", device: str = "cpu"):
+    from ..models import Navigator
+
+    return Navigator.from_pretrained(checkpoint_dir(run, prefer)).to(device).eval()
+
+
+def predict_from_args(args) -> int:
+    from ..commands.common import resolve_data_root
+    from ..eval.evaluator import write_predictions
+    from .trainer import evaluate_split, load_data
+
+    run = Path(args.run)
+    info_file = run / "run.json"
+    info = json.loads(info_file.read_text()) if info_file.exists() else {}
+    data_root = resolve_data_root(args.data_root) if args.data_root else Path(info.get("data_root") or resolve_data_root(None))
+    cfg = TrainConfig.load(run / "train_config.json") if (run / "train_config.json").exists() else TrainConfig()
+    model = load_run_model(run, args.checkpoint, args.device)
+    data = load_data(data_root, cfg.dataset, [args.split], blind=cfg.blind)
+    summary, _, preds = evaluate_split(model, data, args.split, max_steps=cfg.max_steps)
+    write_predictions(args.out, preds)
+    line = f"wrote {len(preds)} predictions to {args.out}"
+    if summary:
+        line += f" (SR {summary['sr']:.2f} SPL {summary['spl']:.2f})"
+    print(line)
+    return 0

@@ -1,0 +1,86 @@
+"""Step functions of the training stages, all run by the one Trainer loop.
+
+- ``finetune``: imitation / DAgger (Trainer.finetune_step).
+- ``pretrain``: MLM + SAP on expert trajectories (pretrain.Pretrainer).
+- ``distill-pretrain``: the student's pretraining losses + NTD (unit weight) against a frozen teacher.
+- ``distill``: the student's imitation/DAgger loss + distill_weight * (alpha NTD + (1 - alpha) KL), the
+  frozen teacher scoring exactly the states of the student's rollouts.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .distill import QueryProjection, distillation_terms
+from .pretrain import PrefixStates, Pretrainer, build_heads
+from .rollout import imitation_loss, rollout
+
+
+def freeze(model):
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model
+
+
+def projection_for(student, teacher) -> dict:
+    """A QueryProjection when the student's width differs from the teacher's (trained with the student)."""
+    d_s, d_t = student.config.hidden_size, teacher.config.hidden_size
+    return {} if d_s == d_t else {"query_projection": QueryProjection(d_s, d_t)}
+
+
+def pretrain_step_factory(teacher=None):
+    def factory(trainer):
+        heads = trainer.extra_modules["heads"]
+        pre = Pretrainer(trainer.model, heads, trainer.env, trainer.data.tokenizer, trainer.cfg.pretrain_tasks,
+                         trainer.cfg.mask_prob, trainer.cfg.seed)
+        extra = None
+        if teacher is not None:
+            states = PrefixStates(trainer.env.__class__(trainer.data.graphs, trainer.data.features, trainer.cfg.max_steps))
+            proj = trainer.extra_modules["query_projection"] if "query_projection" in trainer.extra_modules else None
+            branches = trainer.cfg.ntd_branches
+
+            def extra(out, inputs, batch, cut, ids, mask):
+                with torch.no_grad():
+                    t_out = states(teacher, batch, cut, teacher.encode_text(ids, mask), mask)[0]
+                active = torch.ones(len(batch), dtype=torch.bool, device=ids.device)
+                ntd, _ = distillation_terms([(out, active)], [(t_out, active)], trainer.cfg.ntd_weighting,
+                                            branches, proj)
+                ntd = ntd.mean()
+                return ntd, {"loss_ntd": float(ntd)}
+        return lambda batch, it: pre.step(batch, it, extra)
+    return factory
+
+
+def pretrain_modules(model, teacher=None) -> dict:
+    mods = {"heads": build_heads(model)}
+    if teacher is not None:
+        mods.update(projection_for(model, teacher))
+    return mods
+
+
+def distill_step_factory(teacher):
+    def factory(trainer):
+        cfg, model = trainer.cfg, trainer.model
+        proj = trainer.extra_modules["query_projection"] if "query_projection" in trainer.extra_modules else None
+
+        def step(batch, it):
+            n = len(batch) * trainer.world
+            modes = [("teacher", 1.0)] if cfg.train_alg == "imitation" else \
+                [("teacher", cfg.ml_weight)] * (cfg.ml_weight > 0) + [("sample", 1.0)]
+            loss, logs = 0.0, {}
+            for mode, weight in modes:
+                res = rollout(model, trainer.env, batch, trainer.data.tokenizer, mode=mode, followers=[teacher],
+                              generator=trainer.gen if mode == "sample" else None)
+                own = imitation_loss(res, n) * trainer.world
+                ntd, kl = distillation_terms([(s.outputs, s.active) for s in res.steps],
+                                             [(s.follower_outputs[0], s.active) for s in res.steps],
+                                             cfg.ntd_weighting, cfg.ntd_branches if cfg.use_ntd else (), proj)
+                ntd = ntd.sum() / n * trainer.world if torch.is_tensor(ntd) else torch.zeros(())
+                kl = kl.sum() / n * trainer.world
+                ld = cfg.distill_alpha * ntd * cfg.use_ntd + (1 - cfg.distill_alpha) * kl * cfg.use_kl
+                loss = loss + weight * (own + cfg.distill_weight * ld)
+                logs.update({f"loss_{mode}": float(own), f"ntd_{mode}": float(ntd), f"kl_{mode}": float(kl)})
+            return loss, logs
+        return step
+    return factory
