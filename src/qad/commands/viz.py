@@ -1,0 +1,92 @@
+"""``qad viz``: pictures of a run — trajectories, training curves, the accuracy–efficiency chart."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import ConfigError, DataError
+from .common import add_data_args, resolve_data_root
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("viz", help="draw trajectories, training curves or the trade-off chart",
+                              description="Pictures (PNG, or SVG/PDF by the --out suffix).")
+    sub = p.add_subparsers(dest="viz_command", metavar="PICTURE", parser_class=type(p))
+    sub.required = True
+
+    t = sub.add_parser("trajectory", help="top-down view of predicted and ground-truth routes of one episode")
+    add_data_args(t)
+    t.add_argument("--preds", action="append", required=True, metavar="FILE",
+                   help="predictions in the submission format; repeat to compare several")
+    t.add_argument("--label", action="append", default=None, metavar="NAME",
+                   help="a name per --preds, in order (default: the file stems)")
+    t.add_argument("--instr-id", required=True, metavar="ID", help="the episode to draw, e.g. 4332_0")
+    t.add_argument("--all-floors", action="store_true", help="draw every floor, not only those the routes visit")
+    t.add_argument("--out", required=True, metavar="FILE", help="picture to write")
+    t.set_defaults(func=trajectory_handler)
+
+    c = sub.add_parser("curves", help="training curves from a JSONL log (one dict with 'iter' per line)")
+    c.add_argument("--log", required=True, metavar="FILE", help="the JSONL log")
+    c.add_argument("--keys", nargs="+", default=None, metavar="KEY", help="only these metrics")
+    c.add_argument("--out", required=True, metavar="FILE", help="picture to write")
+    c.set_defaults(func=curves_handler)
+
+    r = sub.add_parser("tradeoff", help="SR vs GFLOPs bubble chart from merged efficiency + evaluation JSON",
+                       description='Reads {"models": {NAME: {"gflops", "params"}}, "results": {NAME: {"sr", ...}}} '
+                                   "(see qad.viz.charts.load_rows).")
+    r.add_argument("--results", required=True, metavar="FILE", help="the merged JSON")
+    r.add_argument("--title", default=None, help="chart title")
+    r.add_argument("--out", required=True, metavar="FILE", help="picture to write")
+    r.set_defaults(func=tradeoff_handler)
+
+
+def trajectory_handler(args) -> int:
+    from ..data.annotations import annotation_file, load_episodes
+    from ..data.graph import GraphStore
+    from ..eval.evaluator import check_trajectory, load_predictions
+    from ..eval.metrics import GOAL_SET_DATASETS, SUCCESS_DISTANCE
+    from ..viz import picture_format
+    from ..viz.trajectory import plot_trajectory
+
+    picture_format(args.out)
+    labels = args.label or [Path(p).stem for p in args.preds]
+    if len(labels) != len(args.preds):
+        raise ConfigError(f"{len(labels)} --label for {len(args.preds)} --preds; give one per file or none")
+    if len(set(labels)) != len(labels):
+        raise ConfigError("--label names (or prediction file stems) must be distinct; pass --label")
+    root = resolve_data_root(args.data_root)
+    graphs = GraphStore(root)
+    episodes = {ep.instr_id: ep for ep in load_episodes(root, args.dataset, args.split, graphs)}
+    episode = episodes.get(args.instr_id)
+    if episode is None:
+        raise DataError(annotation_file(root, args.dataset, args.split), "no such episode in this split",
+                        record=args.instr_id)
+    graph = graphs[episode.scan]
+    paths = {}
+    for label, pred_file in zip(labels, args.preds):
+        pred = load_predictions(pred_file).get(args.instr_id)
+        if pred is None:
+            raise DataError(pred_file, "no prediction for this episode", record=args.instr_id)
+        check_trajectory(graph, episode, pred)
+        paths[label] = pred.viewpoints
+    title = f"{args.dataset} {args.split} {episode.instr_id} (scan {episode.scan})"
+    out = plot_trajectory(graph, paths, args.out, reference=episode.path if episode.has_goal else None,
+                          instruction=episode.instruction, goals=episode.goals, title=title,
+                          all_floors=args.all_floors,
+                          success_radius=None if episode.dataset in GOAL_SET_DATASETS else SUCCESS_DISTANCE)
+    print(f"wrote {out}")
+    return 0
+
+
+def curves_handler(args) -> int:
+    from ..viz.charts import plot_curves
+
+    print(f"wrote {plot_curves(args.log, args.out, keys=args.keys)}")
+    return 0
+
+
+def tradeoff_handler(args) -> int:
+    from ..viz.charts import load_rows, plot_tradeoff
+
+    print(f"wrote {plot_tradeoff(load_rows(args.results), args.out, title=args.title)}")
+    return 0

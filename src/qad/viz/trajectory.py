@@ -1,0 +1,208 @@
+"""Top-down trajectory pictures over a scan's navigation graph, one panel per floor."""
+
+from __future__ import annotations
+
+import math
+import os
+import textwrap
+from pathlib import Path
+
+import numpy as np
+
+from ..data.graph import ScanGraph
+from ..eval.metrics import SUCCESS_DISTANCE, path_length
+from . import figure, save_figure
+
+FLOOR_GAP = 1.8          # metres between z levels that starts a new floor
+LEVEL_STEP = 0.3         # consecutive sorted z closer than this form one level
+LEVEL_MIN_SHARE = 0.05   # a level holding fewer viewpoints than this share is a stair, not a floor
+
+REFERENCE_COLOR = "#2ca02c"
+PATH_COLORS = ("#1f77b4", "#d62728", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
+GRAPH_COLOR = "#c8c8c8"
+
+
+def floor_assignment(z: np.ndarray, gap: float = FLOOR_GAP) -> np.ndarray:
+    """Floor index (0 = lowest) of each viewpoint from its height ``z [N]``; returns ``[N]`` int.
+
+    Sorted heights are cut into levels wherever consecutive values differ by more than
+    ``LEVEL_STEP``. Levels that hold at least ``LEVEL_MIN_SHARE`` of the viewpoints (and two) are
+    floor levels; stair viewpoints between them do not count, so that a staircase does not chain
+    floors together. Among the sorted floor levels a gap of more than ``gap`` metres starts a new
+    floor; a viewpoint farther than ``gap`` from every floor level becomes a level of its own. Each
+    viewpoint then belongs to the floor of its nearest level.
+    """
+    z = np.asarray(z, dtype=np.float64).reshape(-1)
+    if z.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    zs = np.sort(z)
+    runs = np.split(zs, np.flatnonzero(np.diff(zs) > LEVEL_STEP) + 1)
+    min_count = max(2, math.ceil(LEVEL_MIN_SHARE * z.size))
+    levels = [float(np.median(r)) for r in runs if r.size >= min_count]
+    for run in runs:
+        far = run if not levels else run[np.min(np.abs(run[:, None] - np.asarray(levels)[None]), axis=1) > gap]
+        if far.size:
+            levels.append(float(np.median(far)))
+    levels = np.sort(np.asarray(levels))
+    level_floor = np.concatenate([[0], np.cumsum(np.diff(levels) > gap)])
+    nearest = np.argmin(np.abs(z[:, None] - levels[None]), axis=1)
+    return level_floor[nearest].astype(np.int64)
+
+
+def _dedup(path: list[str]) -> list[str]:
+    """The path without consecutive repeats (a trajectory repeats a viewpoint while it turns)."""
+    return [vp for k, vp in enumerate(path) if k == 0 or vp != path[k - 1]]
+
+
+def _draw_route(ax, xy: np.ndarray, floor_of: np.ndarray, idx: list[int], floor: int, color: str,
+                width: float, alpha: float, arrows: bool, z: int, labelled: set):
+    """Draw the part of one route on ``floor``: its segments there solid with arrow heads at their
+    midpoints, segments to or from another floor dashed, their end on this floor labelled with the
+    other floor once per panel (``labelled`` holds the (node, floor) labels already drawn)."""
+    for a, b in zip(idx, idx[1:]):
+        fa, fb = floor_of[a], floor_of[b]
+        if floor not in (fa, fb):
+            continue
+        p, q = xy[a], xy[b]
+        crossing = fa != fb
+        ax.plot([p[0], q[0]], [p[1], q[1]], color=color, lw=width, alpha=alpha, zorder=z,
+                ls="--" if crossing else "-", solid_capstyle="round")
+        if crossing:
+            other, node, here = (fb, a, p) if fa == floor else (fa, b, q)
+            if (node, other) in labelled:
+                continue
+            labelled.add((node, other))
+            ax.annotate(f"{'to' if fa == floor else 'from'} floor {other + 1}", here, xytext=(6, -10),
+                        textcoords="offset points", fontsize=7, color=color, zorder=z + 1)
+        elif arrows and np.linalg.norm(q - p) > 1e-6:
+            mid, step = (p + q) / 2, (q - p) * 0.05
+            ax.annotate("", xy=mid + step, xytext=mid - step, zorder=z + 1,
+                        arrowprops=dict(arrowstyle="-|>", color=color, lw=width * 0.8, mutation_scale=13,
+                                        shrinkA=0, shrinkB=0))
+
+
+def plot_trajectory(graph: ScanGraph, paths: dict[str, list[str]], out: str | os.PathLike,
+                    reference: list[str] | None = None, instruction: str | None = None,
+                    goals: list[str] | None = None, title: str | None = None, all_floors: bool = False,
+                    success_radius: float | None = SUCCESS_DISTANCE) -> Path:
+    """Top-down view of ``graph`` (x, y of ``graph.positions``) with routes drawn over it.
+
+    ``paths`` maps a name to a viewpoint route (consecutive repeats are dropped), ``reference`` is the
+    ground-truth route, ``goals`` default to the reference's end. Each floor (see
+    :func:`floor_assignment`) gets a panel; only floors a route or goal touches are shown unless
+    ``all_floors``. The start is a black triangle, each route's stop a square in its colour, goals gold
+    stars inside a dashed circle of ``success_radius`` metres (None: no circle, for goal-set tasks such
+    as REVERIE); the legend gives each route's length and its final distance to the nearest goal.
+    ``instruction`` is wrapped below the panels.
+    """
+    routes = {name: _dedup(list(p)) for name, p in paths.items()}
+    if reference is not None:
+        reference = _dedup(list(reference))
+    goals = list(goals) if goals is not None else ([reference[-1]] if reference else [])
+    named = [("ground truth", reference)] if reference else []
+    named += list(routes.items())
+    for name, route in named + [("goals", goals)]:
+        if name != "goals" and not route:
+            raise ValueError(f"route {name!r} is empty")
+        for vp in route:
+            if vp not in graph:
+                raise ValueError(f"route {name!r}: viewpoint {vp} is not in scan {graph.scan}")
+
+    xy = graph.positions[:, :2]
+    floor_of = floor_assignment(graph.positions[:, 2])
+    touched = {int(floor_of[graph.idx(vp)]) for _, route in named + [("goals", goals)] for vp in route}
+    floors = sorted(set(floor_of.tolist())) if all_floors or not touched else sorted(touched)
+
+    goal_idx = [graph.idx(g) for g in goals]
+    ref_idx = [graph.idx(v) for v in reference] if reference else []
+    route_idx = {name: [graph.idx(v) for v in route] for name, route in routes.items()}
+    limits = []
+    for f in floors:  # each panel shows its floor, the routes' segments touching it and its goal circles
+        pts = [xy[floor_of == f]]
+        pts += [xy[g] + np.array([[-1, -1], [1, 1]]) * (success_radius or 0.0) for g in goal_idx if floor_of[g] == f]
+        for ridx in [ref_idx, *route_idx.values()]:
+            pts += [xy[[a, b]] for a, b in zip(ridx, ridx[1:]) if f in (floor_of[a], floor_of[b])]
+        pts = np.concatenate(pts)
+        limits.append((pts.min(axis=0) - 1.0, pts.max(axis=0) + 1.0))
+    ratios = [float(np.clip((hi[0] - lo[0]) / (hi[1] - lo[1]), 0.4, 2.5)) for lo, hi in limits]
+    panel_h = 5.0
+    n_handles = len(named) + 1 + bool(goal_idx)
+    caption = textwrap.fill(instruction.strip(), int(15 * max(6.0, panel_h * sum(ratios)))) if instruction else ""
+    info_h = 0.25 + 0.27 * math.ceil(n_handles / 3) + 0.19 * (caption.count("\n") + 1 if caption else 0)
+    fig = figure(max(6.0, panel_h * sum(ratios) + 0.8), panel_h + 0.5 + info_h)
+    grid = fig.add_gridspec(2, len(floors), width_ratios=ratios, height_ratios=[panel_h, info_h])
+    axes = [fig.add_subplot(grid[0, k]) for k in range(len(floors))]
+    info = fig.add_subplot(grid[1, :])
+    info.axis("off")
+
+    shift = 0.08  # metres between overlapping routes, along the diagonal
+    offsets = {name: (k - (len(routes) - 1) / 2) * shift / math.sqrt(2) for k, name in enumerate(routes)}
+    starts = {route[0] for _, route in named}
+    for ax, f, (lo, hi) in zip(axes, floors, limits):
+        on = np.flatnonzero(floor_of == f)
+        on_set = set(on.tolist())
+        segs = [(xy[i], xy[j]) for i in on for j in graph.adjacency[i] if i < j or j not in on_set]
+        if segs:
+            from matplotlib.collections import LineCollection
+
+            ax.add_collection(LineCollection(segs, colors=GRAPH_COLOR, linewidths=0.8, zorder=1))
+        ax.scatter(xy[on, 0], xy[on, 1], s=9, color=GRAPH_COLOR, zorder=2, linewidths=0)
+        for g in goal_idx:
+            if floor_of[g] == f:
+                if success_radius:
+                    ax.add_patch(_circle(xy[g], success_radius))
+                ax.scatter(*xy[g], marker="*", s=260, color="gold", edgecolors="black", linewidths=0.8, zorder=9)
+        labelled: set[tuple[int, int]] = set()
+        if reference:
+            _draw_route(ax, xy, floor_of, ref_idx, f, REFERENCE_COLOR, 6.0, 0.35, False, 3,
+                        labelled)
+        for k, name in enumerate(routes):
+            color = PATH_COLORS[k % len(PATH_COLORS)]
+            ridx = route_idx[name]
+            _draw_route(ax, xy + offsets[name], floor_of, ridx, f, color, 1.8, 0.95, True, 5 + k, labelled)
+            if floor_of[ridx[-1]] == f:
+                ax.scatter(*(xy[ridx[-1]] + offsets[name]), marker="s", s=55, color=color,
+                           edgecolors="black", linewidths=0.6, zorder=8)
+        for vp in starts:
+            i = graph.idx(vp)
+            if floor_of[i] == f:
+                ax.scatter(*xy[i], marker="^", s=120, color="black", zorder=10)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_title(f"floor {f + 1} (z ≈ {np.median(graph.positions[on, 2]):.1f} m)", fontsize=9)
+        ax.set_xlabel("x (m)", fontsize=8)
+        ax.set_ylabel("y (m)", fontsize=8)
+        ax.tick_params(labelsize=7)
+
+    from matplotlib.lines import Line2D
+
+    handles = []
+
+    def label(name, route):
+        text = f"{name}: {path_length(graph, route):.1f} m"
+        if goal_idx:
+            ne = min(graph.dist[graph.idx(route[-1]), g] for g in goal_idx)
+            text += f", stops {ne:.1f} m from goal" if np.isfinite(ne) else ", goal unreachable"
+        return text
+
+    if reference:
+        handles.append(Line2D([], [], color=REFERENCE_COLOR, lw=6, alpha=0.35, label=label("ground truth", reference)))
+    for k, (name, route) in enumerate(routes.items()):
+        handles.append(Line2D([], [], color=PATH_COLORS[k % len(PATH_COLORS)], lw=1.8, marker="s",
+                              markeredgecolor="black", label=label(name, route)))
+    handles.append(Line2D([], [], ls="", marker="^", color="black", markersize=8, label="start"))
+    if goal_idx:
+        handles.append(Line2D([], [], ls="", marker="*", color="gold", markeredgecolor="black", markersize=13,
+                              label=f"goal ({success_radius:g} m circle)" if success_radius else "goal"))
+    info.legend(handles=handles, loc="upper center", ncol=min(3, len(handles)), fontsize=8, frameon=False)
+    if caption:
+        info.text(0.5, 0.0, caption, transform=info.transAxes, ha="center", va="bottom", fontsize=9, style="italic")
+    fig.suptitle(title or f"scan {graph.scan}", fontsize=11)
+    return save_figure(fig, out)
+
+
+def _circle(center: np.ndarray, radius: float):
+    from matplotlib.patches import Circle
+
+    return Circle(tuple(center), radius, fill=False, ls="--", lw=1.0, ec="goldenrod", zorder=4)
