@@ -75,7 +75,10 @@ def load_tokenizer(name_or_path: str | None = None, max_len: int = 80) -> Tokeni
 def load_text_encoder(name_or_path: str | os.PathLike | None = None, num_layers: int | None = None):
     """A ``transformers`` BertModel from a local folder, keeping its first ``num_layers`` layers."""
     from transformers import AutoConfig, AutoModel
+    from transformers.utils import logging as hf_logging
 
+    hf_logging.set_verbosity_error()   # a truncated encoder's "unexpected layers" report is expected
+    hf_logging.disable_progress_bar()
     path = resolve_encoder_dir(name_or_path)
     config = AutoConfig.from_pretrained(str(path), local_files_only=True)
     if num_layers is not None:

@@ -18,6 +18,7 @@ class TrainConfig:
     iters: int = 1000
     batch_size: int = 8
     lr: float = 1e-4
+    optimizer: str = "adamw"              # "adamw" (betas 0.9, 0.98) or "sgd" (momentum 0.9)
     weight_decay: float = 0.01
     warmup_iters: int = 100
     grad_clip: float = 5.0
@@ -37,6 +38,7 @@ class TrainConfig:
     distill_weight: float = 1.0           # weight of L_D beside the student's own loss
     ntd_weighting: str = "adaptive"       # "adaptive" (paper) or "uniform"
     ntd_branches: tuple[str, ...] = ("local", "global")
+    ntd_per_dim: bool = True              # divide NTD by the query width d (paper: raw sum; see docs)
     use_ntd: bool = True
     use_kl: bool = True
     # pretraining

@@ -31,12 +31,17 @@ def average_gradients(model: torch.nn.Module) -> None:
     if not is_distributed():
         return
     world = dist.get_world_size()
-    for p in model.parameters():
-        if p.requires_grad:
-            if p.grad is None:
-                p.grad = torch.zeros_like(p)
-            dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
-            p.grad /= world
+    params = [p for p in model.parameters() if p.requires_grad]
+    # a parameter no rank used keeps grad None, as in one process (the optimizer then skips it)
+    used = torch.tensor([p.grad is not None for p in params], dtype=torch.int32)
+    dist.all_reduce(used, op=dist.ReduceOp.MAX)
+    for p, anywhere in zip(params, used.tolist()):
+        if not anywhere:
+            continue
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
+        p.grad /= world
 
 
 def gather_lists(items: list) -> list:

@@ -173,4 +173,4 @@ class Pretrainer:
 
 def build_heads(model) -> nn.ModuleDict:
     cfg = model.config
-    return nn.ModuleDict({"mlm": MLMHead(cfg.hidden_size, cfg.num_heads, model.text_encoder.word_embeddings())})
+    return nn.ModuleDict({"mlm": MLMHead(cfg.hidden_size, cfg.num_heads, model.text.word_embeddings)})

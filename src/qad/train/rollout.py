@@ -32,6 +32,8 @@ class StepRecord:
     follower_outputs: list
     labels: torch.Tensor
     active: torch.Tensor
+    nodes: list[list[int]]     # per agent, the graph node of map rows 1..
+    current: list[int]         # per agent, the graph node it stood on
 
 
 @dataclass
@@ -123,13 +125,16 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
             track.maps[b].stop_probs[a.node] = float(probs[b, 0])
             if expert is not None:
                 target = expert(a.graph, a.episode, a.node, a.step, track.maps[b].frontier())
-                labels[b] = 0 if target is None else rows.index(target) + 1
+                row = 0 if target is None else rows.index(target) + 1 if target in rows else -1
+                # a visited or unmapped target (no frontier left) cannot be scored: no label there
+                labels[b] = row if row >= 0 and bool(out.fused_mask[b, row]) else IGNORE
             if mode == "teacher":
-                targets[b] = None if int(labels[b]) == 0 else rows[int(labels[b]) - 1]
+                targets[b] = target
             else:
                 k = choice[b]
                 targets[b] = None if k == 0 else rows[k - 1]
-        result.steps.append(StepRecord(out, f_outs, labels, torch.tensor(active, device=device)))
+        result.steps.append(StepRecord(out, f_outs, labels, torch.tensor(active, device=device), gb.nodes,
+                                       [a.node for a in env.agents]))
         obs = env.step(targets)
     for b, a in enumerate(env.agents):
         if mode == "argmax" and not a.stopped:

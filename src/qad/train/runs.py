@@ -148,3 +148,71 @@ def predict_from_args(args) -> int:
         line += f" (SR {summary['sr']:.2f} SPL {summary['spl']:.2f})"
     print(line)
     return 0
+
+
+def _stage_done(run: Path) -> bool:
+    state = run / "last" / "trainer_state.json"
+    if not state.exists():
+        return False
+    data = json.loads(state.read_text())
+    return data["iter"] >= data["train_config"]["iters"]
+
+
+def distill_from_args(args) -> dict:
+    """Both distillation stages into ``args.out/pretrain`` and ``args.out/finetune``; ``best/`` at the top."""
+    import argparse
+    import shutil
+
+    from .stages import distill_step_factory, freeze, pretrain_modules, pretrain_step_factory, projection_for
+
+    out = Path(args.out)
+    teacher = freeze(load_run_model(args.teacher, "best", args.device))
+    overrides = {}
+    for flag, key in (("alpha", "distill_alpha"), ("weighting", "ntd_weighting"), ("branches", "ntd_branches")):
+        if getattr(args, flag) is not None:
+            overrides[key] = getattr(args, flag)
+    if args.no_ntd:
+        overrides["use_ntd"] = False
+    if args.no_kl:
+        overrides["use_kl"] = False
+    base = TrainConfig.load(args.train_config).to_dict() if args.train_config else {}
+    base.update(overrides)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_file = out / "distill_config.json"
+    if not args.resume:
+        TrainConfig.from_dict(base, "distill options").save(cfg_file)
+
+    def stage_args(name: str, iters: int, init):
+        ns = argparse.Namespace(**vars(args))
+        ns.out, ns.iters, ns.init, ns.config = str(out / name), iters, init, args.student_config
+        ns.train_config = str(cfg_file)
+        ns.resume = (out / name / "last").exists()
+        return ns
+
+    pre_iters = args.iters if args.pretrain_iters is None else args.pretrain_iters
+    summaries = {}
+    init = None
+    if pre_iters > 0:
+        pre = out / "pretrain"
+        if not _stage_done(pre):
+            summaries["pretrain"] = train_from_args(
+                stage_args("pretrain", pre_iters, None), stage="distill-pretrain",
+                step_factory=pretrain_step_factory(teacher), modules_fn=lambda m: pretrain_modules(m, teacher))
+        init = str(pre)
+    fin = out / "finetune"
+    if not _stage_done(fin):
+        summaries["finetune"] = train_from_args(
+            stage_args("finetune", args.iters, init), stage="distill",
+            step_factory=distill_step_factory(teacher), modules_fn=lambda m: projection_for(m, teacher))
+    src = checkpoint_dir(fin)
+    tmp = out / ".best.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    shutil.copytree(src, tmp)
+    if (out / "best").exists():
+        shutil.rmtree(out / "best")
+    tmp.rename(out / "best")
+    if (fin / "train_config.json").exists():
+        shutil.copy(fin / "train_config.json", out / "train_config.json")
+    shutil.copy(fin / "run.json", out / "run.json")
+    return summaries

@@ -46,7 +46,7 @@ def pretrain_step_factory(teacher=None):
                 active = torch.ones(len(batch), dtype=torch.bool, device=ids.device)
                 ntd, _ = distillation_terms([(out, active)], [(t_out, active)], trainer.cfg.ntd_weighting,
                                             branches, proj)
-                ntd = ntd.mean()
+                ntd = ntd.mean() / (out.q_local.shape[-1] if trainer.cfg.ntd_per_dim else 1)
                 return ntd, {"loss_ntd": float(ntd)}
         return lambda batch, it: pre.step(batch, it, extra)
     return factory
@@ -76,7 +76,8 @@ def distill_step_factory(teacher):
                 ntd, kl = distillation_terms([(s.outputs, s.active) for s in res.steps],
                                              [(s.follower_outputs[0], s.active) for s in res.steps],
                                              cfg.ntd_weighting, cfg.ntd_branches if cfg.use_ntd else (), proj)
-                ntd = ntd.sum() / n * trainer.world if torch.is_tensor(ntd) else torch.zeros(())
+                width = res.steps[0].follower_outputs[0].q_local.shape[-1] if cfg.ntd_per_dim and cfg.use_ntd else 1
+                ntd = ntd.sum() / n * trainer.world / width if torch.is_tensor(ntd) else torch.zeros(())
                 kl = kl.sum() / n * trainer.world
                 ld = cfg.distill_alpha * ntd * cfg.use_ntd + (1 - cfg.distill_alpha) * kl * cfg.use_kl
                 loss = loss + weight * (own + cfg.distill_weight * ld)

@@ -72,8 +72,13 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
     for name, p in model.named_parameters():
         if p.requires_grad:
             (no_decay if p.ndim < 2 or "norm" in name.lower() or name.endswith(".bias") else decay).append(p)
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.98))
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    if cfg.optimizer == "adamw":
+        opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.98))
+    elif cfg.optimizer == "sgd":
+        opt = torch.optim.SGD(groups, lr=cfg.lr, momentum=0.9)
+    else:
+        raise ConfigError(f"unknown optimizer {cfg.optimizer!r} (adamw or sgd)")
 
     def lr_lambda(it: int) -> float:
         if it < cfg.warmup_iters:
@@ -281,7 +286,7 @@ class Trainer:
         if self.rank == 0:
             state = {"iter": self.iter, "sampler": self.sampler.state(), "scheduler": self.scheduler.state_dict(),
                      "best": self.best, "train_config": self.cfg.to_dict()}
-            extra = {"rng.sample": self.gen.get_state()}
+            extra = {"generator.sample": self.gen.get_state()}
             extra.update({f"module.{k}": v.detach().cpu().clone() for k, v in self.extra_modules.state_dict().items()})
             save_checkpoint(self.out / name, self.model, self.optimizer, state, extra)
         barrier()
@@ -293,8 +298,8 @@ class Trainer:
         self.sampler.load(state["sampler"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.best = state["best"]
-        if "rng.sample" in extra:
-            self.gen.set_state(extra["rng.sample"])
+        if "generator.sample" in extra:
+            self.gen.set_state(extra["generator.sample"])
         modules = {k[len("module."):]: v for k, v in extra.items() if k.startswith("module.")}
         if modules or len(self.extra_modules):
             self.extra_modules.load_state_dict(modules, strict=True)

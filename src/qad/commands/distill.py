@@ -1,0 +1,33 @@
+"""`qad distill`: the two-stage teacher-student pipeline (NTD in pretraining, NTD + policy KL in fine-tuning)."""
+
+from __future__ import annotations
+
+from .train import add_train_args
+
+
+def register(sub) -> None:
+    p = sub.add_parser("distill", help="distil a trained teacher into a compact student (two stages)",
+                       description="Stage 1 (RUN_DIR/pretrain): the student's MLM + SAP losses plus NTD against "
+                       "the frozen teacher. Stage 2 (RUN_DIR/finetune): the student's imitation/DAgger loss plus "
+                       "alpha * NTD + (1 - alpha) * policy KL, the teacher scoring exactly the student's states. "
+                       "The final student lands in RUN_DIR/best/.")
+    add_train_args(p, default_iters=2000)
+    p.set_defaults(config=None)
+    p.add_argument("--teacher", required=True, metavar="RUN_DIR", help="trained teacher run (its best/ is used)")
+    p.add_argument("--student-config", default="student-small", metavar="PRESET|FILE")
+    p.add_argument("--pretrain-iters", type=int, default=None,
+                   help="iterations of the pretraining-distillation stage (default: --iters; 0 skips it)")
+    p.add_argument("--alpha", type=float, default=None, help="NTD weight in L_D (default 0.5)")
+    p.add_argument("--weighting", choices=("adaptive", "uniform"), default=None, help="NTD slot weights")
+    p.add_argument("--branches", nargs="+", choices=("local", "global"), default=None,
+                   help="which navigable queries NTD matches (default both)")
+    p.add_argument("--no-ntd", action="store_true", help="fine-tuning stage without NTD")
+    p.add_argument("--no-kl", action="store_true", help="fine-tuning stage without policy KL")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..train.runs import distill_from_args
+
+    distill_from_args(args)
+    return 0

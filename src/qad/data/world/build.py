@@ -1,0 +1,251 @@
+"""Write the built-in world: a data root in the real release formats (connectivity, R2R, REVERIE with
+BBox, RxR guide JSONL, SOON JSONL), built in a temporary folder and renamed into place."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import shutil
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ...errors import ConfigError, DataError
+from ...paths import cache_dir
+from ..graph import load_graph
+from .episodes import R2R_HOPS, R2R_METRES, SOON_HOPS, SOON_METRES, Scene
+from .language import r2r_instructions, reverie_instructions, rxr_instruction, soon_instruction
+from .layout import connectivity_records, make_house, viewpoint_boxes, visibility
+
+WORLD_VERSION = 1
+MANIFEST = "WORLD.json"
+SPLITS = ("train", "val_seen", "val_unseen", "test")
+DATASETS = ("r2r", "reverie", "soon", "rxr")
+SOON_GOAL_RANGE = 2.0  # SOON goal viewpoints: those boxing the target within this many metres of it
+
+
+@dataclass(frozen=True)
+class WorldSize:
+    """Houses per split group and paths per house: ``paths[dataset]`` = (train, val_seen, val_unseen, test)."""
+
+    train_houses: int
+    val_unseen_houses: int
+    test_houses: int
+    paths: dict
+
+
+SIZES = {
+    "tiny": WorldSize(2, 1, 1, {"r2r": (14, 3, 14, 14), "reverie": (8, 2, 8, 8), "soon": (4, 1, 4, 4),
+                                "rxr": (4, 1, 4, 4)}),
+    "small": WorldSize(6, 2, 2, {"r2r": (60, 8, 45, 45), "reverie": (40, 5, 30, 30), "soon": (15, 3, 12, 12),
+                                 "rxr": (15, 3, 12, 12)}),
+    "full": WorldSize(40, 8, 8, {"r2r": (100, 8, 88, 88), "reverie": (70, 6, 50, 50), "soon": (30, 4, 25, 25),
+                                 "rxr": (30, 4, 25, 25)}),
+}
+
+
+def _json(data) -> str:
+    return json.dumps(data, ensure_ascii=False)
+
+
+def _house_splits(size: WorldSize) -> list[str]:
+    return (["train"] * size.train_houses + ["val_unseen"] * size.val_unseen_houses
+            + ["test"] * size.test_houses)
+
+
+def _rng(*key: int) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(list(key))))
+
+
+def world_houses(seed: int, size: str):
+    """The houses of a world, in order: ``(split group, House)`` with group train/val_unseen/test."""
+    for house_no, group in enumerate(_house_splits(SIZES[size])):
+        yield group, make_house(_rng(seed, house_no))
+
+
+class _Episodes:
+    """Episode records of all datasets and splits, numbered in the order they are made."""
+
+    def __init__(self):
+        self.records = {(d, s): [] for d in DATASETS for s in SPLITS}
+        self.next_path_id = 1
+        self.next_instruction_id = 0
+
+    def path_id(self) -> int:
+        self.next_path_id += 1
+        return self.next_path_id - 1
+
+    def add(self, scene: Scene, split: str, seed: int, house_no: int, size: WorldSize, used: dict) -> None:
+        vps = scene.graph.viewpoints
+        scan = scene.house.scan
+        k = SPLITS.index(split)
+        for d_no, dataset in enumerate(DATASETS):
+            rng = _rng(seed, house_no, d_no, k)
+            n = size.paths[dataset][k]
+            pool = used.setdefault(dataset, set())
+            out = self.records[dataset, split]
+            if dataset == "r2r":
+                for path in scene.sample_r2r(rng, n, pool):
+                    heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
+                    texts = r2r_instructions(scene.route(path, heading), rng)
+                    out.append({"distance": round(scene.path_metres(path), 2), "scan": scan,
+                                "path_id": self.path_id(), "path": [vps[i] for i in path], "heading": heading,
+                                "instructions": texts})
+            elif dataset == "reverie":
+                for path, oid in scene.sample_object_goals(rng, n, pool, R2R_HOPS, R2R_METRES):
+                    heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
+                    pid = self.path_id()
+                    out.append({"distance": round(scene.path_metres(path), 2), "scan": scan, "id": f"{pid}_{oid}",
+                                "path_id": pid, "objId": oid, "path": [vps[i] for i in path], "heading": heading,
+                                "instructions": reverie_instructions(scene.target(oid), rng)})
+            elif dataset == "soon":
+                for path, oid in scene.sample_object_goals(rng, n, pool, SOON_HOPS, SOON_METRES):
+                    heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
+                    target = scene.target(oid)
+                    thing = scene.house.things[oid]
+                    boxes = []
+                    close = [i for i in scene.seen_from[oid] if i == path[-1] or np.linalg.norm(
+                        thing.pos[:2] - scene.house.pos[i, :2]) <= SOON_GOAL_RANGE]
+                    for j, i in enumerate(sorted(close, key=lambda i: vps[i])):
+                        rel = thing.pos - scene.house.pos[i]
+                        h = math.atan2(rel[0], rel[1]) % (2 * math.pi)
+                        e = math.atan2(rel[2], math.hypot(rel[0], rel[1]))
+                        boxes.append({"image_id": vps[i], "obj_name": thing.name.replace("#", " "),
+                                      "target": {"center": {"heading": round(h, 4), "elevation": round(e, 4)}},
+                                      "pseudo_label": {"obj_id": str(oid), "idx": j}})
+                    out.append({"path_id": self.path_id(), "scan": scan, "path": [vps[i] for i in path],
+                                "heading": heading, "distance": round(scene.path_metres(path), 2),
+                                "instructions": [{"full": soon_instruction(target, rng)}], "bboxes": boxes})
+            else:
+                for path in scene.sample_rxr(rng, n, pool):
+                    heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
+                    self.next_instruction_id += 1
+                    out.append({"instruction_id": self.next_instruction_id - 1, "path_id": self.path_id(),
+                                "scan": scan, "path": [vps[i] for i in path], "heading": heading,
+                                "instruction": rxr_instruction(scene.route(path, heading), rng),
+                                "language": "en-US"})
+
+    def write(self, root: Path) -> None:
+        for split in SPLITS:
+            (root / "R2R" / f"R2R_{split}.json").write_text(_json(self.records["r2r", split]))
+            (root / "REVERIE" / f"REVERIE_{split}.json").write_text(_json(self.records["reverie", split]))
+            (root / "SOON" / f"{split}.jsonl").write_text(
+                "".join(_json(r) + "\n" for r in self.records["soon", split]))
+            (root / "RxR" / f"rxr_{split}_guide.jsonl").write_text(
+                "".join(_json(r) + "\n" for r in self.records["rxr", split]))
+
+
+def _write_world(tmp: Path, seed: int, size_name: str, size: WorldSize, report) -> dict:
+    for sub in ("connectivity", "R2R", "REVERIE/BBox", "SOON", "RxR"):
+        (tmp / sub).mkdir(parents=True, exist_ok=True)
+    episodes, splits, viewpoints, scans = _Episodes(), {}, 0, set()
+    for house_no, (group, house) in enumerate(world_houses(seed, size_name)):
+        if house.scan in scans:
+            raise RuntimeError(f"scan id {house.scan} drawn twice")
+        scans.add(house.scan)
+        conn = tmp / "connectivity" / f"{house.scan}_connectivity.json"
+        conn.write_text(_json(connectivity_records(house, visibility(house))))
+        graph = load_graph(conn, cache=None)
+        boxes = viewpoint_boxes(house)
+        for i, objs in boxes.items():
+            vp = house.vp_ids[i]
+            (tmp / "REVERIE" / "BBox" / f"{house.scan}_{vp}.json").write_text(_json({vp: objs}))
+        scene = Scene(house, graph, boxes)
+        used: dict = {}
+        for split in (("train", "val_seen") if group == "train" else (group,)):
+            episodes.add(scene, split, seed, house_no, size, used)
+        splits.setdefault(group, []).append(house.scan)
+        viewpoints += len(graph)
+        if report:
+            report(f"house {house_no + 1}/{len(_house_splits(size))}: {house.scan} ({group}, {len(graph)} viewpoints)")
+    episodes.write(tmp)
+    (tmp / "connectivity" / "scans.txt").write_text("".join(s + "\n" for s in sorted(scans)))
+    counts = {d: {s: len(episodes.records[d, s]) for s in SPLITS} for d in DATASETS}
+    manifest = {"format": "qad built-in world", "version": WORLD_VERSION, "seed": seed, "size": size_name,
+                "houses": {k: sorted(v) for k, v in splits.items()}, "viewpoints": viewpoints, "paths": counts}
+    (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    return manifest
+
+
+def read_manifest(root: str | os.PathLike) -> dict:
+    """The WORLD.json of a built world; DataError if the folder is not one."""
+    path = Path(root) / MANIFEST
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataError(path, "not a built world (no WORLD.json)") from None
+    except json.JSONDecodeError as exc:
+        raise DataError(path, f"malformed JSON: {exc}") from None
+
+
+def build_features_for(root: Path, progress: bool = False) -> bool:
+    """Build the root's observation features when the feature builder is installed; False if it is not."""
+    if importlib.util.find_spec("qad.data.feature_builder") is None:
+        warnings.warn("qad.data.feature_builder is not available: the world was built without features")
+        return False
+    from ..feature_builder import ensure_features
+
+    ensure_features(root, progress=progress)
+    return True
+
+
+def build_world(out_dir: str | os.PathLike, seed: int = 0, size: str = "small", features: bool = True,
+                report=None) -> Path:
+    """Generate the built-in world into ``out_dir`` (replacing a world built there before) and return it.
+
+    ``size``: ``small`` (10 houses, seconds), ``full`` (56 houses, R2R-sized) or ``tiny`` (4 houses, for
+    tests). Byte-identical for a seed. ``report(line)`` receives progress lines.
+    """
+    if size not in SIZES:
+        raise ConfigError(f"unknown world size {size!r}; choose from {', '.join(SIZES)}")
+    out = Path(out_dir)
+    if out.exists() and not (out.is_dir() and (not any(out.iterdir()) or (out / MANIFEST).exists())):
+        raise ConfigError(f"{out}: exists and is not a built world; choose another --out")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.building-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        _write_world(tmp, int(seed), size, SIZES[size], report)
+        _move_into_place(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if features:
+        build_features_for(out, progress=report is not None)
+    return out
+
+
+def _move_into_place(tmp: Path, out: Path) -> None:
+    old = out.parent / f".{out.name}.old-{os.getpid()}"
+    if out.exists():
+        if any(out.iterdir()):
+            os.rename(out, old)
+        else:
+            out.rmdir()
+    try:
+        os.rename(tmp, out)
+    except OSError:
+        if not (out / MANIFEST).exists():  # another builder did not win the race either
+            raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def default_world_root() -> Path:
+    """The built-in world used when no data root is given: size small, seed 0, built on first use
+    under ``cache_dir()/world``."""
+    root = cache_dir() / "world" / f"small-seed0-v{WORLD_VERSION}"
+    if not (root / MANIFEST).exists():
+        start = time.time()
+        print(f"qad: building the built-in world in {root} (once) ...", file=sys.stderr, flush=True)
+        build_world(root, seed=0, size="small", features=False)
+        try:
+            build_features_for(root)
+        except ConfigError as exc:  # e.g. no text encoder installed: commands that need features say so
+            warnings.warn(f"built-in world has no features yet: {exc}")
+        print(f"qad: built-in world ready ({time.time() - start:.0f} s)", file=sys.stderr, flush=True)
+    return root

@@ -1,0 +1,192 @@
+"""Training: pretraining labels, DAgger labels, the loss going down, exact resume, 2-process training."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from qad.env import NavEnv
+from qad.models import Navigator, get_config
+from qad.train.config import TrainConfig
+from qad.train.pretrain import PrefixStates, mask_tokens
+from qad.train.rollout import encode_instructions, imitation_loss, rollout
+from qad.train.trainer import Trainer, load_data, seed_everything
+
+TINY_MODEL = dict(hidden_size=32, num_heads=2, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1,
+                  num_local_queries=4, num_global_queries=4, text_init=False)
+
+
+def tiny_model(**changes) -> Navigator:
+    torch.manual_seed(0)
+    return Navigator(get_config("student", **{**TINY_MODEL, **changes}))
+
+
+@pytest.fixture
+def data(tiny_root):
+    return load_data(tiny_root, "r2r", ["train", "val_seen", "val_unseen"])
+
+
+def test_prefix_states_give_sap_labels_of_the_reference_path(data):
+    model = tiny_model().eval()
+    episodes = data.splits["train"][6:9]                     # path a0 a1 a2 a3, three instructions
+    graph = data.graphs["scanA"]
+    ids, mask = encode_instructions(episodes, data.tokenizer, "cpu")
+    states = PrefixStates(NavEnv(data.graphs, data.features))
+    with torch.no_grad():
+        out, inputs, g_lab, l_lab = states(model, episodes, [0, 2, 3], model.encode_text(ids, mask), mask)
+    env = states.env
+    # at t=0 the agent is at a0: the label is a1, a candidate of a0 and a map node
+    assert env.agents[0].node == graph.idx("a0") and env.agents[1].node == graph.idx("a2")
+    assert int(g_lab[2]) == 0 and int(l_lab[2]) == 0         # t=3 is the goal: STOP
+    assert int(l_lab[0]) >= 1 and int(l_lab[1]) >= 1
+    assert out.fused_mask[0, int(g_lab[0])] and out.fused_mask[1, int(g_lab[1])]
+    # the labelled map row of episode 1 is a3, the node after a2 on the path
+    cand_rows = inputs.cand_gmap_idx[1, int(l_lab[1]) - 1]
+    assert int(cand_rows) == int(g_lab[1])
+
+
+def test_mask_tokens_masks_real_tokens_only(data):
+    ids, mask = encode_instructions(data.splits["train"][:3], data.tokenizer, "cpu")
+    masked, labels = mask_tokens(ids, mask, data.tokenizer, 0.15, torch.Generator().manual_seed(0))
+    chosen = labels != -100
+    assert chosen.any(dim=1).all()                            # at least one per row
+    assert not chosen[:, 0].any()                             # never [CLS]
+    assert not (chosen & ~mask).any()
+    assert torch.equal(labels[chosen], ids[chosen])
+    assert torch.equal(masked[~chosen], ids[~chosen])
+
+
+def test_dagger_labels_follow_the_shortest_path_rule(data):
+    model = tiny_model()
+    env = NavEnv(data.graphs, data.features, max_steps=6)
+    episodes = data.splits["train"]
+    res = rollout(model, env, episodes, data.tokenizer, mode="sample", generator=torch.Generator().manual_seed(3))
+    checked = 0
+    for step in res.steps:
+        for b, ep in enumerate(episodes):
+            label = int(step.labels[b])
+            if not bool(step.active[b]) or label < 0:
+                continue
+            g = data.graphs[ep.scan]
+            cur, goal = step.current[b], g.idx(ep.path[-1])
+            if cur == goal:
+                assert label == 0
+                continue
+            assert label > 0 and bool(step.outputs.fused_mask[b, label])
+            frontier = [n for k, n in enumerate(step.nodes[b], 1) if bool(step.outputs.fused_mask[b, k])]
+            cost = lambda n: g.dist[cur, n] + g.dist[n, goal]   # the evaluator's shortest-path distances
+            assert cost(step.nodes[b][label - 1]) == pytest.approx(min(cost(n) for n in frontier))
+            checked += 1
+    assert checked >= len(episodes)
+
+
+def test_expert_label_cost_is_minimal(tiny_root):
+    from qad.data.graph import GraphStore
+    from qad.env.expert import spl_expert_action
+
+    graphs = GraphStore(tiny_root)
+    g = graphs["scanA"]
+    data_ep = load_data(tiny_root, "r2r", ["train"]).splits["train"][0]    # a0 -> a2
+    frontier = [g.idx("a2"), g.idx("a4")]
+    target = spl_expert_action(g, data_ep, g.idx("a1"), frontier)
+    goal = g.idx("a2")
+    costs = {n: g.dist[g.idx("a1"), n] + g.dist[n, goal] for n in frontier}
+    assert target == min(costs, key=costs.get) == g.idx("a2")
+
+
+def _config(**kw) -> TrainConfig:
+    base = dict(iters=30, batch_size=3, lr=1e-3, warmup_iters=2, val_every=0, log_every=1, train_alg="imitation",
+                max_steps=6)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_a_few_iterations_lower_the_loss(data, tmp_path):
+    seed_everything(0)
+    model = tiny_model(dropout=0.0, feat_dropout=0.0)
+    trainer = Trainer(model, _config(iters=40), data, tmp_path / "run", progress=False)
+    batch = data.splits["train"][:3]
+    with torch.no_grad():
+        before = float(imitation_loss(rollout(model.eval(), trainer.env, batch, data.tokenizer, "teacher"), 3))
+    trainer.train()
+    with torch.no_grad():
+        after = float(imitation_loss(rollout(model.eval(), trainer.env, batch, data.tokenizer, "teacher"), 3))
+    assert after < 0.5 * before
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert log[-1]["iter"] == 40 and "loss" in log[-1]
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def test_resume_reaches_the_same_weights(data, tmp_path):
+    cfg = _config(iters=6, checkpoint_every=3, train_alg="dagger", val_every=3, val_max_episodes=2)
+
+    seed_everything(0)
+    full = Trainer(tiny_model(), cfg, data, tmp_path / "full", progress=False)
+    full.train()
+
+    seed_everything(0)
+    part = Trainer(tiny_model(), cfg, data, tmp_path / "part", progress=False)
+    inner = part.step_fn
+
+    def dying(batch, it):
+        if it == 4:
+            raise _Interrupted
+        return inner(batch, it)
+
+    part.step_fn = dying
+    with pytest.raises(_Interrupted):
+        part.train()
+    seed_everything(123)                       # resume must not depend on the process's RNG state
+    resumed = Trainer(Navigator.from_pretrained(tmp_path / "part" / "last"), cfg, data, tmp_path / "part",
+                      progress=False, resume=True)
+    assert resumed.iter == 3
+    resumed.train()
+    a = load_file(str(tmp_path / "full" / "last" / "model.safetensors"))
+    b = load_file(str(tmp_path / "part" / "last" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert json.loads((tmp_path / "full" / "best" / "trainer_state.json").read_text())["iter"] == \
+        json.loads((tmp_path / "part" / "best" / "trainer_state.json").read_text())["iter"]
+
+
+def _cli_train(args, env, nproc=1):
+    cmd = [sys.executable, "-m", "qad"] if nproc == 1 else \
+        [sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={nproc}", "--master_port=29533", "-m", "qad"]
+    return subprocess.run(cmd + args, env=env, capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.slow
+def test_two_processes_train_the_same_model_as_one(tiny_root, tmp_path):
+    model_cfg = tmp_path / "tiny.json"
+    model_cfg.write_text(get_config("student", **TINY_MODEL, dropout=0.0, feat_dropout=0.0).to_json())
+    train_cfg = tmp_path / "train.json"
+    # SGD: AdamW would turn float-rounding differences of near-zero gradients into full-size steps
+    _config(iters=3, batch_size=4, val_every=3, val_max_episodes=3, optimizer="sgd", lr=0.05).save(train_cfg)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    runs = {}
+    for nproc in (1, 2):
+        out = tmp_path / f"run{nproc}"
+        proc = _cli_train(["train", "--data-root", str(tiny_root), "--config", str(model_cfg), "--train-config",
+                           str(train_cfg), "--iters", "3", "--out", str(out), "--no-progress"], env, nproc)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        runs[nproc] = load_file(str(out / "last" / "model.safetensors"))
+    from qad.train.runs import model_config
+
+    seed_everything(0)                                   # the CLI's initial weights
+    start = Navigator(model_config(str(model_cfg))).state_dict()
+    moved = sum(float((v - start[k]).pow(2).sum()) for k, v in runs[1].items()) ** 0.5
+    assert moved > 1e-3
+    for k, v in runs[1].items():
+        torch.testing.assert_close(runs[2][k], v, rtol=1e-4, atol=1e-6, msg=k)
