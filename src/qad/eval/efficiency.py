@@ -1,0 +1,226 @@
+"""Params, GFLOPs and latency of one decision step under the paper's protocol.
+
+Protocol: one step = panorama encoding + ``navigate`` (the instruction is encoded once per episode and
+is not part of the step), instruction length 44, 3 candidate nodes (3 candidate tokens + 33 other
+views = 36 panorama tokens), 6 visited nodes (N = 1 [STOP] + 6 visited + 3 frontier). GFLOPs at batch 8:
+thop counts multiply-accumulates of its known modules (Linear, LayerNorm, ...; not ``torch.matmul``),
+reported as FLOPs = 2 x MACs; ``torch.utils.flop_counter.FlopCounterMode`` counts every matmul
+(attention products included) as 2 x MACs. Latency: batch 1, FP32, after warm-up, median over repeats.
+"""
+
+from __future__ import annotations
+
+import copy
+import statistics
+import time
+import warnings
+from dataclasses import dataclass
+
+import torch
+
+from ..models.encoders import LOC_DIM
+from ..models.qad import GLOBAL_POS_DIM, LOCAL_POS_DIM, Navigator, NavInputs
+
+PANO_VIEWS = 36
+
+
+@dataclass
+class ProtocolInputs:
+    """Random, well-formed tensors of one step; ``nav_inputs(txt_embeds, view_embeds)`` completes them."""
+
+    txt_ids: torch.Tensor        # [B,L] long
+    txt_mask: torch.Tensor       # [B,L] bool
+    view_feats: torch.Tensor     # [B,V,D]
+    view_loc: torch.Tensor       # [B,V,7]
+    nav_types: torch.Tensor      # [B,V] long
+    view_mask: torch.Tensor      # [B,V] bool
+    local_pos: torch.Tensor      # [B,V,14]
+    cand_gmap_idx: torch.Tensor  # [B,V] long
+    gmap_embeds: torch.Tensor    # [B,N,d]
+    gmap_mask: torch.Tensor      # [B,N] bool
+    gmap_visited: torch.Tensor   # [B,N] bool
+    gmap_step_ids: torch.Tensor  # [B,N] long
+    gmap_pos: torch.Tensor       # [B,N,7]
+    gmap_dists: torch.Tensor     # [B,N,N]
+
+    def nav_inputs(self, txt_embeds, view_embeds) -> NavInputs:
+        return NavInputs(txt_embeds=txt_embeds, txt_mask=self.txt_mask, view_embeds=view_embeds,
+                         view_mask=self.view_mask, nav_types=self.nav_types, local_pos=self.local_pos,
+                         cand_gmap_idx=self.cand_gmap_idx, gmap_embeds=self.gmap_embeds, gmap_mask=self.gmap_mask,
+                         gmap_visited=self.gmap_visited, gmap_step_ids=self.gmap_step_ids, gmap_pos=self.gmap_pos,
+                         gmap_dists=self.gmap_dists)
+
+
+def make_protocol_inputs(config, batch: int, txt_len: int = 44, n_cand: int = 3, n_visited: int = 6,
+                         seed: int = 0) -> ProtocolInputs:
+    """Inputs of the paper's protocol: V = 36 tokens (candidates first), N = 1 + n_visited + n_cand.
+
+    Map layout: [STOP], visited nodes 1..n_visited (the last one is the current node), then the
+    frontier nodes, which are the current candidates.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    d, n_nodes = config.hidden_size, 1 + n_visited + n_cand
+    vocab = 30522
+    txt_ids = torch.randint(1000, vocab, (batch, txt_len), generator=gen)
+    nav_types = torch.zeros(batch, PANO_VIEWS, dtype=torch.long)
+    nav_types[:, :n_cand] = 1
+    cand_gmap_idx = torch.zeros(batch, PANO_VIEWS, dtype=torch.long)
+    cand_gmap_idx[:, :n_cand] = torch.arange(1 + n_visited, n_nodes)
+    angles = torch.rand(batch, PANO_VIEWS, 2, generator=gen) * 6.2832 - 3.1416
+    ang_feat = torch.stack([angles[..., 0].sin(), angles[..., 0].cos(), angles[..., 1].sin(), angles[..., 1].cos()], -1)
+    view_loc = torch.cat([ang_feat, torch.ones(batch, PANO_VIEWS, LOC_DIM - 4)], dim=-1)
+    local_pos = torch.rand(batch, PANO_VIEWS, LOCAL_POS_DIM, generator=gen)
+    local_pos[:, n_cand:, 7:] = 0
+    visited = torch.zeros(batch, n_nodes, dtype=torch.bool)
+    visited[:, 1: 1 + n_visited] = True
+    step_ids = torch.zeros(batch, n_nodes, dtype=torch.long)
+    step_ids[:, 1: 1 + n_visited] = torch.arange(1, n_visited + 1)
+    gmap_pos = torch.rand(batch, n_nodes, GLOBAL_POS_DIM, generator=gen)
+    gmap_pos[:, 0] = 0
+    dists = torch.rand(batch, n_nodes, n_nodes, generator=gen) * 10
+    dists = (dists + dists.transpose(1, 2)) / 2 * (1 - torch.eye(n_nodes))
+    dists[:, 0, :] = 0
+    dists[:, :, 0] = 0
+    return ProtocolInputs(
+        txt_ids=txt_ids, txt_mask=torch.ones(batch, txt_len, dtype=torch.bool),
+        view_feats=torch.randn(batch, PANO_VIEWS, config.feat_dim, generator=gen),
+        view_loc=view_loc, nav_types=nav_types, view_mask=torch.ones(batch, PANO_VIEWS, dtype=torch.bool),
+        local_pos=local_pos, cand_gmap_idx=cand_gmap_idx,
+        gmap_embeds=torch.randn(batch, n_nodes, d, generator=gen),
+        gmap_mask=torch.ones(batch, n_nodes, dtype=torch.bool), gmap_visited=visited, gmap_step_ids=step_ids,
+        gmap_pos=gmap_pos, gmap_dists=dists)
+
+
+class DecisionStep(torch.nn.Module):
+    """Panorama encoding + ``navigate`` as one module over the protocol tensors (for thop/timing)."""
+
+    def __init__(self, model: Navigator, inputs: ProtocolInputs):
+        super().__init__()
+        self.model = model
+        self.inputs = inputs
+
+    def forward(self, txt_embeds, view_feats):
+        x = self.inputs
+        view_embeds = self.model.encode_panorama(view_feats, x.view_loc, x.nav_types, x.view_mask)
+        return self.model.navigate(x.nav_inputs(txt_embeds, view_embeds)).fused_logits
+
+
+def parameter_counts(model: Navigator) -> dict:
+    """Total parameters, without the word-embedding table, and per part (text / panorama / navigation)."""
+    total = sum(p.numel() for p in model.parameters())
+    text = sum(p.numel() for p in model.text.parameters())
+    pano = sum(p.numel() for p in model.pano.parameters())
+    return {"params": total, "params_no_embed": total - model.text.word_embeddings.weight.numel(),
+            "params_text": text, "params_pano": pano, "params_nav": total - text - pano}
+
+
+def _step_module(model: Navigator, batch: int) -> tuple[DecisionStep, tuple]:
+    inputs = make_protocol_inputs(model.config, batch)
+    with torch.no_grad():
+        txt_embeds = model.encode_text(inputs.txt_ids, inputs.txt_mask)
+    return DecisionStep(model, inputs), (txt_embeds, inputs.view_feats)
+
+
+def thop_gflops(model: Navigator, batch: int = 8) -> float:
+    """thop MACs of one step x 2 / 1e9 (thop hooks a private copy: the model is left untouched)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # thop's own use of distutils
+        import thop
+
+        step, args = _step_module(copy.deepcopy(model), batch)
+        with torch.no_grad():
+            macs, _ = thop.profile(step, inputs=args, verbose=False)
+    return 2.0 * float(macs) / 1e9
+
+
+def flopcounter_gflops(model: Navigator, batch: int = 8) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    step, args = _step_module(model, batch)
+    counter = FlopCounterMode(display=False)
+    with counter:  # grad mode on: the module tracker of FlopCounterMode hooks autograd
+        step(*args)
+    return counter.get_total_flops() / 1e9
+
+
+def step_latencies_ms(models: dict, repeats: int = 50, warmup: int = 10, chunk: int = 5) -> dict:
+    """``{name: (median, min)}`` wall time (ms) of one step at batch 1 (FP32) for ``{name: Navigator}``.
+
+    After ``warmup`` untimed steps each, the models take turns in rounds of one untimed and ``chunk``
+    timed steps, so that background load on the machine falls on all of them alike.
+    """
+    steps = {name: _step_module(model, 1) for name, model in models.items()}
+    times: dict[str, list[float]] = {name: [] for name in models}
+    with torch.no_grad():
+        for step, args in steps.values():
+            for _ in range(warmup):
+                step(*args)
+        while any(len(t) < repeats for t in times.values()):
+            for name, (step, args) in steps.items():
+                step(*args)
+                for _ in range(min(chunk, repeats - len(times[name]))):
+                    start = time.perf_counter()
+                    step(*args)
+                    times[name].append(time.perf_counter() - start)
+    return {name: (1000.0 * statistics.median(t), 1000.0 * min(t)) for name, t in times.items()}
+
+
+def benchmark(presets: list[str], threads: int = 2, repeats: int = 50, warmup: int = 10, configs=None) -> dict:
+    """Measure each preset (or ``configs[name]``, a NavigatorConfig) with random weights.
+
+    Returns ``{"protocol": {...}, "models": {name: {params, params_no_embed, gflops, gflops_flopcounter,
+    latency_ms (median), steps_per_s, latency_min_ms, ...}}}``.
+    """
+    from ..models.config import get_config
+
+    torch.set_num_threads(threads)
+    result = {"protocol": {
+        "step": "panorama encoding + navigate (instruction encoded once per episode, excluded)",
+        "gflops_batch": 8, "txt_len": 44, "n_candidates": 3, "n_visited": 6, "panorama_tokens": PANO_VIEWS,
+        "map_nodes": 1 + 6 + 3, "gflops_rule": "thop: 2 x MACs of hooked modules (no matmul); "
+        "flopcounter: FlopCounterMode total (every matmul, 2 x MACs)",
+        "latency_batch": 1, "dtype": "float32", "threads": threads, "repeats": repeats, "warmup": warmup,
+        "latency_order": "presets take turns (rounds of 1 untimed + 5 timed steps)",
+        "torch": torch.__version__, "weights": "random (text_init=False)"}, "models": {}}
+    models = {}
+    for name in presets:
+        config = (configs or {}).get(name) or get_config(name)
+        torch.manual_seed(0)
+        models[name] = model = Navigator(config.replace(text_init=False)).eval()
+        result["models"][name] = {"interaction": config.interaction, **parameter_counts(model),
+                                  "gflops": thop_gflops(model), "gflops_flopcounter": flopcounter_gflops(model)}
+    for name, (median, fastest) in step_latencies_ms(models, repeats=repeats, warmup=warmup).items():
+        result["models"][name].update(latency_ms=median, steps_per_s=1000.0 / median, latency_min_ms=fastest)
+    return result
+
+
+def markdown_table(result: dict) -> str:
+    rows = ["| preset | interaction | Params (M) | Params w/o word emb. (M) | GFLOPs thop (2xMACs) "
+            "| GFLOPs FlopCounter | latency b=1 median (min) ms | steps/s |",
+            "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for name, r in result["models"].items():
+        rows.append(f"| {name} | {r['interaction']} | {r['params'] / 1e6:.2f} | {r['params_no_embed'] / 1e6:.2f} "
+                    f"| {r['gflops']:.2f} | {r['gflops_flopcounter']:.2f} "
+                    f"| {r['latency_ms']:.1f} ({r['latency_min_ms']:.1f}) | {r['steps_per_s']:.1f} |")
+    return "\n".join(rows)
+
+
+def ratio_lines(result: dict) -> list[str]:
+    """The paper's targets as ratios, for whichever of teacher/student/dense were measured."""
+    m = result["models"]
+
+    def speedup(fast, slow):
+        return (f"steps/s x{m[fast]['steps_per_s'] / m[slow]['steps_per_s']:.2f} "
+                f"(min latency x{m[slow]['latency_min_ms'] / m[fast]['latency_min_ms']:.2f})")
+
+    lines = []
+    for student, teacher in (("student", "teacher"), ("student-small", "teacher-small")):
+        if student in m and teacher in m:
+            s, t = m[student], m[teacher]
+            lines.append(f"{student}/{teacher}: params {s['params'] / t['params']:.1%}, "
+                         f"w/o word emb. {s['params_no_embed'] / t['params_no_embed']:.1%}; "
+                         f"{speedup(student, teacher)}")
+    for name in ("student", "teacher"):
+        if name in m and "dense" in m:
+            lines.append(f"{name}/dense: {speedup(name, 'dense')}")
+    return lines

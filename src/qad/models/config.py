@@ -1,0 +1,147 @@
+"""The navigator's configuration (one dataclass, JSON round trip) and the preset registry.
+
+Presets
+-------
+``teacher`` / ``student``: the paper's QAD pair at width 768 (12 heads, K_L = K_G = 32); depths
+(text / panorama / NQG / IQA) 6/2/4/3 and 1/1/1/1. ``dense``: DUET-style cross-modal layers at teacher
+size (text 6, panorama 2, 4 cross-modal layers per branch). ``shared``: one branch-agnostic query bank of
+K_L + K_G slots, teacher depths.
+
+``*-small``: CPU-sized versions for training on R2R here. Width 384 equals MiniLM's, so the
+pretrained text encoder feeds the navigator without a projection; 6 heads keep 64-dim heads as at 768;
+K_L = K_G = 16 is below the typical token count of each branch (1 + ~37 panorama tokens locally,
+~10-30 map nodes globally), so the slots still compress; depths 6/2/2/2 (teacher) vs 1/1/1/1 (student).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+from ..errors import ConfigError
+
+INTERACTIONS = ("qad", "dense", "shared")
+
+
+@dataclass
+class NavigatorConfig:
+    """Everything that fixes a navigator's architecture (and its two dropout rates)."""
+
+    interaction: str = "qad"          # qad (NQG + IQA), dense (DUET-style), shared (one query bank)
+    hidden_size: int = 768
+    num_heads: int = 12
+    ffn_mult: int = 4                 # FFN inner width = ffn_mult * hidden_size
+    text_encoder: str | None = None   # None: packaged MiniLM-L6; else a local Hugging Face BERT folder
+    text_init: bool = True            # load the text encoder's pretrained weights (False: random init)
+    text_layers: int = 6
+    pano_layers: int = 2
+    nqg_layers: int = 4               # qad/shared: query-generator blocks (per branch for qad)
+    iqa_layers: int = 3               # qad/shared: aligner layers
+    cross_layers: int = 4             # dense: cross-modal layers per branch
+    num_local_queries: int = 32       # K_L
+    num_global_queries: int = 32      # K_G
+    use_nqg: bool = True              # False: the aligner runs on the branch tokens themselves
+    use_iqa: bool = True              # False: no aligner; the policy head reads [queries; instruction]
+    img_feat_dim: int = 768
+    obj_feat_dim: int = 0             # 0: object tokens share the view projection (same width)
+    max_steps: int = 100              # size of the step-id embedding table
+    dropout: float = 0.1
+    feat_dropout: float = 0.4         # on raw view/object features, training only
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        if self.interaction not in INTERACTIONS:
+            raise ConfigError(f"interaction {self.interaction!r}: expected one of {', '.join(INTERACTIONS)}")
+        for name in ("hidden_size", "num_heads", "ffn_mult", "text_layers", "img_feat_dim", "max_steps",
+                     "num_local_queries", "num_global_queries"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        for name in ("pano_layers", "nqg_layers", "iqa_layers", "cross_layers", "obj_feat_dim"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be a non-negative integer, got {getattr(self, name)!r}")
+        if self.hidden_size % self.num_heads:
+            raise ConfigError(f"hidden_size {self.hidden_size} is not divisible by num_heads {self.num_heads}")
+        for name in ("dropout", "feat_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ConfigError(f"{name} must lie in [0, 1), got {getattr(self, name)!r}")
+        if self.interaction == "dense" and self.cross_layers < 1:
+            raise ConfigError("interaction 'dense' needs cross_layers >= 1")
+        if self.interaction != "dense" and self.use_nqg and self.nqg_layers < 1:
+            raise ConfigError("use_nqg needs nqg_layers >= 1 (or set use_nqg false)")
+        if self.interaction != "dense" and self.use_iqa and self.iqa_layers < 1:
+            raise ConfigError("use_iqa needs iqa_layers >= 1 (or set use_iqa false)")
+
+    @property
+    def feat_dim(self) -> int:
+        """Width of ``view_feats``: views use the first img_feat_dim columns, objects the first obj_feat_dim."""
+        return max(self.img_feat_dim, self.obj_feat_dim)
+
+    def replace(self, **changes) -> "NavigatorConfig":
+        unknown = sorted(set(changes) - {f.name for f in fields(self)})
+        if unknown:
+            raise ConfigError(f"unknown config key(s): {', '.join(unknown)}")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "config") -> "NavigatorConfig":
+        if not isinstance(data, dict):
+            raise ConfigError(f"{source}: expected a JSON object")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"{source}: unknown config key(s): {', '.join(unknown)}")
+        try:
+            return cls(**data)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n"
+
+    @classmethod
+    def from_json_file(cls, path: str | os.PathLike) -> "NavigatorConfig":
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: config file not found") from None
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+        return cls.from_dict(data, source=str(path))
+
+
+_TEACHER = dict(hidden_size=768, num_heads=12, text_layers=6, pano_layers=2, nqg_layers=4, iqa_layers=3,
+                num_local_queries=32, num_global_queries=32)
+_STUDENT = dict(_TEACHER, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1)
+_SMALL = dict(hidden_size=384, num_heads=6, num_local_queries=16, num_global_queries=16)
+
+PRESETS: dict[str, dict] = {
+    "teacher": dict(_TEACHER),
+    "student": dict(_STUDENT),
+    "dense": dict(interaction="dense", hidden_size=768, num_heads=12, text_layers=6, pano_layers=2, cross_layers=4),
+    "shared": dict(_TEACHER, interaction="shared"),
+    "teacher-small": dict(_TEACHER, **_SMALL, nqg_layers=2, iqa_layers=2),
+    "student-small": dict(_STUDENT, **_SMALL),
+    "dense-small": dict(interaction="dense", hidden_size=384, num_heads=6, text_layers=6, pano_layers=2,
+                        cross_layers=2),
+    "shared-small": dict(_TEACHER, **_SMALL, interaction="shared", nqg_layers=2, iqa_layers=2),
+}
+
+
+def list_presets() -> list[str]:
+    return list(PRESETS)
+
+
+def get_config(name: str, **overrides) -> NavigatorConfig:
+    """A fresh config of preset ``name`` with ``overrides`` applied (unknown keys are an error)."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}: choose from {', '.join(PRESETS)}")
+    return NavigatorConfig().replace(**{**PRESETS[name], **overrides})

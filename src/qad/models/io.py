@@ -1,0 +1,59 @@
+"""Save and load a navigator: ``<dir>/model.safetensors`` + ``<dir>/config.json`` (no pickle)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from ..errors import DataError
+from ..paths import atomic_write_bytes, atomic_write_text
+from .config import NavigatorConfig
+
+WEIGHTS_NAME = "model.safetensors"
+CONFIG_NAME = "config.json"
+
+
+def save_pretrained(model, directory: str | os.PathLike) -> None:
+    """Write weights then config, each atomically. Tied tensors are cloned (safetensors forbids sharing)."""
+    from safetensors.torch import save
+
+    directory = Path(directory)
+    tensors = {name: t.detach().to("cpu").clone().contiguous() for name, t in model.state_dict().items()}
+    atomic_write_bytes(directory / WEIGHTS_NAME, save(tensors, metadata={"format": "pt"}))
+    atomic_write_text(directory / CONFIG_NAME, model.config.to_json())
+
+
+def load_pretrained(directory: str | os.PathLike, map_location="cpu"):
+    """Build the navigator of ``config.json`` and load ``model.safetensors`` strictly.
+
+    Raises ConfigError for a bad config and DataError naming every missing, unexpected or
+    mis-shaped tensor.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from .qad import Navigator
+
+    directory = Path(directory)
+    config = NavigatorConfig.from_json_file(directory / CONFIG_NAME)
+    weights = directory / WEIGHTS_NAME
+    if not weights.exists():
+        raise DataError(weights, "weights file not found")
+    try:
+        tensors = load_file(str(weights), device=str(map_location))
+    except (SafetensorError, OSError) as exc:
+        raise DataError(weights, f"cannot read safetensors: {exc}") from None
+    model = Navigator(config.replace(text_init=False))  # the file supplies every weight
+    model.config = config
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    misshaped = sorted(f"{k} {list(tensors[k].shape)} != {list(v.shape)}"
+                       for k, v in expected.items() if k in tensors and tensors[k].shape != v.shape)
+    problems = [f"missing tensors: {', '.join(missing)}"] * bool(missing) \
+        + [f"unexpected tensors: {', '.join(unexpected)}"] * bool(unexpected) \
+        + [f"mis-shaped tensors: {', '.join(misshaped)}"] * bool(misshaped)
+    if problems:
+        raise DataError(weights, "does not match config.json: " + "; ".join(problems))
+    model.load_state_dict(tensors, strict=True)
+    return model.to(map_location)
