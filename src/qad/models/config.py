@@ -7,6 +7,13 @@ Presets
 size (text 6, panorama 2, 4 cross-modal layers per branch). ``shared``: one branch-agnostic query bank of
 K_L + K_G slots, teacher depths.
 
+``student-narrow``: the paper's student depths at width 384 (6 heads): 9.9% of the teacher's parameters
+without the word table, which ``student`` at width 768 cannot reach (one 768-wide layer per module is
+already ~44 M); NTD then projects its queries to the teacher's width.
+
+``student-small`` is the CPU student: depths 1/1/1/1 at width 128 (4 heads), about 11% of
+``teacher-small``'s parameters without the word table (the one MiniLM text layer alone is 1.8 M).
+
 ``*-small``: CPU-sized versions for training on R2R here. Width 384 equals MiniLM's, so the
 pretrained text encoder feeds the navigator without a projection; 6 heads keep 64-dim heads as at 768;
 K_L = K_G = 16 is below the typical token count of each branch (1 + ~37 panorama tokens locally,
@@ -129,7 +136,8 @@ PRESETS: dict[str, dict] = {
     "dense": dict(interaction="dense", hidden_size=768, num_heads=12, text_layers=6, pano_layers=2, cross_layers=4),
     "shared": dict(_TEACHER, interaction="shared"),
     "teacher-small": dict(_TEACHER, **_SMALL, nqg_layers=2, iqa_layers=2),
-    "student-small": dict(_STUDENT, **_SMALL),
+    "student-small": {**_STUDENT, **_SMALL, "hidden_size": 128, "num_heads": 4},
+    "student-narrow": dict(_STUDENT, hidden_size=384, num_heads=6),
     "dense-small": dict(interaction="dense", hidden_size=384, num_heads=6, text_layers=6, pano_layers=2,
                         cross_layers=2),
     "shared-small": dict(_TEACHER, **_SMALL, interaction="shared", nqg_layers=2, iqa_layers=2),

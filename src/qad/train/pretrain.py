@@ -150,7 +150,7 @@ class Pretrainer:
             sap = (F.cross_entropy(out.fused_logits, g_lab) + F.cross_entropy(out.global_logits, g_lab)
                    + F.cross_entropy(out.local_logits, l_lab))
             loss = loss + self.tasks["sap"] * sap
-            logs["loss_sap"] = float(sap)
+            logs["loss_sap"] = float(sap.detach())
             logs["acc_sap"] = float((out.fused_logits.argmax(-1) == g_lab).float().mean())
         if "mlm" in self.tasks:
             m_ids, labels = mask_tokens(ids.cpu(), mask.cpu(), self.tokenizer, self.mask_prob, self.gen)
@@ -163,7 +163,7 @@ class Pretrainer:
             logits = self.heads["mlm"](m_txt, memory, mem_mask)
             mlm = F.cross_entropy(logits.flatten(0, 1), labels.to(ids.device).flatten(), ignore_index=IGNORE)
             loss = loss + self.tasks["mlm"] * mlm
-            logs["loss_mlm"] = float(mlm)
+            logs["loss_mlm"] = float(mlm.detach())
         if extra is not None:
             add, extra_logs = extra(out, inputs, batch, cut, ids, mask)
             loss = loss + add

@@ -54,10 +54,10 @@ def encode_instructions(episodes: list[Episode], tokenizer, device) -> tuple[tor
 class _Track:
     """A model and its own maps (node embeddings come from that model's panorama encoder)."""
 
-    def __init__(self, model, episodes, env: NavEnv, txt_ids, txt_mask):
+    def __init__(self, model, env: NavEnv, txt_mask, txt_embeds):
         self.model = model
         self.maps = [TopoMap(a.graph, a.node) for a in env.agents]
-        self.txt_embeds = model.encode_text(txt_ids, txt_mask)
+        self.txt_embeds = txt_embeds
         self.txt_mask = txt_mask
 
     def step(self, obs: list[Observation], active: list[bool]):
@@ -90,9 +90,13 @@ class _Track:
 
 
 def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = "argmax",
-            expert: ExpertPolicy | None = None, followers=(), generator: torch.Generator | None = None
-            ) -> RolloutResult:
-    """Run one batch of episodes to the end. Labels are expert actions as map-row indices (0 = STOP)."""
+            expert: ExpertPolicy | None = None, followers=(), generator: torch.Generator | None = None,
+            txt_embeds: torch.Tensor | None = None) -> RolloutResult:
+    """Run one batch of episodes to the end. Labels are expert actions as map-row indices (0 = STOP).
+
+    ``txt_embeds`` ``[B,L,d]`` reuses the driver's instruction encoding (e.g. across the two rollouts
+    of a DAgger iteration); by default it is computed here.
+    """
     if mode not in ("teacher", "sample", "argmax"):
         raise ValueError(f"unknown rollout mode {mode!r}")
     if mode != "argmax" and expert is None:
@@ -100,9 +104,11 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
     device = next(model.parameters()).device
     obs = env.reset(episodes)
     txt_ids, txt_mask = encode_instructions(episodes, tokenizer, device)
-    track = _Track(model, episodes, env, txt_ids, txt_mask)
+    if txt_embeds is None:
+        txt_embeds = model.encode_text(txt_ids, txt_mask)
+    track = _Track(model, env, txt_mask, txt_embeds)
     with torch.no_grad():
-        follower_tracks = [_Track(f, episodes, env, txt_ids, txt_mask) for f in followers]
+        follower_tracks = [_Track(f, env, txt_mask, f.encode_text(txt_ids, txt_mask)) for f in followers]
     result = RolloutResult(trajectories=[])
     B = len(episodes)
     while not env.all_done:

@@ -13,7 +13,7 @@ import torch
 
 from .distill import QueryProjection, distillation_terms
 from .pretrain import PrefixStates, Pretrainer, build_heads
-from .rollout import imitation_loss, rollout
+from .rollout import encode_instructions, imitation_loss, rollout
 
 
 def freeze(model):
@@ -47,7 +47,7 @@ def pretrain_step_factory(teacher=None):
                 ntd, _ = distillation_terms([(out, active)], [(t_out, active)], trainer.cfg.ntd_weighting,
                                             branches, proj)
                 ntd = ntd.mean() / (out.q_local.shape[-1] if trainer.cfg.ntd_per_dim else 1)
-                return ntd, {"loss_ntd": float(ntd)}
+                return ntd, {"loss_ntd": float(ntd.detach())}
         return lambda batch, it: pre.step(batch, it, extra)
     return factory
 
@@ -69,9 +69,10 @@ def distill_step_factory(teacher):
             modes = [("teacher", 1.0)] if cfg.train_alg == "imitation" else \
                 [("teacher", cfg.ml_weight)] * (cfg.ml_weight > 0) + [("sample", 1.0)]
             loss, logs = 0.0, {}
+            txt = model.encode_text(*encode_instructions(batch, trainer.data.tokenizer, trainer.device))
             for mode, weight in modes:
                 res = rollout(model, trainer.env, batch, trainer.data.tokenizer, mode=mode, followers=[teacher],
-                              generator=trainer.gen if mode == "sample" else None)
+                              generator=trainer.gen if mode == "sample" else None, txt_embeds=txt)
                 own = imitation_loss(res, n) * trainer.world
                 ntd, kl = distillation_terms([(s.outputs, s.active) for s in res.steps],
                                              [(s.follower_outputs[0], s.active) for s in res.steps],
@@ -81,7 +82,8 @@ def distill_step_factory(teacher):
                 kl = kl.sum() / n * trainer.world
                 ld = cfg.distill_alpha * ntd * cfg.use_ntd + (1 - cfg.distill_alpha) * kl * cfg.use_kl
                 loss = loss + weight * (own + cfg.distill_weight * ld)
-                logs.update({f"loss_{mode}": float(own), f"ntd_{mode}": float(ntd), f"kl_{mode}": float(kl)})
+                logs.update({f"loss_{mode}": float(own.detach()), f"ntd_{mode}": float(ntd.detach()),
+                             f"kl_{mode}": float(kl.detach())})
             return loss, logs
         return step
     return factory

@@ -184,21 +184,23 @@ class Trainer:
     # ----------------------------------------------------------------- steps
     def finetune_step(self, batch: list[Episode], it: int) -> tuple[torch.Tensor, dict]:
         """Imitation (teacher forcing x ml_weight) plus, for DAgger, a sampled rollout supervised by the expert."""
-        from .rollout import imitation_loss
+        from .rollout import encode_instructions, imitation_loss
 
         logs, loss = {}, 0.0
         n = len(batch) * self.world
+        txt = self.model.encode_text(*encode_instructions(batch, self.data.tokenizer, self.device))
         if self.cfg.ml_weight > 0 or self.cfg.train_alg == "imitation":
             w = 1.0 if self.cfg.train_alg == "imitation" else self.cfg.ml_weight
-            res = rollout(self.model, self.env, batch, self.data.tokenizer, mode="teacher")
+            res = rollout(self.model, self.env, batch, self.data.tokenizer, mode="teacher", txt_embeds=txt)
             tf = imitation_loss(res, n) * self.world
             loss = loss + w * tf
-            logs["loss_tf"] = float(tf)
+            logs["loss_tf"] = float(tf.detach())
         if self.cfg.train_alg == "dagger":
-            res = rollout(self.model, self.env, batch, self.data.tokenizer, mode="sample", generator=self.gen)
+            res = rollout(self.model, self.env, batch, self.data.tokenizer, mode="sample", generator=self.gen,
+                          txt_embeds=txt)
             dg = imitation_loss(res, n) * self.world
             loss = loss + dg
-            logs["loss_dagger"] = float(dg)
+            logs["loss_dagger"] = float(dg.detach())
         return loss, logs
 
     # ----------------------------------------------------------------- loop
@@ -224,7 +226,7 @@ class Trainer:
             self.optimizer.step()
             self.scheduler.step()
             self.iter += 1
-            logs = dict(logs, loss=float(loss), lr=self.scheduler.get_last_lr()[0])
+            logs = dict(logs, loss=float(loss.detach()) if torch.is_tensor(loss) else float(loss), lr=self.scheduler.get_last_lr()[0])
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{logs['loss']:.3f}")
