@@ -13,7 +13,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..data.annotations import Episode
-from ..data.geometry import heading_elevation, wrap_angle
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap(angle: float) -> float:
+    """A scalar angle in (-pi, pi] (the env's hot path; geometry.wrap_angle is the array version)."""
+    out = (angle + math.pi) % _TWO_PI - math.pi
+    return math.pi if out == -math.pi else out
 from ..data.graph import GraphStore, ScanGraph
 
 
@@ -44,6 +51,7 @@ class Observation:
     candidates: list[CandidateObs]
     step: int
     done: bool
+    objects: object = None     # ObjectFeatures around the viewpoint (goal-oriented tasks), else None
 
 
 @dataclass
@@ -63,12 +71,14 @@ class AgentState:
 class NavEnv:
     """Batched environment: ``reset(episodes)``, ``observe()``, ``step(targets)``.
 
-    ``features`` is anything with ``get(scan, viewpoint) -> [36, D]`` (a FeatureStore) or None.
+    ``features`` is anything with ``get(scan, viewpoint) -> [36, D]`` (a FeatureStore) or None;
+    ``objects`` an ObjectFeatureStore for goal-oriented tasks (objects join the observation).
     """
 
-    def __init__(self, graphs: GraphStore, features=None, max_steps: int = 15):
+    def __init__(self, graphs: GraphStore, features=None, max_steps: int = 15, objects=None):
         self.graphs = graphs
         self.features = features
+        self.objects = objects
         self.max_steps = max_steps
         self.agents: list[AgentState] = []
 
@@ -92,14 +102,15 @@ class NavEnv:
     def _observe(self, a: AgentState) -> Observation:
         g = a.graph
         cands = [
-            CandidateObs(c.viewpoint, g.index[c.viewpoint], c.view_index, wrap_angle(c.heading - a.heading),
+            CandidateObs(c.viewpoint, g.index[c.viewpoint], c.view_index, _wrap(c.heading - a.heading),
                          c.elevation - a.elevation, c.distance)
             for c in g.candidates_idx(a.node)
         ]
         vp = g.viewpoints[a.node]
         feats = self.features.get(a.episode.scan, vp) if self.features is not None else None
+        objs = self.objects.get(a.episode.scan, vp) if self.objects is not None else None
         return Observation(a.episode.instr_id, a.episode.scan, vp, a.node, a.heading, a.elevation,
-                           g.positions[a.node], feats, cands, a.step, a.done)
+                           g.positions[a.node], feats, cands, a.step, a.done, objs)
 
     def step(self, targets: list[str | int | None]) -> list[Observation]:
         """Apply one action per agent (ignored for finished agents); return new observations.
@@ -125,8 +136,8 @@ class NavEnv:
         g = a.graph
         path = g.path_idx(a.node, dest)
         for prev, nxt in zip(path, path[1:]):
-            heading, _ = heading_elevation(g.positions[nxt] - g.positions[prev])
-            a.heading = float(heading)
+            dx, dy = g.positions[nxt, 0] - g.positions[prev, 0], g.positions[nxt, 1] - g.positions[prev, 1]
+            a.heading = math.atan2(dx, dy) % _TWO_PI
             a.trajectory.append([g.viewpoints[nxt], a.heading, 0.0])
         a.node = dest
         a.visited.append(dest)

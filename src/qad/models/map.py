@@ -85,10 +85,11 @@ class TopoMap:
 
 @dataclass
 class PanoBatch:
-    """Panorama tokens of one step: candidates first, then the other views (then objects).
+    """Panorama tokens of one step: candidates first, then the other views, then objects.
 
     ``feats [B,V,D]``, ``loc [B,V,7]``, ``nav_types [B,V]`` (0 view, 1 candidate, 2 object), ``mask [B,V]``,
-    ``cand_nodes`` the graph node of each agent's candidate tokens.
+    ``cand_nodes`` the graph node of each agent's candidate tokens, ``n_views`` the number of view tokens
+    (candidates + other views), ``obj_ids`` the object id of each object token (they follow the views).
     """
 
     feats: torch.Tensor
@@ -97,36 +98,59 @@ class PanoBatch:
     mask: torch.Tensor
     cand_nodes: list[list[int]]
     n_views: list[int]
+    obj_ids: list[list[str]]
 
 
-def pano_batch(obs: list[Observation], device="cpu") -> PanoBatch:
-    """Build the panorama tokens of a batch of observations."""
+IMAGE_W, IMAGE_H = 640.0, 480.0
+
+
+def _object_tokens(o: Observation, width: int):
+    """Object tokens of one observation: feats ``[n, width]`` (zero-padded), loc ``[n, 7]``, ids."""
+    objs = o.objects
+    if objs is None or not len(objs.obj_ids):
+        return np.zeros((0, width), np.float32), np.zeros((0, LOC_DIM), np.float32), []
+    feats = np.zeros((len(objs.obj_ids), width), np.float32)
+    feats[:, : objs.feats.shape[1]] = objs.feats
+    ang = angle_feature(objs.directions[:, 0] - o.heading, objs.directions[:, 1] - o.elevation).reshape(-1, 4)
+    w, h = objs.sizes[:, 0] / IMAGE_W, objs.sizes[:, 1] / IMAGE_H
+    box = np.stack([h, w, h * w], axis=1).astype(np.float32)
+    return feats, np.concatenate([ang, box], axis=1), list(objs.obj_ids)
+
+
+def pano_batch(obs: list[Observation], device="cpu", feat_dim: int | None = None) -> PanoBatch:
+    """Build the panorama tokens of a batch of observations; ``feat_dim`` pads feature rows to a width."""
     view_h, view_e = view_angles(np.arange(NUM_VIEWS))
+    width = feat_dim or obs[0].view_feats.shape[1]
     rows = []
     for o in obs:
         cand_views = [c.view_index for c in o.candidates]
         used = set(cand_views)
         others = [v for v in range(NUM_VIEWS) if v not in used]
-        feats = o.view_feats[cand_views + others]
+        views = o.view_feats[cand_views + others]
         ang = np.concatenate([
             angle_feature([c.rel_heading for c in o.candidates], [c.rel_elevation for c in o.candidates]).reshape(-1, 4),
             angle_feature(view_h[others] - o.heading, view_e[others] - o.elevation).reshape(-1, 4),
         ])
+        obj_feats, obj_loc, obj_ids = _object_tokens(o, width)
+        feats = np.zeros((len(views) + len(obj_ids), width), np.float32)
+        feats[: len(views), : views.shape[1]] = views
+        feats[len(views):] = obj_feats
         loc = np.concatenate([ang, np.ones((len(ang), 3), np.float32)], axis=1)
-        types = np.array([1] * len(cand_views) + [0] * len(others), dtype=np.int64)
-        rows.append((feats, loc, types, [c.index for c in o.candidates]))
+        loc = np.concatenate([loc, obj_loc]) if obj_ids else loc
+        types = np.array([1] * len(cand_views) + [0] * len(others) + [2] * len(obj_ids), dtype=np.int64)
+        rows.append((feats, loc, types, [c.index for c in o.candidates], len(views), obj_ids))
     V = max(len(r[2]) for r in rows)
-    D = rows[0][0].shape[1]
     B = len(rows)
-    feats = np.zeros((B, V, D), np.float32)
+    feats = np.zeros((B, V, width), np.float32)
     loc = np.zeros((B, V, LOC_DIM), np.float32)
     types = np.zeros((B, V), np.int64)
     mask = np.zeros((B, V), bool)
-    for b, (f, l, t, _) in enumerate(rows):
+    for b, (f, l, t, *_rest) in enumerate(rows):
         n = len(t)
         feats[b, :n], loc[b, :n], types[b, :n], mask[b, :n] = f, l, t, True
     to = lambda x: torch.from_numpy(x).to(device)
-    return PanoBatch(to(feats), to(loc), to(types), to(mask), [r[3] for r in rows], [len(r[2]) for r in rows])
+    return PanoBatch(to(feats), to(loc), to(types), to(mask), [r[3] for r in rows], [r[4] for r in rows],
+                     [r[5] for r in rows])
 
 
 @dataclass
@@ -177,7 +201,7 @@ def local_positions(maps: list[TopoMap], current: list[int], headings: list[floa
     B, V = pano.mask.shape
     out = np.zeros((B, V, 14), np.float32)
     for b, m in enumerate(maps):
-        out[b, : pano.n_views[b], :7] = relative_positions(m.graph, current[b], [m.start], headings[b])
+        out[b, : int(pano.mask[b].sum()), :7] = relative_positions(m.graph, current[b], [m.start], headings[b])
         cands = pano.cand_nodes[b]
         if cands:
             out[b, : len(cands), 7:] = relative_positions(m.graph, current[b], cands, headings[b])

@@ -24,6 +24,7 @@ class TrainConfig:
     grad_clip: float = 5.0
     train_alg: str = "dagger"        # "dagger" (teacher forcing x ml_weight + sampled rollout) or "imitation"
     ml_weight: float = 0.2
+    og_weight: float = 1.0                # object grounding loss at goal viewpoints (REVERIE/SOON)
     max_steps: int = 15
     val_every: int = 200
     val_splits: tuple[str, ...] = ("val_seen", "val_unseen")

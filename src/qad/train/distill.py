@@ -73,6 +73,8 @@ def distillation_terms(student_steps, teacher_steps, weighting: str = "adaptive"
                        branches=("local", "global"), projection: nn.Module | None = None):
     """Summed NTD and policy KL over the steps of a rollout, per episode ``[B]`` each.
 
+    For goal-oriented tasks the KL term also holds KL(teacher || student) over the object scores.
+
     ``student_steps``/``teacher_steps``: per step ``(NavOutputs, active [B])`` pairs on the same states.
     """
     ntd = kl = None
@@ -88,6 +90,27 @@ def distillation_terms(student_steps, teacher_steps, weighting: str = "adaptive"
             step_ntd = step_ntd + ntd_loss(q_t, q_s, weighting, active)
         valid = s_out.fused_mask & t_out.fused_mask
         step_kl = policy_kl(t_out.fused_logits, s_out.fused_logits, valid, active)
+        if bool(s_out.obj_mask.any()):   # grounding: the same KL over the object scores
+            step_kl = step_kl + policy_kl(t_out.obj_logits, s_out.obj_logits, s_out.obj_mask & t_out.obj_mask, active)
         ntd = step_ntd if ntd is None else ntd + step_ntd
         kl = step_kl if kl is None else kl + step_kl
     return ntd, kl
+
+
+def load_query_projection(checkpoint_dir) -> QueryProjection | None:
+    """The QueryProjection trained beside a distilled student (kept in its checkpoint), or None."""
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+
+    path = Path(checkpoint_dir) / "optimizer.safetensors"
+    if not path.exists():
+        return None
+    tensors = {k[len("module.query_projection."):]: v for k, v in load_file(str(path)).items()
+               if k.startswith("module.query_projection.")}
+    if not tensors:
+        return None
+    d_teacher, d_student = tensors["proj.weight"].shape
+    projection = QueryProjection(d_student, d_teacher)
+    projection.load_state_dict(tensors)
+    return projection.eval()

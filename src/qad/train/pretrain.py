@@ -82,7 +82,7 @@ class PrefixStates:
                 if k < t:
                     prefix_obs[b].append(obs[b])
         flat = [o for seq in prefix_obs for o in seq]
-        pano = pano_batch(flat, device=txt_mask.device)
+        pano = pano_batch(flat, device=txt_mask.device, feat_dim=model.config.feat_dim)
         embeds = model.encode_panorama(pano.feats, pano.loc, pano.nav_types, pano.mask)
         maps, row = [], 0
         last_rows = []
@@ -100,7 +100,7 @@ class PrefixStates:
         sel = torch.tensor(last_rows, device=embeds.device)
         V = int(pano.mask[sel].sum(1).max())
         view_embeds, view_mask, nav_types = embeds[sel, :V], pano.mask[sel, :V], pano.nav_types[sel, :V]
-        last_pano = pano_batch(last_obs, device=txt_mask.device)
+        last_pano = pano_batch(last_obs, device=txt_mask.device, feat_dim=model.config.feat_dim)
         gb = global_batch(maps, cur, heads, embeds.shape[-1], device=embeds.device)
         cand_idx = torch.zeros(view_mask.shape, dtype=torch.long, device=embeds.device)
         for b, cands in enumerate(last_pano.cand_nodes):
@@ -124,7 +124,17 @@ class PrefixStates:
                 g_lab.append(gb.nodes[b].index(nxt) + 1)
                 l_lab.append(last_pano.cand_nodes[b].index(nxt) + 1)
         dev = embeds.device
+        self.last_pano = last_pano
         return out, inputs, torch.tensor(g_lab, device=dev), torch.tensor(l_lab, device=dev)
+
+    def object_labels(self, episodes: list[Episode], cut: list[int]) -> torch.Tensor:
+        """OG labels of the last call: the target's token index where the cut is the path's end, else IGNORE."""
+        pano, labels = self.last_pano, []
+        for b, (ep, t) in enumerate(zip(episodes, cut)):
+            ids = pano.obj_ids[b]
+            ok = ep.obj_id is not None and t == len(ep.path) - 1 and ep.obj_id in ids
+            labels.append(pano.n_views[b] + ids.index(ep.obj_id) if ok else IGNORE)
+        return torch.tensor(labels, device=pano.mask.device)
 
 
 class Pretrainer:
@@ -164,6 +174,12 @@ class Pretrainer:
             mlm = F.cross_entropy(logits.flatten(0, 1), labels.to(ids.device).flatten(), ignore_index=IGNORE)
             loss = loss + self.tasks["mlm"] * mlm
             logs["loss_mlm"] = float(mlm.detach())
+        if "og" in self.tasks:
+            og_labels = self.states.object_labels(batch, cut)
+            if bool((og_labels != IGNORE).any()):
+                og = F.cross_entropy(out.obj_logits, og_labels, ignore_index=IGNORE)
+                loss = loss + self.tasks["og"] * og
+                logs["loss_og"] = float(og.detach())
         if extra is not None:
             add, extra_logs = extra(out, inputs, batch, cut, ids, mask)
             loss = loss + add

@@ -34,6 +34,7 @@ class StepRecord:
     active: torch.Tensor
     nodes: list[list[int]]     # per agent, the graph node of map rows 1..
     current: list[int]         # per agent, the graph node it stood on
+    obj_labels: torch.Tensor | None = None   # [B] token index of the target object at a goal, else IGNORE
 
 
 @dataclass
@@ -64,7 +65,7 @@ class _Track:
         from ..models import NavInputs
 
         model = self.model
-        pano = pano_batch(obs, device=self.txt_mask.device)
+        pano = pano_batch(obs, device=self.txt_mask.device, feat_dim=model.config.feat_dim)
         view_embeds = model.encode_panorama(pano.feats, pano.loc, pano.nav_types, pano.mask)
         for b, o in enumerate(obs):
             if active[b]:
@@ -86,6 +87,7 @@ class _Track:
             gmap_embeds=gb.embeds, gmap_mask=gb.mask, gmap_visited=gb.visited, gmap_step_ids=gb.step_ids,
             gmap_pos=gb.pos, gmap_dists=gb.dists,
         )
+        self.pano = pano
         return model.navigate(inputs), gb
 
 
@@ -111,6 +113,8 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
         follower_tracks = [_Track(f, env, txt_mask, f.encode_text(txt_ids, txt_mask)) for f in followers]
     result = RolloutResult(trajectories=[])
     B = len(episodes)
+    grounding = env.objects is not None
+    node_objects: list[dict[int, str]] = [{} for _ in range(B)]   # best object seen at each node
     while not env.all_done:
         active = [not a.done for a in env.agents]
         out, gb = track.step(obs, active)
@@ -124,10 +128,19 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
             choice = torch.multinomial(probs, 1, generator=generator).squeeze(1).tolist()
         else:
             choice = probs.argmax(-1).tolist()
+        obj_labels = torch.full((B,), IGNORE, dtype=torch.long, device=device) if grounding else None
         for b, a in enumerate(env.agents):
             if not active[b]:
                 continue
             rows = gb.nodes[b]
+            if grounding:
+                ids = track.pano.obj_ids[b]
+                if ids:
+                    first = track.pano.n_views[b]
+                    node_objects[b][a.node] = ids[int(out.obj_logits[b, first: first + len(ids)].argmax())]
+                    ep = a.episode
+                    if ep.obj_id is not None and a.graph.viewpoints[a.node] in ep.goals and ep.obj_id in ids:
+                        obj_labels[b] = first + ids.index(ep.obj_id)
             track.maps[b].stop_probs[a.node] = float(probs[b, 0])
             if expert is not None:
                 target = expert(a.graph, a.episode, a.node, a.step, track.maps[b].frontier())
@@ -140,7 +153,7 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
                 k = choice[b]
                 targets[b] = None if k == 0 else rows[k - 1]
         result.steps.append(StepRecord(out, f_outs, labels, torch.tensor(active, device=device), gb.nodes,
-                                       [a.node for a in env.agents]))
+                                       [a.node for a in env.agents], obj_labels))
         obs = env.step(targets)
     for b, a in enumerate(env.agents):
         if mode == "argmax" and not a.stopped:
@@ -149,6 +162,9 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
             env.teleport_walk(b, best)
         result.stop_nodes.append(a.graph.viewpoints[a.node])
     result.trajectories = env.trajectories()
+    if grounding:
+        for b, (traj, a) in enumerate(zip(result.trajectories, env.agents)):
+            traj["pred_objid"] = node_objects[b].get(a.node)
     return result
 
 
@@ -159,3 +175,14 @@ def imitation_loss(result: RolloutResult, batch_size: int) -> torch.Tensor:
         loss = F.cross_entropy(step.outputs.fused_logits.float(), step.labels, ignore_index=IGNORE, reduction="sum")
         total = loss if total is None else total + loss
     return total / batch_size
+
+
+def grounding_loss(result: RolloutResult, batch_size: int) -> torch.Tensor:
+    """Cross-entropy of the object scores at goal viewpoints (REVERIE/SOON), summed over steps."""
+    total = None
+    for step in result.steps:
+        if step.obj_labels is None:
+            continue
+        loss = F.cross_entropy(step.outputs.obj_logits.float(), step.obj_labels, ignore_index=IGNORE, reduction="sum")
+        total = loss if total is None else total + loss
+    return total / batch_size if total is not None else torch.zeros(())

@@ -43,6 +43,7 @@ def train_config_from_args(args, stage: str) -> TrainConfig:
     base = TrainConfig.load(args.train_config).to_dict() if args.train_config else {}
     task = get_task(args.dataset)
     base.setdefault("max_steps", task.max_steps)
+    base.setdefault("pretrain_tasks", {name: 1.0 for name in task.pretrain_tasks})
     base.update(dataset=args.dataset, iters=args.iters, seed=args.seed)
     for flag, key in (("batch_size", "batch_size"), ("lr", "lr"), ("val_every", "val_every"),
                       ("val_max_episodes", "val_max_episodes")):
@@ -57,7 +58,9 @@ def train_config_from_args(args, stage: str) -> TrainConfig:
     return TrainConfig.from_dict(base, "command line")
 
 
-def build_model(args, out: Path, device: str):
+def build_model(args, out: Path, device: str, obj_feat_dim: int = 0):
+    """The model a run starts from: ``--init``'s weights, or a fresh one of ``--config`` (with an object
+    projection of width ``obj_feat_dim`` for goal-oriented data)."""
     from ..models import Navigator
 
     if args.resume:
@@ -66,7 +69,10 @@ def build_model(args, out: Path, device: str):
         src = checkpoint_dir(args.init)
         model = Navigator.from_pretrained(src)
         return model.to(device)
-    return Navigator(model_config(args.config)).to(device)
+    cfg = model_config(args.config)
+    if obj_feat_dim and not cfg.obj_feat_dim:
+        cfg = cfg.replace(obj_feat_dim=obj_feat_dim)
+    return Navigator(cfg).to(device)
 
 
 def write_run_info(out: Path, args, stage: str, data_root: Path) -> None:
@@ -96,13 +102,13 @@ def train_from_args(args, stage: str = "train", step_factory=None, modules_fn=No
     device = args.device
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("--device cuda: no CUDA device is available")
+    data = load_data(data_root, cfg.dataset, [cfg.train_split, *cfg.val_splits], blind=cfg.blind)
     if args.resume:
         from ..models import Navigator
 
         model = Navigator.from_pretrained(out / "last").to(device)
     elif model is None:
-        model = build_model(args, out, device)
-    data = load_data(data_root, cfg.dataset, [cfg.train_split, *cfg.val_splits], blind=cfg.blind)
+        model = build_model(args, out, device, obj_feat_dim=data.objects.dim if data.objects is not None else 0)
     trainer = Trainer(model, cfg, data, out, device=device, resume=args.resume,
                       progress=not getattr(args, "no_progress", False),
                       extra_modules=modules_fn(model) if modules_fn else None)

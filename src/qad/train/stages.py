@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import torch
 
+from ..env.env import NavEnv
 from .distill import QueryProjection, distillation_terms
 from .pretrain import PrefixStates, Pretrainer, build_heads
 from .rollout import encode_instructions, imitation_loss, rollout
@@ -36,7 +37,8 @@ def pretrain_step_factory(teacher=None):
                          trainer.cfg.mask_prob, trainer.cfg.seed)
         extra = None
         if teacher is not None:
-            states = PrefixStates(trainer.env.__class__(trainer.data.graphs, trainer.data.features, trainer.cfg.max_steps))
+            states = PrefixStates(NavEnv(trainer.data.graphs, trainer.data.features, trainer.cfg.max_steps,
+                                         objects=trainer.data.objects))
             proj = trainer.extra_modules["query_projection"] if "query_projection" in trainer.extra_modules else None
             branches = trainer.cfg.ntd_branches
 

@@ -132,7 +132,7 @@ def evaluate_split(model, data: Data, split: str, batch_size: int = 16, max_step
     mine = shard(episodes, rank, world)
     was_training = model.training
     model.eval()
-    env = NavEnv(data.graphs, data.features, max_steps=max_steps)
+    env = NavEnv(data.graphs, data.features, max_steps=max_steps, objects=data.objects)
     preds, scores = [], []
     with torch.no_grad():
         for start in range(0, len(mine), batch_size):
@@ -141,7 +141,8 @@ def evaluate_split(model, data: Data, split: str, batch_size: int = 16, max_step
             for ep, traj in zip(batch, res.trajectories):
                 preds.append(traj)
                 if ep.has_goal:
-                    s = score_episode(data.graphs[ep.scan], ep, [t[0] for t in traj["trajectory"]])
+                    s = score_episode(data.graphs[ep.scan], ep, [t[0] for t in traj["trajectory"]],
+                                      pred_objid=traj.get("pred_objid"))
                     scores.append(dict(s, instr_id=ep.instr_id))
     model.train(was_training)
     preds, scores = gather_lists(preds), gather_lists(scores)
@@ -165,7 +166,7 @@ class Trainer:
         self.task = get_task(cfg.dataset)
         self.step_fn = step_fn or self.finetune_step
         self.progress = progress
-        self.env = NavEnv(data.graphs, data.features, max_steps=cfg.max_steps)
+        self.env = NavEnv(data.graphs, data.features, max_steps=cfg.max_steps, objects=data.objects)
         self.train_eps = data.splits[cfg.train_split]
         if cfg.batch_size % self.world:
             raise ConfigError(f"batch size {cfg.batch_size} does not split over {self.world} processes")
@@ -184,7 +185,7 @@ class Trainer:
     # ----------------------------------------------------------------- steps
     def finetune_step(self, batch: list[Episode], it: int) -> tuple[torch.Tensor, dict]:
         """Imitation (teacher forcing x ml_weight) plus, for DAgger, a sampled rollout supervised by the expert."""
-        from .rollout import encode_instructions, imitation_loss
+        from .rollout import encode_instructions, grounding_loss, imitation_loss
 
         logs, loss = {}, 0.0
         n = len(batch) * self.world
@@ -192,13 +193,13 @@ class Trainer:
         if self.cfg.ml_weight > 0 or self.cfg.train_alg == "imitation":
             w = 1.0 if self.cfg.train_alg == "imitation" else self.cfg.ml_weight
             res = rollout(self.model, self.env, batch, self.data.tokenizer, mode="teacher", txt_embeds=txt)
-            tf = imitation_loss(res, n) * self.world
+            tf = (imitation_loss(res, n) + self.cfg.og_weight * grounding_loss(res, n)) * self.world
             loss = loss + w * tf
             logs["loss_tf"] = float(tf.detach())
         if self.cfg.train_alg == "dagger":
             res = rollout(self.model, self.env, batch, self.data.tokenizer, mode="sample", generator=self.gen,
                           txt_embeds=txt)
-            dg = imitation_loss(res, n) * self.world
+            dg = (imitation_loss(res, n) + self.cfg.og_weight * grounding_loss(res, n)) * self.world
             loss = loss + dg
             logs["loss_dagger"] = float(dg.detach())
         return loss, logs

@@ -1,0 +1,26 @@
+"""`qad demo`: the whole pipeline on the built-in world, on a laptop CPU, in minutes."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="build the world, train a teacher, distil a student, evaluate, report",
+                       description="From nothing: build the built-in world, train a small QAD teacher, distil a "
+                       "small student (NTD + policy KL), evaluate both on val_unseen beside a random walk, measure "
+                       "Params/GFLOPs/steps-per-second, and write report.md and report.html with every picture. "
+                       "A second run reuses what the first built.")
+    p.add_argument("--out", default="runs/demo", metavar="RUN_DIR", help="run directory (default runs/demo)")
+    p.add_argument("--iters", type=int, default=60, help="teacher training iterations (default 60)")
+    p.add_argument("--distill-iters", type=int, default=60, help="student fine-tuning iterations (default 60)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..errors import ConfigError
+    from ..pipeline import run_demo
+
+    if args.iters < 1 or args.distill_iters < 1:
+        raise ConfigError("--iters and --distill-iters must be >= 1")
+    run_demo(args.out, iters=args.iters, distill_iters=args.distill_iters, seed=args.seed)
+    return 0
