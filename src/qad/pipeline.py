@@ -82,12 +82,12 @@ def evaluate_run(run: Path, data, split: str, max_steps: int) -> Evaluation:
 
 def evaluate_baseline(agent: str, data, split: str, seed: int = 0) -> Evaluation:
     from .eval.baselines import run_baseline
-    from .eval.evaluator import evaluate
+    from .eval.evaluator import evaluate, parse_predictions
 
     episodes = data.splits[split]
     graphs = {s: data.graphs[s] for s in {e.scan for e in episodes}}
     preds = run_baseline(agent, graphs, episodes, seed)
-    return Evaluation(agent, evaluate(graphs, episodes, preds)["summary"], preds)
+    return Evaluation(agent, evaluate(graphs, episodes, parse_predictions(preds, f"{agent} baseline"))["summary"], preds)
 
 
 def query_pairs(teacher_run: Path, student_run: Path, data, split: str, n_episodes: int = 8) -> dict:
@@ -117,7 +117,11 @@ def query_pairs(teacher_run: Path, student_run: Path, data, split: str, n_episod
     return out
 
 
-def run_demo(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: int = 0, log=print) -> Path:
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def run_demo(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: int = 0, log=_log) -> Path:
     """Build the world, train a small teacher, distil a small student, evaluate, measure, report."""
     from .data.world import default_world_root
     from .eval.efficiency import benchmark
@@ -161,9 +165,9 @@ def run_demo(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: in
         "curves_teacher": plot_curves(teacher / "log.jsonl", figs / "curves_teacher.png"),
         "curves_student": plot_curves(student / "finetune" / "log.jsonl", figs / "curves_student.png"),
     }
-    from .viz.charts import load_rows
-
-    pictures["tradeoff"] = plot_tradeoff(load_rows(out / "results.json"), figs / "tradeoff.png")
+    rows = [{"name": e.name, "sr": e.summary["sr"], "gflops": eff["models"][e.name]["gflops"],
+             "params": eff["models"][e.name]["params"]} for e in evals if e.name in eff["models"]]
+    pictures["tradeoff"] = plot_tradeoff(rows, figs / "tradeoff.png")
     pairs = query_pairs(teacher, student / "best", data, "val_unseen")
     if pairs:
         t = {k: v[0] for k, v in pairs.items()}
