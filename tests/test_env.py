@@ -115,3 +115,15 @@ def test_spl_expert_and_teacher_forcing(graphs):
     assert teacher_path_action(g, ep, i("a"), 0) == i("b")
     assert teacher_path_action(g, ep, i("d"), 3) is None
     assert teacher_path_action(g, ep, i("e"), 2) == i("b")      # off the path: next hop to the goal
+
+
+def test_ndtw_expert_follows_a_non_shortest_reference(graphs):
+    """Reference a-b-e-b-c: from b (after a) the expert goes to e, not to the goal-ward c."""
+    from qad.env.expert import ndtw_expert_action
+
+    g = graphs["scanA"]
+    i = g.idx
+    ep = episode(["a", "b", "e", "b", "c"])
+    assert ndtw_expert_action(g, ep, i("b"), [i("c"), i("e")], [i("a"), i("b")]) == i("e")
+    assert ndtw_expert_action(g, ep, i("e"), [i("c")], [i("a"), i("b"), i("e")]) == i("c")
+    assert ndtw_expert_action(g, ep, i("c"), [i("d")], [i("a"), i("b"), i("e"), i("b"), i("c")]) is None

@@ -24,12 +24,12 @@ STAGE_DEFAULTS = dict(data_root=None, dataset="r2r", seed=0, device="cpu", confi
 def stage_args(**kw) -> argparse.Namespace:
     """The arguments a training stage reads, as the command line would give them."""
     unknown = set(kw) - set(STAGE_DEFAULTS) - {"out", "teacher", "student_config", "pretrain_iters", "alpha",
-                                               "weighting", "branches", "no_ntd", "no_kl"}
+                                               "weighting", "branches", "no_ntd", "no_kl", "method"}
     if unknown:
         raise TypeError(f"unknown stage option(s): {', '.join(sorted(unknown))}")
     return argparse.Namespace(**{**STAGE_DEFAULTS, "teacher": None, "student_config": "student-small",
                                  "pretrain_iters": None, "alpha": None, "weighting": None, "branches": None,
-                                 "no_ntd": False, "no_kl": False, **kw})
+                                 "no_ntd": False, "no_kl": False, "method": None, **kw})
 
 
 def stage_done(run: Path) -> bool:

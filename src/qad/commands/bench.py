@@ -42,6 +42,14 @@ def _register_efficiency(bench) -> None:
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     p.add_argument("--repeats", type=int, default=50, help="timed steps per preset (default 50)")
     p.add_argument("--warmup", type=int, default=10, help="untimed steps first (default 10)")
+    p.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch",
+                   help="torch: PyTorch eager only (default). onnxruntime: also export every preset to ONNX "
+                   "(qad.export.onnx) and time it in onnxruntime (CPU, same threads) in FP32 and after dynamic "
+                   "INT8 quantisation (always both), steps/s at batch 1 next to torch eager in the same "
+                   "interleaved rounds")
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                   help="wall: elapsed time (default). cpu: CPU time of the timing thread, with --threads 1 "
+                   "only; robust to other processes holding the cores")
     p.set_defaults(func=_run_efficiency)
 
 
@@ -53,16 +61,21 @@ def _run_efficiency(args) -> int:
         raise ConfigError(f"unknown preset(s) {', '.join(unknown)}: choose from {', '.join(list_presets())}")
     if args.threads < 1 or args.repeats < 1 or args.warmup < 0:
         raise ConfigError("--threads and --repeats must be >= 1, --warmup >= 0")
-    from ..eval.efficiency import benchmark, markdown_table, ratio_lines
+    from ..eval.efficiency import backend_table, benchmark, markdown_table, ratio_lines
     from ..paths import atomic_write_text
 
-    result = benchmark(args.presets, threads=args.threads, repeats=args.repeats, warmup=args.warmup)
+    result = benchmark(args.presets, threads=args.threads, repeats=args.repeats, warmup=args.warmup,
+                       backend=args.backend, clock=args.clock)
     proto = result["protocol"]
-    print(f"One decision step; GFLOPs at batch {proto['gflops_batch']}, latency at batch 1 FP32, "
-          f"{proto['threads']} threads, median of {proto['repeats']}, torch {proto['torch']}.\n")
+    print(f"One decision step; GFLOPs at batch {proto['gflops_batch']}, latency at batch 1 FP32 ({proto['clock']} "
+          f"clock), {proto['threads']} threads, median of {proto['repeats']}, torch {proto['torch']}.\n")
     print(markdown_table(result))
     for line in ratio_lines(result):
         print(f"- {line}")
+    if args.backend == "onnxruntime":
+        print(f"\nBackends at batch 1 (onnxruntime {proto['onnxruntime']}, CPUExecutionProvider; INT8: "
+              f"{proto['int8']}):\n")
+        print(backend_table(result))
     if args.out:
         atomic_write_text(Path(args.out), json.dumps(result, indent=2) + "\n")
     return 0

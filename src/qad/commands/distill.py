@@ -23,6 +23,9 @@ def register(sub) -> None:
                    help="which navigable queries NTD matches (default both)")
     p.add_argument("--no-ntd", action="store_true", help="fine-tuning stage without NTD")
     p.add_argument("--no-kl", action="store_true", help="fine-tuning stage without policy KL")
+    p.add_argument("--method", choices=("ntd", "magic"), default=None,
+                   help="ntd: the paper's NTD + policy KL (default); magic: a MAGIC-style attention + feature + "
+                   "logit baseline in the fine-tuning stage")
     p.set_defaults(func=run)
 
 

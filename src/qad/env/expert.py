@@ -3,6 +3,9 @@
 ``teacher_path_action``: the next node of the reference path (teacher forcing).
 ``spl_expert_action``: DUET's "spl" rule: among the candidate nodes (the map's unvisited observed
 nodes), the one minimising d(current, n) + d(n, goal); STOP (None) at the goal.
+``ndtw_expert_action``: the "ndtw" rule for paths that are not shortest paths (RxR): the frontier node
+c whose completed walk (walk so far, shortest path to c, shortest path from c to the reference's end)
+has the highest nDTW to the reference; STOP at the reference's end.
 """
 
 from __future__ import annotations
@@ -58,15 +61,42 @@ def teacher_path_action(graph: ScanGraph, episode: Episode, node: int, step: int
     return graph.next_hop(node, path[-1])
 
 
+def ndtw_expert_action(graph: ScanGraph, episode: Episode, node: int, frontier: Iterable[int],
+                       history: list[int]) -> int | None:
+    """The frontier node maximising nDTW(history + path to it + path on to the end, reference); None at the end."""
+    from ..eval.metrics import ndtw
+
+    end = graph.index[episode.path[-1]]
+    if node == end:
+        return None
+    frontier = [int(n) for n in frontier if n != node]
+    if not frontier:
+        return graph.next_hop(node, end)
+    walked = [graph.viewpoints[i] for i in history]
+
+    def completed(c: int) -> list[str]:
+        return walked + [graph.viewpoints[i] for i in graph.path_idx(node, c)[1:] + graph.path_idx(c, end)[1:]]
+
+    scores = [ndtw(graph, completed(c), episode.path) for c in frontier]
+    return frontier[int(np.argmax(scores))]
+
+
+EXPERTS = ("spl", "ndtw", "path")
+
+
 class ExpertPolicy:
-    """Expert actions for a batch; ``kind`` is "spl" (DUET) or "path" (teacher forcing)."""
+    """Expert actions for a batch; ``kind`` is "spl" or "ndtw" (DUET's rules) or "path" (teacher forcing)."""
 
     def __init__(self, kind: str = "spl"):
-        if kind not in ("spl", "path"):
-            raise ValueError(f"unknown expert {kind!r}")
+        if kind not in EXPERTS:
+            raise ValueError(f"unknown expert {kind!r} ({', '.join(EXPERTS)})")
         self.kind = kind
 
-    def __call__(self, graph: ScanGraph, episode: Episode, node: int, step: int, frontier: Iterable[int]):
+    def __call__(self, graph: ScanGraph, episode: Episode, node: int, step: int, frontier: Iterable[int],
+                 history: list[int] | None = None):
+        """``history``: the graph nodes of the walk so far (the ndtw rule needs it)."""
         if self.kind == "path":
             return teacher_path_action(graph, episode, node, step)
+        if self.kind == "ndtw":
+            return ndtw_expert_action(graph, episode, node, frontier, history or [node])
         return spl_expert_action(graph, episode, node, frontier)

@@ -6,6 +6,11 @@ views = 36 panorama tokens), 6 visited nodes (N = 1 [STOP] + 6 visited + 3 front
 thop counts multiply-accumulates of its known modules (Linear, LayerNorm, ...; not ``torch.matmul``),
 reported as FLOPs = 2 x MACs; ``torch.utils.flop_counter.FlopCounterMode`` counts every matmul
 (attention products included) as 2 x MACs. Latency: batch 1, FP32, after warm-up, median over repeats.
+
+Backends: ``torch`` (eager) always; ``onnxruntime`` adds, per preset, the exported graphs
+(``qad.export.onnx``, CPUExecutionProvider, same thread count) in FP32 and after dynamic INT8
+quantisation, driven through ``OnnxNavigator`` on the same protocol inputs and timed in the same
+interleaved rounds as torch eager.
 """
 
 from __future__ import annotations
@@ -15,9 +20,11 @@ import statistics
 import time
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
+from ..errors import ConfigError
 from ..models.encoders import LOC_DIM
 from ..models.qad import GLOBAL_POS_DIM, LOCAL_POS_DIM, Navigator, NavInputs
 
@@ -143,12 +150,19 @@ def flopcounter_gflops(model: Navigator, batch: int = 8) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def step_latencies_ms(models: dict, repeats: int = 50, warmup: int = 10, chunk: int = 5) -> dict:
-    """``{name: (median, min)}`` wall time (ms) of one step at batch 1 (FP32) for ``{name: Navigator}``.
+CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
+
+
+def step_latencies_ms(models: dict, repeats: int = 50, warmup: int = 10, chunk: int = 5, clock: str = "wall"
+                      ) -> dict:
+    """``{key: (median, min)}`` time (ms) of one step at batch 1 for ``{key: Navigator or OnnxNavigator}``.
 
     After ``warmup`` untimed steps each, the models take turns in rounds of one untimed and ``chunk``
-    timed steps, so that background load on the machine falls on all of them alike.
+    timed steps, so that background load on the machine falls on all of them alike. ``clock``: "wall"
+    (elapsed time) or "cpu" (CPU time of the calling thread: all the work at 1 thread, and blind to
+    time spent waiting for a core another process holds).
     """
+    now = CLOCKS[clock]
     steps = {name: _step_module(model, 1) for name, model in models.items()}
     times: dict[str, list[float]] = {name: [] for name in models}
     with torch.no_grad():
@@ -159,20 +173,45 @@ def step_latencies_ms(models: dict, repeats: int = 50, warmup: int = 10, chunk: 
             for name, (step, args) in steps.items():
                 step(*args)
                 for _ in range(min(chunk, repeats - len(times[name]))):
-                    start = time.perf_counter()
+                    start = now()
                     step(*args)
-                    times[name].append(time.perf_counter() - start)
+                    times[name].append(now() - start)
     return {name: (1000.0 * statistics.median(t), 1000.0 * min(t)) for name, t in times.items()}
 
 
-def benchmark(presets: list[str], threads: int = 2, repeats: int = 50, warmup: int = 10, configs=None) -> dict:
+BACKENDS = ("torch", "onnxruntime")
+
+
+def _onnx_navigators(models: dict, directory, threads: int) -> dict:
+    """``{(name, variant): OnnxNavigator}``: each model exported to ``directory`` (FP32) and quantised."""
+    from ..export.onnx import OnnxNavigator, export_onnx, quantize_int8
+
+    navigators = {}
+    for i, (name, model) in enumerate(models.items()):
+        fp32 = export_onnx(model, Path(directory) / f"model{i}", threads=threads)
+        navigators[name, "onnxruntime"] = OnnxNavigator(fp32, threads=threads)
+        navigators[name, "onnxruntime-int8"] = OnnxNavigator(quantize_int8(fp32), threads=threads)
+    return navigators
+
+
+def benchmark(presets: list[str], threads: int = 2, repeats: int = 50, warmup: int = 10, configs=None,
+              backend: str = "torch", clock: str = "wall") -> dict:
     """Measure each preset (or ``configs[name]``, a NavigatorConfig) with random weights.
 
     Returns ``{"protocol": {...}, "models": {name: {params, params_no_embed, gflops, gflops_flopcounter,
-    latency_ms (median), steps_per_s, latency_min_ms, ...}}}``.
+    latency_ms (median), steps_per_s, latency_min_ms, ...}}}`` (torch eager). With ``backend="onnxruntime"``
+    also ``"backends": {name: {"torch" | "onnxruntime" | "onnxruntime-int8": {latency_ms, latency_min_ms,
+    steps_per_s, speedup, speedup_min}}}``, speedups relative to torch eager (median and min latency).
+    ``clock="cpu"`` (threads must be 1) times the calling thread's CPU time instead of wall time.
     """
+    import tempfile
+
     from ..models.config import get_config
 
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend {backend!r}: choose from {', '.join(BACKENDS)}")
+    if clock not in CLOCKS or (clock == "cpu" and threads != 1):
+        raise ConfigError(f"clock {clock!r}: choose wall, or cpu with 1 thread (it sees the calling thread only)")
     torch.set_num_threads(threads)
     result = {"protocol": {
         "step": "panorama encoding + navigate (instruction encoded once per episode, excluded)",
@@ -180,8 +219,8 @@ def benchmark(presets: list[str], threads: int = 2, repeats: int = 50, warmup: i
         "map_nodes": 1 + 6 + 3, "gflops_rule": "thop: 2 x MACs of hooked modules (no matmul); "
         "flopcounter: FlopCounterMode total (every matmul, 2 x MACs)",
         "latency_batch": 1, "dtype": "float32", "threads": threads, "repeats": repeats, "warmup": warmup,
-        "latency_order": "presets take turns (rounds of 1 untimed + 5 timed steps)",
-        "torch": torch.__version__, "weights": "random (text_init=False)"}, "models": {}}
+        "latency_order": "presets take turns (rounds of 1 untimed + 5 timed steps)", "clock": clock,
+        "torch": torch.__version__, "weights": "random (text_init=False)", "backend": backend}, "models": {}}
     models = {}
     for name in presets:
         config = (configs or {}).get(name) or get_config(name)
@@ -189,8 +228,23 @@ def benchmark(presets: list[str], threads: int = 2, repeats: int = 50, warmup: i
         models[name] = model = Navigator(config.replace(text_init=False)).eval()
         result["models"][name] = {"interaction": config.interaction, **parameter_counts(model),
                                   "gflops": thop_gflops(model), "gflops_flopcounter": flopcounter_gflops(model)}
-    for name, (median, fastest) in step_latencies_ms(models, repeats=repeats, warmup=warmup).items():
-        result["models"][name].update(latency_ms=median, steps_per_s=1000.0 / median, latency_min_ms=fastest)
+    timed = {(name, "torch"): model for name, model in models.items()}
+    with tempfile.TemporaryDirectory(prefix="qad-bench-onnx-") as directory:
+        if backend == "onnxruntime":
+            import onnxruntime
+
+            result["protocol"].update(onnxruntime=onnxruntime.__version__, int8="onnxruntime.quantization."
+                                      "quantize_dynamic, QInt8 weights per tensor, every graph")
+            timed.update(_onnx_navigators(models, directory, threads))
+        latencies = step_latencies_ms(timed, repeats=repeats, warmup=warmup, clock=clock)
+    for (name, variant), (median, fastest) in latencies.items():
+        row = {"latency_ms": median, "steps_per_s": 1000.0 / median, "latency_min_ms": fastest}
+        if variant == "torch":
+            result["models"][name].update(row)
+        if backend == "onnxruntime":
+            eager = latencies[name, "torch"]
+            row.update(speedup=eager[0] / median, speedup_min=eager[1] / fastest)
+            result.setdefault("backends", {}).setdefault(name, {})[variant] = row
     return result
 
 
@@ -202,6 +256,17 @@ def markdown_table(result: dict) -> str:
         rows.append(f"| {name} | {r['interaction']} | {r['params'] / 1e6:.2f} | {r['params_no_embed'] / 1e6:.2f} "
                     f"| {r['gflops']:.2f} | {r['gflops_flopcounter']:.2f} "
                     f"| {r['latency_ms']:.1f} ({r['latency_min_ms']:.1f}) | {r['steps_per_s']:.1f} |")
+    return "\n".join(rows)
+
+
+def backend_table(result: dict) -> str:
+    """Torch eager, onnxruntime FP32 and INT8 side by side (results of ``backend="onnxruntime"``)."""
+    rows = ["| preset | backend | latency b=1 median (min) ms | steps/s | x torch eager: median (min) |",
+            "|---|---|---:|---:|---:|"]
+    for name, variants in result.get("backends", {}).items():
+        for variant, r in variants.items():
+            rows.append(f"| {name} | {variant} | {r['latency_ms']:.1f} ({r['latency_min_ms']:.1f}) "
+                        f"| {r['steps_per_s']:.1f} | {r['speedup']:.2f} ({r['speedup_min']:.2f}) |")
     return "\n".join(rows)
 
 

@@ -39,6 +39,7 @@ class TrainConfig:
     distill_weight: float = 1.0           # weight of L_D beside the student's own loss
     ntd_weighting: str = "adaptive"       # "adaptive" (paper) or "uniform"
     ntd_branches: tuple[str, ...] = ("local", "global")
+    distill_method: str = "ntd"           # "ntd" (the paper's NTD + policy KL) or "magic" (attention+feature+logit)
     ntd_per_dim: bool = True              # divide NTD by the query width d (paper: raw sum; see docs)
     use_ntd: bool = True
     use_kl: bool = True

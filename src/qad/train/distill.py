@@ -114,3 +114,29 @@ def load_query_projection(checkpoint_dir) -> QueryProjection | None:
     projection = QueryProjection(d_student, d_teacher)
     projection.load_state_dict(tensors)
     return projection.eval()
+
+
+def magic_terms(student_steps, teacher_steps, projection: nn.Module | None = None):
+    """A MAGIC-style baseline: attention + feature + logit distillation, per episode ``[B]`` each.
+
+    - attention: squared error between the head-averaged attention maps of the policy heads (branch
+      tokens attending to the aligned state F*; same tokens and K slots in teacher and student);
+    - feature: squared error between the slot-averaged aligned states F* (student projected);
+    - logit: KL(pi_T || pi_S) over the valid actions, as the policy KL.
+    """
+    attn = feat = logit = None
+    for (s_out, active), (t_out, _) in zip(student_steps, teacher_steps):
+        if s_out.attentions is None or t_out.attentions is None or s_out.state is None or t_out.state is None:
+            raise ConfigError("MAGIC-style distillation needs attention maps and aligned states (qad/shared models)")
+        a = 0.0
+        for name in ("head_local", "head_global"):
+            p_s, p_t = s_out.attentions[name][-1].mean(1), t_out.attentions[name][-1].mean(1).detach()
+            a = a + (p_s - p_t).pow(2).sum((-1, -2))
+        s_state = projection(s_out.state) if projection is not None else s_out.state
+        f = (s_state.mean(1) - t_out.state.detach().mean(1)).pow(2).mean(-1)
+        k = policy_kl(t_out.fused_logits, s_out.fused_logits, s_out.fused_mask & t_out.fused_mask, active)
+        mask = active.to(f.dtype)
+        attn = a * mask if attn is None else attn + a * mask
+        feat = f * mask if feat is None else feat + f * mask
+        logit = k if logit is None else logit + k
+    return attn, feat, logit

@@ -61,7 +61,7 @@ class _Track:
         self.txt_embeds = txt_embeds
         self.txt_mask = txt_mask
 
-    def step(self, obs: list[Observation], active: list[bool]):
+    def step(self, obs: list[Observation], active: list[bool], attentions: bool = False):
         from ..models import NavInputs
 
         model = self.model
@@ -88,21 +88,24 @@ class _Track:
             gmap_pos=gb.pos, gmap_dists=gb.dists,
         )
         self.pano = pano
-        return model.navigate(inputs), gb
+        return model.navigate(inputs, return_attentions=attentions), gb
 
 
 def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = "argmax",
             expert: ExpertPolicy | None = None, followers=(), generator: torch.Generator | None = None,
-            txt_embeds: torch.Tensor | None = None) -> RolloutResult:
+            txt_embeds: torch.Tensor | None = None, attentions: bool = False) -> RolloutResult:
     """Run one batch of episodes to the end. Labels are expert actions as map-row indices (0 = STOP).
 
     ``txt_embeds`` ``[B,L,d]`` reuses the driver's instruction encoding (e.g. across the two rollouts
-    of a DAgger iteration); by default it is computed here.
+    of a DAgger iteration); by default it is computed here. ``attentions`` asks every model for its
+    attention maps (MAGIC-style distillation).
     """
     if mode not in ("teacher", "sample", "argmax"):
         raise ValueError(f"unknown rollout mode {mode!r}")
     if mode != "argmax" and expert is None:
         expert = ExpertPolicy("path" if mode == "teacher" else "spl")
+    elif mode == "teacher" and expert is not None and expert.kind != "path":
+        raise ValueError("teacher forcing follows the reference path (expert 'path')")
     device = next(model.parameters()).device
     obs = env.reset(episodes)
     txt_ids, txt_mask = encode_instructions(episodes, tokenizer, device)
@@ -117,9 +120,9 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
     node_objects: list[dict[int, str]] = [{} for _ in range(B)]   # best object seen at each node
     while not env.all_done:
         active = [not a.done for a in env.agents]
-        out, gb = track.step(obs, active)
+        out, gb = track.step(obs, active, attentions)
         with torch.no_grad():
-            f_outs = [ft.step(obs, active)[0] for ft in follower_tracks]
+            f_outs = [ft.step(obs, active, attentions)[0] for ft in follower_tracks]
         logits = out.fused_logits
         labels = torch.full((B,), IGNORE, dtype=torch.long, device=device)
         targets: list[int | None] = [None] * B
@@ -143,7 +146,8 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
                         obj_labels[b] = first + ids.index(ep.obj_id)
             track.maps[b].stop_probs[a.node] = float(probs[b, 0])
             if expert is not None:
-                target = expert(a.graph, a.episode, a.node, a.step, track.maps[b].frontier())
+                history = [a.graph.index[t[0]] for t in a.trajectory] if expert.kind == "ndtw" else None
+                target = expert(a.graph, a.episode, a.node, a.step, track.maps[b].frontier(), history)
                 row = 0 if target is None else rows.index(target) + 1 if target in rows else -1
                 # a visited or unmapped target (no frontier left) cannot be scored: no label there
                 labels[b] = row if row >= 0 and bool(out.fused_mask[b, row]) else IGNORE

@@ -174,8 +174,9 @@ def distill_from_args(args) -> dict:
     out = Path(args.out)
     teacher = freeze(load_run_model(args.teacher, "best", args.device))
     overrides = {}
-    for flag, key in (("alpha", "distill_alpha"), ("weighting", "ntd_weighting"), ("branches", "ntd_branches")):
-        if getattr(args, flag) is not None:
+    for flag, key in (("alpha", "distill_alpha"), ("weighting", "ntd_weighting"), ("branches", "ntd_branches"),
+                      ("method", "distill_method")):
+        if getattr(args, flag, None) is not None:
             overrides[key] = getattr(args, flag)
     if args.no_ntd:
         overrides["use_ntd"] = False

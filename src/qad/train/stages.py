@@ -12,9 +12,10 @@ from __future__ import annotations
 import torch
 
 from ..env.env import NavEnv
-from .distill import QueryProjection, distillation_terms
+from ..env.expert import ExpertPolicy
+from .distill import QueryProjection, distillation_terms, magic_terms
 from .pretrain import PrefixStates, Pretrainer, build_heads
-from .rollout import encode_instructions, imitation_loss, rollout
+from .rollout import encode_instructions, grounding_loss, imitation_loss, rollout
 
 
 def freeze(model):
@@ -72,10 +73,20 @@ def distill_step_factory(teacher):
                 [("teacher", cfg.ml_weight)] * (cfg.ml_weight > 0) + [("sample", 1.0)]
             loss, logs = 0.0, {}
             txt = model.encode_text(*encode_instructions(batch, trainer.data.tokenizer, trainer.device))
+            magic = cfg.distill_method == "magic"
             for mode, weight in modes:
                 res = rollout(model, trainer.env, batch, trainer.data.tokenizer, mode=mode, followers=[teacher],
-                              generator=trainer.gen if mode == "sample" else None, txt_embeds=txt)
-                own = imitation_loss(res, n) * trainer.world
+                              generator=trainer.gen if mode == "sample" else None, txt_embeds=txt,
+                              expert=ExpertPolicy(trainer.task.expert if mode == "sample" else "path"),
+                              attentions=magic)
+                own = (imitation_loss(res, n) + cfg.og_weight * grounding_loss(res, n)) * trainer.world
+                if magic:
+                    attn, feat, logit = magic_terms([(s.outputs, s.active) for s in res.steps],
+                                                    [(s.follower_outputs[0], s.active) for s in res.steps], proj)
+                    ld = (attn.sum() + feat.sum() + logit.sum()) / n * trainer.world
+                    loss = loss + weight * (own + cfg.distill_weight * ld)
+                    logs.update({f"loss_{mode}": float(own.detach()), f"magic_{mode}": float(ld.detach())})
+                    continue
                 ntd, kl = distillation_terms([(s.outputs, s.active) for s in res.steps],
                                              [(s.follower_outputs[0], s.active) for s in res.steps],
                                              cfg.ntd_weighting, cfg.ntd_branches if cfg.use_ntd else (), proj)

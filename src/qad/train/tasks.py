@@ -23,7 +23,7 @@ class TaskAdapter:
 TASKS = {
     "r2r": TaskAdapter("r2r"),
     "r4r": TaskAdapter("r4r", expert="spl"),
-    "rxr": TaskAdapter("rxr", expert="spl", select_keys=("ndtw", "sdtw"), max_steps=28),
+    "rxr": TaskAdapter("rxr", expert="ndtw", select_keys=("ndtw", "sdtw"), max_steps=28),
     "reverie": TaskAdapter("reverie", grounding=True, pretrain_tasks=("mlm", "sap", "og")),
     "soon": TaskAdapter("soon", grounding=True, max_steps=20, pretrain_tasks=("mlm", "sap", "og")),
 }

@@ -21,6 +21,7 @@ import torch
 from ..data.annotations import Episode, load_episodes
 from ..data.graph import GraphStore
 from ..env.env import NavEnv
+from ..env.expert import ExpertPolicy
 from ..errors import ConfigError
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import TrainConfig
@@ -198,7 +199,7 @@ class Trainer:
             logs["loss_tf"] = float(tf.detach())
         if self.cfg.train_alg == "dagger":
             res = rollout(self.model, self.env, batch, self.data.tokenizer, mode="sample", generator=self.gen,
-                          txt_embeds=txt)
+                          txt_embeds=txt, expert=ExpertPolicy(self.task.expert))
             dg = (imitation_loss(res, n) + self.cfg.og_weight * grounding_loss(res, n)) * self.world
             loss = loss + dg
             logs["loss_dagger"] = float(dg.detach())

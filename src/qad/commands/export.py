@@ -1,0 +1,46 @@
+"""``qad export onnx``: a run's checkpoint as ONNX graphs (text, panorama, navigate) plus a JSON sidecar."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import ConfigError
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("export", help="export a trained navigator for deployment (onnx)",
+                                   description="Export a navigator; see `qad export onnx --help`.")
+    sub = parser.add_subparsers(dest="format", metavar="FORMAT", parser_class=type(parser))
+    p = sub.add_parser(
+        "onnx", help="a run's checkpoint as ONNX graphs for onnxruntime",
+        description="Write RUN's checkpoint (best/, else last/) as a folder OUT of three ONNX graphs with "
+        "dynamic batch, word, view and node axes: text.onnx (encode_text, once per episode), panorama.onnx "
+        "(encode_panorama) and navigate.onnx (navigate; the map update between the two runs on the agent "
+        "side), and onnx_export.json (config, input/output names, opset). Load it with "
+        "qad.export.onnx.OnnxNavigator(OUT), which qad.train.rollout drives like a Navigator.")
+    p.add_argument("--run", required=True, metavar="RUN_DIR",
+                   help="run folder (best/ or last/ with model.safetensors) or a checkpoint folder")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder (created; an existing one must be empty or a previous export)")
+    p.add_argument("--checkpoint", choices=("best", "last"), default="best", help="which checkpoint (default best)")
+    p.add_argument("--opset", type=int, default=None, help="ONNX opset (default 17; at least 16)")
+    p.add_argument("--int8", action="store_true",
+                   help="also write a dynamically INT8-quantised copy to DIR_int8 (onnxruntime quantize_dynamic)")
+    p.set_defaults(func=handler)
+    parser.set_defaults(func=lambda args: parser.print_help() or 2)
+
+
+def handler(args) -> int:
+    from ..export.onnx import OPSET, export_onnx, quantize_int8
+    from ..train.runs import checkpoint_dir, load_run_model
+
+    run = Path(args.run)
+    if not run.is_dir():
+        raise ConfigError(f"--run {run}: not a directory")
+    source = checkpoint_dir(run, args.checkpoint)
+    model = load_run_model(run, args.checkpoint)
+    out = export_onnx(model, args.out, opset=args.opset or OPSET, source=str(source))
+    print(f"exported {source} to {out} (text.onnx, panorama.onnx, navigate.onnx, onnx_export.json)")
+    if args.int8:
+        print(f"quantised to {quantize_int8(out)}")
+    return 0
