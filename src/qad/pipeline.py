@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 
 from .paths import atomic_write_text
+from .train.runs import stage_done
 
 STAGE_DEFAULTS = dict(data_root=None, dataset="r2r", seed=0, device="cpu", config="teacher-small", iters=100,
                       init=None, resume=False, batch_size=None, lr=None, val_every=None, val_max_episodes=None,
@@ -30,14 +31,6 @@ def stage_args(**kw) -> argparse.Namespace:
     return argparse.Namespace(**{**STAGE_DEFAULTS, "teacher": None, "student_config": "student-small",
                                  "pretrain_iters": None, "alpha": None, "weighting": None, "branches": None,
                                  "no_ntd": False, "no_kl": False, "method": None, **kw})
-
-
-def stage_done(run: Path) -> bool:
-    state = run / "last" / "trainer_state.json"
-    if not state.exists():
-        return False
-    data = json.loads(state.read_text())
-    return data["iter"] >= data["train_config"]["iters"]
 
 
 def train_stage(out: Path, log, **kw) -> Path:

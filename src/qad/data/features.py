@@ -9,6 +9,7 @@ Object features: key ``<scan>_<viewpoint>`` holds float ``[n_obj, D]`` with attr
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -126,40 +127,38 @@ class ObjectFeatureStore:
         return ObjectFeatures(obj.feats[:k], obj.directions[:k], obj.sizes[:k], obj.obj_ids[:k])
 
 
+@contextmanager
+def _atomic_h5(path: Path, attrs: dict | None):
+    """An HDF5 file written beside ``path`` and renamed into place only when the block succeeds."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with h5py.File(tmp, "w") as h5:
+            for key, value in (attrs or {}).items():
+                h5.attrs[key] = value
+            yield h5
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
 def write_view_features(path: str | os.PathLike, features: dict[str, np.ndarray], attrs: dict | None = None) -> None:
     """Write ``{key: [36, D]}`` atomically (a temp file renamed into place)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with h5py.File(tmp, "w") as h5:
-            for key, arr in attrs.items() if attrs else ():
-                h5.attrs[key] = arr
-            for key in sorted(features):
-                arr = np.asarray(features[key], dtype=np.float32)
-                _check_views(path, key, arr, None)
-                h5.create_dataset(key, data=arr)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with _atomic_h5(path, attrs) as h5:
+        for key in sorted(features):
+            arr = np.asarray(features[key], dtype=np.float32)
+            _check_views(path, key, arr, None)
+            h5.create_dataset(key, data=arr)
 
 
 def write_object_features(path: str | os.PathLike, objects: dict[str, ObjectFeatures], attrs: dict | None = None) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with h5py.File(tmp, "w") as h5:
-            for key, arr in attrs.items() if attrs else ():
-                h5.attrs[key] = arr
-            for key in sorted(objects):
-                o = objects[key]
-                ds = h5.create_dataset(key, data=np.asarray(o.feats, dtype=np.float32))
-                ds.attrs["directions"] = np.asarray(o.directions, dtype=np.float32).reshape(-1, 2)
-                ds.attrs["sizes"] = np.asarray(o.sizes, dtype=np.float32).reshape(-1, 2)
-                ds.attrs["obj_ids"] = np.asarray([str(i) for i in o.obj_ids], dtype="S")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    """Write the object-feature layout ``{key: ObjectFeatures}`` atomically."""
+    with _atomic_h5(Path(path), attrs) as h5:
+        for key in sorted(objects):
+            o = objects[key]
+            ds = h5.create_dataset(key, data=np.asarray(o.feats, dtype=np.float32))
+            ds.attrs["directions"] = np.asarray(o.directions, dtype=np.float32).reshape(-1, 2)
+            ds.attrs["sizes"] = np.asarray(o.sizes, dtype=np.float32).reshape(-1, 2)
+            ds.attrs["obj_ids"] = np.asarray([str(i) for i in o.obj_ids], dtype="S")

@@ -156,7 +156,8 @@ def predict_from_args(args) -> int:
     return 0
 
 
-def _stage_done(run: Path) -> bool:
+def stage_done(run: Path) -> bool:
+    """Whether a run's last/ checkpoint has reached its configured iterations."""
     state = run / "last" / "trainer_state.json"
     if not state.exists():
         return False
@@ -201,13 +202,13 @@ def distill_from_args(args) -> dict:
     init = None
     if pre_iters > 0:
         pre = out / "pretrain"
-        if not _stage_done(pre):
+        if not stage_done(pre):
             summaries["pretrain"] = train_from_args(
                 stage_args("pretrain", pre_iters, None), stage="distill-pretrain",
                 step_factory=pretrain_step_factory(teacher), modules_fn=lambda m: pretrain_modules(m, teacher))
         init = str(pre)
     fin = out / "finetune"
-    if not _stage_done(fin):
+    if not stage_done(fin):
         summaries["finetune"] = train_from_args(
             stage_args("finetune", args.iters, init), stage="distill",
             step_factory=distill_step_factory(teacher), modules_fn=lambda m: projection_for(m, teacher))
