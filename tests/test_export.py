@@ -45,7 +45,8 @@ class Recorder:
     def encode_panorama(self, *args):
         return self._call("encode_panorama", *args)
 
-    def navigate(self, x):
+    def navigate(self, x, return_attentions=False):
+        assert not return_attentions
         return self._call("navigate", x)
 
 

@@ -19,7 +19,7 @@ from .train.runs import stage_done
 
 STAGE_DEFAULTS = dict(data_root=None, dataset="r2r", seed=0, device="cpu", config="teacher-small", iters=100,
                       init=None, resume=False, batch_size=None, lr=None, val_every=None, val_max_episodes=None,
-                      train_config=None, blind=False, no_progress=False, alg=None, tasks=None)
+                      train_config=None, blind=False, no_progress=False, alg=None, tasks=None, time_budget=None)
 
 
 def stage_args(**kw) -> argparse.Namespace:

@@ -23,6 +23,8 @@ def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
     p.add_argument("--train-config", metavar="FILE", help="training options as JSON (TrainConfig fields)")
     p.add_argument("--blind", action="store_true", help="blank every instruction (instruction-blind control)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
+                   help="stop after this many minutes of training (then validate and checkpoint)")
 
 
 def register(sub) -> None:

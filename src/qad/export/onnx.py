@@ -316,7 +316,9 @@ class OnnxNavigator:
         return self._run("panorama", {"view_feats": view_feats, "view_loc": view_loc, "nav_types": nav_types,
                                       "view_mask": view_mask})[0]
 
-    def navigate(self, x: NavInputs) -> NavOutputs:
+    def navigate(self, x: NavInputs, return_attentions: bool = False) -> NavOutputs:
+        if return_attentions:
+            raise ConfigError(f"{self.directory}: attention maps are not part of an ONNX export")
         outputs = dict(zip(self.nav_outputs, self._run("navigate", {n: getattr(x, n) for n in NAV_INPUTS})))
         return NavOutputs(**{name: outputs.get(name) for name in NAV_OUTPUTS}, attentions=None)
 

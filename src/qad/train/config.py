@@ -31,6 +31,7 @@ class TrainConfig:
     val_max_episodes: int | None = None   # evaluate on a fixed prefix of each split (None: all)
     checkpoint_every: int | None = None   # also write last/ every N iterations (default: at validation)
     log_every: int = 10
+    time_budget_s: float | None = None    # stop (validate, checkpoint) once this much training time has passed
     seed: int = 0
     blind: bool = False                   # blank every instruction (the instruction-blind control)
     train_split: str = "train"

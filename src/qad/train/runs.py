@@ -49,6 +49,8 @@ def train_config_from_args(args, stage: str) -> TrainConfig:
                       ("val_max_episodes", "val_max_episodes")):
         if getattr(args, flag, None) is not None:
             base[key] = getattr(args, flag)
+    if getattr(args, "time_budget", None):
+        base["time_budget_s"] = args.time_budget * 60
     if getattr(args, "alg", None):
         base["train_alg"] = args.alg
     if args.blind:

@@ -215,6 +215,11 @@ class Trainer:
             bar = tqdm(total=cfg.iters, initial=self.iter, desc=f"train {self.out.name}", unit="it", dynamic_ncols=True)
         t0 = time.time()
         while self.iter < cfg.iters:
+            if cfg.time_budget_s is not None and time.time() - t0 > cfg.time_budget_s:
+                self.log({"iter": self.iter, "stopped": "time budget", "elapsed": round(time.time() - t0, 2)})
+                self.validate()
+                self.save("last")
+                break
             self.model.train()
             idx = self.sampler.next()
             batch = shard([self.train_eps[i] for i in idx], self.rank, self.world)
