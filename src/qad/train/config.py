@@ -33,6 +33,7 @@ class TrainConfig:
     log_every: int = 10
     time_budget_s: float | None = None    # stop (validate, checkpoint) once this much training time has passed
     seed: int = 0
+    amp: bool = True                      # bfloat16 autocast on CUDA (ignored on CPU)
     blind: bool = False                   # blank every instruction (the instruction-blind control)
     train_split: str = "train"
     # distillation (fine-tuning stage)

@@ -7,6 +7,7 @@ selection metric on val_unseen) and ``preds/<split>_iter<N>.json`` (predictions 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import random
@@ -223,7 +224,8 @@ class Trainer:
             self.model.train()
             idx = self.sampler.next()
             batch = shard([self.train_eps[i] for i in idx], self.rank, self.world)
-            loss, logs = self.step_fn(batch, self.iter)
+            with self._autocast():
+                loss, logs = self.step_fn(batch, self.iter)
             self.optimizer.zero_grad(set_to_none=True)
             if torch.is_tensor(loss) and loss.requires_grad:
                 loss.backward()
@@ -250,6 +252,11 @@ class Trainer:
         if self._tb is not None:
             self._tb.close()
         return {"iter": self.iter, "best": self.best}
+
+    def _autocast(self):
+        if self.cfg.amp and self.device.startswith("cuda"):
+            return torch.autocast("cuda", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
 
     def validate(self) -> dict:
         cfg = self.cfg
