@@ -192,3 +192,127 @@ def run_demo(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: in
     md, html = write_report(out, "qad demo", sections)
     log(f"[demo] done in {time.time() - t0:.0f} s: {md} and {html}")
     return out
+
+
+BUDGETS = {
+    "tiny": dict(pretrain=1, teacher=2, distill_pretrain=1, student=2, batch=2, val_max=3),
+    "small": dict(pretrain=0, teacher=100, distill_pretrain=20, student=60, batch=8, val_max=100),
+    "full": dict(pretrain=1000, teacher=2000, distill_pretrain=500, student=1000, batch=8, val_max=None),
+}
+TEACHERS = {  # name: (preset, overrides)
+    "teacher (QAD)": ("teacher-small", {}),
+    "dense (DUET-style)": ("dense-small", {}),
+    "shared queries": ("shared-small", {}),
+    "teacher w/o NQG": ("teacher-small", {"use_nqg": False}),
+    "teacher w/o IQA": ("teacher-small", {"use_iqa": False}),
+}
+STUDENTS = {  # name: distillation options (None: trained without a teacher)
+    "student (NTD + KL)": {},
+    "student w/o NTD": {"no_ntd": True},
+    "student w/o policy KL": {"no_kl": True},
+    "student w/o distillation": None,
+    "student, uniform NTD weights": {"weighting": "uniform"},
+    "student, MAGIC-style": {"method": "magic"},
+    "student, NTD global only": {"branches": ["global"]},
+    "student, NTD local only": {"branches": ["local"]},
+}
+TABLES = {
+    "interaction designs": ["dense (DUET-style)", "shared queries", "teacher (QAD)"],
+    "core ablations": ["teacher (QAD)", "teacher w/o NQG", "teacher w/o IQA", "student (NTD + KL)",
+                       "student w/o NTD", "student w/o policy KL", "student w/o distillation",
+                       "student, uniform NTD weights", "student, MAGIC-style"],
+    "distillation targets": ["student, NTD global only", "student, NTD local only", "student (NTD + KL)"],
+}
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-").replace("--", "-")
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    import statistics
+
+    return statistics.fmean(values), statistics.pstdev(values) if len(values) > 1 else 0.0
+
+
+def run_reproduce(data_root, out, budget: str = "small", seeds=(0,), dataset: str = "r2r",
+                  student_preset: str = "student-small", log=_log) -> dict:
+    """Teachers (QAD, dense, shared, ablations), students (distillation ablations and targets), evaluation
+    and efficiency, over seeds; writes ``tables.md`` and ``tables.json`` into ``out``."""
+    from .eval.efficiency import benchmark
+    from .models import NavigatorConfig
+    from .train.runs import model_config
+    from .train.tasks import get_task
+    from .train.trainer import load_data
+
+    if budget not in BUDGETS:
+        from .errors import ConfigError
+
+        raise ConfigError(f"unknown budget {budget!r}: choose from {', '.join(BUDGETS)}")
+    b = BUDGETS[budget]
+    out = Path(out)
+    (out / "configs").mkdir(parents=True, exist_ok=True)
+    task = get_task(dataset)
+    keys = ["sr", "spl", "osr", "ne"] + (["ndtw", "sdtw"] if dataset == "rxr" else []) + \
+        (["rgs", "rgspl"] if task.grounding else [])
+    data = load_data(data_root, dataset, ["val_unseen"])
+    metrics: dict[str, list[dict]] = {}
+    configs: dict[str, NavigatorConfig] = {}
+    for seed in seeds:
+        common = dict(data_root=str(data_root), dataset=dataset, seed=seed, batch_size=b["batch"],
+                      val_max_episodes=b["val_max"], no_progress=True)
+        runs: dict[str, Path] = {}
+        for name, (preset, overrides) in TEACHERS.items():
+            cfg_file = out / "configs" / f"{_slug(name)}.json"
+            cfg_file.write_text(model_config(preset).replace(**overrides).to_json())
+            run = out / f"seed{seed}" / _slug(name)
+            init = None
+            if b["pretrain"]:
+                from .train.runs import train_from_args
+                from .train.stages import pretrain_modules, pretrain_step_factory
+
+                pre = run.parent / f"{run.name}-pretrain"
+                if not stage_done(pre):
+                    train_from_args(stage_args(out=str(pre), config=str(cfg_file), iters=b["pretrain"],
+                                               val_every=b["pretrain"], resume=(pre / "last").exists(), **common),
+                                    stage="pretrain", step_factory=pretrain_step_factory(), modules_fn=pretrain_modules)
+                init = str(pre)
+            runs[name] = train_stage(run, log, config=str(cfg_file), init=init, iters=b["teacher"],
+                                     val_every=b["teacher"], **common)
+        for name, options in STUDENTS.items():
+            run = out / f"seed{seed}" / _slug(name)
+            if options is None:
+                runs[name] = train_stage(run, log, config=student_preset, iters=b["student"], val_every=b["student"],
+                                         **common)
+            else:
+                runs[name] = distill_stage(run, runs["teacher (QAD)"], log, student_config=student_preset,
+                                           iters=b["student"], pretrain_iters=b["distill_pretrain"],
+                                           val_every=b["student"], **{**common, **options})
+        for name, run in runs.items():
+            ev = evaluate_run(run, data, "val_unseen", task.max_steps)
+            metrics.setdefault(name, []).append(ev.summary)
+            configs[name] = NavigatorConfig.from_json_file(run / "best" / "config.json")
+        log(f"[reproduce] seed {seed} done")
+    eff = benchmark(list(configs), threads=torch.get_num_threads(), repeats=20, warmup=5, configs=configs)["models"]
+    rows: dict[str, dict] = {}
+    for name, summaries in metrics.items():
+        row = {"model": name, "seeds": len(summaries)}
+        for k in keys:
+            mean, std = _mean_std([s.get(k, float("nan")) for s in summaries])
+            row[k], row[f"{k}_std"] = round(mean, 2), round(std, 2)
+        row.update(params_M=round(eff[name]["params_no_embed"] / 1e6, 2), gflops=round(eff[name]["gflops"], 2),
+                   steps_per_s=round(eff[name]["steps_per_s"], 1))
+        rows[name] = row
+    tables = {title: [rows[n] for n in names] for title, names in TABLES.items()}
+    from .viz.report import markdown_table
+
+    md = [f"# qad reproduce ({dataset}, budget {budget}, seeds {' '.join(map(str, seeds))})", "",
+          f"Data root: {data_root}. Metrics on val_unseen (mean and population std over seeds); Params without "
+          "the word-embedding table; GFLOPs (thop, batch 8) and steps/s (batch 1) under the paper's protocol.", ""]
+    for title, table in tables.items():
+        md += [f"## {title}", "", markdown_table(table), ""]
+    atomic_write_text(out / "tables.md", "\n".join(md))
+    atomic_write_text(out / "tables.json", json.dumps({"budget": budget, "seeds": list(seeds), "dataset": dataset,
+                                                       "tables": tables}, indent=1))
+    log(f"[reproduce] wrote {out / 'tables.md'} and {out / 'tables.json'}")
+    return tables
