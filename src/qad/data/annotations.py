@@ -223,17 +223,29 @@ def load_episodes(data_root: str | os.PathLike, dataset: str, split: str, graphs
     path = annotation_file(data_root, dataset, split)
     graphs = graphs or GraphStore(data_root)
     if dataset in ("r2r", "r4r"):
-        episodes = parse_r2r(_read_json(path), path, dataset)
+        records, parse = _read_json(path), lambda recs: parse_r2r(recs, path, dataset)
     elif dataset == "reverie":
         from .objects import BBoxIndex  # the REVERIE goal sets need the per-view boxes
 
         boxes = BBoxIndex(data_root)
-        episodes = parse_reverie(_read_json(path), path, boxes.object_viewpoints)
+        records, parse = _read_json(path), lambda recs: parse_reverie(recs, path, boxes.object_viewpoints)
     elif dataset == "rxr":
-        episodes = parse_rxr(_read_jsonl(path), path)
+        records, parse = _read_jsonl(path), lambda recs: parse_rxr(recs, path)
     else:
-        episodes = parse_soon(_read_jsonl(path), path)
+        records, parse = _read_jsonl(path), lambda recs: parse_soon(recs, path)
+    if not isinstance(records, list):
+        raise DataError(path, "expected a list of records")
+    if strict:
+        episodes, bad = parse(records), 0
+    else:
+        episodes, bad = [], 0
+        for rec in records:
+            try:
+                episodes.extend(parse([rec]))
+            except DataError:
+                bad += 1
     episodes, skipped = validate_episodes(episodes, graphs, path, strict)
+    skipped += bad
     if skipped and report is not None:
         report(f"{path}: skipped {skipped} invalid episode(s)")
     return episodes
