@@ -114,7 +114,7 @@ def _log(msg: str) -> None:
     print(msg, flush=True)
 
 
-def run_demo(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: int = 0, log=_log) -> Path:
+def run_demo(out: str | Path, iters: int = 30, distill_iters: int = 30, seed: int = 0, log=_log) -> Path:
     """Build the world, train a small teacher, distil a small student, evaluate, measure, report."""
     from .data.world import default_world_root
     from .eval.efficiency import benchmark
@@ -130,7 +130,7 @@ def run_demo(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: in
     t0 = time.time()
     root = default_world_root()
     log(f"[demo] built-in world: {root}")
-    common = dict(data_root=str(root), seed=seed, val_every=max(1, iters // 2), val_max_episodes=60, batch_size=8,
+    common = dict(data_root=str(root), seed=seed, val_every=max(1, iters // 2), val_max_episodes=40, batch_size=8,
                   no_progress=False)
     teacher = train_stage(out / "teacher", log, config="teacher-small", iters=iters, lr=2e-4, **common)
     student = distill_stage(out / "student", teacher, log, student_config="student-small", iters=distill_iters,
