@@ -47,7 +47,7 @@ def shrink(argv: list[str], root: Path, instr_id: str) -> list[str]:
     if argv[:2] == ["bench", "env"]:
         out += ["--batches", "2"]
     if argv[:2] == ["world", "build"]:
-        out = ["world", "build", "--size", "tiny", "--out", "data/world-tiny", "--no-features"]
+        out = ["world", "build", "--size", "small", "--out", "data/world-small", "--no-features"]
     return out
 
 
