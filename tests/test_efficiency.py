@@ -17,11 +17,6 @@ TINY = dict(hidden_size=32, num_heads=4, text_init=False, text_layers=1, pano_la
             iqa_layers=1, num_local_queries=4, num_global_queries=4, img_feat_dim=16)
 
 
-@pytest.fixture(autouse=True)
-def _cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("QAD_CACHE", str(tmp_path / "cache"))
-
-
 @pytest.fixture
 def tiny_bert(tmp_path):
     folder = tmp_path / "tiny-bert"

@@ -15,11 +15,6 @@ FEAT = 16
 VOCAB = 120
 
 
-@pytest.fixture(autouse=True)
-def _cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("QAD_CACHE", str(tmp_path / "cache"))
-
-
 @pytest.fixture
 def tiny_bert(tmp_path):
     """A local BERT folder (config only): 24 wide, so the navigator (32 wide) needs its projection."""
