@@ -125,7 +125,7 @@ def run_demo(out: str | Path, iters: int = 30, distill_iters: int = 30, seed: in
     from .viz.queries import plot_query_pca, plot_query_similarity
     from .viz.trajectory import plot_trajectory
 
-    out = Path(out)
+    out = Path(out).resolve()   # the report links its pictures relative to this folder
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     root = default_world_root()
