@@ -20,8 +20,8 @@ import torch.nn.functional as F
 
 from ..data.annotations import Episode
 from ..env.env import NavEnv
-from ..models.map import TopoMap, global_batch, local_positions, pano_batch
-from .rollout import IGNORE, encode_instructions
+from ..models.map import TopoMap, pano_batch
+from .rollout import IGNORE, encode_instructions, nav_inputs
 
 
 class MLMHead(nn.Module):
@@ -69,8 +69,6 @@ class PrefixStates:
         self.env = env
 
     def __call__(self, model, episodes: list[Episode], cut: list[int], txt_embeds, txt_mask):
-        from ..models import NavInputs
-
         env = self.env
         obs = env.reset(episodes)
         prefix_obs = [[o] for o in obs]
@@ -95,23 +93,10 @@ class PrefixStates:
             last_rows.append(row - 1)
             maps.append(m)
         last_obs = [seq[-1] for seq in prefix_obs]
-        cur = [o.index for o in last_obs]
-        heads = [o.heading for o in last_obs]
-        sel = torch.tensor(last_rows, device=embeds.device)
-        V = int(pano.mask[sel].sum(1).max())
-        view_embeds, view_mask, nav_types = embeds[sel, :V], pano.mask[sel, :V], pano.nav_types[sel, :V]
         last_pano = pano_batch(last_obs, device=txt_mask.device, feat_dim=model.config.feat_dim)
-        gb = global_batch(maps, cur, heads, embeds.shape[-1], device=embeds.device)
-        cand_idx = torch.zeros(view_mask.shape, dtype=torch.long, device=embeds.device)
-        for b, cands in enumerate(last_pano.cand_nodes):
-            rows = {n: i + 1 for i, n in enumerate(gb.nodes[b])}
-            if cands:
-                cand_idx[b, : len(cands)] = torch.tensor([rows[c] for c in cands])
-        inputs = NavInputs(
-            txt_embeds=txt_embeds, txt_mask=txt_mask, view_embeds=view_embeds, view_mask=view_mask,
-            nav_types=nav_types, local_pos=local_positions(maps, cur, heads, last_pano)[:, :V], cand_gmap_idx=cand_idx,
-            gmap_embeds=gb.embeds, gmap_mask=gb.mask, gmap_visited=gb.visited, gmap_step_ids=gb.step_ids,
-            gmap_pos=gb.pos, gmap_dists=gb.dists)
+        sel = torch.tensor(last_rows, device=embeds.device)
+        view_embeds = embeds[sel, : last_pano.mask.shape[1]]   # the same tokens, encoded in the big batch
+        inputs, gb = nav_inputs(txt_embeds, txt_mask, view_embeds, last_pano, maps, last_obs)
         out = model.navigate(inputs)
         # SAP labels: global row of the next reference node (0 = STOP); local = candidate token + 1
         g_lab, l_lab = [], []

@@ -52,6 +52,29 @@ def encode_instructions(episodes: list[Episode], tokenizer, device) -> tuple[tor
     return torch.from_numpy(ids).to(device), torch.from_numpy(mask).to(device)
 
 
+def nav_inputs(txt_embeds, txt_mask, view_embeds, pano, maps: list[TopoMap], obs: list[Observation]):
+    """The model's NavInputs for the agents at ``obs``, whose panorama tokens are ``pano`` (encoded as
+    ``view_embeds [B,V,d]``) and whose maps are ``maps``; returns (NavInputs, GlobalBatch)."""
+    from ..models import NavInputs
+
+    cur = [o.index for o in obs]
+    heads = [o.heading for o in obs]
+    gb = global_batch(maps, cur, heads, view_embeds.shape[-1], device=view_embeds.device)
+    cand_idx = torch.zeros(pano.mask.shape, dtype=torch.long, device=view_embeds.device)
+    for b, cands in enumerate(pano.cand_nodes):
+        row = {n: i + 1 for i, n in enumerate(gb.nodes[b])}
+        if cands:
+            cand_idx[b, : len(cands)] = torch.tensor([row[c] for c in cands])
+    inputs = NavInputs(
+        txt_embeds=txt_embeds, txt_mask=txt_mask,
+        view_embeds=view_embeds, view_mask=pano.mask, nav_types=pano.nav_types,
+        local_pos=local_positions(maps, cur, heads, pano), cand_gmap_idx=cand_idx,
+        gmap_embeds=gb.embeds, gmap_mask=gb.mask, gmap_visited=gb.visited, gmap_step_ids=gb.step_ids,
+        gmap_pos=gb.pos, gmap_dists=gb.dists,
+    )
+    return inputs, gb
+
+
 class _Track:
     """A model and its own maps (node embeddings come from that model's panorama encoder)."""
 
@@ -62,8 +85,6 @@ class _Track:
         self.txt_mask = txt_mask
 
     def step(self, obs: list[Observation], active: list[bool], attentions: bool = False):
-        from ..models import NavInputs
-
         model = self.model
         pano = pano_batch(obs, device=self.txt_mask.device, feat_dim=model.config.feat_dim)
         view_embeds = model.encode_panorama(pano.feats, pano.loc, pano.nav_types, pano.mask)
@@ -72,21 +93,7 @@ class _Track:
                 nv, nc = pano.n_views[b], len(pano.cand_nodes[b])
                 self.maps[b].update(o.index, o.step, view_embeds[b, :nv].mean(0), pano.cand_nodes[b],
                                     view_embeds[b, :nc])
-        cur = [o.index for o in obs]
-        heads = [o.heading for o in obs]
-        gb = global_batch(self.maps, cur, heads, view_embeds.shape[-1], device=view_embeds.device)
-        cand_idx = torch.zeros(pano.mask.shape, dtype=torch.long, device=view_embeds.device)
-        for b, cands in enumerate(pano.cand_nodes):
-            row = {n: i + 1 for i, n in enumerate(gb.nodes[b])}
-            if cands:
-                cand_idx[b, : len(cands)] = torch.tensor([row[c] for c in cands])
-        inputs = NavInputs(
-            txt_embeds=self.txt_embeds, txt_mask=self.txt_mask,
-            view_embeds=view_embeds, view_mask=pano.mask, nav_types=pano.nav_types,
-            local_pos=local_positions(self.maps, cur, heads, pano), cand_gmap_idx=cand_idx,
-            gmap_embeds=gb.embeds, gmap_mask=gb.mask, gmap_visited=gb.visited, gmap_step_ids=gb.step_ids,
-            gmap_pos=gb.pos, gmap_dists=gb.dists,
-        )
+        inputs, gb = nav_inputs(self.txt_embeds, self.txt_mask, view_embeds, pano, self.maps, obs)
         self.pano = pano
         return model.navigate(inputs, return_attentions=attentions), gb
 
