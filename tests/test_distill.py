@@ -10,7 +10,6 @@ import torch
 from qad.models import Navigator, get_config
 from qad.train.config import TrainConfig
 from qad.train.distill import QueryProjection, ntd_loss, ntd_weights, policy_kl
-from qad.train.rollout import rollout, imitation_loss
 from qad.train.stages import distill_step_factory, freeze, projection_for
 from qad.train.trainer import Trainer, load_data, seed_everything
 from test_train import TINY_MODEL

@@ -6,9 +6,7 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -18,7 +16,7 @@ from qad.models import Navigator, get_config
 from qad.train.config import TrainConfig
 from qad.train.pretrain import PrefixStates, mask_tokens
 from qad.train.rollout import encode_instructions, imitation_loss, rollout
-from qad.train.trainer import Trainer, load_data, seed_everything
+from qad.train.trainer import Trainer, finetune_modes, load_data, seed_everything
 
 TINY_MODEL = dict(hidden_size=32, num_heads=2, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1,
                   num_local_queries=4, num_global_queries=4, text_init=False)
@@ -122,6 +120,24 @@ def test_a_few_iterations_lower_the_loss(data, tmp_path):
     assert after < 0.5 * before
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert log[-1]["iter"] == 40 and "loss" in log[-1]
+
+
+def test_dagger_warm_starts_with_teacher_forcing_then_samples():
+    cfg = _config(train_alg="dagger", imitation_iters=2, ml_weight=0.2)
+    assert finetune_modes(cfg, 0) == finetune_modes(cfg, 1) == [("teacher", 1.0)]
+    assert finetune_modes(cfg, 2) == [("teacher", 0.2), ("sample", 1.0)]
+    assert finetune_modes(_config(train_alg="dagger", ml_weight=0.0), 0) == [("sample", 1.0)]
+
+
+def test_cpu_bfloat16_autocast_trains(data, tmp_path):
+    seed_everything(0)
+    trainer = Trainer(tiny_model(), _config(iters=2, amp_cpu=True, train_alg="dagger"), data, tmp_path / "run",
+                      progress=False)
+    with trainer._autocast():
+        loss, logs = trainer.finetune_step(data.splits["train"][:3], 0)
+    assert torch.isfinite(loss) and {"loss_teacher", "loss_sample"} <= set(logs)
+    trainer.train()
+    assert all(torch.isfinite(p).all() for p in trainer.model.parameters())
 
 
 class _Interrupted(Exception):

@@ -114,8 +114,10 @@ def _log(msg: str) -> None:
     print(msg, flush=True)
 
 
-def run_demo(out: str | Path, iters: int = 30, distill_iters: int = 30, seed: int = 0, log=_log) -> Path:
-    """Build the world, train a small teacher, distil a small student, evaluate, measure, report."""
+def run_demo(out: str | Path, iters: int = 30, distill_iters: int = 30, seed: int = 0, log=_log,
+             data_root: str | Path | None = None) -> Path:
+    """Build the world (or use ``data_root``), train a small teacher, distil a small student, evaluate,
+    measure, report."""
     from .data.world import default_world_root
     from .eval.efficiency import benchmark
     from .models import NavigatorConfig
@@ -128,8 +130,8 @@ def run_demo(out: str | Path, iters: int = 30, distill_iters: int = 30, seed: in
     out = Path(out).resolve()   # the report links its pictures relative to this folder
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    root = default_world_root()
-    log(f"[demo] built-in world: {root}")
+    root = Path(data_root) if data_root else default_world_root()
+    log(f"[demo] {'data root' if data_root else 'built-in world'}: {root}")
     common = dict(data_root=str(root), seed=seed, val_every=max(1, iters // 2), val_max_episodes=40, batch_size=8,
                   no_progress=False)
     teacher = train_stage(out / "teacher", log, config="teacher-small", iters=iters, lr=2e-4, **common)

@@ -12,6 +12,8 @@ def register(sub) -> None:
     p.add_argument("--out", default="runs/demo", metavar="RUN_DIR", help="run directory (default runs/demo)")
     p.add_argument("--iters", type=int, default=30, help="teacher training iterations (default 30)")
     p.add_argument("--distill-iters", type=int, default=30, help="student fine-tuning iterations (default 30)")
+    p.add_argument("--data-root", default=None, metavar="DIR",
+                   help="dataset root to run on (default: the built-in world, built once and cached)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run)
 
@@ -22,5 +24,5 @@ def run(args) -> int:
 
     if args.iters < 1 or args.distill_iters < 1:
         raise ConfigError("--iters and --distill-iters must be >= 1")
-    run_demo(args.out, iters=args.iters, distill_iters=args.distill_iters, seed=args.seed)
+    run_demo(args.out, iters=args.iters, distill_iters=args.distill_iters, seed=args.seed, data_root=args.data_root)
     return 0

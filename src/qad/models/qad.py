@@ -137,7 +137,7 @@ class Navigator(nn.Module):
                 self.nqg_shared_norm = nn.LayerNorm(d)
                 self.slot_dist_scale = nn.Parameter(torch.zeros(k_l + k_g))
             if cfg.use_iqa:
-                self.iqa_self = nn.ModuleList(block(self_attn=True) for _ in range(cfg.iqa_layers))
+                self.iqa_self = nn.ModuleList(block(self_attn=True, ffn=False) for _ in range(cfg.iqa_layers))
                 self.iqa_text = nn.ModuleList(block(cross=True) for _ in range(cfg.iqa_layers))
                 self.iqa_norm = nn.LayerNorm(d)
             self.head_local_attn = block(cross=True, ffn=False)
@@ -269,7 +269,7 @@ class Navigator(nn.Module):
         return queries[:, : cfg.num_local_queries], queries[:, cfg.num_local_queries:]
 
     def _align(self, slots, slot_mask, x, attn):
-        """IQA: (self-attention + FFN, then instruction cross-attention + FFN) x N -> F* ``[B,K,d]``."""
+        """IQA: (self-attention, then instruction cross-attention, then FFN) x N -> F* ``[B,K,d]``."""
         slot_bias, txt_bias = key_bias(slot_mask), key_bias(x.txt_mask)
         for self_layer, text_layer in zip(self.iqa_self, self.iqa_text):
             slots, _ = self_layer(slots, self_bias=slot_bias)

@@ -24,6 +24,7 @@ class TrainConfig:
     grad_clip: float = 5.0
     train_alg: str = "dagger"        # "dagger" (teacher forcing x ml_weight + sampled rollout) or "imitation"
     ml_weight: float = 0.2
+    imitation_iters: int = 0              # dagger: the first N iterations are teacher forcing only (warm start)
     og_weight: float = 1.0                # object grounding loss at goal viewpoints (REVERIE/SOON)
     max_steps: int = 15
     val_every: int = 200
@@ -33,7 +34,8 @@ class TrainConfig:
     log_every: int = 10
     time_budget_s: float | None = None    # stop (validate, checkpoint) once this much training time has passed
     seed: int = 0
-    amp: bool = True                      # bfloat16 autocast on CUDA (ignored on CPU)
+    amp: bool = True                      # bfloat16 autocast on CUDA
+    amp_cpu: bool = False                 # bfloat16 autocast on CPU too (AVX512-BF16/AMX CPUs: ~1.5x faster)
     blind: bool = False                   # blank every instruction (the instruction-blind control)
     train_split: str = "train"
     # distillation (fine-tuning stage)

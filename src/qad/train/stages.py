@@ -12,10 +12,10 @@ from __future__ import annotations
 import torch
 
 from ..env.env import NavEnv
-from ..env.expert import ExpertPolicy
 from .distill import QueryProjection, distillation_terms, magic_terms
 from .pretrain import PrefixStates, Pretrainer, build_heads
-from .rollout import encode_instructions, grounding_loss, imitation_loss, rollout
+from .rollout import encode_instructions
+from .trainer import finetune_rollouts, own_loss
 
 
 def freeze(model):
@@ -69,17 +69,11 @@ def distill_step_factory(teacher):
 
         def step(batch, it):
             n = len(batch) * trainer.world
-            modes = [("teacher", 1.0)] if cfg.train_alg == "imitation" else \
-                [("teacher", cfg.ml_weight)] * (cfg.ml_weight > 0) + [("sample", 1.0)]
             loss, logs = 0.0, {}
             txt = model.encode_text(*encode_instructions(batch, trainer.data.tokenizer, trainer.device))
             magic = cfg.distill_method == "magic"
-            for mode, weight in modes:
-                res = rollout(model, trainer.env, batch, trainer.data.tokenizer, mode=mode, followers=[teacher],
-                              generator=trainer.gen if mode == "sample" else None, txt_embeds=txt,
-                              expert=ExpertPolicy(trainer.task.expert if mode == "sample" else "path"),
-                              attentions=magic)
-                own = (imitation_loss(res, n) + cfg.og_weight * grounding_loss(res, n)) * trainer.world
+            for mode, weight, res in finetune_rollouts(trainer, batch, it, txt, followers=[teacher], attentions=magic):
+                own = own_loss(res, len(batch), trainer.world, cfg.og_weight)
                 if magic:
                     attn, feat, logit = magic_terms([(s.outputs, s.active) for s in res.steps],
                                                     [(s.follower_outputs[0], s.active) for s in res.steps], proj)

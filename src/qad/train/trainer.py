@@ -27,7 +27,7 @@ from ..errors import ConfigError
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .distributed import average_gradients, barrier, gather_lists, init_from_env, shard
-from .rollout import rollout
+from .rollout import encode_instructions, grounding_loss, imitation_loss, rollout
 from .tasks import get_task
 
 
@@ -152,6 +152,31 @@ def evaluate_split(model, data: Data, split: str, batch_size: int = 16, max_step
     return summary, scores, preds
 
 
+def finetune_modes(cfg: TrainConfig, it: int) -> list[tuple[str, float]]:
+    """The rollouts of fine-tuning iteration ``it`` as (mode, loss weight): teacher forcing alone for
+    imitation (and the first ``imitation_iters`` of DAgger), else teacher forcing x ml_weight + sampling."""
+    if cfg.train_alg == "imitation" or it < cfg.imitation_iters:
+        return [("teacher", 1.0)]
+    return [("teacher", cfg.ml_weight)] * (cfg.ml_weight > 0) + [("sample", 1.0)]
+
+
+def finetune_rollouts(trainer: "Trainer", batch: list[Episode], it: int, txt_embeds, followers=(),
+                      attentions: bool = False):
+    """Yield (mode, weight, RolloutResult) for each rollout of one fine-tuning iteration."""
+    for mode, weight in finetune_modes(trainer.cfg, it):
+        sample = mode == "sample"
+        yield mode, weight, rollout(trainer.model, trainer.env, batch, trainer.data.tokenizer, mode=mode,
+                                    followers=followers, generator=trainer.gen if sample else None,
+                                    txt_embeds=txt_embeds, attentions=attentions,
+                                    expert=ExpertPolicy(trainer.task.expert if sample else "path"))
+
+
+def own_loss(res, local_batch: int, world: int, og_weight: float) -> torch.Tensor:
+    """The model's own imitation + grounding loss of one rollout, per episode of the global batch."""
+    n = local_batch * world
+    return (imitation_loss(res, n) + og_weight * grounding_loss(res, n)) * world
+
+
 StepFn = Callable[[list[Episode], int], tuple[torch.Tensor, dict]]
 
 
@@ -187,23 +212,12 @@ class Trainer:
     # ----------------------------------------------------------------- steps
     def finetune_step(self, batch: list[Episode], it: int) -> tuple[torch.Tensor, dict]:
         """Imitation (teacher forcing x ml_weight) plus, for DAgger, a sampled rollout supervised by the expert."""
-        from .rollout import encode_instructions, grounding_loss, imitation_loss
-
-        logs, loss = {}, 0.0
-        n = len(batch) * self.world
+        loss, logs = 0.0, {}
         txt = self.model.encode_text(*encode_instructions(batch, self.data.tokenizer, self.device))
-        if self.cfg.ml_weight > 0 or self.cfg.train_alg == "imitation":
-            w = 1.0 if self.cfg.train_alg == "imitation" else self.cfg.ml_weight
-            res = rollout(self.model, self.env, batch, self.data.tokenizer, mode="teacher", txt_embeds=txt)
-            tf = (imitation_loss(res, n) + self.cfg.og_weight * grounding_loss(res, n)) * self.world
-            loss = loss + w * tf
-            logs["loss_tf"] = float(tf.detach())
-        if self.cfg.train_alg == "dagger":
-            res = rollout(self.model, self.env, batch, self.data.tokenizer, mode="sample", generator=self.gen,
-                          txt_embeds=txt, expert=ExpertPolicy(self.task.expert))
-            dg = (imitation_loss(res, n) + self.cfg.og_weight * grounding_loss(res, n)) * self.world
-            loss = loss + dg
-            logs["loss_dagger"] = float(dg.detach())
+        for mode, weight, res in finetune_rollouts(self, batch, it, txt):
+            own = own_loss(res, len(batch), self.world, self.cfg.og_weight)
+            loss = loss + weight * own
+            logs[f"loss_{mode}"] = float(own.detach())
         return loss, logs
 
     # ----------------------------------------------------------------- loop
@@ -256,6 +270,8 @@ class Trainer:
     def _autocast(self):
         if self.cfg.amp and self.device.startswith("cuda"):
             return torch.autocast("cuda", dtype=torch.bfloat16)
+        if self.cfg.amp_cpu and self.device == "cpu":
+            return torch.autocast("cpu", dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
     def validate(self) -> dict:
