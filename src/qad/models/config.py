@@ -52,6 +52,7 @@ class NavigatorConfig:
     num_global_queries: int = 32      # K_G
     use_nqg: bool = True              # False: the aligner runs on the branch tokens themselves
     use_iqa: bool = True              # False: no aligner; the policy head reads [queries; instruction]
+    state_scoring: bool = True        # qad/shared: policy head adds bilinear token-vs-pooled-F* scores
     img_feat_dim: int = 768
     obj_feat_dim: int = 0             # 0: object tokens share the view projection (same width)
     max_steps: int = 100              # size of the step-id embedding table

@@ -137,11 +137,14 @@ class Navigator(nn.Module):
                 self.nqg_shared_norm = nn.LayerNorm(d)
                 self.slot_dist_scale = nn.Parameter(torch.zeros(k_l + k_g))
             if cfg.use_iqa:
-                self.iqa_self = nn.ModuleList(block(self_attn=True, ffn=False) for _ in range(cfg.iqa_layers))
+                self.iqa_self = nn.ModuleList(block(self_attn=True) for _ in range(cfg.iqa_layers))
                 self.iqa_text = nn.ModuleList(block(cross=True) for _ in range(cfg.iqa_layers))
                 self.iqa_norm = nn.LayerNorm(d)
             self.head_local_attn = block(cross=True, ffn=False)
             self.head_global_attn = block(cross=True, ffn=False)
+            if cfg.state_scoring:
+                self.state_local = nn.Linear(d, d)
+                self.state_global = nn.Linear(d, d)
 
         self.local_head = ClsHead(d)
         self.global_head = ClsHead(d)
@@ -176,7 +179,7 @@ class Navigator(nn.Module):
         attn: dict | None = {} if return_attentions else None
         local, local_mask = self._local_tokens(x)
         glob, global_mask = self._global_tokens(x)
-        q_local = q_global = state = None
+        q_local = q_global = state = bonus = None
         if self.config.interaction == "dense":
             local, glob = self._dense(x, local, local_mask, glob, global_mask, attn)
         else:
@@ -198,7 +201,9 @@ class Navigator(nn.Module):
             glob, global_probs = self.head_global_attn(glob, memory_bias, memory)
             self._record(attn, "head_local", local_probs)
             self._record(attn, "head_global", global_probs)
-        out = self._decide(x, local, local_mask, glob, global_mask)
+            if self.config.state_scoring:
+                bonus = self._state_scores(memory, memory_mask, local, glob)
+        out = self._decide(x, local, local_mask, glob, global_mask, bonus)
         out.q_local, out.q_global, out.state, out.attentions = q_local, q_global, state, attn
         return out
 
@@ -269,7 +274,8 @@ class Navigator(nn.Module):
         return queries[:, : cfg.num_local_queries], queries[:, cfg.num_local_queries:]
 
     def _align(self, slots, slot_mask, x, attn):
-        """IQA: (self-attention, then instruction cross-attention, then FFN) x N -> F* ``[B,K,d]``."""
+        """IQA as the paper writes it: (self-attention + FFN, then instruction cross-attention + FFN) x N
+        -> F* ``[B,K,d]``."""
         slot_bias, txt_bias = key_bias(slot_mask), key_bias(x.txt_mask)
         for self_layer, text_layer in zip(self.iqa_self, self.iqa_text):
             slots, _ = self_layer(slots, self_bias=slot_bias)
@@ -277,11 +283,25 @@ class Navigator(nn.Module):
             self._record(attn, "iqa_text", probs)
         return self.iqa_norm(slots)
 
-    def _decide(self, x, local, local_mask, glob, global_mask) -> NavOutputs:
-        """Heads, DUET's dynamic gate and the fusion of local scores onto map nodes."""
+    def _state_scores(self, memory, memory_mask, local, glob):
+        """Bilinear scores of each local/global token against the pooled state ``[B,d]``:
+        ``([B,1+V], [B,N])``. They give every candidate a first-order, candidate-specific use of the
+        instruction-grounded state (an additive cross-attention update does not, early in training)."""
+        weights = memory_mask.to(memory.dtype).unsqueeze(-1)
+        pooled = (memory * weights).sum(1) / weights.sum(1).clamp(min=1)
+        scale = memory.shape[-1] ** -0.5
+        return ((self.state_local(local) * pooled[:, None]).sum(-1) * scale,
+                (self.state_global(glob) * pooled[:, None]).sum(-1) * scale)
+
+    def _decide(self, x, local, local_mask, glob, global_mask, bonus=None) -> NavOutputs:
+        """Heads (plus the state scores ``bonus``), DUET's dynamic gate and the fusion of local scores
+        onto map nodes."""
         sigma = torch.sigmoid(self.gate(torch.cat([glob[:, 0], local[:, 0]], dim=-1)))[:, None]   # [B,1]
-        global_scores = self.global_head(glob) * sigma                  # [B,N]
-        local_scores = self.local_head(local) * (1 - sigma)             # [B,1+V]
+        local_scores, global_scores = self.local_head(local), self.global_head(glob)
+        if bonus is not None:
+            local_scores, global_scores = local_scores + bonus[0], global_scores + bonus[1]
+        global_scores = global_scores * sigma                           # [B,N]
+        local_scores = local_scores * (1 - sigma)                       # [B,1+V]
 
         cand = x.view_mask & (x.nav_types == 1)                         # [B,V]
         local_valid = torch.cat([cand.new_ones(cand.shape[0], 1), cand], dim=1)

@@ -20,6 +20,7 @@ class TrainConfig:
     lr: float = 1e-4
     optimizer: str = "adamw"              # "adamw" (betas 0.9, 0.98) or "sgd" (momentum 0.9)
     weight_decay: float = 0.01
+    text_lr_mult: float = 1.0             # learning rate of the pretrained text encoder = lr * text_lr_mult
     warmup_iters: int = 100
     grad_clip: float = 5.0
     train_alg: str = "dagger"        # "dagger" (teacher forcing x ml_weight + sampled rollout) or "imitation"

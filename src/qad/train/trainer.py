@@ -70,11 +70,14 @@ class EpisodeSampler:
 
 
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
-    decay, no_decay = [], []
+    groups: dict[tuple[bool, bool], list] = {}
     for name, p in model.named_parameters():
         if p.requires_grad:
-            (no_decay if p.ndim < 2 or "norm" in name.lower() or name.endswith(".bias") else decay).append(p)
-    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+            no_decay = p.ndim < 2 or "norm" in name.lower() or name.endswith(".bias")
+            groups.setdefault((".text.bert." in f".{name}", no_decay), []).append(p)
+    groups = [{"params": params, "weight_decay": 0.0 if no_decay else cfg.weight_decay,
+               "lr": cfg.lr * (cfg.text_lr_mult if text else 1.0)}
+              for (text, no_decay), params in sorted(groups.items())]
     if cfg.optimizer == "adamw":
         opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.98))
     elif cfg.optimizer == "sgd":
