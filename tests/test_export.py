@@ -15,7 +15,7 @@ from qad.env import NavEnv
 from qad.errors import DataError
 from qad.eval.efficiency import make_protocol_inputs
 from qad.export.onnx import SIDECAR, OnnxNavigator, export_onnx, quantize_int8
-from qad.models import NavOutputs
+from qad.models import Navigator, NavOutputs, get_config
 from qad.models import config as config_module
 from qad.train.rollout import rollout
 from qad.train.trainer import evaluate_split
@@ -62,12 +62,18 @@ def assert_same(ref, got, names=None):
 
 
 def test_onnx_matches_pytorch_on_recorded_rollout_inputs_and_drives_the_same_agent(data, tmp_path):  # noqa: F811
-    model = tiny_model().eval()
+    episodes = data.splits["train"] + data.splits["val_seen"] + data.splits["val_unseen"]
+    env = NavEnv(data.graphs, data.features, max_steps=6)
+    for seed in range(50):          # an untrained agent that walks (most random ones stop at once)
+        torch.manual_seed(seed)
+        model = Navigator(get_config("student", **TINY_MODEL)).eval()
+        with torch.no_grad():
+            walks = rollout(model, env, episodes, data.tokenizer, mode="argmax").trajectories
+        if max(len(t["trajectory"]) for t in walks) >= 3:
+            break
     onnx_nav = OnnxNavigator(export_onnx(model, tmp_path / "onnx"))
     assert set(onnx_nav.nav_outputs) >= {"fused_logits", "fused_mask", "global_logits", "local_logits",
                                          "obj_logits", "obj_mask", "q_local", "q_global"}
-    episodes = data.splits["train"] + data.splits["val_seen"] + data.splits["val_unseen"]
-    env = NavEnv(data.graphs, data.features, max_steps=6)
     recorder = Recorder(model)
     with torch.no_grad():
         ref = rollout(recorder, env, episodes, data.tokenizer, mode="argmax")
@@ -211,3 +217,17 @@ def test_bench_onnxruntime_backend_times_fp32_and_int8_next_to_torch(tmp_path, m
 def test_bench_cpu_clock_needs_one_thread(capsys):
     assert cli.main(["bench", "efficiency", "--presets", "student-small", "--clock", "cpu", "--threads", "2"]) == 2
     assert "cpu with 1 thread" in capsys.readouterr().err
+
+
+def test_predict_with_an_onnx_export_writes_the_pytorch_agents_predictions(tiny_root, tmp_path, capsys):
+    model = tiny_model().eval()
+    run = tmp_path / "run"
+    model.save_pretrained(run / "best")
+    assert cli.main(["export", "onnx", "--run", str(run), "--out", str(tmp_path / "deploy")]) == 0
+    common = ["predict", "--run", str(run), "--data-root", str(tiny_root), "--split", "val_unseen"]
+    assert cli.main([*common, "--out", str(tmp_path / "torch.json")]) == 0
+    assert cli.main([*common, "--onnx", str(tmp_path / "deploy"), "--out", str(tmp_path / "onnx.json")]) == 0
+    torch_preds = json.loads((tmp_path / "torch.json").read_text())
+    onnx_preds = json.loads((tmp_path / "onnx.json").read_text())
+    assert len(torch_preds) == 9                      # 3 val_unseen paths x 3 instructions
+    assert [p["trajectory"] for p in onnx_preds] == [p["trajectory"] for p in torch_preds]

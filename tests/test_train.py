@@ -186,7 +186,10 @@ def _cli_train(args, env, nproc=1):
 @pytest.mark.slow
 def test_two_processes_train_the_same_model_as_one(tiny_root, tmp_path):
     model_cfg = tmp_path / "tiny.json"
-    model_cfg.write_text(get_config("student", **TINY_MODEL, dropout=0.0, feat_dropout=0.0).to_json())
+    # without the bilinear state scores: they amplify the float rounding of a split batch (3 SGD steps at
+    # lr 0.05 differ by up to 3e-5); the gradient averaging under test is the same for every head
+    model_cfg.write_text(get_config("student", **TINY_MODEL, dropout=0.0, feat_dropout=0.0,
+                                    state_scoring=False).to_json())
     train_cfg = tmp_path / "train.json"
     # SGD: AdamW would turn float-rounding differences of near-zero gradients into full-size steps
     _config(iters=3, batch_size=4, val_every=3, val_max_episodes=3, optimizer="sgd", lr=0.05).save(train_cfg)
@@ -205,4 +208,4 @@ def test_two_processes_train_the_same_model_as_one(tiny_root, tmp_path):
     moved = sum(float((v - start[k]).pow(2).sum()) for k, v in runs[1].items()) ** 0.5
     assert moved > 1e-3
     for k, v in runs[1].items():
-        torch.testing.assert_close(runs[2][k], v, rtol=1e-4, atol=1e-6, msg=k)
+        torch.testing.assert_close(runs[2][k], v, rtol=1e-4, atol=1e-6, msg=lambda m, k=k: f"{k}: {m}")

@@ -16,6 +16,7 @@ import torch
 
 from .paths import atomic_write_text
 from .train.runs import stage_done
+from .train.trainer import cpu_has_bf16
 
 STAGE_DEFAULTS = dict(data_root=None, dataset="r2r", seed=0, device="cpu", config="teacher-small", iters=100,
                       init=None, resume=False, batch_size=None, lr=None, val_every=None, val_max_episodes=None,
@@ -31,6 +32,17 @@ def stage_args(**kw) -> argparse.Namespace:
     return argparse.Namespace(**{**STAGE_DEFAULTS, "teacher": None, "student_config": "student-small",
                                  "pretrain_iters": None, "alpha": None, "weighting": None, "branches": None,
                                  "no_ntd": False, "no_kl": False, "method": None, **kw})
+
+
+TEACHER_LR, STUDENT_LR = 5e-4, 1e-3
+
+
+def write_recipe(path: Path, lr: float) -> str:
+    """The CPU training recipe of docs/results.md as a train-config file: teacher forcing, the text
+    encoder at a tenth of ``lr``, bfloat16 autocast where the CPU computes it natively."""
+    atomic_write_text(path, json.dumps({"train_alg": "imitation", "lr": lr, "text_lr_mult": 0.1, "warmup_iters": 5,
+                                        "amp_cpu": cpu_has_bf16(), "val_splits": ["val_unseen"]}))
+    return str(path)
 
 
 def train_stage(out: Path, log, **kw) -> Path:
@@ -114,7 +126,7 @@ def _log(msg: str) -> None:
     print(msg, flush=True)
 
 
-def run_demo(out: str | Path, iters: int = 30, distill_iters: int = 30, seed: int = 0, log=_log,
+def run_demo(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: int = 0, log=_log,
              data_root: str | Path | None = None) -> Path:
     """Build the world (or use ``data_root``), train a small teacher, distil a small student, evaluate,
     measure, report."""
@@ -132,11 +144,13 @@ def run_demo(out: str | Path, iters: int = 30, distill_iters: int = 30, seed: in
     t0 = time.time()
     root = Path(data_root) if data_root else default_world_root()
     log(f"[demo] {'data root' if data_root else 'built-in world'}: {root}")
-    common = dict(data_root=str(root), seed=seed, val_every=max(1, iters // 2), val_max_episodes=40, batch_size=8,
+    common = dict(data_root=str(root), seed=seed, val_every=max(1, iters // 2), val_max_episodes=40, batch_size=16,
                   no_progress=False)
-    teacher = train_stage(out / "teacher", log, config="teacher-small", iters=iters, lr=2e-4, **common)
+    teacher = train_stage(out / "teacher", log, config="teacher-small", iters=iters,
+                          train_config=write_recipe(out / "recipe-teacher.json", TEACHER_LR), **common)
     student = distill_stage(out / "student", teacher, log, student_config="student-small", iters=distill_iters,
-                            pretrain_iters=max(1, distill_iters // 3), lr=4e-4,
+                            pretrain_iters=max(1, distill_iters // 6),
+                            train_config=write_recipe(out / "recipe-student.json", STUDENT_LR),
                             **{**common, "val_every": max(1, distill_iters // 2)})
     log("[demo] evaluating on val_unseen")
     data = load_data(root, "r2r", ["val_unseen"])
@@ -176,7 +190,7 @@ def run_demo(out: str | Path, iters: int = 30, distill_iters: int = 30, seed: in
              for e in evals]
     sections = [
         Section("What ran", f"The built-in world ({root}), a `teacher-small` QAD teacher trained {iters} iterations "
-                f"(imitation + DAgger), a `student-small` distilled from it in two stages (NTD in pretraining, "
+                f"(teacher forcing), a `student-small` distilled from it in two stages (NTD in pretraining, "
                 f"NTD + policy KL in fine-tuning, {distill_iters} iterations), both evaluated greedily on "
                 f"val_unseen beside a random walk. Total time {time.time() - t0:.0f} s. A demo budget: see "
                 "docs/results.md for trained-to-convergence numbers."),
@@ -260,6 +274,8 @@ def run_reproduce(data_root, out, budget: str = "small", seeds=(0,), dataset: st
     data = load_data(data_root, dataset, ["val_unseen"])
     metrics: dict[str, list[dict]] = {}
     configs: dict[str, NavigatorConfig] = {}
+    teacher_recipe = write_recipe(out / "recipe-teacher.json", TEACHER_LR)
+    student_recipe = write_recipe(out / "recipe-student.json", STUDENT_LR)
     for seed in seeds:
         common = dict(data_root=str(data_root), dataset=dataset, seed=seed, batch_size=b["batch"],
                       val_max_episodes=b["val_max"], no_progress=True)
@@ -280,16 +296,17 @@ def run_reproduce(data_root, out, budget: str = "small", seeds=(0,), dataset: st
                                     stage="pretrain", step_factory=pretrain_step_factory(), modules_fn=pretrain_modules)
                 init = str(pre)
             runs[name] = train_stage(run, log, config=str(cfg_file), init=init, iters=b["teacher"],
-                                     val_every=b["teacher"], **common)
+                                     val_every=b["teacher"], train_config=teacher_recipe, **common)
         for name, options in STUDENTS.items():
             run = out / f"seed{seed}" / _slug(name)
             if options is None:
                 runs[name] = train_stage(run, log, config=student_preset, iters=b["student"], val_every=b["student"],
-                                         **common)
+                                         train_config=student_recipe, **common)
             else:
                 runs[name] = distill_stage(run, runs["teacher (QAD)"], log, student_config=student_preset,
                                            iters=b["student"], pretrain_iters=b["distill_pretrain"],
-                                           val_every=b["student"], **{**common, **options})
+                                           val_every=b["student"], train_config=student_recipe,
+                                           **{**common, **options})
         for name, run in runs.items():
             ev = evaluate_run(run, data, "val_unseen", task.max_steps)
             metrics.setdefault(name, []).append(ev.summary)

@@ -10,8 +10,8 @@ def register(sub) -> None:
                        "Params/GFLOPs/steps-per-second, and write report.md and report.html with every picture. "
                        "A second run reuses what the first built.")
     p.add_argument("--out", default="runs/demo", metavar="RUN_DIR", help="run directory (default runs/demo)")
-    p.add_argument("--iters", type=int, default=30, help="teacher training iterations (default 30)")
-    p.add_argument("--distill-iters", type=int, default=30, help="student fine-tuning iterations (default 30)")
+    p.add_argument("--iters", type=int, default=60, help="teacher training iterations (default 60)")
+    p.add_argument("--distill-iters", type=int, default=60, help="student fine-tuning iterations (default 60)")
     p.add_argument("--data-root", default=None, metavar="DIR",
                    help="dataset root to run on (default: the built-in world, built once and cached)")
     p.add_argument("--seed", type=int, default=0)

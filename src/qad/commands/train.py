@@ -43,6 +43,9 @@ def register(sub) -> None:
     q.add_argument("--out", required=True, metavar="FILE")
     q.add_argument("--checkpoint", default="best", help="checkpoint folder inside the run (default best)")
     q.add_argument("--device", default="cpu")
+    q.add_argument("--onnx", default=None, metavar="EXPORT_DIR",
+                   help="drive the agent with an ONNX export of the run (`qad export onnx`, FP32 or --int8) in "
+                   "onnxruntime instead of the PyTorch checkpoint")
     q.set_defaults(func=run_predict)
 
 

@@ -147,7 +147,12 @@ def predict_from_args(args) -> int:
     info = json.loads(info_file.read_text()) if info_file.exists() else {}
     data_root = resolve_data_root(args.data_root) if args.data_root else Path(info.get("data_root") or resolve_data_root(None))
     cfg = TrainConfig.load(run / "train_config.json") if (run / "train_config.json").exists() else TrainConfig()
-    model = load_run_model(run, args.checkpoint, args.device)
+    if getattr(args, "onnx", None):
+        from ..export.onnx import OnnxNavigator
+
+        model = OnnxNavigator(args.onnx, threads=torch.get_num_threads())
+    else:
+        model = load_run_model(run, args.checkpoint, args.device)
     data = load_data(data_root, cfg.dataset, [args.split], blind=cfg.blind)
     summary, _, preds = evaluate_split(model, data, args.split, max_steps=cfg.max_steps)
     write_predictions(args.out, preds)

@@ -69,6 +69,15 @@ class EpisodeSampler:
         self._perm = self._permutation()
 
 
+def cpu_has_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX), where CPU autocast pays off."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return any(flag in flags for flag in (" avx512_bf16", " amx_bf16"))
+
+
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
     groups: dict[tuple[bool, bool], list] = {}
     for name, p in model.named_parameters():
