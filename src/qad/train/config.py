@@ -36,7 +36,7 @@ class TrainConfig:
     time_budget_s: float | None = None    # stop (validate, checkpoint) once this much training time has passed
     seed: int = 0
     amp: bool = True                      # bfloat16 autocast on CUDA
-    amp_cpu: bool = False                 # bfloat16 autocast on CPU too (AVX512-BF16/AMX CPUs: ~1.5x faster)
+    amp_cpu: bool = False                 # bfloat16 autocast on CPU too (AVX512-BF16/AMX CPUs: ~1.7x faster here)
     blind: bool = False                   # blank every instruction (the instruction-blind control)
     train_split: str = "train"
     # distillation (fine-tuning stage)
