@@ -365,3 +365,29 @@ def test_shortest_agents_score_perfectly_on_shared_data(shared_data, tmp_path):
         assert summary["sr"] == pytest.approx(100.0) and summary["spl"] == pytest.approx(100.0)
         assert summary["ne"] == pytest.approx(0.0)
     assert baseline["tl"] == pytest.approx(released["tl"])
+
+
+def test_cli_oracle_random_object_baseline_grounds_at_chance(tiny_root, tmp_path):
+    from qad.data.objects import BBoxIndex
+
+    root = str(tiny_root)
+    preds, out = tmp_path / "oracle.json", tmp_path / "scores.json"
+    assert main(["baseline", "--agent", "oracle-random-object", "--data-root", root, "--dataset", "reverie",
+                 "--split", "val_unseen", "--out", str(preds)]) == 0
+    assert main(["evaluate", "--data-root", root, "--dataset", "reverie", "--split", "val_unseen",
+                 "--preds", str(preds), "--out", str(out)]) == 0
+    summary = json.loads(out.read_text())["summary"]
+    assert summary["sr"] == pytest.approx(100.0)
+    boxes = BBoxIndex(tiny_root)
+    graphs = GraphStore(tiny_root)
+    episodes = {ep.instr_id: ep for ep in load_episodes(tiny_root, "reverie", "val_unseen", graphs)}
+    records = json.loads(preds.read_text())
+    hits = 0
+    for rec in records:
+        ep = episodes[rec["instr_id"]]
+        around = [o.obj_id for o in boxes.scan_objects(ep.scan)[rec["trajectory"][-1][0]]]
+        assert rec["pred_objid"] in around                    # a real object at the stop viewpoint
+        hits += rec["pred_objid"] == ep.obj_id
+    assert summary["rgs"] == pytest.approx(100.0 * hits / len(records))
+    assert main(["baseline", "--agent", "oracle-random-object", "--data-root", root, "--dataset", "r2r",
+                 "--split", "val_unseen", "--out", str(tmp_path / "r2r.json")]) == 2

@@ -10,7 +10,8 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("baseline", help="write the predictions of a shortest/random/stop agent",
                               description="Write a baseline agent's trajectories in the submission format "
-                              "(see `qad evaluate`). random: a seeded walk of 3-7 moves.")
+                              "(see `qad evaluate`). random: a seeded walk of 3-7 moves; "
+                              "oracle-random-object: the shortest route plus a random object at the goal.")
     p.add_argument("--agent", required=True, choices=AGENTS, help="which baseline agent")
     add_data_args(p)
     p.add_argument("--out", required=True, metavar="FILE", help="predictions JSON to write")
@@ -21,13 +22,19 @@ def register(subparsers) -> None:
 def handler(args) -> int:
     from ..data.annotations import load_episodes
     from ..data.graph import GraphStore
+    from ..data.objects import BBoxIndex
+    from ..train.tasks import get_task
     from ..eval.baselines import run_baseline
     from ..eval.evaluator import write_predictions
 
     root = resolve_data_root(args.data_root)
     graphs = GraphStore(root)
     episodes = load_episodes(root, args.dataset, args.split, graphs)
-    records = run_baseline(args.agent, graphs, episodes, seed=args.seed)
+    objects_at = None
+    if get_task(args.dataset).grounding:
+        boxes = BBoxIndex(root)
+        objects_at = lambda scan, vp: [o.obj_id for o in boxes.scan_objects(scan).get(vp, [])]  # noqa: E731
+    records = run_baseline(args.agent, graphs, episodes, seed=args.seed, objects_at=objects_at)
     write_predictions(args.out, records)
     print(f"wrote {len(records)} {args.agent} predictions to {args.out}")
     return 0

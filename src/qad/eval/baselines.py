@@ -6,6 +6,11 @@
   uniformly chosen neighbour, excluding the viewpoint just left unless it is the only one. It is
   seeded per episode from ``(seed, instr_id)``, so a subset of a split gets the same walks.
 - ``stop``: stays at the start.
+- ``oracle-random-object``: the shortest route, then a uniformly drawn object among those boxed
+  around the goal viewpoint (REVERIE/SOON: navigation solved, grounding at chance).
+
+On goal-oriented data (an object index given), ``random`` and ``stop`` also name a uniformly drawn
+object around their stop viewpoint, so RGS has its chance level.
 
 Each trajectory begins with ``[start, episode.heading, 0]``; every move adds ``[viewpoint,
 heading of travel, 0]``.
@@ -14,7 +19,7 @@ heading of travel, 0]``.
 from __future__ import annotations
 
 import random
-from typing import TYPE_CHECKING, Mapping
+from typing import TYPE_CHECKING, Callable, Mapping
 
 import numpy as np
 
@@ -25,7 +30,7 @@ if TYPE_CHECKING:
     from ..data.annotations import Episode
     from ..data.graph import ScanGraph
 
-AGENTS = ("shortest", "random", "stop")
+AGENTS = ("shortest", "random", "stop", "oracle-random-object")
 RANDOM_MOVES = (3, 7)
 
 
@@ -60,9 +65,11 @@ def route_trajectory(graph: ScanGraph, route: list[str], start_heading: float) -
     return steps
 
 
-def baseline_prediction(agent: str, graph: ScanGraph, episode: Episode, seed: int = 0) -> dict:
-    """One submission record of ``agent`` on ``episode``."""
-    if agent == "shortest":
+def baseline_prediction(agent: str, graph: ScanGraph, episode: Episode, seed: int = 0,
+                        objects_at: Callable[[str, str], list[str]] | None = None) -> dict:
+    """One submission record of ``agent`` on ``episode``; ``objects_at(scan, viewpoint)`` lists the
+    object ids around a viewpoint (goal-oriented data)."""
+    if agent in ("shortest", "oracle-random-object"):
         route = shortest_route(graph, episode)
     elif agent == "random":
         route = random_route(graph, episode, seed)
@@ -71,12 +78,20 @@ def baseline_prediction(agent: str, graph: ScanGraph, episode: Episode, seed: in
     else:
         raise ConfigError(f"unknown baseline agent {agent!r}; choose from {', '.join(AGENTS)}")
     record = {"instr_id": episode.instr_id, "trajectory": route_trajectory(graph, route, episode.heading)}
-    if agent == "shortest" and episode.obj_id is not None:
+    if episode.obj_id is None:
+        return record
+    if agent == "shortest":
         record["pred_objid"] = episode.obj_id
+    elif objects_at is not None:
+        around = sorted(objects_at(episode.scan, route[-1]))
+        rng = random.Random(f"{seed}/{episode.instr_id}/object")
+        record["pred_objid"] = rng.choice(around) if around else None
     return record
 
 
-def run_baseline(agent: str, graphs: Mapping[str, ScanGraph], episodes: list[Episode], seed: int = 0
-                 ) -> list[dict]:
+def run_baseline(agent: str, graphs: Mapping[str, ScanGraph], episodes: list[Episode], seed: int = 0,
+                 objects_at: Callable[[str, str], list[str]] | None = None) -> list[dict]:
     """Submission records of ``agent`` for every episode, in episode order."""
-    return [baseline_prediction(agent, graphs[ep.scan], ep, seed) for ep in episodes]
+    if agent == "oracle-random-object" and objects_at is None:
+        raise ConfigError("the oracle-random-object agent needs object boxes (a REVERIE/SOON dataset)")
+    return [baseline_prediction(agent, graphs[ep.scan], ep, seed, objects_at) for ep in episodes]
