@@ -49,3 +49,36 @@ def test_demo_runs_end_to_end_and_reuses_its_steps(tiny_root, tmp_path, capsys):
     assert main(argv) == 0                              # the second run trains nothing again
     log = capsys.readouterr()
     assert "reusing" in log.out + log.err and "training teacher" not in log.out + log.err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dataset, metrics", [("soon", {"rgs", "rgspl", "spl"}), ("rxr", {"ndtw", "sdtw"})])
+def test_world_goal_and_fidelity_tasks_train_distill_and_evaluate(tmp_path, dataset, metrics):
+    """SOON-style and RxR-style data of the built-in world through train, distill, predict, evaluate."""
+    from qad.cli import main
+    from qad.data import world
+    from qad.models import get_config
+    from test_train import TINY_MODEL
+
+    root = world.build_world(tmp_path / "world", seed=0, size="tiny")
+    tiny = tmp_path / "tiny.json"
+    tiny.write_text(get_config("student", **TINY_MODEL).to_json())
+    common = ["--data-root", str(root), "--dataset", dataset, "--batch-size", "2", "--val-every", "2",
+              "--val-max-episodes", "2", "--no-progress"]
+    teacher, student = tmp_path / "teacher", tmp_path / "student"
+    assert main(["train", *common, "--config", str(tiny), "--iters", "2", "--out", str(teacher)]) == 0
+    assert main(["distill", *common, "--teacher", str(teacher), "--student-config", str(tiny), "--iters", "2",
+                 "--pretrain-iters", "1", "--out", str(student)]) == 0
+    state = json.loads((teacher / "last" / "trainer_state.json").read_text())
+    assert metrics <= set(state["best"]["metrics"])
+    if dataset == "rxr":   # checkpoints are chosen by path fidelity
+        best = state["best"]
+        assert best["score"] == [best["metrics"]["ndtw"], best["metrics"]["sdtw"]]
+    preds, scores = tmp_path / "preds.json", tmp_path / "scores.json"
+    assert main(["predict", "--run", str(student), "--split", "val_unseen", "--out", str(preds)]) == 0
+    assert main(["evaluate", "--data-root", str(root), "--dataset", dataset, "--split", "val_unseen",
+                 "--preds", str(preds), "--out", str(scores)]) == 0
+    summary = json.loads(scores.read_text())["summary"]
+    assert metrics <= set(summary) and summary["num_episodes"] > 0
+    records = json.loads(preds.read_text())
+    assert all(("pred_objid" in r) == (dataset == "soon") for r in records)
