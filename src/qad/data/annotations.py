@@ -49,16 +49,17 @@ class Episode:
         return bool(self.goals)
 
 
-def _read_json(path: Path):
+def read_json(path: Path, missing: str = "file not found"):
+    """The JSON in ``path``; a DataError naming the file (``missing`` when it does not exist)."""
     try:
-        return json.loads(path.read_text())
+        return json.loads(Path(path).read_text())
     except FileNotFoundError:
-        raise DataError(path, "file not found") from None
+        raise DataError(path, missing) from None
     except json.JSONDecodeError as exc:
         raise DataError(path, f"malformed JSON: {exc}") from None
 
 
-def _read_jsonl(path: Path) -> list:
+def read_jsonl(path: Path) -> list:
     out = []
     try:
         lines = path.read_text().splitlines()
@@ -223,16 +224,16 @@ def load_episodes(data_root: str | os.PathLike, dataset: str, split: str, graphs
     path = annotation_file(data_root, dataset, split)
     graphs = graphs or GraphStore(data_root)
     if dataset in ("r2r", "r4r"):
-        records, parse = _read_json(path), lambda recs: parse_r2r(recs, path, dataset)
+        records, parse = read_json(path), lambda recs: parse_r2r(recs, path, dataset)
     elif dataset == "reverie":
         from .objects import BBoxIndex  # the REVERIE goal sets need the per-view boxes
 
         boxes = BBoxIndex(data_root)
-        records, parse = _read_json(path), lambda recs: parse_reverie(recs, path, boxes.object_viewpoints)
+        records, parse = read_json(path), lambda recs: parse_reverie(recs, path, boxes.object_viewpoints)
     elif dataset == "rxr":
-        records, parse = _read_jsonl(path), lambda recs: parse_rxr(recs, path)
+        records, parse = read_jsonl(path), lambda recs: parse_rxr(recs, path)
     else:
-        records, parse = _read_jsonl(path), lambda recs: parse_soon(recs, path)
+        records, parse = read_jsonl(path), lambda recs: parse_soon(recs, path)
     if not isinstance(records, list):
         raise DataError(path, "expected a list of records")
     if strict:

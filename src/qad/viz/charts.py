@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data.annotations import _read_jsonl
+from ..data.annotations import read_jsonl
 from ..errors import DataError
 from . import figure, save_figure
 
@@ -145,7 +145,7 @@ def plot_curves(jsonl_path: str | os.PathLike, out: str | os.PathLike, keys: lis
     ``keys`` restricts the metrics drawn.
     """
     path = Path(jsonl_path)
-    records = _read_jsonl(path)
+    records = read_jsonl(path)
     series: dict[str, tuple[list[float], list[float]]] = {}
     for n, rec in enumerate(records, 1):
         if not isinstance(rec, dict) or _number(rec.get("iter")) is None:

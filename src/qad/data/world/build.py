@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...errors import ConfigError, DataError
+from ...errors import ConfigError
 from ...paths import cache_dir
 from ..graph import load_graph
 from .episodes import R2R_HOPS, R2R_METRES, SOON_HOPS, SOON_METRES, Scene
@@ -175,13 +175,9 @@ def _write_world(tmp: Path, seed: int, size_name: str, size: WorldSize, report) 
 
 def read_manifest(root: str | os.PathLike) -> dict:
     """The WORLD.json of a built world; DataError if the folder is not one."""
-    path = Path(root) / MANIFEST
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataError(path, "not a built world (no WORLD.json)") from None
-    except json.JSONDecodeError as exc:
-        raise DataError(path, f"malformed JSON: {exc}") from None
+    from ..annotations import read_json
+
+    return read_json(Path(root) / MANIFEST, missing="not a built world (no WORLD.json)")
 
 
 def build_features_for(root: Path, progress: bool = False) -> bool:
