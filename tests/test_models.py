@@ -322,3 +322,27 @@ def test_pretrained_minilm_text_encoder():
     assert embeds.shape == (2, ids.shape[1], 384) and torch.isfinite(embeds).all()
     scratch = Navigator(get_config("teacher-small", text_layers=1, text_init=False))
     assert not torch.equal(model.text.word_embeddings.weight, scratch.text.word_embeddings.weight)
+
+
+def test_object_scores_read_the_instruction_through_the_state_scores(tiny_bert):
+    """Grounding must depend on what the instruction names: with the state scores the relative object
+    scores move with the instruction from the first step; through the cross-attention update alone barely."""
+    torch.manual_seed(0)
+    with_state = Navigator(tiny_config(tiny_bert)).eval()
+    without = Navigator(tiny_config(tiny_bert, state_scoring=False)).eval()
+    without.load_state_dict(with_state.state_dict(), strict=False)
+    batch = ragged_batch(with_state)
+    (_, txt_mask), pano, nav_inputs = batch
+    gen = torch.Generator().manual_seed(1)
+    texts = [torch.randn(*txt_mask.shape, 32, generator=gen) for _ in range(2)]
+
+    def object_margin(model, txt):   # agent 1 has two object tokens: the score gap between them
+        with torch.no_grad():
+            out = model.navigate(nav_inputs(txt, model.encode_panorama(**pano)))
+        scores = out.obj_logits[1][out.obj_mask[1]]
+        assert scores.numel() == 2
+        return float(scores[0] - scores[1])
+
+    moved = {name: abs(object_margin(m, texts[0]) - object_margin(m, texts[1]))
+             for name, m in (("with", with_state), ("without", without))}
+    assert moved["with"] > 10 * moved["without"], moved

@@ -30,7 +30,7 @@ def test_reverie_rollout_grounds_objects_and_never_picks_padding(tiny_root):
                 assert bool(out.obj_mask[b, label])
     assert seen_label                                   # teacher forcing reaches the goal, where the object is
     loss = grounding_loss(res, len(episodes))
-    assert torch.isfinite(loss) and float(loss) >= 0      # one object per viewpoint here: CE may be 0
+    assert torch.isfinite(loss) and float(loss.detach()) >= 0      # one object per viewpoint here: CE may be 0
     for traj, ep in zip(res.trajectories, episodes):
         assert traj["pred_objid"] is not None           # the stop node shows the target's boxes
 

@@ -294,8 +294,8 @@ class Navigator(nn.Module):
                 (self.state_global(glob) * pooled[:, None]).sum(-1) * scale)
 
     def _decide(self, x, local, local_mask, glob, global_mask, bonus=None) -> NavOutputs:
-        """Heads (plus the state scores ``bonus``), DUET's dynamic gate and the fusion of local scores
-        onto map nodes."""
+        """Heads (plus the state scores ``bonus``, on candidates and object tokens alike), DUET's dynamic
+        gate and the fusion of local scores onto map nodes."""
         sigma = torch.sigmoid(self.gate(torch.cat([glob[:, 0], local[:, 0]], dim=-1)))[:, None]   # [B,1]
         local_scores, global_scores = self.local_head(local), self.global_head(glob)
         if bonus is not None:
@@ -319,13 +319,16 @@ class Navigator(nn.Module):
         fused = torch.cat([global_scores[:, :1] + local_scores[:, :1], fused[:, 1:]], dim=1)
 
         obj_mask = x.view_mask & (x.nav_types == 2)
+        obj_scores = self.obj_head(local[:, 1:])
+        if bonus is not None:   # the object tokens' own state scores: grounding reads the instruction too
+            obj_scores = obj_scores + bonus[0][:, 1:]
         return NavOutputs(
             global_logits=global_scores.masked_fill(~fused_mask, MASK_VALUE),
             local_logits=local_scores.masked_fill(~local_valid, MASK_VALUE),
             fused_logits=fused.masked_fill(~fused_mask, MASK_VALUE),
             fused_mask=fused_mask,
             local_mask=local_valid,
-            obj_logits=self.obj_head(local[:, 1:]).masked_fill(~obj_mask, MASK_VALUE),
+            obj_logits=obj_scores.masked_fill(~obj_mask, MASK_VALUE),
             obj_mask=obj_mask,
             q_local=None, q_global=None, state=None,
         )
