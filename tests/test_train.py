@@ -86,6 +86,23 @@ def test_dagger_labels_follow_the_shortest_path_rule(data):
     assert checked >= len(episodes)
 
 
+def test_greedy_dagger_acts_like_inference_and_still_gets_labels(data):
+    model = tiny_model().eval()
+    env = NavEnv(data.graphs, data.features, max_steps=6)
+    episodes = data.splits["train"]
+    greedy = rollout(model, env, episodes, data.tokenizer, mode="sample", temperature=0.0,
+                     generator=torch.Generator().manual_seed(3))
+    walks = [[t[0] for t in traj["trajectory"]] for traj in greedy.trajectories]
+    inference = rollout(model, env, episodes, data.tokenizer, mode="argmax")
+    # the same moves as inference until inference's end-of-episode fallback walk
+    for walk, traj in zip(walks, inference.trajectories):
+        assert [t[0] for t in traj["trajectory"]][: len(walk)] == walk
+    assert any(int(label) >= 0 for step in greedy.steps for label in step.labels)
+    hot = rollout(model, env, episodes, data.tokenizer, mode="sample", temperature=50.0,
+                  generator=torch.Generator().manual_seed(3))
+    assert [[t[0] for t in traj["trajectory"]] for traj in hot.trajectories] != walks
+
+
 def test_expert_label_cost_is_minimal(tiny_root):
     from qad.data.graph import GraphStore
     from qad.env.expert import spl_expert_action

@@ -26,6 +26,7 @@ class TrainConfig:
     train_alg: str = "dagger"        # "dagger" (teacher forcing x ml_weight + sampled rollout) or "imitation"
     ml_weight: float = 0.2
     imitation_iters: int = 0              # dagger: the first N iterations are teacher forcing only (warm start)
+    sample_temperature: float = 1.0       # dagger: act on softmax(logits / T); 0 = greedy (see docs/results.md)
     og_weight: float = 1.0                # object grounding loss at goal viewpoints (REVERIE/SOON)
     max_steps: int = 15
     val_every: int = 200

@@ -99,8 +99,12 @@ class _Track:
 
 def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = "argmax",
             expert: ExpertPolicy | None = None, followers=(), generator: torch.Generator | None = None,
-            txt_embeds: torch.Tensor | None = None, attentions: bool = False) -> RolloutResult:
+            txt_embeds: torch.Tensor | None = None, attentions: bool = False,
+            temperature: float = 1.0) -> RolloutResult:
     """Run one batch of episodes to the end. Labels are expert actions as map-row indices (0 = STOP).
+
+    ``temperature`` shapes the ``sample`` mode's action distribution (softmax of logits / T; 0 acts
+    greedily, still supervised by the expert at every visited state).
 
     ``txt_embeds`` ``[B,L,d]`` reuses the driver's instruction encoding (e.g. across the two rollouts
     of a DAgger iteration); by default it is computed here. ``attentions`` asks every model for its
@@ -133,8 +137,9 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
         labels = torch.full((B,), IGNORE, dtype=torch.long, device=device)
         targets: list[int | None] = [None] * B
         probs = torch.softmax(logits.detach().float(), dim=-1)
-        if mode == "sample":
-            choice = torch.multinomial(probs, 1, generator=generator).squeeze(1).tolist()
+        if mode == "sample" and temperature > 0:
+            acting = probs if temperature == 1.0 else torch.softmax(logits.detach().float() / temperature, dim=-1)
+            choice = torch.multinomial(acting, 1, generator=generator).squeeze(1).tolist()
         else:
             choice = probs.argmax(-1).tolist()
         obj_labels = torch.full((B,), IGNORE, dtype=torch.long, device=device) if grounding else None

@@ -180,6 +180,7 @@ def finetune_rollouts(trainer: "Trainer", batch: list[Episode], it: int, txt_emb
         yield mode, weight, rollout(trainer.model, trainer.env, batch, trainer.data.tokenizer, mode=mode,
                                     followers=followers, generator=trainer.gen if sample else None,
                                     txt_embeds=txt_embeds, attentions=attentions,
+                                    temperature=trainer.cfg.sample_temperature,
                                     expert=ExpertPolicy(trainer.task.expert if sample else "path"))
 
 
