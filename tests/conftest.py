@@ -8,7 +8,8 @@ The tiny root (``tiny_root``) has two scans:
 
 R2R: train (scanA: 3 paths), val_seen (scanA: 1 path), val_unseen (scanB: 3 paths), test (scanB: one
 start-only path), 3 instructions each. REVERIE val_unseen: object 7 of scanA (boxed from a2 and a3)
-and object 3 of scanB (boxed from b1 and b2), with a BBox file for every included viewpoint.
+and object 3 of scanB (boxed from b1 and b2); REVERIE train and val_seen: the scanA one; a BBox file for every
+included viewpoint.
 """
 
 from __future__ import annotations
@@ -93,6 +94,8 @@ def tiny_root(tmp_path) -> Path:
         reverie.append({"id": f"{path_id}_{obj}", "path_id": path_id, "objId": int(obj), "scan": scan,
                         "path": path, "heading": rec["heading"], "instructions": rec["instructions"]})
     _write_json(root / "REVERIE" / "REVERIE_val_unseen.json", reverie)
+    for split in ("train", "val_seen"):   # scanA's object
+        _write_json(root / "REVERIE" / f"REVERIE_{split}.json", reverie[:1])
     for scan, spec in TINY_SCANS.items():
         for vp in spec["nodes"]:
             if vp in spec["excluded"]:
