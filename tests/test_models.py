@@ -326,7 +326,8 @@ def test_pretrained_minilm_text_encoder():
 
 def test_object_scores_read_the_instruction_through_the_state_scores(tiny_bert):
     """Grounding must depend on what the instruction names: with the state scores the relative object
-    scores move with the instruction from the first step; through the cross-attention update alone barely."""
+    scores move with the instruction from the first step, through the cross-attention update alone
+    barely; the direct object-token / instruction-token match (goal-oriented models) moves them most."""
     torch.manual_seed(0)
     with_state = Navigator(tiny_config(tiny_bert)).eval()
     without = Navigator(tiny_config(tiny_bert, state_scoring=False)).eval()
@@ -343,6 +344,10 @@ def test_object_scores_read_the_instruction_through_the_state_scores(tiny_bert):
         assert scores.numel() == 2
         return float(scores[0] - scores[1])
 
+    matching = Navigator(tiny_config(tiny_bert, obj_feat_dim=FEAT)).eval()   # goal-oriented: + token match
+    matching.load_state_dict(with_state.state_dict(), strict=False)
+    assert matching.obj_text is not None and with_state.obj_text is None
     moved = {name: abs(object_margin(m, texts[0]) - object_margin(m, texts[1]))
-             for name, m in (("with", with_state), ("without", without))}
+             for name, m in (("with", with_state), ("without", without), ("matching", matching))}
     assert moved["with"] > 10 * moved["without"], moved
+    assert moved["matching"] > 10 * moved["with"], moved

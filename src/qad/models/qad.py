@@ -150,6 +150,8 @@ class Navigator(nn.Module):
         self.global_head = ClsHead(d)
         self.gate = ClsHead(d, 2 * d)
         self.obj_head = ClsHead(d)
+        # goal-oriented data: object tokens also match the instruction's tokens directly
+        self.obj_text = nn.Linear(d, d) if cfg.obj_feat_dim else None
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -293,6 +295,12 @@ class Navigator(nn.Module):
         return ((self.state_local(local) * pooled[:, None]).sum(-1) * scale,
                 (self.state_global(glob) * pooled[:, None]).sum(-1) * scale)
 
+    def _text_match(self, tokens, txt_embeds, txt_mask):
+        """``[B,V]``: each token's best bilinear match with an instruction token (padding excluded), so
+        an object can be picked by what the instruction names rather than through the pooled state."""
+        sims = torch.einsum("bvd,bld->bvl", self.obj_text(tokens), txt_embeds) * tokens.shape[-1] ** -0.5
+        return sims.masked_fill(~txt_mask[:, None, :], MASK_VALUE).amax(-1)
+
     def _decide(self, x, local, local_mask, glob, global_mask, bonus=None) -> NavOutputs:
         """Heads (plus the state scores ``bonus``, on candidates and object tokens alike), DUET's dynamic
         gate and the fusion of local scores onto map nodes."""
@@ -322,6 +330,8 @@ class Navigator(nn.Module):
         obj_scores = self.obj_head(local[:, 1:])
         if bonus is not None:   # the object tokens' own state scores: grounding reads the instruction too
             obj_scores = obj_scores + bonus[0][:, 1:]
+        if self.obj_text is not None:
+            obj_scores = obj_scores + self._text_match(local[:, 1:], x.txt_embeds, x.txt_mask)
         return NavOutputs(
             global_logits=global_scores.masked_fill(~fused_mask, MASK_VALUE),
             local_logits=local_scores.masked_fill(~local_valid, MASK_VALUE),
