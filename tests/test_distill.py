@@ -80,7 +80,7 @@ def test_distillation_trains_the_student_and_leaves_the_teacher(tiny_root, tmp_p
     first, _ = trainer.step_fn(batch, 0)
     trainer.train()
     last, logs = trainer.step_fn(batch, 0)
-    assert float(last) < float(first)
+    assert float(last.detach()) < float(first.detach())
     for k, v in teacher.state_dict().items():
         assert torch.equal(v, before[k]), k
     assert not teacher.training
