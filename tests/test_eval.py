@@ -385,7 +385,7 @@ def test_cli_oracle_random_object_baseline_grounds_at_chance(tiny_root, tmp_path
     hits = 0
     for rec in records:
         ep = episodes[rec["instr_id"]]
-        around = [o.obj_id for o in boxes.scan_objects(ep.scan)[rec["trajectory"][-1][0]]]
+        around = boxes.object_ids(ep.scan, rec["trajectory"][-1][0])
         assert rec["pred_objid"] in around                    # a real object at the stop viewpoint
         hits += rec["pred_objid"] == ep.obj_id
     assert summary["rgs"] == pytest.approx(100.0 * hits / len(records))

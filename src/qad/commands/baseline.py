@@ -30,10 +30,7 @@ def handler(args) -> int:
     root = resolve_data_root(args.data_root)
     graphs = GraphStore(root)
     episodes = load_episodes(root, args.dataset, args.split, graphs)
-    objects_at = None
-    if get_task(args.dataset).grounding:
-        boxes = BBoxIndex(root)
-        objects_at = lambda scan, vp: [o.obj_id for o in boxes.scan_objects(scan).get(vp, [])]  # noqa: E731
+    objects_at = BBoxIndex(root).object_ids if get_task(args.dataset).grounding else None
     records = run_baseline(args.agent, graphs, episodes, seed=args.seed, objects_at=objects_at)
     write_predictions(args.out, records)
     print(f"wrote {len(records)} {args.agent} predictions to {args.out}")

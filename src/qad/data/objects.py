@@ -102,6 +102,10 @@ class BBoxIndex:
             self._scans[scan] = cached
         return cached
 
+    def object_ids(self, scan: str, viewpoint: str) -> list[str]:
+        """Ids of the objects boxed around one viewpoint (empty when it has no BBox file)."""
+        return [o.obj_id for o in self.scan_objects(scan).get(viewpoint, [])]
+
     def object_viewpoints(self, scan: str, obj_id: str) -> list[str]:
         """Viewpoints from which object ``obj_id`` is boxed in at least one view."""
         return sorted(vp for vp, objs in self.scan_objects(scan).items()
