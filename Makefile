@@ -2,6 +2,7 @@
 VENV ?= .venv
 PYTHON ?= python3
 BIN := $(VENV)/bin
+export PIP_NO_CACHE_DIR := 1
 
 .PHONY: setup demo test clean
 

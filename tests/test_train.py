@@ -180,6 +180,7 @@ def test_resume_reaches_the_same_weights(data, tmp_path):
     part.step_fn = dying
     with pytest.raises(_Interrupted):
         part.train()
+    assert _moments(tmp_path / "part" / "last")            # an unfinished run keeps what resuming needs
     seed_everything(123)                       # resume must not depend on the process's RNG state
     resumed = Trainer(Navigator.from_pretrained(tmp_path / "part" / "last"), cfg, data, tmp_path / "part",
                       progress=False, resume=True)
@@ -192,6 +193,22 @@ def test_resume_reaches_the_same_weights(data, tmp_path):
         assert torch.equal(a[k], b[k]), k
     assert json.loads((tmp_path / "full" / "best" / "trainer_state.json").read_text())["iter"] == \
         json.loads((tmp_path / "part" / "best" / "trainer_state.json").read_text())["iter"]
+    # nothing resumes from best/ or a finished last/: they leave the optimizer's moments out
+    for run in ("full", "part"):
+        assert not _moments(tmp_path / run / "best") and not _moments(tmp_path / run / "last")
+
+
+def _moments(checkpoint) -> list[str]:
+    return [k for k in load_file(str(checkpoint / "optimizer.safetensors")) if k.startswith("state.")]
+
+
+def test_a_finished_run_shares_the_best_weights_file(data, tmp_path):
+    cfg = _config(iters=2, val_every=2, val_max_episodes=2)
+    Trainer(tiny_model(), cfg, data, tmp_path / "run", progress=False).train()
+    best, last = tmp_path / "run" / "best", tmp_path / "run" / "last"
+    assert json.loads((best / "trainer_state.json").read_text())["iter"] == 2
+    assert (best / "model.safetensors").stat().st_ino == (last / "model.safetensors").stat().st_ino
+    assert Navigator.from_pretrained(last).config == Navigator.from_pretrained(best).config
 
 
 def _cli_train(args, env, nproc=1):

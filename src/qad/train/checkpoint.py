@@ -1,9 +1,11 @@
 """Training checkpoints: safetensors tensors plus JSON, written atomically, resumed exactly.
 
 A checkpoint directory holds ``model.safetensors`` + ``config.json`` (the model's own
-``save_pretrained``), ``optimizer.safetensors`` (every tensor of the optimizer state and the torch RNG
-states) and ``trainer_state.json`` (iteration, scheduler, sampler position, Python/NumPy RNG states,
-best score). The directory is built beside its destination and renamed into place.
+``save_pretrained``), ``optimizer.safetensors`` (every tensor of the optimizer state, the torch RNG
+states and the trained side modules) and ``trainer_state.json`` (iteration, scheduler, sampler position,
+Python/NumPy RNG states, best score). The directory is built beside its destination and renamed into place.
+Checkpoints nothing resumes from (``best/``, the ``last/`` of a finished run) leave the optimizer's moments
+out, and one whose weights equal another checkpoint's hard-links that one's model file instead of a copy.
 """
 
 from __future__ import annotations
@@ -65,14 +67,28 @@ def set_rng_state(tensors: dict, meta: dict) -> None:
     np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))
 
 
+def link_or_copy(src: Path, dst: Path) -> None:
+    """Hard-link ``src`` to ``dst`` (no extra disk), copying where links are not possible."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
 def save_checkpoint(path: str | os.PathLike, model, optimizer, trainer_state: dict,
-                    extra_tensors: dict[str, torch.Tensor] | None = None) -> Path:
-    """Write a checkpoint directory atomically; ``trainer_state`` must be JSON-serialisable."""
+                    extra_tensors: dict[str, torch.Tensor] | None = None, same_weights_as: Path | None = None) -> Path:
+    """Write a checkpoint directory atomically; ``trainer_state`` must be JSON-serialisable. ``optimizer``
+    None leaves the moments out; ``same_weights_as`` names a checkpoint holding this model's weights."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)
-    model.save_pretrained(tmp)
+    if same_weights_as is not None and (Path(same_weights_as) / "model.safetensors").exists():
+        tmp.mkdir(parents=True)
+        for name in ("model.safetensors", "config.json"):
+            link_or_copy(Path(same_weights_as) / name, tmp / name)
+    else:
+        model.save_pretrained(tmp)
     tensors, meta = ({}, None) if optimizer is None else _flatten_optimizer(optimizer.state_dict())
     rng_t, rng_m = rng_state()
     tensors.update(rng_t)

@@ -11,6 +11,7 @@ import torch
 
 from ..errors import ConfigError
 from ..paths import atomic_write_text
+from .checkpoint import link_or_copy
 from .config import TrainConfig, parse_task_mix
 from .tasks import get_task
 
@@ -223,7 +224,7 @@ def distill_from_args(args) -> dict:
     tmp = out / ".best.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
-    shutil.copytree(src, tmp)
+    shutil.copytree(src, tmp, copy_function=link_or_copy)
     if (out / "best").exists():
         shutil.rmtree(out / "best")
     tmp.rename(out / "best")

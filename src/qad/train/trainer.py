@@ -272,8 +272,8 @@ class Trainer:
             if cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == cfg.iters):
                 self.validate()
                 validated = True
-            if validated or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0):
-                self.save("last")
+            if validated or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0) or self.iter == cfg.iters:
+                self.save("last", resumable=self.iter < cfg.iters)
         if bar is not None:
             bar.close()
         if self._tb is not None:
@@ -306,7 +306,7 @@ class Trainer:
             score = [float(sel.get(k, 0.0)) for k in self.task.select_keys]
             if self.best is None or score > self.best["score"]:
                 self.best = {"iter": self.iter, "score": score, "metrics": sel}
-                self.save("best")
+                self.save("best", resumable=False)
         return results
 
     # ----------------------------------------------------------------- state
@@ -326,14 +326,18 @@ class Trainer:
         except ImportError:
             pass
 
-    def save(self, name: str) -> None:
+    def save(self, name: str, resumable: bool = True) -> None:
+        """Write ``out/name``; a checkpoint that is not ``resumable`` (best/, a finished last/) leaves the
+        optimizer's moments out, and shares best/'s model file when it holds the same weights."""
         barrier()
         if self.rank == 0:
             state = {"iter": self.iter, "sampler": self.sampler.state(), "scheduler": self.scheduler.state_dict(),
                      "best": self.best, "train_config": self.cfg.to_dict()}
             extra = {"generator.sample": self.gen.get_state()}
             extra.update({f"module.{k}": v.detach().cpu().clone() for k, v in self.extra_modules.state_dict().items()})
-            save_checkpoint(self.out / name, self.model, self.optimizer, state, extra)
+            same = self.out / "best" if name != "best" and self.best and self.best["iter"] == self.iter else None
+            save_checkpoint(self.out / name, self.model, self.optimizer if resumable else None, state, extra,
+                            same_weights_as=same)
         barrier()
 
     def _resume(self) -> None:
