@@ -391,3 +391,58 @@ def test_cli_oracle_random_object_baseline_grounds_at_chance(tiny_root, tmp_path
     assert summary["rgs"] == pytest.approx(100.0 * hits / len(records))
     assert main(["baseline", "--agent", "oracle-random-object", "--data-root", root, "--dataset", "r2r",
                  "--split", "val_unseen", "--out", str(tmp_path / "r2r.json")]) == 2
+
+
+def _scores(srs, spls=None):
+    spls = srs if spls is None else spls
+    return [{"instr_id": f"e{i}", "sr": float(s), "spl": float(p)} for i, (s, p) in enumerate(zip(srs, spls))]
+
+
+def test_paired_comparison_by_hand():
+    from qad.eval.compare import paired_comparison
+
+    a = _scores([1, 1, 1, 1, 0, 1, 0, 0], [0.5, 1, 1, 1, 0, 1, 0, 0])
+    b = _scores([0, 0, 0, 1, 0, 1, 1, 0])
+    res = paired_comparison(a, b, resamples=500)
+    assert res["sr"]["diff"] == pytest.approx(100 * (5 - 3) / 8)
+    assert res["spl"]["diff"] == pytest.approx(100 * (4.5 - 3) / 8)
+    assert (res["sr"]["a_only"], res["sr"]["b_only"]) == (3, 1)
+    assert res["sr"]["p"] == pytest.approx(0.625)                     # exact two-sided sign test, 3 of 4
+    assert res["sr"]["lo"] <= res["sr"]["diff"] <= res["sr"]["hi"]
+    same = paired_comparison(a, a, resamples=100)
+    assert same["sr"]["diff"] == same["sr"]["lo"] == same["sr"]["hi"] == 0.0 and same["sr"]["p"] == 1.0
+    # the instructions of one path succeed or fail together here: resampling whole paths (200 units, not
+    # 400) gives the wider, honest interval
+    many_a, many_b = _scores([1, 1, 0, 0] * 100), _scores([0] * 400)
+    per_episode = paired_comparison(many_a, many_b, resamples=2000)
+    per_path = paired_comparison(many_a, many_b, [f"p{i // 2}" for i in range(400)], resamples=2000)
+    assert per_path["num_groups"] == 200 and per_path["sr"]["diff"] == per_episode["sr"]["diff"] == 50.0
+    width = {k: r["sr"]["hi"] - r["sr"]["lo"] for k, r in (("episode", per_episode), ("path", per_path))}
+    assert width["path"] > 1.2 * width["episode"]
+
+
+def test_paired_comparison_refuses_different_episodes():
+    from qad.eval.compare import paired_comparison
+
+    with pytest.raises(ConfigError, match="not of the same episodes"):
+        paired_comparison(_scores([1, 0]), [{"instr_id": "x", "sr": 1.0, "spl": 1.0}, _scores([0, 0])[1]])
+    with pytest.raises(ConfigError, match="2 against 1"):
+        paired_comparison(_scores([1, 0]), _scores([1]))
+
+
+def test_cli_evaluate_against_a_second_agent(tiny_root, tmp_path, capsys):
+    root = str(tiny_root)
+    for agent in ("shortest", "stop"):
+        assert main(["baseline", "--agent", agent, "--data-root", root, "--split", "val_unseen",
+                     "--out", str(tmp_path / f"{agent}.json")]) == 0
+    out = tmp_path / "cmp.json"
+    assert main(["evaluate", "--data-root", root, "--split", "val_unseen", "--preds", str(tmp_path / "shortest.json"),
+                 "--against", str(tmp_path / "stop.json"), "--resamples", "200", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "95% interval" in printed and "sign test" in printed
+    result = json.loads(out.read_text())
+    cmp = result["against"]["comparison"]
+    stop_sr = result["against"]["summary"]["sr"]
+    assert cmp["sr"]["diff"] == pytest.approx(100.0 - stop_sr)
+    assert cmp["num_episodes"] == 9 and cmp["num_groups"] == 3           # three paths of three instructions
+    assert cmp["sr"]["b_only"] == 0 and cmp["sr"]["a_only"] == round(9 * (100 - stop_sr) / 100)

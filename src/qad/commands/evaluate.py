@@ -16,17 +16,19 @@ def register(subparsers) -> None:
     p.add_argument("--out", metavar="JSON", default=None, help="write the summary and per-episode scores here")
     p.add_argument("--only-present", action="store_true",
                    help="score only the episodes that have a prediction (default: all are required)")
+    p.add_argument("--against", metavar="FILE", default=None,
+                   help="a second predictions file of the same episodes: print the paired difference of --preds "
+                   "minus it, with 95%% bootstrap intervals over reference paths and sign tests")
+    p.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples for --against (default 2000)")
     p.set_defaults(func=handler)
 
 
 def format_table(summary: dict) -> str:
     """Two aligned lines: metric names and values (rates x100, lengths in metres)."""
-    from ..eval.metrics import GROUNDING_KEYS, NAV_KEYS
+    from ..eval.metrics import GROUNDING_KEYS, LABELS, NAV_KEYS
 
-    labels = {"tl": "TL", "ne": "NE", "sr": "SR", "osr": "OSR", "spl": "SPL", "ndtw": "nDTW", "sdtw": "sDTW",
-              "cls": "CLS", "rgs": "RGS", "rgspl": "RGSPL"}
     keys = [k for k in NAV_KEYS + GROUNDING_KEYS if k in summary]
-    head = " ".join(f"{labels[k]:>7}" for k in keys)
+    head = " ".join(f"{LABELS[k]:>7}" for k in keys)
     values = " ".join(f"{summary[k]:7.2f}" for k in keys)
     return f"{head}\n{values}"
 
@@ -44,6 +46,18 @@ def handler(args) -> int:
     result = evaluate(graphs, episodes, predictions, only_present=args.only_present)
     print(f"{args.dataset} {args.split}: {result['summary']['num_episodes']} episodes")
     print(format_table(result["summary"]))
+    if args.against:
+        from ..eval.compare import format_comparison, paired_comparison
+
+        other = evaluate(graphs, episodes, load_predictions(args.against), only_present=args.only_present)
+        path_of = {ep.instr_id: f"{ep.scan}/{ep.path_id or ep.instr_id}" for ep in episodes}
+        result["against"] = {"preds": args.against, "summary": other["summary"],
+                             "comparison": paired_comparison(
+                                 result["per_episode"], other["per_episode"],
+                                 [path_of[e["instr_id"]] for e in result["per_episode"]],
+                                 resamples=args.resamples)}
+        print(f"\n{args.preds} minus {args.against}:")
+        print(format_comparison(result["against"]["comparison"], "preds", "against"))
     if args.out:
         atomic_write_text(args.out, json.dumps(result, indent=1))
         print(f"wrote {args.out}")

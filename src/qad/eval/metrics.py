@@ -35,6 +35,8 @@ SUCCESS_DISTANCE = 3.0
 GOAL_SET_DATASETS = ("reverie", "soon")
 NAV_KEYS = ("tl", "ne", "sr", "osr", "spl", "ndtw", "sdtw", "cls")
 GROUNDING_KEYS = ("rgs", "rgspl")
+LABELS = {"tl": "TL", "ne": "NE", "sr": "SR", "osr": "OSR", "spl": "SPL", "ndtw": "nDTW", "sdtw": "sDTW",
+          "cls": "CLS", "rgs": "RGS", "rgspl": "RGSPL"}
 RATE_KEYS = frozenset(("sr", "osr", "spl", "ndtw", "sdtw", "cls", "rgs", "rgspl"))
 
 
