@@ -10,8 +10,7 @@ from pathlib import Path
 import torch
 
 from ..errors import ConfigError
-from ..paths import atomic_write_text
-from .checkpoint import link_or_copy
+from ..paths import atomic_write_text, link_or_copy
 from .config import TrainConfig, parse_task_mix
 from .tasks import get_task
 
