@@ -72,8 +72,10 @@ def load_tokenizer(name_or_path: str | None = None, max_len: int = 80) -> Tokeni
     return Tokenizer(name_or_path, max_len)
 
 
-def load_text_encoder(name_or_path: str | os.PathLike | None = None, num_layers: int | None = None):
-    """A ``transformers`` BertModel from a local folder, keeping its first ``num_layers`` layers."""
+def load_text_encoder(name_or_path: str | os.PathLike | None = None, num_layers: int | None = None,
+                      attn_implementation: str | None = None):
+    """A ``transformers`` BertModel from a local folder, keeping its first ``num_layers`` layers
+    (``attn_implementation``: transformers' choice by default, e.g. "eager")."""
     from transformers import AutoConfig, AutoModel
     from transformers.utils import logging as hf_logging
 
@@ -85,7 +87,8 @@ def load_text_encoder(name_or_path: str | os.PathLike | None = None, num_layers:
         if not 1 <= num_layers <= config.num_hidden_layers:
             raise ConfigError(f"{path}: has {config.num_hidden_layers} layers, cannot keep {num_layers}")
         config.num_hidden_layers = num_layers
-    return AutoModel.from_pretrained(str(path), config=config, local_files_only=True)
+    kwargs = {"attn_implementation": attn_implementation} if attn_implementation else {}
+    return AutoModel.from_pretrained(str(path), config=config, local_files_only=True, **kwargs)
 
 
 class PhraseEmbedder:

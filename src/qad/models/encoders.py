@@ -7,10 +7,15 @@ from torch import nn
 
 from ..errors import ConfigError
 from .config import NavigatorConfig
-from .layers import Block, key_bias
+from .layers import Block, Dropout, key_bias
 
 LOC_DIM = 7  # [sin h, cos h, sin e, cos e] relative to the agent + box [h/H, w/W, area] (ones for views)
 NAV_TYPES = 3  # 0 non-candidate view, 1 candidate view, 2 object
+
+
+# Plain-matmul attention: on CPU, autocast bfloat16 training runs the instruction encoder's forward and
+# backward in 0.35 s against 0.56 s with SDPA's flash kernel (batch 16, 40 tokens, 1 thread).
+TEXT_ATTENTION = "eager"
 
 
 def build_text_backbone(name_or_path: str | None, num_layers: int, pretrained: bool):
@@ -20,14 +25,14 @@ def build_text_backbone(name_or_path: str | None, num_layers: int, pretrained: b
     from ..data.text import load_text_encoder, resolve_encoder_dir
 
     if pretrained:
-        backbone = load_text_encoder(name_or_path, num_layers)
+        backbone = load_text_encoder(name_or_path, num_layers, attn_implementation=TEXT_ATTENTION)
     else:
         path = resolve_encoder_dir(name_or_path)
         bert_config = AutoConfig.from_pretrained(str(path), local_files_only=True)
         if not 1 <= num_layers <= bert_config.num_hidden_layers:
             raise ConfigError(f"{path}: has {bert_config.num_hidden_layers} layers, cannot keep {num_layers}")
         bert_config.num_hidden_layers = num_layers
-        backbone = AutoModel.from_config(bert_config)
+        backbone = AutoModel.from_config(bert_config, attn_implementation=TEXT_ATTENTION)
     backbone.pooler = None  # unused: it would only add parameters that never get a gradient
     return backbone
 
@@ -61,13 +66,13 @@ class PanoramaEncoder(nn.Module):
         super().__init__()
         d = config.hidden_size
         self.img_dim, self.obj_dim, self.feat_dim = config.img_feat_dim, config.obj_feat_dim, config.feat_dim
-        self.feat_dropout = nn.Dropout(config.feat_dropout)
+        self.feat_dropout = Dropout(config.feat_dropout)
         self.img_proj = nn.Sequential(nn.Linear(config.img_feat_dim, d), nn.LayerNorm(d))
         self.obj_proj = nn.Sequential(nn.Linear(config.obj_feat_dim, d), nn.LayerNorm(d)) if self.obj_dim else None
         self.loc_proj = nn.Sequential(nn.Linear(LOC_DIM, d), nn.LayerNorm(d))
         self.nav_type = nn.Embedding(NAV_TYPES, d)
         self.norm = nn.LayerNorm(d)
-        self.dropout = nn.Dropout(config.dropout)
+        self.dropout = Dropout(config.dropout)
         self.layers = nn.ModuleList(Block(d, config.num_heads, config.dropout, self_attn=True,
                                           ffn_mult=config.ffn_mult) for _ in range(config.pano_layers))
         self.final_norm = nn.LayerNorm(d)

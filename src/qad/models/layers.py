@@ -20,6 +20,34 @@ def key_bias(mask: torch.Tensor) -> torch.Tensor:
     return (~mask).to(torch.float32)[:, None, None, :] * MASK_VALUE
 
 
+class Dropout(nn.Module):
+    """Dropout whose mask comes from random bytes: drop where a uniform byte is below round(256 p).
+
+    The drop rate is ``p`` rounded to a multiple of 1/256 (0.1 -> 0.1016) and kept elements are scaled by
+    the inverse of the true keep rate. Eight mask bytes per generated 64-bit word make it ~4x cheaper on
+    CPU than ``nn.Dropout``'s per-element Bernoulli draws (2.6 ms -> 0.6 ms for 16 x 40 x 384 bfloat16),
+    which took 8% of a teacher-small training iteration. Uses (and advances) torch's default generator.
+    """
+
+    def __init__(self, p: float):
+        super().__init__()
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout rate must lie in [0, 1), got {p}")
+        self.p = p
+        self.threshold = round(256 * p)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.threshold == 0:
+            return x
+        n = x.numel()
+        words = torch.empty((n + 7) // 8, dtype=torch.int64, device=x.device).random_(-2 ** 63, None)
+        keep = words.view(torch.uint8)[:n].view(x.shape) >= self.threshold
+        return x * keep.to(x.dtype) * (256.0 / (256 - self.threshold))
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
+
+
 class MultiHeadAttention(nn.Module):
     """Multi-head attention of ``x [B, Lq, d]`` over ``ctx [B, Lk, d]`` with an additive bias."""
 
@@ -30,7 +58,7 @@ class MultiHeadAttention(nn.Module):
         self.k = nn.Linear(d, d)
         self.v = nn.Linear(d, d)
         self.out = nn.Linear(d, d)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def _split(self, x: torch.Tensor) -> torch.Tensor:
         b, n, d = x.shape
@@ -53,7 +81,7 @@ class FeedForward(nn.Module):
         self.up = nn.Linear(d, mult * d)
         self.act = nn.GELU()
         self.down = nn.Linear(mult * d, d)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(self, x):
         return self.dropout(self.down(self.act(self.up(x))))
@@ -75,7 +103,7 @@ class Block(nn.Module):
         self.attn_norm = nn.LayerNorm(d) if self_attn else None
         self.ffn = FeedForward(d, ffn_mult, dropout) if ffn else None
         self.ffn_norm = nn.LayerNorm(d) if ffn else None
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(self, x, ctx_bias=None, ctx=None, self_bias=None):
         probs = None

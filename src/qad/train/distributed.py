@@ -28,6 +28,7 @@ def is_distributed() -> bool:
 
 
 def average_gradients(model: torch.nn.Module) -> None:
+    """Average every parameter's gradient over the ranks, in one flat all-reduce per dtype."""
     if not is_distributed():
         return
     world = dist.get_world_size()
@@ -35,13 +36,19 @@ def average_gradients(model: torch.nn.Module) -> None:
     # a parameter no rank used keeps grad None, as in one process (the optimizer then skips it)
     used = torch.tensor([p.grad is not None for p in params], dtype=torch.int32)
     dist.all_reduce(used, op=dist.ReduceOp.MAX)
-    for p, anywhere in zip(params, used.tolist()):
-        if not anywhere:
-            continue
+    reduced = [p for p, anywhere in zip(params, used.tolist()) if anywhere]
+    for p in reduced:
         if p.grad is None:
             p.grad = torch.zeros_like(p)
-        dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
-        p.grad /= world
+    for dtype in dict.fromkeys(p.grad.dtype for p in reduced):
+        grads = [p.grad for p in reduced if p.grad.dtype == dtype]
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+        flat /= world
+        offset = 0
+        for g in grads:
+            g.copy_(flat[offset: offset + g.numel()].view_as(g))
+            offset += g.numel()
 
 
 def gather_lists(items: list) -> list:
