@@ -351,3 +351,28 @@ def test_object_scores_read_the_instruction_through_the_state_scores(tiny_bert):
              for name, m in (("with", with_state), ("without", without), ("matching", matching))}
     assert moved["with"] > 10 * moved["without"], moved
     assert moved["matching"] > 10 * moved["with"], moved
+
+
+def test_byte_mask_dropout_rate_scale_and_seeding():
+    from qad.models.layers import Dropout
+
+    drop = Dropout(0.1)
+    x = torch.ones(64, 1000)
+    torch.manual_seed(0)
+    y = drop(x)
+    dropped = float((y == 0).float().mean())
+    assert abs(dropped - 26 / 256) < 0.005                       # p rounded to a multiple of 1/256
+    assert torch.allclose(y[y != 0], torch.full_like(y[y != 0], 256 / 230))
+    assert abs(float(y.mean()) - 1.0) < 0.01                     # expectation preserved
+    torch.manual_seed(0)
+    assert torch.equal(drop(x), y)                               # the default generator decides
+    odd = torch.ones(3, 5, 7)                                    # numel not a multiple of 8
+    assert drop(odd).shape == odd.shape
+    drop.eval()
+    assert drop(x) is x
+    assert Dropout(0.0).train()(x) is x
+    with pytest.raises(ValueError):
+        Dropout(1.0)
+    # the masks differ across positions (no repeated byte pattern)
+    rows = Dropout(0.5).train()(torch.ones(8, 4096)) == 0
+    assert len({tuple(r.tolist()) for r in rows}) == 8
