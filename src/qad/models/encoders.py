@@ -13,8 +13,8 @@ LOC_DIM = 7  # [sin h, cos h, sin e, cos e] relative to the agent + box [h/H, w/
 NAV_TYPES = 3  # 0 non-candidate view, 1 candidate view, 2 object
 
 
-# Plain-matmul attention: on CPU, autocast bfloat16 training runs the instruction encoder's forward and
-# backward in 0.35 s against 0.56 s with SDPA's flash kernel (batch 16, 40 tokens, 1 thread).
+# Plain-matmul attention: on CPU under bfloat16 autocast the instruction encoder's forward and backward run
+# ~30% faster than with SDPA's flash kernel (scripts/profile_step.py, docs/results.md).
 TEXT_ATTENTION = "eager"
 
 

@@ -24,9 +24,9 @@ class Dropout(nn.Module):
     """Dropout whose mask comes from random bytes: drop where a uniform byte is below round(256 p).
 
     The drop rate is ``p`` rounded to a multiple of 1/256 (0.1 -> 0.1016) and kept elements are scaled by
-    the inverse of the true keep rate. Eight mask bytes per generated 64-bit word make it ~4x cheaper on
-    CPU than ``nn.Dropout``'s per-element Bernoulli draws (2.6 ms -> 0.6 ms for 16 x 40 x 384 bfloat16),
-    which took 8% of a teacher-small training iteration. Uses (and advances) torch's default generator.
+    the inverse of the true keep rate. Eight mask bytes per generated 64-bit word make it ~2.5x cheaper on
+    CPU than ``nn.Dropout``'s per-element Bernoulli draws, which took 8% of a teacher-small training
+    iteration (docs/results.md). Uses (and advances) torch's default generator.
     """
 
     def __init__(self, p: float):
