@@ -161,8 +161,10 @@ class _Interrupted(Exception):
     pass
 
 
-def test_resume_reaches_the_same_weights(data, tmp_path):
-    cfg = _config(iters=6, checkpoint_every=3, train_alg="dagger", val_every=3, val_max_episodes=2)
+@pytest.mark.parametrize("ema_decay", [0.0, 0.9])
+def test_resume_reaches_the_same_weights(data, tmp_path, ema_decay):
+    cfg = _config(iters=6, checkpoint_every=3, train_alg="dagger", val_every=3, val_max_episodes=2,
+                  ema_decay=ema_decay)
 
     seed_everything(0)
     full = Trainer(tiny_model(), cfg, data, tmp_path / "full", progress=False)
@@ -191,8 +193,8 @@ def test_resume_reaches_the_same_weights(data, tmp_path):
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
-    assert json.loads((tmp_path / "full" / "best" / "trainer_state.json").read_text())["iter"] == \
-        json.loads((tmp_path / "part" / "best" / "trainer_state.json").read_text())["iter"]
+    for name in ("best/model.safetensors", "best/trainer_state.json"):   # validated on the same (averaged) weights
+        assert (tmp_path / "full" / name).read_bytes() == (tmp_path / "part" / name).read_bytes(), name
     # nothing resumes from best/ or a finished last/: they leave the optimizer's moments out
     for run in ("full", "part"):
         assert not _moments(tmp_path / run / "best") and not _moments(tmp_path / run / "last")
@@ -200,6 +202,33 @@ def test_resume_reaches_the_same_weights(data, tmp_path):
 
 def _moments(checkpoint) -> list[str]:
     return [k for k in load_file(str(checkpoint / "optimizer.safetensors")) if k.startswith("state.")]
+
+
+def test_weight_average_is_what_validation_sees_and_best_keeps(data, tmp_path):
+    cfg = _config(iters=4, val_every=4, val_max_episodes=2, ema_decay=0.5)
+    seed_everything(0)
+    trainer = Trainer(tiny_model(), cfg, data, tmp_path / "run", progress=False)
+    shadows = []
+    update = trainer.ema.update
+
+    def recording(model, step):
+        before = {k: v.clone() for k, v in trainer.ema.shadow.items()}
+        update(model, step)
+        shadows.append((before, {k: v.detach().clone() for k, v in model.state_dict().items()}, step))
+
+    trainer.ema.update = recording
+    trainer.train()
+    before, weights, step = shadows[-1]
+    decay = min(0.5, (1 + step) / (10 + step))
+    best = load_file(str(tmp_path / "run" / "best" / "model.safetensors"))
+    last = load_file(str(tmp_path / "run" / "last" / "model.safetensors"))
+    own = trainer.model.state_dict()
+    name = next(k for k in best if k.endswith("weight") and best[k].ndim == 2)
+    assert torch.allclose(best[name], decay * before[name] + (1 - decay) * weights[name], atol=1e-6)
+    assert not torch.equal(best[name], last[name])            # the average, not the trained weights
+    assert torch.equal(last[name], own[name])                 # validation gave the trained weights back
+    assert (tmp_path / "run" / "best" / "model.safetensors").stat().st_ino != \
+        (tmp_path / "run" / "last" / "model.safetensors").stat().st_ino
 
 
 def test_a_finished_run_shares_the_best_weights_file(data, tmp_path):

@@ -23,6 +23,7 @@ class TrainConfig:
     text_lr_mult: float = 1.0             # learning rate of the pretrained text encoder = lr * text_lr_mult
     warmup_iters: int = 100
     grad_clip: float = 5.0
+    ema_decay: float = 0.0                # > 0: validate and keep as best/ an exponential moving average of the weights
     train_alg: str = "dagger"        # "dagger" (teacher forcing x ml_weight + sampled rollout) or "imitation"
     ml_weight: float = 0.2
     imitation_iters: int = 0              # dagger: the first N iterations are teacher forcing only (warm start)

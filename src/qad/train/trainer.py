@@ -3,6 +3,8 @@
 A run directory holds ``train_config.json``, ``log.jsonl`` (one JSON object per logged iteration or
 validation), ``tb/`` (TensorBoard), ``last/`` (the resumable checkpoint), ``best/`` (the best by the task's
 selection metric on val_unseen) and ``preds/<split>_iter<N>.json`` (predictions of every validation).
+With ``ema_decay`` set, validation (and so ``best/``) uses the moving average of the weights; ``last/`` holds
+the trained weights and, while resumable, the average beside them.
 """
 
 from __future__ import annotations
@@ -76,6 +78,36 @@ def cpu_has_bf16() -> bool:
     except OSError:
         return False
     return any(flag in flags for flag in (" avx512_bf16", " amx_bf16"))
+
+
+class WeightAverage:
+    """Exponential moving average of a model's floating-point weights (FP32 copies, keyed as its state dict).
+
+    Update ``t`` (1-based) uses decay ``min(decay, (1 + t) / (10 + t))``, so early averages are not dominated by
+    the initial weights."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        if not 0.0 < decay < 1.0:
+            raise ConfigError(f"ema_decay must lie in (0, 1), got {decay}")
+        self.decay = decay
+        self.shadow = {k: v.detach().float().clone() for k, v in model.state_dict().items() if v.is_floating_point()}
+
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        weight = 1.0 - min(self.decay, (1 + step) / (10 + step))
+        current = model.state_dict()
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.shadow.values()), [current[k].detach().float() for k in self.shadow],
+                                 weight)
+
+    @contextlib.contextmanager
+    def applied(self, model: torch.nn.Module):
+        """Inside the block the model holds the average; its own weights come back exactly afterwards."""
+        own = {k: v.detach().clone() for k, v in model.state_dict().items() if k in self.shadow}
+        model.load_state_dict(self.shadow, strict=False)
+        try:
+            yield
+        finally:
+            model.load_state_dict(own, strict=False)
 
 
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
@@ -216,6 +248,7 @@ class Trainer:
         self.optimizer, self.scheduler = make_optimizer(self.trained, cfg)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)
         self.iter, self.best = 0, None
+        self.ema = WeightAverage(model, cfg.ema_decay) if cfg.ema_decay else None
         if resume:
             self._resume()
         elif self.rank == 0:
@@ -263,6 +296,8 @@ class Trainer:
             self.optimizer.step()
             self.scheduler.step()
             self.iter += 1
+            if self.ema is not None:
+                self.ema.update(self.model, self.iter)
             logs = dict(logs, loss=float(loss.detach()) if torch.is_tensor(loss) else float(loss), lr=self.scheduler.get_last_lr()[0])
             if bar is not None:
                 bar.update(1)
@@ -289,6 +324,12 @@ class Trainer:
         return contextlib.nullcontext()
 
     def validate(self) -> dict:
+        if self.ema is None:
+            return self._validate()
+        with self.ema.applied(self.model):
+            return self._validate()
+
+    def _validate(self) -> dict:
         cfg = self.cfg
         results = {}
         for split in cfg.val_splits:
@@ -336,7 +377,10 @@ class Trainer:
                      "best": self.best, "train_config": self.cfg.to_dict()}
             extra = {"generator.sample": self.gen.get_state()}
             extra.update({f"module.{k}": v.detach().cpu().clone() for k, v in self.extra_modules.state_dict().items()})
-            same = self.out / "best" if name != "best" and self.best and self.best["iter"] == self.iter else None
+            if self.ema is not None and resumable:
+                extra.update({f"ema.{k}": v for k, v in self.ema.shadow.items()})
+            same = self.out / "best" if name != "best" and self.best and self.best["iter"] == self.iter \
+                and self.ema is None else None
             save_checkpoint(self.out / name, self.model, self.optimizer if resumable else None, state, extra,
                             same_weights_as=same)
         barrier()
@@ -350,6 +394,11 @@ class Trainer:
         self.best = state["best"]
         if "generator.sample" in extra:
             self.gen.set_state(extra["generator.sample"])
+        if self.ema is not None:
+            missing = [k for k in self.ema.shadow if f"ema.{k}" not in extra]
+            if missing:
+                raise ConfigError(f"{last}: no weight average to resume (ema_decay {self.cfg.ema_decay} needs it)")
+            self.ema.shadow = {k: extra[f"ema.{k}"].float().clone() for k in self.ema.shadow}
         modules = {k[len("module."):]: v for k, v in extra.items() if k.startswith("module.")}
         if modules or len(self.extra_modules):
             self.extra_modules.load_state_dict(modules, strict=True)
