@@ -15,7 +15,7 @@ from qad.data.graph import GraphStore
 from qad.errors import ConfigError, DataError
 from qad.eval.baselines import baseline_prediction, random_route, run_baseline
 from qad.eval.evaluator import evaluate, load_predictions, parse_predictions, write_predictions
-from qad.eval.metrics import cls, ndtw, score_episode, summarize
+from qad.eval.metrics import cls, ndtw, outcome, score_episode, summarize, summarize_outcomes
 
 # A line n0 - n1 - n2 - n3 (2 m apart) with a branch m, 3 m off n1.
 LINE_NODES = {"n0": (0, 0), "n1": (2, 0), "n2": (4, 0), "n3": (6, 0), "m": (2, 3)}
@@ -82,6 +82,27 @@ def test_success_threshold_is_strict(make_graph):
     graph = make_graph({"s": (0, 0), "g": (3, 0)}, [("s", "g")])
     assert score_episode(graph, r2r_episode(["s", "g"]), ["s"])["sr"] == 0.0
     assert score_episode(graph, r2r_episode(["s", "g"]), ["s", "g"])["sr"] == 1.0
+
+
+@pytest.mark.parametrize("trajectory, kind, first", [
+    (["n0", "n1", "n2", "n3"], "success", 1.0),
+    (["n0", "n1", "n2", "n3", "n2", "n1"], "passed the goal", 1.0),   # ends 4 m from n3
+    (["n0", "n0", "n1"], "stopped short", 1.0),
+    (["n0"], "stopped short", 0.0),
+    (["n0", "n1", "m"], "left the path", 1.0),
+])
+def test_outcomes_by_hand(line, trajectory, kind, first):
+    episode = r2r_episode(REFERENCE)
+    result = outcome(line, episode, trajectory, score_episode(line, episode, trajectory))
+    assert result == {"outcome": kind, "first_step": first}
+
+
+def test_outcome_summary_counts_episodes():
+    outcomes = [{"outcome": "success", "first_step": 1.0}, {"outcome": "left the path", "first_step": 0.0},
+                {"outcome": "left the path", "first_step": None}, {"outcome": "stopped short", "first_step": 1.0}]
+    summary = summarize_outcomes(outcomes)
+    assert summary["success"] == 25.0 and summary["left the path"] == 50.0 and summary["passed the goal"] == 0.0
+    assert summary["first_step"] == pytest.approx(200 / 3)
 
 
 def test_summarize_reports_rates_times_100():

@@ -33,6 +33,14 @@ def format_table(summary: dict) -> str:
     return f"{head}\n{values}"
 
 
+def format_outcomes(outcomes: dict) -> str:
+    """One line: percent of episodes per outcome, and of first moves along the reference path."""
+    from ..eval.metrics import OUTCOMES
+
+    parts = ", ".join(f"{kind} {outcomes[kind]:.1f}" for kind in OUTCOMES)
+    return f"outcomes (% of episodes): {parts}; first move along the reference {outcomes['first_step']:.1f}"
+
+
 def handler(args) -> int:
     from ..data.annotations import load_episodes
     from ..data.graph import GraphStore
@@ -46,6 +54,7 @@ def handler(args) -> int:
     result = evaluate(graphs, episodes, predictions, only_present=args.only_present)
     print(f"{args.dataset} {args.split}: {result['summary']['num_episodes']} episodes")
     print(format_table(result["summary"]))
+    print(format_outcomes(result["outcomes"]))
     if args.against:
         from ..eval.compare import format_comparison, paired_comparison
 

@@ -21,7 +21,7 @@ from ..data.annotations import Episode
 from ..data.graph import ScanGraph
 from ..errors import ConfigError, DataError
 from ..paths import atomic_write_text
-from .metrics import score_episode, summarize
+from .metrics import outcome, score_episode, summarize, summarize_outcomes
 
 
 @dataclass(frozen=True)
@@ -112,7 +112,8 @@ def check_trajectory(graph: ScanGraph, episode: Episode, pred: Prediction) -> No
 
 def evaluate(graphs: Mapping[str, ScanGraph], episodes: list[Episode],
              predictions: Mapping[str, Prediction] | str | os.PathLike, only_present: bool = False) -> dict:
-    """Score predictions: ``{"summary": {...}, "per_episode": [{"instr_id", metrics...}]}``.
+    """Score predictions: ``{"summary": {...}, "outcomes": {...}, "per_episode": [{"instr_id", metrics...,
+    "outcome", "first_step"}]}`` (``metrics.outcome``).
 
     ``graphs`` is a GraphStore or ``{scan: ScanGraph}``; ``predictions`` a ``load_predictions``
     result or a file path. Every episode needs a prediction unless ``only_present``.
@@ -141,5 +142,6 @@ def evaluate(graphs: Mapping[str, ScanGraph], episodes: list[Episode],
         graph = graphs[ep.scan]
         check_trajectory(graph, ep, pred)
         scores = score_episode(graph, ep, pred.viewpoints, pred.pred_objid)
-        per_episode.append({"instr_id": ep.instr_id, **scores})
-    return {"summary": summarize(per_episode), "per_episode": per_episode}
+        per_episode.append({"instr_id": ep.instr_id, **scores, **outcome(graph, ep, pred.viewpoints, scores)})
+    return {"summary": summarize(per_episode), "outcomes": summarize_outcomes(per_episode),
+            "per_episode": per_episode}

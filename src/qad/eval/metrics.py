@@ -19,6 +19,9 @@ lengths/errors in metres:
 - REVERIE/SOON (goal sets): SR = the final viewpoint is a goal (no distance threshold), OSR = some
   trajectory viewpoint is, SPL uses ``d(start, nearest goal)``; RGS = ``str(pred_objid) ==
   str(obj_id)`` and RGSPL = RGS times SPL's length weight.
+
+``outcome`` sorts each episode into success / passed the goal / stopped short / left the path and says
+whether its first move followed the reference (the evaluator's ``outcomes``).
 """
 
 from __future__ import annotations
@@ -128,6 +131,36 @@ def score_episode(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Seq
         grounded = float(pred_objid is not None and episode.obj_id is not None
                          and str(pred_objid) == str(episode.obj_id))
         out.update(rgs=grounded, rgspl=grounded * weight)
+    return out
+
+
+OUTCOMES = ("success", "passed the goal", "stopped short", "left the path")
+
+
+def outcome(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Sequence[str], scores: dict) -> dict:
+    """Where an episode went wrong, from its ``score_episode`` scores: ``outcome`` is ``success``; ``passed the
+    goal`` (it came within reach of the goal but ended elsewhere); ``stopped short`` (it never left the reference
+    path and ended before the goal); or ``left the path``. ``first_step`` is 1.0 when its first move went to the
+    reference path's second viewpoint (0.0 for another move or none; None for a one-viewpoint reference)."""
+    traj = _collapse(_indices(graph, trajectory_viewpoints))
+    reference = _indices(graph, episode.path)
+    if scores["sr"]:
+        kind = "success"
+    elif scores["osr"]:
+        kind = "passed the goal"
+    elif set(traj.tolist()) <= set(reference.tolist()):
+        kind = "stopped short"
+    else:
+        kind = "left the path"
+    first = None if len(reference) < 2 else float(len(traj) > 1 and traj[1] == reference[1])
+    return {"outcome": kind, "first_step": first}
+
+
+def summarize_outcomes(outcomes: Sequence[dict]) -> dict:
+    """Percent of episodes per outcome (``OUTCOMES`` order) and ``first_step`` (percent of those that have one)."""
+    out = {kind: 100.0 * sum(o["outcome"] == kind for o in outcomes) / max(1, len(outcomes)) for kind in OUTCOMES}
+    firsts = [o["first_step"] for o in outcomes if o["first_step"] is not None]
+    out["first_step"] = 100.0 * sum(firsts) / len(firsts) if firsts else float("nan")
     return out
 
 
