@@ -34,11 +34,13 @@ def format_table(summary: dict) -> str:
 
 
 def format_outcomes(outcomes: dict) -> str:
-    """One line: percent of episodes per outcome, and of first moves along the reference path."""
+    """Percent of episodes per outcome; percent that leave the reference at each of its decisions."""
     from ..eval.metrics import OUTCOMES
 
-    parts = ", ".join(f"{kind} {outcomes[kind]:.1f}" for kind in OUTCOMES)
-    return f"outcomes (% of episodes): {parts}; first move along the reference {outcomes['first_step']:.1f}"
+    kinds = ", ".join(f"{kind} {outcomes[kind]:.1f}" for kind in OUTCOMES)
+    steps = "  ".join(f"{t + 1}: {rate:.1f} ({n})" for t, (n, rate) in enumerate(outcomes["departures"]) if n)
+    return (f"outcomes (% of episodes): {kinds}\n"
+            f"departures from the reference at decision t (% of the episodes that reached it): {steps}")
 
 
 def handler(args) -> int:

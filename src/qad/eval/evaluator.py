@@ -113,7 +113,7 @@ def check_trajectory(graph: ScanGraph, episode: Episode, pred: Prediction) -> No
 def evaluate(graphs: Mapping[str, ScanGraph], episodes: list[Episode],
              predictions: Mapping[str, Prediction] | str | os.PathLike, only_present: bool = False) -> dict:
     """Score predictions: ``{"summary": {...}, "outcomes": {...}, "per_episode": [{"instr_id", metrics...,
-    "outcome", "first_step"}]}`` (``metrics.outcome``).
+    "outcome", "followed"}]}`` (``metrics.outcome``).
 
     ``graphs`` is a GraphStore or ``{scan: ScanGraph}``; ``predictions`` a ``load_predictions``
     result or a file path. Every episode needs a prediction unless ``only_present``.
@@ -143,5 +143,6 @@ def evaluate(graphs: Mapping[str, ScanGraph], episodes: list[Episode],
         check_trajectory(graph, ep, pred)
         scores = score_episode(graph, ep, pred.viewpoints, pred.pred_objid)
         per_episode.append({"instr_id": ep.instr_id, **scores, **outcome(graph, ep, pred.viewpoints, scores)})
-    return {"summary": summarize(per_episode), "outcomes": summarize_outcomes(per_episode),
+    return {"summary": summarize(per_episode),
+            "outcomes": summarize_outcomes(per_episode, [len(ep.path) for ep in scored]),
             "per_episode": per_episode}

@@ -20,8 +20,8 @@ lengths/errors in metres:
   trajectory viewpoint is, SPL uses ``d(start, nearest goal)``; RGS = ``str(pred_objid) ==
   str(obj_id)`` and RGSPL = RGS times SPL's length weight.
 
-``outcome`` sorts each episode into success / passed the goal / stopped short / left the path and says
-whether its first move followed the reference (the evaluator's ``outcomes``).
+``outcome`` sorts each episode into success / passed the goal / stopped short / left the path and counts the
+reference's decisions it followed before departing (the evaluator's ``outcomes``: departure rate per decision).
 """
 
 from __future__ import annotations
@@ -138,29 +138,42 @@ OUTCOMES = ("success", "passed the goal", "stopped short", "left the path")
 
 
 def outcome(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Sequence[str], scores: dict) -> dict:
-    """Where an episode went wrong, from its ``score_episode`` scores: ``outcome`` is ``success``; ``passed the
-    goal`` (it came within reach of the goal but ended elsewhere); ``stopped short`` (it never left the reference
-    path and ended before the goal); or ``left the path``. ``first_step`` is 1.0 when its first move went to the
-    reference path's second viewpoint (0.0 for another move or none; None for a one-viewpoint reference)."""
-    traj = _collapse(_indices(graph, trajectory_viewpoints))
-    reference = _indices(graph, episode.path)
+    """Where an episode went wrong, from its ``score_episode`` scores.
+
+    ``outcome``: ``success``; ``passed the goal`` (it came within reach of the goal but ended elsewhere);
+    ``stopped short`` (it never left the reference path and ended before the goal); or ``left the path``.
+    ``followed``: how many of the reference's decisions it made before its first departure, in
+    ``0..len(path)``: ``len(path) - 1`` moves along the path, then stopping at its end (so ``len(path)`` means it
+    walked the reference exactly; stopping early or moving elsewhere at decision ``t`` gives ``t``)."""
+    traj = _collapse(_indices(graph, trajectory_viewpoints)).tolist()
+    reference = _indices(graph, episode.path).tolist()
     if scores["sr"]:
         kind = "success"
     elif scores["osr"]:
         kind = "passed the goal"
-    elif set(traj.tolist()) <= set(reference.tolist()):
+    elif set(traj) <= set(reference):
         kind = "stopped short"
     else:
         kind = "left the path"
-    first = None if len(reference) < 2 else float(len(traj) > 1 and traj[1] == reference[1])
-    return {"outcome": kind, "first_step": first}
+    followed = 0
+    while followed < len(reference) and followed < len(traj) and traj[followed] == reference[followed]:
+        followed += 1
+    # ``followed`` viewpoints agree; a trajectory that agrees everywhere and ends there also made the stop
+    followed = followed - 1 + (followed == len(reference) == len(traj))
+    return {"outcome": kind, "followed": max(0, followed)}
 
 
-def summarize_outcomes(outcomes: Sequence[dict]) -> dict:
-    """Percent of episodes per outcome (``OUTCOMES`` order) and ``first_step`` (percent of those that have one)."""
-    out = {kind: 100.0 * sum(o["outcome"] == kind for o in outcomes) / max(1, len(outcomes)) for kind in OUTCOMES}
-    firsts = [o["first_step"] for o in outcomes if o["first_step"] is not None]
-    out["first_step"] = 100.0 * sum(firsts) / len(firsts) if firsts else float("nan")
+def summarize_outcomes(outcomes: Sequence[dict], lengths: Sequence[int]) -> dict:
+    """Percent of episodes per outcome (``OUTCOMES`` order), and ``departures``: for each decision ``t`` of the
+    reference, ``[episodes that reached it, percent of them that departed there]`` (``lengths``: the reference
+    paths' viewpoint counts, which are also their decision counts)."""
+    out: dict = {kind: 100.0 * sum(o["outcome"] == kind for o in outcomes) / max(1, len(outcomes))
+                 for kind in OUTCOMES}
+    departures = []
+    for t in range(max(lengths, default=0)):
+        reached = [o["followed"] for o, n in zip(outcomes, lengths) if n > t and o["followed"] >= t]
+        departures.append([len(reached), 100.0 * sum(f == t for f in reached) / max(1, len(reached))])
+    out["departures"] = departures
     return out
 
 
