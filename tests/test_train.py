@@ -103,6 +103,25 @@ def test_greedy_dagger_acts_like_inference_and_still_gets_labels(data):
     assert [[t[0] for t in traj["trajectory"]] for traj in hot.trajectories] != walks
 
 
+def test_dagger_beta_one_walks_the_expert_and_zero_is_plain_sampling(data):
+    model = tiny_model().eval()
+    env = NavEnv(data.graphs, data.features, max_steps=10)
+    episodes = data.splits["train"]
+    expert = rollout(model, env, episodes, data.tokenizer, mode="sample", expert_prob=1.0,
+                     generator=torch.Generator().manual_seed(3))
+    for ep, traj in zip(episodes, expert.trajectories):
+        walk = [t[0] for t in traj["trajectory"]]
+        assert walk[-1] in ep.goals, ep.instr_id              # the expert's every move, and its STOP
+        graph = data.graphs[ep.scan]                           # ... along a shortest path
+        assert sum(graph.distance(a, b) for a, b in zip(walk, walk[1:])) == pytest.approx(
+            graph.distance(walk[0], ep.goals[0]))
+    plain = rollout(model, env, episodes, data.tokenizer, mode="sample", generator=torch.Generator().manual_seed(3))
+    beta0 = rollout(model, env, episodes, data.tokenizer, mode="sample", expert_prob=0.0,
+                    generator=torch.Generator().manual_seed(3))
+    assert beta0.trajectories == plain.trajectories
+    assert [t["trajectory"] for t in plain.trajectories] != [t["trajectory"] for t in expert.trajectories]
+
+
 def test_expert_label_cost_is_minimal(tiny_root):
     from qad.data.graph import GraphStore
     from qad.env.expert import spl_expert_action

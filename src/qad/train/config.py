@@ -28,6 +28,7 @@ class TrainConfig:
     ml_weight: float = 0.2
     imitation_iters: int = 0              # dagger: the first N iterations are teacher forcing only (warm start)
     sample_temperature: float = 1.0       # dagger: act on softmax(logits / T); 0 = greedy (see docs/results.md)
+    dagger_expert_prob: float = 0.0       # dagger: each sampled step takes the expert's action instead (DAgger's beta)
     og_weight: float = 1.0                # object grounding loss at goal viewpoints (REVERIE/SOON)
     max_steps: int = 15
     val_every: int = 200

@@ -100,11 +100,13 @@ class _Track:
 def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = "argmax",
             expert: ExpertPolicy | None = None, followers=(), generator: torch.Generator | None = None,
             txt_embeds: torch.Tensor | None = None, attentions: bool = False,
-            temperature: float = 1.0) -> RolloutResult:
+            temperature: float = 1.0, expert_prob: float = 0.0) -> RolloutResult:
     """Run one batch of episodes to the end. Labels are expert actions as map-row indices (0 = STOP).
 
     ``temperature`` shapes the ``sample`` mode's action distribution (softmax of logits / T; 0 acts
-    greedily, still supervised by the expert at every visited state).
+    greedily, still supervised by the expert at every visited state). ``expert_prob`` (DAgger's beta) makes
+    each agent of a ``sample`` rollout take the expert's action instead of its own at each step with that
+    probability (drawn from ``generator``).
 
     ``txt_embeds`` ``[B,L,d]`` reuses the driver's instruction encoding (e.g. across the two rollouts
     of a DAgger iteration); by default it is computed here. ``attentions`` asks every model for its
@@ -143,6 +145,8 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
         else:
             choice = probs.argmax(-1).tolist()
         obj_labels = torch.full((B,), IGNORE, dtype=torch.long, device=device) if grounding else None
+        follow_expert = (torch.rand(B, generator=generator) < expert_prob).tolist() if mode == "sample" \
+            and expert_prob > 0 else [False] * B
         for b, a in enumerate(env.agents):
             if not active[b]:
                 continue
@@ -162,7 +166,7 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
                 row = 0 if target is None else rows.index(target) + 1 if target in rows else -1
                 # a visited or unmapped target (no frontier left) cannot be scored: no label there
                 labels[b] = row if row >= 0 and bool(out.fused_mask[b, row]) else IGNORE
-            if mode == "teacher":
+            if mode == "teacher" or follow_expert[b]:
                 targets[b] = target
             else:
                 k = choice[b]

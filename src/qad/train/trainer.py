@@ -214,6 +214,7 @@ def finetune_rollouts(trainer: "Trainer", batch: list[Episode], it: int, txt_emb
                                     followers=followers, generator=trainer.gen if sample else None,
                                     txt_embeds=txt_embeds, attentions=attentions,
                                     temperature=trainer.cfg.sample_temperature,
+                                    expert_prob=trainer.cfg.dagger_expert_prob if sample else 0.0,
                                     expert=ExpertPolicy(trainer.task.expert if sample else "path"))
 
 
