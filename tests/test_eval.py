@@ -84,29 +84,32 @@ def test_success_threshold_is_strict(make_graph):
     assert score_episode(graph, r2r_episode(["s", "g"]), ["s", "g"])["sr"] == 1.0
 
 
-@pytest.mark.parametrize("trajectory, kind, followed", [
-    (["n0", "n1", "n2", "n3"], "success", 4),                         # 3 moves and the stop
-    (["n0", "n1", "n2", "n3", "n2", "n1"], "passed the goal", 3),     # did not stop at n3; ends 4 m away
-    (["n0", "n0", "n1"], "stopped short", 1),                         # stopped at decision 2 (t = 1)
-    (["n0"], "stopped short", 0),
-    (["n0", "n1", "m"], "left the path", 1),
-    (["n0", "n1", "m", "n1", "n2", "n3"], "success", 1),              # a detour departs even if it comes back
+@pytest.mark.parametrize("trajectory, kind, followed, departure", [
+    (["n0", "n1", "n2", "n3"], "success", 4, None),                         # 3 moves and the stop
+    (["n0", "n1", "n2", "n3", "n2", "n1"], "passed the goal", 3, "no stop at the end"),   # ends 4 m away
+    (["n0", "n0", "n1"], "stopped short", 1, "stopped early"),              # stopped at decision 2 (t = 1)
+    (["n0"], "stopped short", 0, "stopped early"),
+    (["n0", "n1", "m"], "left the path", 1, "wrong move"),
+    (["n0", "n1", "m", "n1", "n2", "n3"], "success", 1, "wrong move"),      # a detour departs even if it returns
 ])
-def test_outcomes_by_hand(line, trajectory, kind, followed):
+def test_outcomes_by_hand(line, trajectory, kind, followed, departure):
     episode = r2r_episode(REFERENCE)
     result = outcome(line, episode, trajectory, score_episode(line, episode, trajectory))
-    assert result == {"outcome": kind, "followed": followed}
+    assert result == {"outcome": kind, "followed": followed, "departure": departure}
 
 
 def test_outcome_summary_counts_episodes_and_departures():
-    outcomes = [{"outcome": "success", "followed": 3}, {"outcome": "left the path", "followed": 0},
-                {"outcome": "left the path", "followed": 1}, {"outcome": "stopped short", "followed": 1}]
+    outcomes = [{"outcome": "success", "followed": 3, "departure": None},
+                {"outcome": "left the path", "followed": 0, "departure": "wrong move"},
+                {"outcome": "left the path", "followed": 1, "departure": "wrong move"},
+                {"outcome": "stopped short", "followed": 1, "departure": "stopped early"}]
     summary = summarize_outcomes(outcomes, [3, 3, 4, 2])
     assert summary["success"] == 25.0 and summary["left the path"] == 50.0 and summary["passed the goal"] == 0.0
     # decision 0: all 4 reached it, 1 departed; decision 1: 3 reached (the 2-viewpoint one stops here), 2 departed
     assert summary["departures"][0] == [4, 25.0]
     assert summary["departures"][1] == [3, pytest.approx(200 / 3)]
     assert summary["departures"][2] == [1, 0.0] and summary["departures"][3] == [0, 0.0]
+    assert summary["departure_kinds"] == {"wrong move": 50.0, "stopped early": 25.0, "no stop at the end": 0.0}
 
 
 def test_summarize_reports_rates_times_100():

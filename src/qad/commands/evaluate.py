@@ -39,8 +39,10 @@ def format_outcomes(outcomes: dict) -> str:
 
     kinds = ", ".join(f"{kind} {outcomes[kind]:.1f}" for kind in OUTCOMES)
     steps = "  ".join(f"{t + 1}: {rate:.1f} ({n})" for t, (n, rate) in enumerate(outcomes["departures"]) if n)
+    ways = ", ".join(f"{kind} {value:.1f}" for kind, value in outcomes["departure_kinds"].items())
     return (f"outcomes (% of episodes): {kinds}\n"
-            f"departures from the reference at decision t (% of the episodes that reached it): {steps}")
+            f"departures from the reference at decision t (% of the episodes that reached it): {steps}\n"
+            f"first departure (% of episodes): {ways}")
 
 
 def handler(args) -> int:

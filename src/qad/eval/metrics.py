@@ -135,6 +135,7 @@ def score_episode(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Seq
 
 
 OUTCOMES = ("success", "passed the goal", "stopped short", "left the path")
+DEPARTURES = ("wrong move", "stopped early", "no stop at the end")
 
 
 def outcome(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Sequence[str], scores: dict) -> dict:
@@ -144,7 +145,8 @@ def outcome(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Sequence[
     ``stopped short`` (it never left the reference path and ended before the goal); or ``left the path``.
     ``followed``: how many of the reference's decisions it made before its first departure, in
     ``0..len(path)``: ``len(path) - 1`` moves along the path, then stopping at its end (so ``len(path)`` means it
-    walked the reference exactly; stopping early or moving elsewhere at decision ``t`` gives ``t``)."""
+    walked the reference exactly; stopping early or moving elsewhere at decision ``t`` gives ``t``).
+    ``departure``: how it first left the reference, one of ``DEPARTURES`` (None if it never did)."""
     traj = _collapse(_indices(graph, trajectory_viewpoints)).tolist()
     reference = _indices(graph, episode.path).tolist()
     if scores["sr"]:
@@ -155,18 +157,24 @@ def outcome(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Sequence[
         kind = "stopped short"
     else:
         kind = "left the path"
-    followed = 0
-    while followed < len(reference) and followed < len(traj) and traj[followed] == reference[followed]:
-        followed += 1
-    # ``followed`` viewpoints agree; a trajectory that agrees everywhere and ends there also made the stop
-    followed = followed - 1 + (followed == len(reference) == len(traj))
-    return {"outcome": kind, "followed": max(0, followed)}
+    agree = 0
+    while agree < len(reference) and agree < len(traj) and traj[agree] == reference[agree]:
+        agree += 1
+    if agree == len(reference) == len(traj):
+        departure = None
+    elif agree == len(reference):
+        departure = "no stop at the end"
+    else:
+        departure = "stopped early" if agree == len(traj) else "wrong move"
+    # ``agree`` viewpoints agree; a trajectory that agrees everywhere and ends there also made the stop
+    return {"outcome": kind, "followed": max(0, agree - 1 + (departure is None)), "departure": departure}
 
 
 def summarize_outcomes(outcomes: Sequence[dict], lengths: Sequence[int]) -> dict:
-    """Percent of episodes per outcome (``OUTCOMES`` order), and ``departures``: for each decision ``t`` of the
+    """Percent of episodes per outcome (``OUTCOMES`` order); ``departures``: for each decision ``t`` of the
     reference, ``[episodes that reached it, percent of them that departed there]`` (``lengths``: the reference
-    paths' viewpoint counts, which are also their decision counts)."""
+    paths' viewpoint counts, which are also their decision counts); ``departure_kinds``: percent of episodes
+    per way of departing (``DEPARTURES``)."""
     out: dict = {kind: 100.0 * sum(o["outcome"] == kind for o in outcomes) / max(1, len(outcomes))
                  for kind in OUTCOMES}
     departures = []
@@ -174,6 +182,8 @@ def summarize_outcomes(outcomes: Sequence[dict], lengths: Sequence[int]) -> dict
         reached = [o["followed"] for o, n in zip(outcomes, lengths) if n > t and o["followed"] >= t]
         departures.append([len(reached), 100.0 * sum(f == t for f in reached) / max(1, len(reached))])
     out["departures"] = departures
+    out["departure_kinds"] = {kind: 100.0 * sum(o["departure"] == kind for o in outcomes) / max(1, len(outcomes))
+                              for kind in DEPARTURES}
     return out
 
 
