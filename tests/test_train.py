@@ -86,40 +86,37 @@ def test_dagger_labels_follow_the_shortest_path_rule(data):
     assert checked >= len(episodes)
 
 
-def test_greedy_dagger_acts_like_inference_and_still_gets_labels(data):
+def _walks(data, max_steps: int = 6, **kwargs):
+    """Rollouts of the untrained tiny model on the training split: ``(episodes, result, walks)``."""
     model = tiny_model().eval()
-    env = NavEnv(data.graphs, data.features, max_steps=6)
     episodes = data.splits["train"]
-    greedy = rollout(model, env, episodes, data.tokenizer, mode="sample", temperature=0.0,
-                     generator=torch.Generator().manual_seed(3))
-    walks = [[t[0] for t in traj["trajectory"]] for traj in greedy.trajectories]
-    inference = rollout(model, env, episodes, data.tokenizer, mode="argmax")
+    if kwargs.get("mode", "sample") == "sample":
+        kwargs.setdefault("generator", torch.Generator().manual_seed(3))
+    result = rollout(model, NavEnv(data.graphs, data.features, max_steps=max_steps), episodes, data.tokenizer,
+                     **{"mode": "sample", **kwargs})
+    return episodes, result, [[t[0] for t in traj["trajectory"]] for traj in result.trajectories]
+
+
+def test_greedy_dagger_acts_like_inference_and_still_gets_labels(data):
+    _, greedy, walks = _walks(data, temperature=0.0)
+    _, _, inference = _walks(data, mode="argmax")
     # the same moves as inference until inference's end-of-episode fallback walk
-    for walk, traj in zip(walks, inference.trajectories):
-        assert [t[0] for t in traj["trajectory"]][: len(walk)] == walk
+    for walk, inferred in zip(walks, inference):
+        assert inferred[: len(walk)] == walk
     assert any(int(label) >= 0 for step in greedy.steps for label in step.labels)
-    hot = rollout(model, env, episodes, data.tokenizer, mode="sample", temperature=50.0,
-                  generator=torch.Generator().manual_seed(3))
-    assert [[t[0] for t in traj["trajectory"]] for traj in hot.trajectories] != walks
+    assert _walks(data, temperature=50.0)[2] != walks
 
 
 def test_dagger_beta_one_walks_the_expert_and_zero_is_plain_sampling(data):
-    model = tiny_model().eval()
-    env = NavEnv(data.graphs, data.features, max_steps=10)
-    episodes = data.splits["train"]
-    expert = rollout(model, env, episodes, data.tokenizer, mode="sample", expert_prob=1.0,
-                     generator=torch.Generator().manual_seed(3))
-    for ep, traj in zip(episodes, expert.trajectories):
-        walk = [t[0] for t in traj["trajectory"]]
+    episodes, _, expert = _walks(data, max_steps=10, expert_prob=1.0)
+    for ep, walk in zip(episodes, expert):
         assert walk[-1] in ep.goals, ep.instr_id              # the expert's every move, and its STOP
         graph = data.graphs[ep.scan]                           # ... along a shortest path
         assert sum(graph.distance(a, b) for a, b in zip(walk, walk[1:])) == pytest.approx(
             graph.distance(walk[0], ep.goals[0]))
-    plain = rollout(model, env, episodes, data.tokenizer, mode="sample", generator=torch.Generator().manual_seed(3))
-    beta0 = rollout(model, env, episodes, data.tokenizer, mode="sample", expert_prob=0.0,
-                    generator=torch.Generator().manual_seed(3))
-    assert beta0.trajectories == plain.trajectories
-    assert [t["trajectory"] for t in plain.trajectories] != [t["trajectory"] for t in expert.trajectories]
+    _, plain, plain_walks = _walks(data, max_steps=10)
+    assert _walks(data, max_steps=10, expert_prob=0.0)[1].trajectories == plain.trajectories
+    assert plain_walks != expert
 
 
 def test_expert_label_cost_is_minimal(tiny_root):
