@@ -227,10 +227,10 @@ def test_weight_average_is_what_validation_sees_and_best_keeps(data, tmp_path):
     shadows = []
     update = trainer.ema.update
 
-    def recording(model, step):
+    def recording(step):
         before = {k: v.clone() for k, v in trainer.ema.shadow.items()}
-        update(model, step)
-        shadows.append((before, {k: v.detach().clone() for k, v in model.state_dict().items()}, step))
+        update(step)
+        shadows.append((before, {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}, step))
 
     trainer.ema.update = recording
     trainer.train()

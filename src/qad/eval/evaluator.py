@@ -113,7 +113,7 @@ def check_trajectory(graph: ScanGraph, episode: Episode, pred: Prediction) -> No
 def evaluate(graphs: Mapping[str, ScanGraph], episodes: list[Episode],
              predictions: Mapping[str, Prediction] | str | os.PathLike, only_present: bool = False) -> dict:
     """Score predictions: ``{"summary": {...}, "outcomes": {...}, "per_episode": [{"instr_id", metrics...,
-    "outcome", "followed"}]}`` (``metrics.outcome``).
+    "outcome", "followed", "departure"}]}`` (``metrics.outcome``).
 
     ``graphs`` is a GraphStore or ``{scan: ScanGraph}``; ``predictions`` a ``load_predictions``
     result or a file path. Every episode needs a prediction unless ``only_present``.

@@ -175,15 +175,16 @@ def summarize_outcomes(outcomes: Sequence[dict], lengths: Sequence[int]) -> dict
     reference, ``[episodes that reached it, percent of them that departed there]`` (``lengths``: the reference
     paths' viewpoint counts, which are also their decision counts); ``departure_kinds``: percent of episodes
     per way of departing (``DEPARTURES``)."""
-    out: dict = {kind: 100.0 * sum(o["outcome"] == kind for o in outcomes) / max(1, len(outcomes))
-                 for kind in OUTCOMES}
+    def percent(key: str, kind) -> float:
+        return 100.0 * sum(o[key] == kind for o in outcomes) / max(1, len(outcomes))
+
+    out: dict = {kind: percent("outcome", kind) for kind in OUTCOMES}
     departures = []
     for t in range(max(lengths, default=0)):
         reached = [o["followed"] for o, n in zip(outcomes, lengths) if n > t and o["followed"] >= t]
         departures.append([len(reached), 100.0 * sum(f == t for f in reached) / max(1, len(reached))])
     out["departures"] = departures
-    out["departure_kinds"] = {kind: 100.0 * sum(o["departure"] == kind for o in outcomes) / max(1, len(outcomes))
-                              for kind in DEPARTURES}
+    out["departure_kinds"] = {kind: percent("departure", kind) for kind in DEPARTURES}
     return out
 
 

@@ -91,13 +91,13 @@ class WeightAverage:
             raise ConfigError(f"ema_decay must lie in (0, 1), got {decay}")
         self.decay = decay
         self.shadow = {k: v.detach().float().clone() for k, v in model.state_dict().items() if v.is_floating_point()}
+        live = model.state_dict(keep_vars=True)   # the model's own tensors: updated in place, also by load_state_dict
+        self._live = [live[k] for k in self.shadow]
 
-    def update(self, model: torch.nn.Module, step: int) -> None:
+    def update(self, step: int) -> None:
         weight = 1.0 - min(self.decay, (1 + step) / (10 + step))
-        current = model.state_dict()
         with torch.no_grad():
-            torch._foreach_lerp_(list(self.shadow.values()), [current[k].detach().float() for k in self.shadow],
-                                 weight)
+            torch._foreach_lerp_(list(self.shadow.values()), [t.detach().float() for t in self._live], weight)
 
     @contextlib.contextmanager
     def applied(self, model: torch.nn.Module):
@@ -298,7 +298,7 @@ class Trainer:
             self.scheduler.step()
             self.iter += 1
             if self.ema is not None:
-                self.ema.update(self.model, self.iter)
+                self.ema.update(self.iter)
             logs = dict(logs, loss=float(loss.detach()) if torch.is_tensor(loss) else float(loss), lr=self.scheduler.get_last_lr()[0])
             if bar is not None:
                 bar.update(1)
