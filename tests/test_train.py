@@ -12,6 +12,7 @@ import torch
 from safetensors.torch import load_file
 
 from qad.env import NavEnv
+from qad.errors import ConfigError
 from qad.models import Navigator, get_config
 from qad.train.config import TrainConfig
 from qad.train.pretrain import PrefixStates, mask_tokens
@@ -84,6 +85,43 @@ def test_dagger_labels_follow_the_shortest_path_rule(data):
             assert cost(step.nodes[b][label - 1]) == pytest.approx(min(cost(n) for n in frontier))
             checked += 1
     assert checked >= len(episodes)
+
+
+def test_progress_labels_run_from_zero_at_the_start_to_one_at_the_goal(data):
+    episodes = data.splits["train"][6:9]                     # path a0 a1 a2 a3
+    graph = data.graphs["scanA"]
+    res = rollout(tiny_model().eval(), NavEnv(data.graphs, data.features, max_steps=6), episodes, data.tokenizer,
+                  mode="teacher")
+    goal, start = graph.idx("a3"), graph.idx("a0")
+    for step in res.steps:
+        for b in range(len(episodes)):
+            if bool(step.active[b]):
+                want = 1 - graph.dist[step.current[b], goal] / graph.dist[start, goal]
+                assert float(step.progress[b]) == pytest.approx(want), (step.current[b], b)
+    along = [float(step.progress[0]) for step in res.steps if bool(step.active[0])]
+    assert len(along) == 4 and along[0] == 0.0 and along[-1] == pytest.approx(1.0) and along == sorted(along)
+
+
+def test_the_progress_monitor_learns_and_joins_the_loss(data, tmp_path):
+    from qad.train.rollout import progress_loss
+
+    seed_everything(0)
+    model = tiny_model(dropout=0.0, feat_dropout=0.0)
+    trainer = Trainer(model, _config(iters=30, progress_weight=1.0), data, tmp_path / "run", progress=False)
+    monitor = trainer.extra_modules["progress"]
+    batch = data.splits["train"][:6]
+    with torch.no_grad():
+        res = rollout(model.eval(), trainer.env, batch, data.tokenizer, "teacher")
+        before, plain = float(progress_loss(res, monitor, 6)), float(imitation_loss(res, 6))
+        loss, _ = trainer.finetune_step(batch, 0)
+    assert float(loss) == pytest.approx(plain + before, rel=1e-4)   # teacher forcing + 1.0 x progress
+    trainer.train()
+    with torch.no_grad():
+        after = float(progress_loss(rollout(model.eval(), trainer.env, batch, data.tokenizer, "teacher"), monitor, 6))
+    assert after < 0.5 * before
+    with pytest.raises(ConfigError, match="progress"):
+        Trainer(tiny_model(interaction="dense", cross_layers=1), _config(progress_weight=1.0), data,
+                tmp_path / "dense", progress=False)
 
 
 def _walks(data, max_steps: int = 6, **kwargs):
@@ -177,10 +215,9 @@ class _Interrupted(Exception):
     pass
 
 
-@pytest.mark.parametrize("ema_decay", [0.0, 0.9])
-def test_resume_reaches_the_same_weights(data, tmp_path, ema_decay):
-    cfg = _config(iters=6, checkpoint_every=3, train_alg="dagger", val_every=3, val_max_episodes=2,
-                  ema_decay=ema_decay)
+@pytest.mark.parametrize("options", [{}, {"ema_decay": 0.9}, {"progress_weight": 1.0}])
+def test_resume_reaches_the_same_weights(data, tmp_path, options):
+    cfg = _config(iters=6, checkpoint_every=3, train_alg="dagger", val_every=3, val_max_episodes=2, **options)
 
     seed_everything(0)
     full = Trainer(tiny_model(), cfg, data, tmp_path / "full", progress=False)
@@ -209,6 +246,8 @@ def test_resume_reaches_the_same_weights(data, tmp_path, ema_decay):
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
+    assert torch.equal(torch.cat([p.flatten() for p in full.extra_modules.parameters()] or [torch.zeros(0)]),
+                       torch.cat([p.flatten() for p in resumed.extra_modules.parameters()] or [torch.zeros(0)]))
     for name in ("best/model.safetensors", "best/trainer_state.json"):   # validated on the same (averaged) weights
         assert (tmp_path / "full" / name).read_bytes() == (tmp_path / "part" / name).read_bytes(), name
     # nothing resumes from best/ or a finished last/: they leave the optimizer's moments out

@@ -30,6 +30,7 @@ class TrainConfig:
     sample_temperature: float = 1.0       # dagger: act on softmax(logits / T); 0 = greedy (see docs/results.md)
     dagger_expert_prob: float = 0.0       # dagger: each sampled step takes the expert's action instead (DAgger's beta)
     og_weight: float = 1.0                # object grounding loss at goal viewpoints (REVERIE/SOON)
+    progress_weight: float = 0.0          # > 0: progress monitor, the state regresses the progress to the goal
     max_steps: int = 15
     val_every: int = 200
     val_splits: tuple[str, ...] = ("val_seen", "val_unseen")

@@ -34,6 +34,7 @@ class StepRecord:
     nodes: list[list[int]]     # per agent, the graph node of map rows 1..
     current: list[int]         # per agent, the graph node it stood on
     obj_labels: torch.Tensor | None = None   # [B] token index of the target object at a goal, else IGNORE
+    progress: torch.Tensor | None = None     # [B] 1 - d(here, goal) / d(start, goal) in [0, 1]; NaN: no goal
 
 
 @dataclass
@@ -129,6 +130,9 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
     result = RolloutResult(trajectories=[])
     B = len(episodes)
     grounding = env.objects is not None
+    goal_rows = [[a.graph.index[g] for g in a.episode.goals] for a in env.agents]
+    start_dist = [float(a.graph.dist[a.node, rows].min()) if rows else float("nan")
+                  for a, rows in zip(env.agents, goal_rows)]
     node_objects: list[dict[int, str]] = [{} for _ in range(B)]   # best object seen at each node
     while not env.all_done:
         active = [not a.done for a in env.agents]
@@ -145,6 +149,7 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
         else:
             choice = probs.argmax(-1).tolist()
         obj_labels = torch.full((B,), IGNORE, dtype=torch.long, device=device) if grounding else None
+        progress = torch.full((B,), float("nan"), device=device)
         follow_expert = (torch.rand(B, generator=generator) < expert_prob).tolist() if mode == "sample" \
             and expert_prob > 0 else [False] * B
         for b, a in enumerate(env.agents):
@@ -160,6 +165,9 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
                     if ep.obj_id is not None and a.graph.viewpoints[a.node] in ep.goals and ep.obj_id in ids:
                         obj_labels[b] = first + ids.index(ep.obj_id)
             track.maps[b].stop_probs[a.node] = float(probs[b, 0])
+            if goal_rows[b]:
+                left = float(a.graph.dist[a.node, goal_rows[b]].min())
+                progress[b] = 1.0 if start_dist[b] == 0 else min(1.0, max(0.0, 1.0 - left / start_dist[b]))
             if expert is not None:
                 history = [a.graph.index[t[0]] for t in a.trajectory] if expert.kind == "ndtw" else None
                 target = expert(a.graph, a.episode, a.node, a.step, track.maps[b].frontier(), history)
@@ -172,7 +180,7 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
                 k = choice[b]
                 targets[b] = None if k == 0 else rows[k - 1]
         result.steps.append(StepRecord(out, f_outs, labels, torch.tensor(active, device=device), gb.nodes,
-                                       [a.node for a in env.agents], obj_labels))
+                                       [a.node for a in env.agents], obj_labels, progress))
         obs = env.step(targets)
     for b, a in enumerate(env.agents):
         if mode == "argmax" and not a.stopped:
@@ -193,6 +201,33 @@ def imitation_loss(result: RolloutResult, batch_size: int) -> torch.Tensor:
     for step in result.steps:
         loss = F.cross_entropy(step.outputs.fused_logits.float(), step.labels, ignore_index=IGNORE, reduction="sum")
         total = loss if total is None else total + loss
+    return total / batch_size
+
+
+class ProgressMonitor(torch.nn.Module):
+    """The progress monitor of Ma et al. (2019): the step's state ``[B,K,d]`` (mean over its K slots)
+    -> predicted progress to the goal ``[B]`` in (0, 1). A training-only auxiliary head: it shapes the
+    state to track how much of the route (and so of the instruction) is done."""
+
+    def __init__(self, d_model: int):
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Linear(d_model, d_model), torch.nn.GELU(), torch.nn.Linear(d_model, 1))
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.net(state.float().mean(1)).squeeze(-1))
+
+
+def progress_loss(result: RolloutResult, monitor: ProgressMonitor, batch_size: int) -> torch.Tensor:
+    """Squared error of the monitor's progress at every step of the active agents with a goal, summed
+    over steps, per episode."""
+    total = torch.zeros(())
+    for step in result.steps:
+        if step.outputs.state is None:
+            raise ValueError("the progress monitor reads the aligned state, which this model variant has not")
+        valid = step.active & ~torch.isnan(step.progress)
+        if valid.any():
+            pred = monitor(step.outputs.state)
+            total = total + ((pred - step.progress.nan_to_num()) ** 2 * valid).sum()
     return total / batch_size
 
 

@@ -73,7 +73,7 @@ def distill_step_factory(teacher):
             txt = model.encode_text(*encode_instructions(batch, trainer.data.tokenizer, trainer.device))
             magic = cfg.distill_method == "magic"
             for mode, weight, res in finetune_rollouts(trainer, batch, it, txt, followers=[teacher], attentions=magic):
-                own = own_loss(res, len(batch), trainer.world, cfg.og_weight)
+                own = own_loss(trainer, res, len(batch))
                 if magic:
                     attn, feat, logit = magic_terms([(s.outputs, s.active) for s in res.steps],
                                                     [(s.follower_outputs[0], s.active) for s in res.steps], proj)

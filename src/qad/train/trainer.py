@@ -29,7 +29,7 @@ from ..errors import ConfigError
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .distributed import average_gradients, barrier, gather_lists, init_from_env, shard
-from .rollout import encode_instructions, grounding_loss, imitation_loss, rollout
+from .rollout import ProgressMonitor, encode_instructions, grounding_loss, imitation_loss, progress_loss, rollout
 from .tasks import get_task
 
 
@@ -218,10 +218,15 @@ def finetune_rollouts(trainer: "Trainer", batch: list[Episode], it: int, txt_emb
                                     expert=ExpertPolicy(trainer.task.expert if sample else "path"))
 
 
-def own_loss(res, local_batch: int, world: int, og_weight: float) -> torch.Tensor:
-    """The model's own imitation + grounding loss of one rollout, per episode of the global batch."""
+def own_loss(trainer: "Trainer", res, local_batch: int) -> torch.Tensor:
+    """The model's own imitation + grounding (+ progress monitor) loss of one rollout, per episode of the
+    global batch."""
+    cfg, world = trainer.cfg, trainer.world
     n = local_batch * world
-    return (imitation_loss(res, n) + og_weight * grounding_loss(res, n)) * world
+    loss = imitation_loss(res, n) + cfg.og_weight * grounding_loss(res, n)
+    if cfg.progress_weight:
+        loss = loss + cfg.progress_weight * progress_loss(res, trainer.extra_modules["progress"], n)
+    return loss * world
 
 
 StepFn = Callable[[list[Episode], int], tuple[torch.Tensor, dict]]
@@ -235,6 +240,11 @@ class Trainer:
                  extra_modules: dict[str, torch.nn.Module] | None = None):
         self.model, self.cfg, self.data, self.device = model, cfg, data, device
         self.extra_modules = torch.nn.ModuleDict(extra_modules or {})
+        if cfg.progress_weight and "progress" not in self.extra_modules:
+            if model.config.interaction == "dense":
+                raise ConfigError("progress_weight: the progress monitor reads the aligned state, which the dense "
+                                  "variant has not")
+            self.extra_modules["progress"] = ProgressMonitor(model.config.hidden_size).to(device)
         self.out = Path(out_dir)
         self.rank, self.world = init_from_env(device)
         self.task = get_task(cfg.dataset)
@@ -263,7 +273,7 @@ class Trainer:
         loss, logs = 0.0, {}
         txt = self.model.encode_text(*encode_instructions(batch, self.data.tokenizer, self.device))
         for mode, weight, res in finetune_rollouts(self, batch, it, txt):
-            own = own_loss(res, len(batch), self.world, self.cfg.og_weight)
+            own = own_loss(self, res, len(batch))
             loss = loss + weight * own
             logs[f"loss_{mode}"] = float(own.detach())
         return loss, logs
