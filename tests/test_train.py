@@ -113,8 +113,9 @@ def test_the_progress_monitor_learns_and_joins_the_loss(data, tmp_path):
     with torch.no_grad():
         res = rollout(model.eval(), trainer.env, batch, data.tokenizer, "teacher")
         before, plain = float(progress_loss(res, monitor, 6)), float(imitation_loss(res, 6))
-        loss, _ = trainer.finetune_step(batch, 0)
+        loss, logs = trainer.finetune_step(batch, 0)
     assert float(loss) == pytest.approx(plain + before, rel=1e-4)   # teacher forcing + 1.0 x progress
+    assert logs["loss_teacher"] == pytest.approx(plain, rel=1e-4) and logs["progress_teacher"] == pytest.approx(before)
     trainer.train()
     with torch.no_grad():
         after = float(progress_loss(rollout(model.eval(), trainer.env, batch, data.tokenizer, "teacher"), monitor, 6))

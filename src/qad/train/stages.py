@@ -73,13 +73,13 @@ def distill_step_factory(teacher):
             txt = model.encode_text(*encode_instructions(batch, trainer.data.tokenizer, trainer.device))
             magic = cfg.distill_method == "magic"
             for mode, weight, res in finetune_rollouts(trainer, batch, it, txt, followers=[teacher], attentions=magic):
-                own = own_loss(trainer, res, len(batch))
+                own = own_loss(trainer, res, len(batch), mode, logs)
                 if magic:
                     attn, feat, logit = magic_terms([(s.outputs, s.active) for s in res.steps],
                                                     [(s.follower_outputs[0], s.active) for s in res.steps], proj)
                     ld = (attn.sum() + feat.sum() + logit.sum()) / n * trainer.world
                     loss = loss + weight * (own + cfg.distill_weight * ld)
-                    logs.update({f"loss_{mode}": float(own.detach()), f"magic_{mode}": float(ld.detach())})
+                    logs[f"magic_{mode}"] = float(ld.detach())
                     continue
                 ntd, kl = distillation_terms([(s.outputs, s.active) for s in res.steps],
                                              [(s.follower_outputs[0], s.active) for s in res.steps],
@@ -89,8 +89,7 @@ def distill_step_factory(teacher):
                 kl = kl.sum() / n * trainer.world
                 ld = cfg.distill_alpha * ntd * cfg.use_ntd + (1 - cfg.distill_alpha) * kl * cfg.use_kl
                 loss = loss + weight * (own + cfg.distill_weight * ld)
-                logs.update({f"loss_{mode}": float(own.detach()), f"ntd_{mode}": float(ntd.detach()),
-                             f"kl_{mode}": float(kl.detach())})
+                logs.update({f"ntd_{mode}": float(ntd.detach()), f"kl_{mode}": float(kl.detach())})
             return loss, logs
         return step
     return factory

@@ -218,14 +218,18 @@ def finetune_rollouts(trainer: "Trainer", batch: list[Episode], it: int, txt_emb
                                     expert=ExpertPolicy(trainer.task.expert if sample else "path"))
 
 
-def own_loss(trainer: "Trainer", res, local_batch: int) -> torch.Tensor:
+def own_loss(trainer: "Trainer", res, local_batch: int, mode: str, logs: dict) -> torch.Tensor:
     """The model's own imitation + grounding (+ progress monitor) loss of one rollout, per episode of the
-    global batch."""
+    global batch; ``logs`` gets ``loss_<mode>`` (imitation + grounding) and ``progress_<mode>`` (the monitor's
+    unweighted error)."""
     cfg, world = trainer.cfg, trainer.world
     n = local_batch * world
     loss = imitation_loss(res, n) + cfg.og_weight * grounding_loss(res, n)
+    logs[f"loss_{mode}"] = float(loss.detach()) * world
     if cfg.progress_weight:
-        loss = loss + cfg.progress_weight * progress_loss(res, trainer.extra_modules["progress"], n)
+        progress = progress_loss(res, trainer.extra_modules["progress"], n)
+        logs[f"progress_{mode}"] = float(progress.detach()) * world
+        loss = loss + cfg.progress_weight * progress
     return loss * world
 
 
@@ -273,9 +277,7 @@ class Trainer:
         loss, logs = 0.0, {}
         txt = self.model.encode_text(*encode_instructions(batch, self.data.tokenizer, self.device))
         for mode, weight, res in finetune_rollouts(self, batch, it, txt):
-            own = own_loss(self, res, len(batch))
-            loss = loss + weight * own
-            logs[f"loss_{mode}"] = float(own.detach())
+            loss = loss + weight * own_loss(self, res, len(batch), mode, logs)
         return loss, logs
 
     # ----------------------------------------------------------------- loop
