@@ -82,3 +82,30 @@ def test_world_goal_and_fidelity_tasks_train_distill_and_evaluate(tmp_path, data
     assert metrics <= set(summary) and summary["num_episodes"] > 0
     records = json.loads(preds.read_text())
     assert all(("pred_objid" in r) == (dataset == "soon") for r in records)
+
+
+def test_predict_a_seeded_sample_of_a_split_and_score_only_it(tiny_root, tmp_path, capsys):
+    from qad.cli import main
+    from qad.models import get_config
+    from test_train import TINY_MODEL
+
+    tiny = tmp_path / "tiny.json"
+    tiny.write_text(get_config("student", **TINY_MODEL).to_json())
+    run = tmp_path / "run"
+    assert main(["train", "--data-root", str(tiny_root), "--config", str(tiny), "--iters", "1", "--batch-size", "2",
+                 "--val-every", "0", "--no-progress", "--out", str(run)]) == 0
+    ids = {}
+    for name, seed in (("a", "0"), ("b", "0"), ("c", "1")):
+        out = tmp_path / f"{name}.json"
+        assert main(["predict", "--run", str(run), "--data-root", str(tiny_root), "--split", "val_unseen",
+                     "--sample", "2", "--seed", seed, "--out", str(out)]) == 0
+        ids[name] = [r["instr_id"] for r in json.loads(out.read_text())]
+    every = {f"{path}_{k}" for path in (5, 6, 7) for k in range(3)}       # val_unseen: 3 paths x 3 instructions
+    assert len(set(ids["a"])) == 2 and ids["a"] == ids["b"] and set(ids["a"]) | set(ids["c"]) <= every
+    assert ids["a"] != ids["c"]                                             # another seed, another draw
+    assert main(["evaluate", "--data-root", str(tiny_root), "--split", "val_unseen", "--only-present",
+                 "--preds", str(tmp_path / "a.json")]) == 0
+    assert "2 episodes" in capsys.readouterr().out
+    assert main(["predict", "--run", str(run), "--data-root", str(tiny_root), "--split", "val_unseen",
+                 "--sample", "10", "--out", str(tmp_path / "d.json")]) == 2
+    assert not (tmp_path / "d.json").exists()

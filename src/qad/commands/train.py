@@ -43,6 +43,10 @@ def register(sub) -> None:
     q.add_argument("--out", required=True, metavar="FILE")
     q.add_argument("--checkpoint", default="best", help="checkpoint folder inside the run (default best)")
     q.add_argument("--device", default="cpu")
+    q.add_argument("--sample", type=int, default=None, metavar="N",
+                   help="only N episodes of the split, drawn at random with --seed (score them with "
+                   "`qad evaluate --only-present`)")
+    q.add_argument("--seed", type=int, default=0, help="seed of --sample (default 0)")
     q.add_argument("--onnx", default=None, metavar="EXPORT_DIR",
                    help="drive the agent with an ONNX export of the run (`qad export onnx`, FP32 or --int8) in "
                    "onnxruntime instead of the PyTorch checkpoint")

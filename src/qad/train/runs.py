@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from ..errors import ConfigError
@@ -154,6 +155,12 @@ def predict_from_args(args) -> int:
     else:
         model = load_run_model(run, args.checkpoint, args.device)
     data = load_data(data_root, cfg.dataset, [args.split], blind=cfg.blind)
+    if getattr(args, "sample", None) is not None:
+        episodes = data.splits[args.split]
+        if not 0 < args.sample <= len(episodes):
+            raise ConfigError(f"--sample {args.sample}: the {args.split} split has {len(episodes)} episodes")
+        keep = np.sort(np.random.default_rng(args.seed).choice(len(episodes), args.sample, replace=False))
+        data.splits[args.split] = [episodes[i] for i in keep]
     summary, _, preds = evaluate_split(model, data, args.split, max_steps=cfg.max_steps)
     write_predictions(args.out, preds)
     line = f"wrote {len(preds)} predictions to {args.out}"
