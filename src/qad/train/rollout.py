@@ -149,7 +149,7 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
         else:
             choice = probs.argmax(-1).tolist()
         obj_labels = torch.full((B,), IGNORE, dtype=torch.long, device=device) if grounding else None
-        progress = torch.full((B,), float("nan"), device=device)
+        progress = [float("nan")] * B
         follow_expert = (torch.rand(B, generator=generator) < expert_prob).tolist() if mode == "sample" \
             and expert_prob > 0 else [False] * B
         for b, a in enumerate(env.agents):
@@ -180,7 +180,8 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
                 k = choice[b]
                 targets[b] = None if k == 0 else rows[k - 1]
         result.steps.append(StepRecord(out, f_outs, labels, torch.tensor(active, device=device), gb.nodes,
-                                       [a.node for a in env.agents], obj_labels, progress))
+                                       [a.node for a in env.agents], obj_labels,
+                                       torch.tensor(progress, device=device)))
         obs = env.step(targets)
     for b, a in enumerate(env.agents):
         if mode == "argmax" and not a.stopped:
