@@ -16,7 +16,7 @@ from qad.errors import ConfigError
 from qad.models import Navigator, get_config
 from qad.train.config import TrainConfig
 from qad.train.pretrain import PrefixStates, mask_tokens
-from qad.train.rollout import encode_instructions, imitation_loss, rollout
+from qad.train.rollout import encode_instructions, imitation_loss, progress_labels, rollout
 from qad.train.trainer import Trainer, finetune_modes, load_data, seed_everything
 
 TINY_MODEL = dict(hidden_size=32, num_heads=2, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1,
@@ -97,8 +97,8 @@ def test_progress_labels_run_from_zero_at_the_start_to_one_at_the_goal(data):
         for b in range(len(episodes)):
             if bool(step.active[b]):
                 want = 1 - graph.dist[step.current[b], goal] / graph.dist[start, goal]
-                assert float(step.progress[b]) == pytest.approx(want), (step.current[b], b)
-    along = [float(step.progress[0]) for step in res.steps if bool(step.active[0])]
+                assert float(progress_labels(res, step)[b]) == pytest.approx(want), (step.current[b], b)
+    along = [float(progress_labels(res, step)[0]) for step in res.steps if bool(step.active[0])]
     assert len(along) == 4 and along[0] == 0.0 and along[-1] == pytest.approx(1.0) and along == sorted(along)
 
 

@@ -34,7 +34,6 @@ class StepRecord:
     nodes: list[list[int]]     # per agent, the graph node of map rows 1..
     current: list[int]         # per agent, the graph node it stood on
     obj_labels: torch.Tensor | None = None   # [B] token index of the target object at a goal, else IGNORE
-    progress: torch.Tensor | None = None     # [B] 1 - d(here, goal) / d(start, goal) in [0, 1]; NaN: no goal
 
 
 @dataclass
@@ -42,6 +41,7 @@ class RolloutResult:
     trajectories: list[dict]
     steps: list[StepRecord] = field(default_factory=list)
     stop_nodes: list[str] = field(default_factory=list)
+    goal_dists: list = field(default_factory=list)   # per agent: [N] metres from each node to its nearest goal, or None
 
 
 def encode_instructions(episodes: list[Episode], tokenizer, device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -130,9 +130,8 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
     result = RolloutResult(trajectories=[])
     B = len(episodes)
     grounding = env.objects is not None
-    goal_rows = [[a.graph.index[g] for g in a.episode.goals] for a in env.agents]
-    start_dist = [float(a.graph.dist[a.node, rows].min()) if rows else float("nan")
-                  for a, rows in zip(env.agents, goal_rows)]
+    result.goal_dists = [a.graph.dist[:, [a.graph.index[g] for g in a.episode.goals]].min(1) if a.episode.goals
+                         else None for a in env.agents]
     node_objects: list[dict[int, str]] = [{} for _ in range(B)]   # best object seen at each node
     while not env.all_done:
         active = [not a.done for a in env.agents]
@@ -149,7 +148,6 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
         else:
             choice = probs.argmax(-1).tolist()
         obj_labels = torch.full((B,), IGNORE, dtype=torch.long, device=device) if grounding else None
-        progress = [float("nan")] * B
         follow_expert = (torch.rand(B, generator=generator) < expert_prob).tolist() if mode == "sample" \
             and expert_prob > 0 else [False] * B
         for b, a in enumerate(env.agents):
@@ -165,9 +163,6 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
                     if ep.obj_id is not None and a.graph.viewpoints[a.node] in ep.goals and ep.obj_id in ids:
                         obj_labels[b] = first + ids.index(ep.obj_id)
             track.maps[b].stop_probs[a.node] = float(probs[b, 0])
-            if goal_rows[b]:
-                left = float(a.graph.dist[a.node, goal_rows[b]].min())
-                progress[b] = 1.0 if start_dist[b] == 0 else min(1.0, max(0.0, 1.0 - left / start_dist[b]))
             if expert is not None:
                 history = [a.graph.index[t[0]] for t in a.trajectory] if expert.kind == "ndtw" else None
                 target = expert(a.graph, a.episode, a.node, a.step, track.maps[b].frontier(), history)
@@ -180,8 +175,7 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
                 k = choice[b]
                 targets[b] = None if k == 0 else rows[k - 1]
         result.steps.append(StepRecord(out, f_outs, labels, torch.tensor(active, device=device), gb.nodes,
-                                       [a.node for a in env.agents], obj_labels,
-                                       torch.tensor(progress, device=device)))
+                                       [a.node for a in env.agents], obj_labels))
         obs = env.step(targets)
     for b, a in enumerate(env.agents):
         if mode == "argmax" and not a.stopped:
@@ -218,17 +212,25 @@ class ProgressMonitor(torch.nn.Module):
         return torch.sigmoid(self.net(state.float().mean(1)).squeeze(-1))
 
 
+def progress_labels(result: RolloutResult, step: StepRecord) -> torch.Tensor:
+    """``[B]`` progress of each agent at ``step``: ``1 - d(here, goal) / d(start, goal)`` clipped to [0, 1]
+    (1 at a start that is a goal); NaN for an agent without a goal."""
+    start = result.steps[0].current
+    out = [float("nan") if d is None else 1.0 if d[s] == 0 else min(1.0, max(0.0, 1.0 - d[c] / d[s]))
+           for d, s, c in zip(result.goal_dists, start, step.current)]
+    return torch.tensor(out, device=step.active.device)
+
+
 def progress_loss(result: RolloutResult, monitor: ProgressMonitor, batch_size: int) -> torch.Tensor:
     """Squared error of the monitor's progress at every step of the active agents with a goal, summed
     over steps, per episode."""
     total = torch.zeros(())
     for step in result.steps:
-        if step.outputs.state is None:
-            raise ValueError("the progress monitor reads the aligned state, which this model variant has not")
-        valid = step.active & ~torch.isnan(step.progress)
+        labels = progress_labels(result, step)
+        valid = step.active & ~torch.isnan(labels)
         if valid.any():
             pred = monitor(step.outputs.state)
-            total = total + ((pred - step.progress.nan_to_num()) ** 2 * valid).sum()
+            total = total + ((pred - labels.nan_to_num()) ** 2 * valid).sum()
     return total / batch_size
 
 
