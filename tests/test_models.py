@@ -324,6 +324,32 @@ def test_pretrained_minilm_text_encoder():
     assert not torch.equal(model.text.word_embeddings.weight, scratch.text.word_embeddings.weight)
 
 
+def test_slot_pooled_state_scores_bound_the_mean_and_match_it_for_equal_slots(tiny_bert):
+    """``state_pooling="slots"``: each token's score is the log-mean-exp of its per-slot bilinear scores, so
+    at least the mean-pooled score (equal only when the slots agree); padding slots do not count."""
+    torch.manual_seed(0)
+    model = Navigator(tiny_config(tiny_bert)).eval()
+    slots = Navigator(tiny_config(tiny_bert, state_pooling="slots")).eval()
+    slots.load_state_dict(model.state_dict())
+    gen = torch.Generator().manual_seed(3)
+    local, glob = torch.randn(2, 5, 32, generator=gen), torch.randn(2, 4, 32, generator=gen)
+    memory = torch.randn(2, 6, 32, generator=gen)
+    mask = torch.tensor([[True] * 6, [True] * 4 + [False] * 2])
+    with torch.no_grad():
+        mean_l, mean_g = model._state_scores(memory, mask, local, glob)
+        lse_l, lse_g = slots._state_scores(memory, mask, local, glob)
+        assert (lse_l >= mean_l - 1e-5).all() and (lse_g >= mean_g - 1e-5).all()
+        assert (lse_l - mean_l).abs().max() > 1e-2
+        padded = memory.clone()
+        padded[1, 4:] = 1e3    # what padding slots hold must not matter
+        assert torch.allclose(slots._state_scores(padded, mask, local, glob)[0], lse_l)
+        same = memory[:, :1].expand(-1, 6, -1)
+        for a, b in zip(model._state_scores(same, mask, local, glob), slots._state_scores(same, mask, local, glob)):
+            assert torch.allclose(a, b, atol=1e-5)
+    with pytest.raises(ConfigError, match="state_pooling"):
+        tiny_config(tiny_bert, state_pooling="max")
+
+
 def test_object_scores_read_the_instruction_through_the_state_scores(tiny_bert):
     """Grounding must depend on what the instruction names: with the state scores the relative object
     scores move with the instruction from the first step, through the cross-attention update alone

@@ -31,6 +31,7 @@ from pathlib import Path
 from ..errors import ConfigError
 
 INTERACTIONS = ("qad", "dense", "shared")
+STATE_POOLINGS = ("mean", "slots")
 
 
 @dataclass
@@ -53,6 +54,7 @@ class NavigatorConfig:
     use_nqg: bool = True              # False: the aligner runs on the branch tokens themselves
     use_iqa: bool = True              # False: no aligner; the policy head reads [queries; instruction]
     state_scoring: bool = True        # qad/shared: policy head adds bilinear token-vs-pooled-F* scores
+    state_pooling: str = "mean"       # state scores against the mean of F* ("mean") or each slot ("slots")
     img_feat_dim: int = 768
     obj_feat_dim: int = 0             # 0: object tokens share the view projection (same width)
     max_steps: int = 100              # size of the step-id embedding table
@@ -77,6 +79,8 @@ class NavigatorConfig:
         for name in ("dropout", "feat_dropout"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ConfigError(f"{name} must lie in [0, 1), got {getattr(self, name)!r}")
+        if self.state_pooling not in STATE_POOLINGS:
+            raise ConfigError(f"state_pooling {self.state_pooling!r}: expected one of {', '.join(STATE_POOLINGS)}")
         if self.interaction == "dense" and self.cross_layers < 1:
             raise ConfigError("interaction 'dense' needs cross_layers >= 1")
         if self.interaction != "dense" and self.use_nqg and self.nqg_layers < 1:

@@ -286,12 +286,22 @@ class Navigator(nn.Module):
         return self.iqa_norm(slots)
 
     def _state_scores(self, memory, memory_mask, local, glob):
-        """Bilinear scores of each local/global token against the pooled state ``[B,d]``:
+        """Bilinear scores of each local/global token against the state ``memory [B,K,d]``:
         ``([B,1+V], [B,N])``. They give every candidate a first-order, candidate-specific use of the
-        instruction-grounded state (an additive cross-attention update does not, early in training)."""
+        instruction-grounded state (an additive cross-attention update does not, early in training).
+        ``state_pooling`` "mean": against the mean of the K slots; "slots": the log-mean-exp of the K
+        per-slot scores, which is at least the mean's score and lets one slot's match decide."""
+        scale = memory.shape[-1] ** -0.5
+        if self.config.state_pooling == "slots":
+            count = memory_mask.sum(1).clamp(min=1).log()[:, None]                        # [B,1]
+
+            def score(tokens):                                                           # [B,T,d] -> [B,T]
+                sims = torch.einsum("btd,bkd->btk", tokens, memory).float() * scale
+                return (sims.masked_fill(~memory_mask[:, None, :], MASK_VALUE).logsumexp(-1) - count).to(tokens.dtype)
+
+            return score(self.state_local(local)), score(self.state_global(glob))
         weights = memory_mask.to(memory.dtype).unsqueeze(-1)
         pooled = (memory * weights).sum(1) / weights.sum(1).clamp(min=1)
-        scale = memory.shape[-1] ** -0.5
         return ((self.state_local(local) * pooled[:, None]).sum(-1) * scale,
                 (self.state_global(glob) * pooled[:, None]).sum(-1) * scale)
 
