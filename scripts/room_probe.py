@@ -17,23 +17,16 @@ import torch
 
 from qad.data.feature_builder import feature_paths
 from qad.data.features import FeatureStore
-from qad.data.graph import load_graph
-from qad.data.world.build import read_manifest, world_houses
-from qad.data.world.episodes import Scene
-from qad.data.world.layout import viewpoint_boxes
+from qad.data.world.build import world_scenes
 
 root = Path(sys.argv[1])
-manifest = read_manifest(root)
-split_of = {scan: split for split, scans in manifest["houses"].items() for scan in scans}
 store = FeatureStore(feature_paths(root).views)
 node_x, node_y = collections.defaultdict(list), collections.defaultdict(list)
 move_x, move_y = collections.defaultdict(list), collections.defaultdict(list)
-for _, house in world_houses(manifest["seed"], manifest["size"]):
-    split = split_of.get(house.scan)
+for split, scene in world_scenes(root):
     if split not in ("train", "val_unseen"):
         continue
-    graph = load_graph(root / "connectivity" / f"{house.scan}_connectivity.json", cache=None)
-    scene = Scene(house, graph, viewpoint_boxes(house))
+    house, graph = scene.house, scene.graph
     for i in range(len(graph)):
         feats = store.get(house.scan, graph.viewpoints[i])
         node_x[split].append(feats.mean(0))

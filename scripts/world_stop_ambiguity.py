@@ -13,24 +13,21 @@ from pathlib import Path
 
 import numpy as np
 
-from qad.data.graph import load_graph
-from qad.data.world.build import read_manifest, world_houses
-from qad.data.world.episodes import STOP_RANGE, Scene
-from qad.data.world.layout import STAIRS, viewpoint_boxes
+from qad.data.world.build import world_scenes
+from qad.data.world.episodes import STOP_RANGE
+from qad.data.world.layout import STAIRS
 from qad.eval.metrics import SUCCESS_DISTANCE
 
 root = Path(sys.argv[1])
 split = sys.argv[2] if len(sys.argv) > 2 else "val_unseen"
-manifest = read_manifest(root)
 episodes = collections.defaultdict(list)
 for ep in json.loads((root / "R2R" / f"R2R_{split}.json").read_text()):
     episodes[ep["scan"]].append(ep)
 share, by_kind = [], collections.defaultdict(list)
-for _, house in world_houses(manifest["seed"], manifest["size"]):
+for _, scene in world_scenes(root):
+    house, graph = scene.house, scene.graph
     if house.scan not in episodes:
         continue
-    graph = load_graph(root / "connectivity" / f"{house.scan}_connectivity.json", cache=None)
-    scene = Scene(house, graph, viewpoint_boxes(house))
     for ep in episodes[house.scan]:
         goal = graph.idx(ep["path"][-1])
         stop = scene._stop(goal)

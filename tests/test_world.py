@@ -119,6 +119,20 @@ def test_paths_are_shortest_and_r2r_sized(small_world):
     assert all(longer)
 
 
+def test_world_scenes_rebuild_the_stored_houses(small_world):
+    """``world_scenes`` re-creates every house of a built root, in the manifest's split groups, on the
+    graph the root stores: the reference paths are walkable on it and its rooms are the generator's."""
+    manifest = world_build.read_manifest(small_world)
+    scenes = list(world_build.world_scenes(small_world))
+    assert {g: sorted(s.house.scan for gg, s in scenes if gg == g) for g, _ in scenes} == manifest["houses"]
+    by_scan = {s.house.scan: s for _, s in scenes}
+    for e in load_episodes(small_world, "r2r", "val_unseen", GraphStore(small_world)):
+        scene = by_scan[e.scan]
+        path = [scene.graph.idx(v) for v in e.path]
+        assert all(b in scene.graph.adjacency[a] for a, b in zip(path, path[1:])), e.instr_id
+        assert all(scene.kind(v) in vocab.ROOM_WORDS for v in path), e.instr_id
+
+
 def test_statistics_look_like_r2r(small_world):
     stats = world_statistics(small_world)
     assert 3.0 <= stats["degree"]["mean"] <= 5.0

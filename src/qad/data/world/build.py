@@ -180,6 +180,17 @@ def read_manifest(root: str | os.PathLike) -> dict:
     return read_json(Path(root) / MANIFEST, missing="not a built world (no WORLD.json)")
 
 
+def world_scenes(root: str | os.PathLike):
+    """The houses of a built world root, each with its graph as the root stores it: ``(split group, Scene)``
+    in build order (the generator is re-run from the manifest's seed and size; nothing is read but the
+    manifest and the connectivity files)."""
+    root = Path(root)
+    manifest = read_manifest(root)
+    for group, house in world_houses(manifest["seed"], manifest["size"]):
+        graph = load_graph(root / "connectivity" / f"{house.scan}_connectivity.json", cache=None)
+        yield group, Scene(house, graph, viewpoint_boxes(house))
+
+
 def build_features_for(root: Path, progress: bool = False) -> bool:
     """Build the root's observation features when the feature builder is installed; False if it is not."""
     if importlib.util.find_spec("qad.data.feature_builder") is None:
