@@ -194,6 +194,36 @@ def test_a_few_iterations_lower_the_loss(data, tmp_path):
     assert log[-1]["iter"] == 40 and "loss" in log[-1]
 
 
+def test_train_config_names_a_recipe_or_a_file_and_keeps_the_task_defaults(tmp_path):
+    import argparse
+
+    from qad.train.config import TRAIN_PRESETS, train_options
+    from qad.train.runs import train_config_from_args
+
+    for name, options in TRAIN_PRESETS.items():
+        assert TrainConfig.from_dict(options, name).to_dict().items() >= {
+            k: tuple(v) if isinstance(v, list) else v for k, v in options.items()}.items()
+    assert train_options("cpu-ema") == {**train_options("cpu"), "ema_decay": 0.999}
+    recipe = tmp_path / "recipe.json"
+    recipe.write_text(json.dumps({"lr": 3e-4}))
+    args = argparse.Namespace(out=str(tmp_path / "run"), resume=False, train_config=str(recipe), dataset="rxr",
+                              iters=7, seed=1, batch_size=None, lr=None, val_every=None, val_max_episodes=None,
+                              time_budget=None, alg=None, blind=False, tasks=None)
+    cfg = train_config_from_args(args, "train")
+    assert (cfg.lr, cfg.iters, cfg.max_steps) == (3e-4, 7, 28)        # RxR's longer episodes survive a file
+    args.train_config, args.dataset = "cpu", "reverie"
+    cfg = train_config_from_args(args, "pretrain")
+    assert cfg.lr == 5e-4 and cfg.amp_cpu and set(cfg.pretrain_tasks) == {"mlm", "sap", "og"}
+    recipe.write_text(json.dumps({"lr": 3e-4, "lr_decay": 2}))
+    with pytest.raises(ConfigError, match=r"recipe\.json.*lr_decay"):
+        train_options(str(recipe))
+    recipe.write_text("[1, 2]")
+    with pytest.raises(ConfigError, match=r"recipe\.json"):
+        train_options(str(recipe))
+    with pytest.raises(ConfigError, match="neither a preset"):
+        train_options("cpu-fast")
+
+
 def test_dagger_warm_starts_with_teacher_forcing_then_samples():
     cfg = _config(train_alg="dagger", imitation_iters=2, ml_weight=0.2)
     assert finetune_modes(cfg, 0) == finetune_modes(cfg, 1) == [("teacher", 1.0)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..train.config import TRAIN_PRESETS
 from .common import add_data_args, add_run_args
 
 
@@ -20,7 +21,9 @@ def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--val-every", type=int, default=None, help="validate every N iterations")
     p.add_argument("--val-max-episodes", type=int, default=None, help="validate on the first N episodes of a split")
-    p.add_argument("--train-config", metavar="FILE", help="training options as JSON (TrainConfig fields)")
+    p.add_argument("--train-config", metavar="PRESET|FILE",
+                   help=f"training options: a recipe ({', '.join(TRAIN_PRESETS)}; docs/results.md) or a JSON file "
+                        "of TrainConfig fields; the command-line flags override them")
     p.add_argument("--blind", action="store_true", help="blank every instruction (instruction-blind control)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",

@@ -79,6 +79,39 @@ class TrainConfig:
         return cls.from_dict(json.loads(Path(path).read_text()), str(path))
 
 
+# Named training recipes (``--train-config NAME``): the options docs/results.md's benchmark runs were made with.
+TRAIN_PRESETS: dict[str, dict] = {
+    # teacher-small on 2 CPU cores (docs/results.md "Training on the built-in world"): a large learning rate with
+    # a short warm-up, the pretrained text encoder at a tenth of it, bfloat16 autocast, val_unseen only
+    "cpu": {"lr": 5e-4, "text_lr_mult": 0.1, "warmup_iters": 10, "imitation_iters": 300, "amp_cpu": True,
+            "val_splits": ["val_unseen"], "log_every": 5},
+}
+TRAIN_PRESETS["cpu-ema"] = {**TRAIN_PRESETS["cpu"], "ema_decay": 0.999}   # plus weight averaging (session 6)
+# student-small distilled from it (docs/results.md "Distillation on the built-in world"): twice the learning rate
+TRAIN_PRESETS["cpu-student"] = {"lr": 1e-3, "text_lr_mult": 0.1, "warmup_iters": 10, "train_alg": "imitation",
+                                "amp_cpu": True, "val_splits": ["val_unseen"], "log_every": 10}
+
+
+def train_options(spec: str | None) -> dict:
+    """The options of ``--train-config``: a preset name of ``TRAIN_PRESETS`` or a JSON file of TrainConfig
+    fields (checked against them); ``{}`` for none."""
+    if not spec:
+        return {}
+    if spec in TRAIN_PRESETS:
+        return dict(TRAIN_PRESETS[spec])
+    path = Path(spec)
+    if not path.is_file():
+        raise ConfigError(f"--train-config {spec}: neither a preset ({', '.join(TRAIN_PRESETS)}) nor a file")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"{path}: not JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a JSON object of training options expected")
+    TrainConfig.from_dict(data, str(path))   # unknown names are reported here, with the file
+    return data
+
+
 PRETRAIN_TASKS = ("mlm", "sap", "og")
 
 

@@ -12,7 +12,7 @@ import torch
 
 from ..errors import ConfigError
 from ..paths import atomic_write_text, link_or_copy
-from .config import TrainConfig, parse_task_mix
+from .config import TrainConfig, parse_task_mix, train_options
 from .tasks import get_task
 
 
@@ -41,7 +41,7 @@ def train_config_from_args(args, stage: str) -> TrainConfig:
         if not (out / "train_config.json").exists():
             raise ConfigError(f"--resume {out}: no train_config.json there")
         return TrainConfig.load(out / "train_config.json")
-    base = TrainConfig.load(args.train_config).to_dict() if args.train_config else {}
+    base = train_options(args.train_config)
     task = get_task(args.dataset)
     base.setdefault("max_steps", task.max_steps)
     base.setdefault("pretrain_tasks", {name: 1.0 for name in task.pretrain_tasks})
@@ -197,12 +197,12 @@ def distill_from_args(args) -> dict:
         overrides["use_ntd"] = False
     if args.no_kl:
         overrides["use_kl"] = False
-    base = TrainConfig.load(args.train_config).to_dict() if args.train_config else {}
-    base.update(overrides)
+    base = {**train_options(args.train_config), **overrides}
+    TrainConfig.from_dict(base, "distill options")
     out.mkdir(parents=True, exist_ok=True)
-    cfg_file = out / "distill_config.json"
+    cfg_file = out / "distill_config.json"   # the options given; each stage adds the task's defaults
     if not args.resume:
-        TrainConfig.from_dict(base, "distill options").save(cfg_file)
+        atomic_write_text(cfg_file, json.dumps(base, indent=1))
 
     def stage_args(name: str, iters: int, init):
         ns = argparse.Namespace(**vars(args))
