@@ -224,6 +224,21 @@ def test_train_config_names_a_recipe_or_a_file_and_keeps_the_task_defaults(tmp_p
         train_options("cpu-fast")
 
 
+def test_a_spread_validation_subset_visits_every_house():
+    from qad.train.trainer import validation_episodes
+
+    episodes = [(house, k) for house in "abcd" for k in range(30)]          # grouped by house, as the splits are
+    assert {h for h, _ in validation_episodes(episodes, 12)} == {"a"}       # the first 12: one house
+    spread = validation_episodes(episodes, 12, "spread")
+    assert len(spread) == len(set(spread)) == 12 and {h for h, _ in spread} == set("abcd")
+    assert validation_episodes(episodes, 12, "spread") == spread            # deterministic
+    assert validation_episodes(episodes, None, "spread") == episodes == validation_episodes(episodes, 500)
+    with pytest.raises(ConfigError, match="val_subset"):
+        validation_episodes(episodes, 12, "random")
+    with pytest.raises(ConfigError, match="val_subset"):
+        TrainConfig.from_dict({"val_subset": "random"})
+
+
 def test_dagger_warm_starts_with_teacher_forcing_then_samples():
     cfg = _config(train_alg="dagger", imitation_iters=2, ml_weight=0.2)
     assert finetune_modes(cfg, 0) == finetune_modes(cfg, 1) == [("teacher", 1.0)]

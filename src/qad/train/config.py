@@ -10,6 +10,15 @@ from pathlib import Path
 from ..errors import ConfigError
 
 
+VAL_SUBSETS = ("prefix", "spread")
+
+
+def check_val_subset(how: str) -> str:
+    if how not in VAL_SUBSETS:
+        raise ConfigError(f"val_subset {how!r}: one of {', '.join(VAL_SUBSETS)}")
+    return how
+
+
 @dataclass
 class TrainConfig:
     """Hyper-parameters of one run (saved as ``train_config.json`` in the run directory)."""
@@ -34,7 +43,8 @@ class TrainConfig:
     max_steps: int = 15
     val_every: int = 200
     val_splits: tuple[str, ...] = ("val_seen", "val_unseen")
-    val_max_episodes: int | None = None   # evaluate on a fixed prefix of each split (None: all)
+    val_max_episodes: int | None = None   # validate on this many episodes of each split (None: all)
+    val_subset: str = "prefix"            # which: "prefix" (the first N) or "spread" (N evenly spaced, every house)
     checkpoint_every: int | None = None   # also write last/ every N iterations (default: at validation)
     log_every: int = 10
     time_budget_s: float | None = None    # stop (validate, checkpoint) once this much training time has passed
@@ -55,6 +65,9 @@ class TrainConfig:
     # pretraining
     pretrain_tasks: dict[str, float] = field(default_factory=lambda: {"mlm": 1.0, "sap": 1.0})
     mask_prob: float = 0.15
+
+    def __post_init__(self):
+        check_val_subset(self.val_subset)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

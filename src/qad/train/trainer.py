@@ -27,7 +27,7 @@ from ..env.env import NavEnv
 from ..env.expert import ExpertPolicy
 from ..errors import ConfigError
 from .checkpoint import load_checkpoint, save_checkpoint
-from .config import TrainConfig
+from .config import TrainConfig, check_val_subset
 from .distributed import average_gradients, barrier, gather_lists, init_from_env, shard
 from .rollout import ProgressMonitor, encode_instructions, grounding_loss, imitation_loss, progress_loss, rollout
 from .tasks import get_task
@@ -170,12 +170,24 @@ def load_data(root, dataset: str, splits, blind: bool = False, tokenizer_path=No
     return Data(root, graphs, features, tokenizer, loaded, objects)
 
 
+def validation_episodes(episodes: list, n: int | None, how: str = "prefix") -> list:
+    """``n`` of a split's episodes: its first ``n`` ("prefix"), or ``n`` evenly spaced over the whole split
+    ("spread": every house of a split whose episodes are grouped by house)."""
+    check_val_subset(how)
+    if not n or n >= len(episodes):
+        return list(episodes)
+    if how == "prefix":
+        return list(episodes[:n])
+    return [episodes[i * len(episodes) // n] for i in range(n)]
+
+
 def evaluate_split(model, data: Data, split: str, batch_size: int = 16, max_steps: int = 15,
-                   max_episodes: int | None = None, rank: int = 0, world: int = 1):
-    """Greedy rollouts on a split; returns (summary, per_episode, predictions) gathered over ranks."""
+                   max_episodes: int | None = None, rank: int = 0, world: int = 1, subset: str = "prefix"):
+    """Greedy rollouts on a split (or ``max_episodes`` of it, see ``validation_episodes``); returns
+    (summary, per_episode, predictions) gathered over ranks."""
     from ..eval.metrics import score_episode, summarize
 
-    episodes = data.splits[split][:max_episodes] if max_episodes else data.splits[split]
+    episodes = validation_episodes(data.splits[split], max_episodes, subset)
     mine = shard(episodes, rank, world)
     was_training = model.training
     model.eval()
@@ -349,7 +361,8 @@ class Trainer:
             if split not in self.data.splits:
                 continue
             summary, _, preds = evaluate_split(self.model, self.data, split, max_steps=cfg.max_steps,
-                                               max_episodes=cfg.val_max_episodes, rank=self.rank, world=self.world)
+                                               max_episodes=cfg.val_max_episodes, rank=self.rank, world=self.world,
+                                               subset=cfg.val_subset)
             results[split] = summary
             if self.rank == 0:
                 from ..paths import atomic_write_text
