@@ -5,10 +5,10 @@
    follows instructions step by step should gain from detail, one that heads for the named goal should not.
 2. The first move off the reference path: a tie (the chosen node is within 0.5 m as close to the goal as the
    reference's next node), a move away, or a stop before the end; with the SR of each group.
-3. Built-in world roots only: the turn word of each room entry. The generator names an entry's turn by the
-   larger of the turn made to step in and the turn made right after it, so "enter the hall on your left" may
-   mean "step into the hall, then turn left"; the departure rate at entries whose word differs from the
-   stepping-in turn against the others.
+3. Built-in world version 1 roots only: the turn word of each room entry. World version 1 named an entry's
+   turn by the larger of the turn made to step in and the turn made right after it, so "enter the hall on your
+   left" could mean "step into the hall, then turn left"; the departure rate at entries whose word differs
+   from the stepping-in turn against the others. (Version 2 names every entry by its step-in turn.)
 
 Usage: python scripts/failure_kinds.py DATA_ROOT PREDS.json [SPLIT]   (default val_unseen)
 """
@@ -80,7 +80,7 @@ for kind in ("no departure", "tie", "away", "stopped early"):
     sel = np.array([r[4] == kind for r in rows])
     print(f"  {kind:13s} {100 * sel.mean():5.1f}% of episodes, SR {100 * success[sel].mean() if sel.any() else 0:5.1f}")
 
-if (root / "WORLD.json").exists():
+if (root / "WORLD.json").exists() and json.loads((root / "WORLD.json").read_text())["version"] == 1:
     from qad.data.geometry import heading_elevation, wrap_angle
     from qad.data.world.build import read_manifest, world_houses
     from qad.data.world.language import turn_word

@@ -18,6 +18,7 @@ from qad.data.graph import GraphStore
 from qad.data.objects import BBoxIndex
 from qad.data.world import build as world_build
 from qad.data.world import vocab
+from qad.data.world.language import turn_word
 from qad.data.world.layout import STAIRS, project_boxes
 from qad.data.world.stats import blind_success, world_statistics
 from qad.errors import ConfigError
@@ -131,6 +132,29 @@ def test_world_scenes_rebuild_the_stored_houses(small_world):
         path = [scene.graph.idx(v) for v in e.path]
         assert all(b in scene.graph.adjacency[a] for a, b in zip(path, path[1:])), e.instr_id
         assert all(scene.kind(v) in vocab.ROOM_WORDS for v in path), e.instr_id
+
+
+def test_room_entries_are_named_by_the_step_in(small_world):
+    """A leg's entry turn is the turn made at the node before the room ("turn left into the kitchen"), never
+    the turn made after stepping in; a leg's own turn is one made inside it, not the next room's step in."""
+    by_scan = {s.house.scan: s for _, s in world_build.world_scenes(small_world)}
+    entries = 0
+    for e in load_episodes(small_world, "r2r", "train", GraphStore(small_world))[:300]:
+        scene = by_scan[e.scan]
+        path = [scene.graph.idx(v) for v in e.path]
+        pos = scene.house.pos[path]
+        h = np.arctan2(pos[1:, 0] - pos[:-1, 0], pos[1:, 1] - pos[:-1, 1])   # heading: 0 = +y, clockwise
+        turn_at = {k: float(np.angle(np.exp(1j * (h[k] - h[k - 1])))) for k in range(1, len(h))}
+        starts = [0] + [k for k in range(1, len(path)) if scene.house.region[path[k]] != scene.house.region[path[k - 1]]]
+        route = scene.route(path, e.heading)
+        assert len(route.legs) == len(starts), e.instr_id
+        for leg, k, nxt in zip(route.legs, starts, starts[1:] + [len(path)]):
+            expected = turn_word(turn_at[k - 1]) if k > 1 else None
+            assert leg.enter_turn == expected, (e.instr_id, k)
+            entries += expected is not None
+            inside = [turn_word(turn_at[p]) for p in range(max(k, 1), nxt if nxt == len(path) else nxt - 1) if p in turn_at]
+            assert leg.turn is None or leg.turn in inside, (e.instr_id, k)
+    assert entries > 50
 
 
 def test_statistics_look_like_r2r(small_world):

@@ -20,8 +20,8 @@ def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--val-every", type=int, default=None, help="validate every N iterations")
-    p.add_argument("--val-max-episodes", type=int, default=None, help="validate on N episodes of a split (its first N; with the option "
-                        "\"val_subset\": \"spread\", N evenly spaced over it)")
+    p.add_argument("--val-max-episodes", type=int, default=None, help="validate on N episodes of a split, evenly spaced over it (with the "
+                        "option \"val_subset\": \"prefix\", its first N)")
     p.add_argument("--train-config", metavar="PRESET|FILE",
                    help=f"training options: a recipe ({', '.join(TRAIN_PRESETS)}; docs/results.md) or a JSON file "
                         "of TrainConfig fields; the command-line flags override them")

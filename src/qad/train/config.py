@@ -44,7 +44,7 @@ class TrainConfig:
     val_every: int = 200
     val_splits: tuple[str, ...] = ("val_seen", "val_unseen")
     val_max_episodes: int | None = None   # validate on this many episodes of each split (None: all)
-    val_subset: str = "prefix"            # which: "prefix" (the first N) or "spread" (N evenly spaced, every house)
+    val_subset: str = "spread"            # which: "spread" (N evenly spaced, every house) or "prefix" (the first N)
     checkpoint_every: int | None = None   # also write last/ every N iterations (default: at validation)
     log_every: int = 10
     time_budget_s: float | None = None    # stop (validate, checkpoint) once this much training time has passed

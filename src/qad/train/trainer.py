@@ -170,7 +170,7 @@ def load_data(root, dataset: str, splits, blind: bool = False, tokenizer_path=No
     return Data(root, graphs, features, tokenizer, loaded, objects)
 
 
-def validation_episodes(episodes: list, n: int | None, how: str = "prefix") -> list:
+def validation_episodes(episodes: list, n: int | None, how: str = "spread") -> list:
     """``n`` of a split's episodes: its first ``n`` ("prefix"), or ``n`` evenly spaced over the whole split
     ("spread": every house of a split whose episodes are grouped by house)."""
     check_val_subset(how)
@@ -182,7 +182,7 @@ def validation_episodes(episodes: list, n: int | None, how: str = "prefix") -> l
 
 
 def evaluate_split(model, data: Data, split: str, batch_size: int = 16, max_steps: int = 15,
-                   max_episodes: int | None = None, rank: int = 0, world: int = 1, subset: str = "prefix"):
+                   max_episodes: int | None = None, rank: int = 0, world: int = 1, subset: str = "spread"):
     """Greedy rollouts on a split (or ``max_episodes`` of it, see ``validation_episodes``); returns
     (summary, per_episode, predictions) gathered over ranks."""
     from ..eval.metrics import score_episode, summarize

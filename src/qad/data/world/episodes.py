@@ -79,14 +79,11 @@ class Scene:
             if kind == STAIRS:
                 rise = house.level[path[end]] - house.level[path[k]]
                 leg.stairs = "up" if rise > 0 else "down" if rise < 0 else None
-            used = set()
-            if k > 0:
-                options = [(abs(turns[p]), p) for p in (k - 1, k) if 1 <= p < len(h) and turns[p] is not None]
-                if options:
-                    _, p = max(options)
-                    leg.enter_turn = turn_word(turns[p])
-                    used.add(p)
-            inner = [(abs(turns[p]), p) for p in range(max(k, 1), min(end + 1, len(h))) if p not in used]
+            if k > 1:  # the step in is the move path[k-1] -> path[k], turned at path[k-1]
+                leg.enter_turn = turn_word(turns[k - 1])
+            # turns inside the room, up to the last node's, unless that one is the next room's step in
+            last = end if end + 1 == len(path) else end - 1
+            inner = [(abs(turns[p]), p) for p in range(max(k, 1), min(last + 1, len(h)))]
             if inner and max(inner)[0] >= math.radians(60):  # slight bends inside a room go untold
                 leg.turn = turn_word(turns[max(inner)[1]])
             for p in range(k, min(end + 1, len(path) - 1)):

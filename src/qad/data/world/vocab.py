@@ -108,6 +108,10 @@ ROOM_OBJECTS: dict[str, tuple[ObjectSpec, ...]] = {
         _spec("chair", 0.3, "corner", (0.6, 0.9), 0.45),
     ),
     "hallway": (
+        _spec("wall#sconce", 0.9, "wall", (0.3, 0.4), 1.8, count=(1, 3)),
+        _spec("clothes#rack", 0.6, "wall", (0.8, 1.8), 0.9),
+        _spec("umbrella", 0.4, "beside", (0.3, 0.9), 0.45, "clothes#rack"),
+        _spec("shelves#with#shoes", 0.4, "wall", (0.9, 0.6), 0.3),
         _spec("picture", 0.9, "wall", (0.8, 0.6), 1.5, count=(1, 3)),
         _spec("rug", 0.4, "center", (1.0, 0.05), 0.02),
         _spec("bench", 0.3, "wall", (1.2, 0.45), 0.22),
@@ -221,6 +225,9 @@ OBJECT_WORDS: dict[str, tuple[str, ...]] = {
     "dining#table": ("dining table", "dining room table"),
     "bath#cabinet": ("bathroom cabinet", "vanity"),
     "table#lamp": ("table lamp", "lamp"),
+    "wall#sconce": ("wall sconce", "wall light", "sconce"),
+    "clothes#rack": ("coat rack", "clothes rack"),
+    "shelves#with#shoes": ("shoe rack", "shoe shelves"),
 }
 
 # REVERIE-style chores, by object name (default: DEFAULT_CHORES).
@@ -252,6 +259,7 @@ CHORES: dict[str, tuple[str, ...]] = {
     "vase": ("bring me", "move", "dust"),
     "chandelier": ("dust", "turn on"),
     "shoes": ("bring me", "put away"),
+    "wall#sconce": ("turn on", "turn off", "dust"),
 }
 DEFAULT_CHORES = ("clean", "dust", "wipe down", "check", "move")
 
