@@ -228,9 +228,10 @@ def test_a_spread_validation_subset_visits_every_house():
     from qad.train.trainer import validation_episodes
 
     episodes = [(house, k) for house in "abcd" for k in range(30)]          # grouped by house, as the splits are
-    assert {h for h, _ in validation_episodes(episodes, 12)} == {"a"}       # the first 12: one house
+    assert {h for h, _ in validation_episodes(episodes, 12, "prefix")} == {"a"}   # the first 12: one house
     spread = validation_episodes(episodes, 12, "spread")
     assert len(spread) == len(set(spread)) == 12 and {h for h, _ in spread} == set("abcd")
+    assert validation_episodes(episodes, 12) == spread and TrainConfig().val_subset == "spread"   # the default
     assert validation_episodes(episodes, 12, "spread") == spread            # deterministic
     assert validation_episodes(episodes, None, "spread") == episodes == validation_episodes(episodes, 500)
     with pytest.raises(ConfigError, match="val_subset"):
