@@ -1,4 +1,4 @@
-"""Where one teacher-small training iteration spends its time (teacher forcing, batch 16, bf16 autocast).
+"""Where one teacher-small training iteration spends its time (teacher forcing, batch 16, bf16 autocast where the CPU has it).
 
 Usage: python scripts/profile_step.py [DATA_ROOT]   (default data/world-full; threads from OMP_NUM_THREADS)
 Prints seconds per iteration (3 timed after 2 warm-up), torch.profiler's top operators of one iteration, and
@@ -20,7 +20,7 @@ from qad.train.trainer import Trainer, load_data
 torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
 root = sys.argv[1] if len(sys.argv) > 1 else "data/world-full"
 data = load_data(root, "r2r", ["train"])
-cfg = TrainConfig(lr=5e-4, text_lr_mult=0.1, warmup_iters=10, amp_cpu=True, train_alg="imitation", iters=20,
+cfg = TrainConfig(lr=5e-4, text_lr_mult=0.1, warmup_iters=10, amp_cpu="auto", train_alg="imitation", iters=20,
                   batch_size=16, val_every=0)
 trainer = Trainer(Navigator(get_config("teacher-small")), cfg, data, tempfile.mkdtemp(), progress=False)
 

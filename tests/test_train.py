@@ -258,6 +258,60 @@ def test_cpu_bfloat16_autocast_trains(data, tmp_path):
     assert all(torch.isfinite(p).all() for p in trainer.model.parameters())
 
 
+def test_auto_cpu_autocast_follows_the_cpu_and_is_saved_resolved(data, tmp_path):
+    from qad.train.trainer import cpu_has_bf16
+
+    trainer = Trainer(tiny_model(), _config(amp_cpu="auto"), data, tmp_path / "run", progress=False)
+    assert trainer.cfg.amp_cpu is cpu_has_bf16()
+    assert json.loads((tmp_path / "run" / "train_config.json").read_text())["amp_cpu"] is cpu_has_bf16()
+    with pytest.raises(ConfigError, match="amp_cpu"):
+        TrainConfig.from_dict({"amp_cpu": "yes"})
+
+
+def test_a_fitted_schedule_is_fitted_once_and_resumes(data, tmp_path):
+    cfg = _config(iters=50, time_budget_s=60.0, fit_schedule=True)
+    trainer = Trainer(tiny_model(), cfg, data, tmp_path / "run", progress=False)
+    assert trainer.total_iters == 50
+    trainer.iter = 20                                   # as if 20 iterations had taken 30 of the 60 seconds
+    trainer._fit_schedule(elapsed=30.0, done=20)
+    assert trainer.total_iters == 40
+    trainer._fit_schedule(elapsed=1.0, done=20)          # once per run
+    assert trainer.total_iters == 40
+    factor = trainer.scheduler.lr_lambdas[0]
+    assert factor(39) > 0 and factor(40) == 0
+    trainer.save("last")
+    resumed = Trainer(Navigator.from_pretrained(tmp_path / "run" / "last"), cfg, data, tmp_path / "run",
+                      progress=False, resume=True)
+    assert (resumed.iter, resumed.total_iters) == (20, 40)
+    slow = Trainer(tiny_model(), cfg, data, tmp_path / "slow", progress=False)
+    slow.iter = 20
+    slow._fit_schedule(elapsed=10.0, done=20)             # the budget buys more than --iters: keep --iters
+    assert slow.total_iters == 50
+
+
+def test_a_fitted_run_ends_at_zero_learning_rate_inside_its_budget(data, tmp_path, monkeypatch):
+    import types
+
+    import qad.train.trainer as trainer_module
+
+    clock = {"now": 0.0}
+
+    def tick() -> float:                                # every clock reading is one more second
+        clock["now"] += 1.0
+        return clock["now"]
+
+    monkeypatch.setattr(trainer_module, "time", types.SimpleNamespace(time=tick))
+    cfg = _config(iters=400, time_budget_s=80.0, fit_schedule=True, val_every=4, val_max_episodes=1, log_every=1)
+    Trainer(tiny_model(), cfg, data, tmp_path / "run", progress=False).train()
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    fitted = [r["fitted_schedule_iters"] for r in log if "fitted_schedule_iters" in r]
+    assert len(fitted) == 1 and 4 < fitted[0] < 400
+    losses = [r for r in log if "loss" in r]
+    assert losses[-1]["iter"] == fitted[0] and losses[-1]["lr"] == 0.0
+    assert not any("stopped" in r for r in log)
+    assert json.loads((tmp_path / "run" / "last" / "trainer_state.json").read_text())["iter"] == fitted[0]
+
+
 class _Interrupted(Exception):
     pass
 

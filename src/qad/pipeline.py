@@ -16,7 +16,6 @@ import torch
 
 from .paths import atomic_write_text
 from .train.runs import stage_done
-from .train.trainer import cpu_has_bf16
 
 STAGE_DEFAULTS = dict(data_root=None, dataset="r2r", seed=0, device="cpu", config="teacher-small", iters=100,
                       init=None, resume=False, batch_size=None, lr=None, val_every=None, val_max_episodes=None,
@@ -41,7 +40,7 @@ def write_recipe(path: Path, lr: float) -> str:
     """The CPU training recipe of docs/results.md as a train-config file: teacher forcing, the text
     encoder at a tenth of ``lr``, bfloat16 autocast where the CPU computes it natively."""
     atomic_write_text(path, json.dumps({"train_alg": "imitation", "lr": lr, "text_lr_mult": 0.1, "warmup_iters": 5,
-                                        "amp_cpu": cpu_has_bf16(), "val_splits": ["val_unseen"]}))
+                                        "amp_cpu": "auto", "val_splits": ["val_unseen"]}))
     return str(path)
 
 

@@ -29,6 +29,10 @@ def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
                    help="stop after this many minutes of training (then validate and checkpoint)")
+    p.add_argument("--fit-schedule", action="store_true",
+                   help="with --time-budget: after the first validation, shorten the learning-rate schedule to the "
+                        "iterations the budget buys at the pace so far, so it decays to 0 as time runs out "
+                        "(--iters is then the most)")
 
 
 def register(sub) -> None:

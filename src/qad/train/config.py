@@ -48,9 +48,12 @@ class TrainConfig:
     checkpoint_every: int | None = None   # also write last/ every N iterations (default: at validation)
     log_every: int = 10
     time_budget_s: float | None = None    # stop (validate, checkpoint) once this much training time has passed
+    fit_schedule: bool = False            # with time_budget_s: after the first validation, shorten iters to what
+                                          # the budget buys at the pace so far (the learning rate ends at 0)
     seed: int = 0
     amp: bool = True                      # bfloat16 autocast on CUDA
-    amp_cpu: bool = False                 # bfloat16 autocast on CPU too (AVX512-BF16/AMX CPUs: ~1.7x faster here)
+    amp_cpu: bool | str = False           # bfloat16 autocast on CPU too; "auto": where the CPU computes bfloat16
+                                          # natively (AVX512-BF16/AMX: ~1.7x faster; elsewhere ~2.5x slower)
     blind: bool = False                   # blank every instruction (the instruction-blind control)
     train_split: str = "train"
     # distillation (fine-tuning stage)
@@ -68,6 +71,8 @@ class TrainConfig:
 
     def __post_init__(self):
         check_val_subset(self.val_subset)
+        if self.amp_cpu not in (True, False, "auto"):
+            raise ConfigError(f"amp_cpu {self.amp_cpu!r}: true, false or \"auto\"")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -95,14 +100,15 @@ class TrainConfig:
 # Named training recipes (``--train-config NAME``): the options docs/results.md's benchmark runs were made with.
 TRAIN_PRESETS: dict[str, dict] = {
     # teacher-small on 2 CPU cores (docs/results.md "Training on the built-in world"): a large learning rate with
-    # a short warm-up, the pretrained text encoder at a tenth of it, bfloat16 autocast, val_unseen only
-    "cpu": {"lr": 5e-4, "text_lr_mult": 0.1, "warmup_iters": 10, "imitation_iters": 300, "amp_cpu": True,
+    # a short warm-up, the pretrained text encoder at a tenth of it, bfloat16 autocast where the CPU computes it
+    # natively, val_unseen only
+    "cpu": {"lr": 5e-4, "text_lr_mult": 0.1, "warmup_iters": 10, "imitation_iters": 300, "amp_cpu": "auto",
             "val_splits": ["val_unseen"], "log_every": 5},
 }
 TRAIN_PRESETS["cpu-ema"] = {**TRAIN_PRESETS["cpu"], "ema_decay": 0.999}   # plus weight averaging (session 6)
 # student-small distilled from it (docs/results.md "Distillation on the built-in world"): twice the learning rate
 TRAIN_PRESETS["cpu-student"] = {"lr": 1e-3, "text_lr_mult": 0.1, "warmup_iters": 10, "train_alg": "imitation",
-                                "amp_cpu": True, "val_splits": ["val_unseen"], "log_every": 10}
+                                "amp_cpu": "auto", "val_splits": ["val_unseen"], "log_every": 10}
 
 
 def train_options(spec: str | None) -> dict:

@@ -52,6 +52,10 @@ def train_config_from_args(args, stage: str) -> TrainConfig:
             base[key] = getattr(args, flag)
     if getattr(args, "time_budget", None):
         base["time_budget_s"] = args.time_budget * 60
+    if getattr(args, "fit_schedule", False):
+        if not getattr(args, "time_budget", None):
+            raise ConfigError("--fit-schedule fits the schedule to --time-budget: give both")
+        base["fit_schedule"] = True
     if getattr(args, "alg", None):
         base["train_alg"] = args.alg
     if args.blind:

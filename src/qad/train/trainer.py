@@ -10,6 +10,7 @@ the trained weights and, while resumable, the average beside them.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import random
@@ -127,12 +128,20 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
     else:
         raise ConfigError(f"unknown optimizer {cfg.optimizer!r} (adamw or sgd)")
 
-    def lr_lambda(it: int) -> float:
-        if it < cfg.warmup_iters:
-            return (it + 1) / max(1, cfg.warmup_iters)
-        return max(0.0, (cfg.iters - it) / max(1, cfg.iters - cfg.warmup_iters))
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, WarmupLinearDecay(cfg.warmup_iters, cfg.iters))
 
-    return opt, torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
+
+class WarmupLinearDecay:
+    """Learning-rate factor: linear warm-up over ``warmup`` iterations, then linear decay to 0 at ``total``.
+    A callable object, so the scheduler's state_dict keeps ``total`` (shortened by a fitted schedule)."""
+
+    def __init__(self, warmup: int, total: int):
+        self.warmup, self.total, self.fitted = warmup, total, False
+
+    def __call__(self, it: int) -> float:
+        if it < self.warmup:
+            return (it + 1) / max(1, self.warmup)
+        return max(0.0, (self.total - it) / max(1, self.total - self.warmup))
 
 
 @dataclass
@@ -249,11 +258,14 @@ StepFn = Callable[[list[Episode], int], tuple[torch.Tensor, dict]]
 
 
 class Trainer:
-    """Runs ``cfg.iters`` iterations of ``step_fn`` with validation, logging and exact resume."""
+    """Runs ``cfg.iters`` iterations of ``step_fn`` (fewer with ``fit_schedule``) with validation, logging and
+    exact resume."""
 
     def __init__(self, model, cfg: TrainConfig, data: Data, out_dir, device: str = "cpu",
                  step_fn: StepFn | None = None, resume: bool = False, progress: bool = True,
                  extra_modules: dict[str, torch.nn.Module] | None = None):
+        if cfg.amp_cpu == "auto":   # decided once, here, and saved with the run so that a resume computes alike
+            cfg = dataclasses.replace(cfg, amp_cpu=device == "cpu" and cpu_has_bf16())
         self.model, self.cfg, self.data, self.device = model, cfg, data, device
         self.extra_modules = torch.nn.ModuleDict(extra_modules or {})
         if cfg.progress_weight and "progress" not in self.extra_modules:
@@ -299,9 +311,10 @@ class Trainer:
         if self.progress and self.rank == 0:
             from tqdm import tqdm
 
-            bar = tqdm(total=cfg.iters, initial=self.iter, desc=f"train {self.out.name}", unit="it", dynamic_ncols=True)
-        t0 = time.time()
-        while self.iter < cfg.iters:
+            bar = tqdm(total=self.total_iters, initial=self.iter, desc=f"train {self.out.name}", unit="it",
+                       dynamic_ncols=True)
+        t0, start_iter = time.time(), self.iter
+        while self.iter < self.total_iters:
             if cfg.time_budget_s is not None and time.time() - t0 > cfg.time_budget_s:
                 self.log({"iter": self.iter, "stopped": "time budget", "elapsed": round(time.time() - t0, 2)})
                 self.validate()
@@ -327,19 +340,41 @@ class Trainer:
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{logs['loss']:.3f}")
-            if self.iter % cfg.log_every == 0 or self.iter == cfg.iters:
+            if self.iter % cfg.log_every == 0 or self.iter == self.total_iters:
                 self.log(dict(logs, iter=self.iter, elapsed=round(time.time() - t0, 2)))
             validated = False
-            if cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == cfg.iters):
+            if cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == self.total_iters):
                 self.validate()
                 validated = True
-            if validated or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0) or self.iter == cfg.iters:
-                self.save("last", resumable=self.iter < cfg.iters)
+            if cfg.fit_schedule and self.iter - start_iter == (cfg.val_every or 20):
+                self._fit_schedule(time.time() - t0, self.iter - start_iter, bar)
+            if validated or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0) \
+                    or self.iter == self.total_iters:
+                self.save("last", resumable=self.iter < self.total_iters)
         if bar is not None:
             bar.close()
         if self._tb is not None:
             self._tb.close()
         return {"iter": self.iter, "best": self.best}
+
+    @property
+    def total_iters(self) -> int:
+        """Where the learning rate reaches 0 and training ends: ``cfg.iters``, or fewer once the schedule is fitted."""
+        return self.scheduler.lr_lambdas[0].total
+
+    def _fit_schedule(self, elapsed: float, done: int, bar=None) -> None:
+        """Shorten the schedule to the iterations the time budget buys at the pace of the first ``done`` ones
+        (validation included), so that the learning rate decays to 0 as the time runs out. Once per run."""
+        schedule = self.scheduler.lr_lambdas[0]
+        if schedule.fitted or self.cfg.time_budget_s is None:
+            return
+        affordable = self.iter + int((self.cfg.time_budget_s - elapsed) * done / elapsed)
+        for fn in self.scheduler.lr_lambdas:
+            fn.total, fn.fitted = max(self.iter + 1, min(fn.total, affordable)), True
+        self.log({"iter": self.iter, "fitted_schedule_iters": schedule.total, "elapsed": round(elapsed, 2)})
+        if bar is not None:
+            bar.total = schedule.total
+            bar.refresh()
 
     def _autocast(self):
         if self.cfg.amp and self.device.startswith("cuda"):
