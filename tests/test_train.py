@@ -17,7 +17,7 @@ from qad.models import Navigator, get_config
 from qad.train.config import TrainConfig
 from qad.train.pretrain import PrefixStates, mask_tokens
 from qad.train.rollout import encode_instructions, imitation_loss, progress_labels, rollout
-from qad.train.trainer import Trainer, finetune_modes, load_data, seed_everything
+from qad.train.trainer import Trainer, WarmupLinearDecay, finetune_modes, load_data, seed_everything
 
 TINY_MODEL = dict(hidden_size=32, num_heads=2, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1,
                   num_local_queries=4, num_global_queries=4, text_init=False)
@@ -272,17 +272,20 @@ def test_a_fitted_schedule_is_fitted_once_and_resumes(data, tmp_path):
     cfg = _config(iters=50, time_budget_s=60.0, fit_schedule=True)
     trainer = Trainer(tiny_model(), cfg, data, tmp_path / "run", progress=False)
     assert trainer.total_iters == 50
+    factor = trainer.scheduler.lr_lambdas[0]
+    before = factor(20)
     trainer.iter = 20                                   # as if 20 iterations had taken 30 of the 60 seconds
     trainer._fit_schedule(elapsed=30.0, done=20)
     assert trainer.total_iters == 40
     trainer._fit_schedule(elapsed=1.0, done=20)          # once per run
     assert trainer.total_iters == 40
-    factor = trainer.scheduler.lr_lambdas[0]
-    assert factor(39) > 0 and factor(40) == 0
+    assert factor(20) == pytest.approx(before) and factor(30) == pytest.approx(before / 2)   # no jump, then linear
+    assert factor(39) > 0 and factor(40) == 0 and factor(5) == WarmupLinearDecay(2, 50)(5)  # the past unchanged
     trainer.save("last")
     resumed = Trainer(Navigator.from_pretrained(tmp_path / "run" / "last"), cfg, data, tmp_path / "run",
                       progress=False, resume=True)
     assert (resumed.iter, resumed.total_iters) == (20, 40)
+    assert resumed.scheduler.lr_lambdas[0](30) == pytest.approx(before / 2)
     slow = Trainer(tiny_model(), cfg, data, tmp_path / "slow", progress=False)
     slow.iter = 20
     slow._fit_schedule(elapsed=10.0, done=20)             # the budget buys more than --iters: keep --iters

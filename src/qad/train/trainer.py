@@ -132,16 +132,24 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
 
 
 class WarmupLinearDecay:
-    """Learning-rate factor: linear warm-up over ``warmup`` iterations, then linear decay to 0 at ``total``.
-    A callable object, so the scheduler's state_dict keeps ``total`` (shortened by a fitted schedule)."""
+    """Learning-rate factor: linear warm-up over ``warmup`` iterations, then linear decay to 0 at ``total``;
+    ``fit(it, total)`` decays from the factor at ``it`` to 0 at a new ``total`` instead. A callable object, so
+    the scheduler's state_dict keeps the fit."""
 
     def __init__(self, warmup: int, total: int):
-        self.warmup, self.total, self.fitted = warmup, total, False
+        self.warmup, self.planned, self.total, self.fitted = warmup, total, total, False
+        self.fit_at, self.fit_factor = None, None
 
     def __call__(self, it: int) -> float:
+        if self.fitted and it >= self.fit_at:
+            return max(0.0, self.fit_factor * (self.total - it) / max(1, self.total - self.fit_at))
         if it < self.warmup:
             return (it + 1) / max(1, self.warmup)
-        return max(0.0, (self.total - it) / max(1, self.total - self.warmup))
+        return max(0.0, (self.planned - it) / max(1, self.planned - self.warmup))
+
+    def fit(self, it: int, total: int) -> None:
+        self.fit_at, self.fit_factor = it, self(it)
+        self.total, self.fitted = total, True
 
 
 @dataclass
@@ -370,7 +378,7 @@ class Trainer:
             return
         affordable = self.iter + int((self.cfg.time_budget_s - elapsed) * done / elapsed)
         for fn in self.scheduler.lr_lambdas:
-            fn.total, fn.fitted = max(self.iter + 1, min(fn.total, affordable)), True
+            fn.fit(self.iter, max(self.iter + 1, min(fn.total, affordable)))
         self.log({"iter": self.iter, "fitted_schedule_iters": schedule.total, "elapsed": round(elapsed, 2)})
         if bar is not None:
             bar.total = schedule.total
