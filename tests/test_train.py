@@ -304,7 +304,7 @@ def test_a_fitted_run_ends_at_zero_learning_rate_inside_its_budget(data, tmp_pat
         return clock["now"]
 
     monkeypatch.setattr(trainer_module, "time", types.SimpleNamespace(time=tick))
-    cfg = _config(iters=400, time_budget_s=80.0, fit_schedule=True, val_every=4, val_max_episodes=1, log_every=1)
+    cfg = _config(iters=400, time_budget_s=40.0, fit_schedule=True, val_every=4, val_max_episodes=1, log_every=1)
     Trainer(tiny_model(), cfg, data, tmp_path / "run", progress=False).train()
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     fitted = [r["fitted_schedule_iters"] for r in log if "fitted_schedule_iters" in r]
