@@ -137,8 +137,12 @@ class WarmupLinearDecay:
     the scheduler's state_dict keeps the fit."""
 
     def __init__(self, warmup: int, total: int):
-        self.warmup, self.planned, self.total, self.fitted = warmup, total, total, False
+        self.warmup, self.planned, self.total = warmup, total, total
         self.fit_at, self.fit_factor = None, None
+
+    @property
+    def fitted(self) -> bool:
+        return self.fit_at is not None
 
     def __call__(self, it: int) -> float:
         if self.fitted and it >= self.fit_at:
@@ -148,8 +152,7 @@ class WarmupLinearDecay:
         return max(0.0, (self.planned - it) / max(1, self.planned - self.warmup))
 
     def fit(self, it: int, total: int) -> None:
-        self.fit_at, self.fit_factor = it, self(it)
-        self.total, self.fitted = total, True
+        self.fit_at, self.fit_factor, self.total = it, self(it), total
 
 
 @dataclass
@@ -377,8 +380,7 @@ class Trainer:
         if schedule.fitted or self.cfg.time_budget_s is None:
             return
         affordable = self.iter + int((self.cfg.time_budget_s - elapsed) * done / elapsed)
-        for fn in self.scheduler.lr_lambdas:
-            fn.fit(self.iter, max(self.iter + 1, min(fn.total, affordable)))
+        schedule.fit(self.iter, max(self.iter + 1, min(schedule.total, affordable)))   # one object, every group
         self.log({"iter": self.iter, "fitted_schedule_iters": schedule.total, "elapsed": round(elapsed, 2)})
         if bar is not None:
             bar.total = schedule.total
