@@ -39,7 +39,7 @@ for _ in range(2):
 start = time.perf_counter()
 for _ in range(3):
     iteration()
-print(f"{(time.perf_counter() - start) / 3:.2f} s per iteration")
+print(f"{(time.perf_counter() - start) / 3:.2f} s per iteration (amp_cpu resolved to {trainer.cfg.amp_cpu})")
 with profile(activities=[ProfilerActivity.CPU]) as prof:
     iteration()
 print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
@@ -51,7 +51,7 @@ for impl in ("sdpa", "eager"):
     encoder = load_text_encoder(None, attn_implementation=impl)
 
     def text_step():
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with trainer._autocast():   # the training iteration's precision: bf16 where the CPU has it
             out = encoder(input_ids=ids, attention_mask=mask).last_hidden_state
         out.float().sum().backward()
 

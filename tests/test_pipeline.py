@@ -8,18 +8,33 @@ from qad.pipeline import TABLES, run_reproduce
 
 
 @pytest.mark.slow
-def test_reproduce_writes_every_table_row(tiny_root, tmp_path):
-    tables = run_reproduce(tiny_root, tmp_path / "repro", budget="tiny", seeds=(0,), log=lambda msg: None)
+def test_reproduce_writes_every_table_row(tiny_root, tmp_path, monkeypatch):
+    """Every table row through train, distill, evaluate and efficiency; the presets shrunk to tiny widths
+    (the plumbing is the same, the 25 runs cost a fraction)."""
+    from qad.models import get_config
+    from qad.train import runs
+    from test_train import TINY_MODEL
+
+    real_model_config = runs.model_config
+    monkeypatch.setattr(runs, "model_config", lambda spec: real_model_config(spec) if spec.endswith(".json")
+                        else get_config(spec, **TINY_MODEL))
+    student = tmp_path / "student-tiny.json"
+    student.write_text(get_config("student-small", **TINY_MODEL).to_json())
+    tables = run_reproduce(tiny_root, tmp_path / "repro", budget="tiny", seeds=(0,), student_preset=str(student),
+                           log=lambda msg: None)
     assert set(tables) == set(TABLES)
     for title, rows in tables.items():
         assert [r["model"] for r in rows] == TABLES[title]
         for row in rows:
             assert 0 <= row["sr"] <= 100 and row["gflops"] > 0 and row["steps_per_s"] > 0
+    config = json.loads((tmp_path / "repro" / "seed0" / "teacher-w-o-iqa" / "best" / "config.json").read_text())
+    assert config["hidden_size"] == TINY_MODEL["hidden_size"] and config["use_iqa"] is False
     saved = json.loads((tmp_path / "repro" / "tables.json").read_text())
     assert saved["tables"]["core ablations"][0]["model"] == "teacher (QAD)"
     assert "## distillation targets" in (tmp_path / "repro" / "tables.md").read_text()
     # a second run reuses every finished run (no training): it must not change the numbers
-    again = run_reproduce(tiny_root, tmp_path / "repro", budget="tiny", seeds=(0,), log=lambda msg: None)
+    again = run_reproduce(tiny_root, tmp_path / "repro", budget="tiny", seeds=(0,), student_preset=str(student),
+                          log=lambda msg: None)
     assert [r["sr"] for r in again["core ablations"]] == [r["sr"] for r in tables["core ablations"]]
 
 

@@ -210,9 +210,10 @@ def run_demo(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: in
 
 
 BUDGETS = {
-    "tiny": dict(pretrain=1, teacher=2, distill_pretrain=1, student=2, batch=2, val_max=3),
-    "small": dict(pretrain=0, teacher=100, distill_pretrain=20, student=60, batch=8, val_max=100),
-    "full": dict(pretrain=1000, teacher=2000, distill_pretrain=500, student=1000, batch=8, val_max=None),
+    "tiny": dict(pretrain=1, teacher=2, distill_pretrain=1, student=2, batch=2, val_max=3, speed_repeats=2),
+    "small": dict(pretrain=0, teacher=100, distill_pretrain=20, student=60, batch=8, val_max=100, speed_repeats=20),
+    "full": dict(pretrain=1000, teacher=2000, distill_pretrain=500, student=1000, batch=8, val_max=None,
+                 speed_repeats=20),
 }
 TEACHERS = {  # name: (preset, overrides)
     "teacher (QAD)": ("teacher-small", {}),
@@ -311,7 +312,8 @@ def run_reproduce(data_root, out, budget: str = "small", seeds=(0,), dataset: st
             metrics.setdefault(name, []).append(ev.summary)
             configs[name] = NavigatorConfig.from_json_file(run / "best" / "config.json")
         log(f"[reproduce] seed {seed} done")
-    eff = benchmark(list(configs), threads=torch.get_num_threads(), repeats=20, warmup=5, configs=configs)["models"]
+    eff = benchmark(list(configs), threads=torch.get_num_threads(), repeats=b["speed_repeats"],
+                    warmup=min(5, b["speed_repeats"]), configs=configs)["models"]
     rows: dict[str, dict] = {}
     for name, summaries in metrics.items():
         row = {"model": name, "seeds": len(summaries)}
