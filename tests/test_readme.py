@@ -62,14 +62,16 @@ def test_readme_lists_the_commands_a_user_needs():
 @pytest.mark.slow
 def test_every_readme_command_runs(tiny_root, tmp_path, monkeypatch):
     """In one process (each command's own process would spend ~10 s importing torch and transformers);
-    the first command also runs through the installed entry point, as a user types it."""
+    the first command also runs as a user types it, through the installed ``qad`` script."""
     from qad.cli import main
 
     instr_id = json.loads((tiny_root / "R2R" / "R2R_val_unseen.json").read_text())[0]["path_id"]
     monkeypatch.chdir(tmp_path)
     commands = [shrink(argv, tiny_root, f"{instr_id}_0") for argv in readme_commands()]
-    proc = subprocess.run([sys.executable, "-m", "qad", *commands[0]], env=dict(os.environ, OMP_NUM_THREADS="1"),
-                          capture_output=True, text=True, timeout=600)
+    script = Path(sys.executable).with_name("qad")
+    launcher = [str(script)] if script.exists() else [sys.executable, "-m", "qad"]   # not pip-installed: the module
+    proc = subprocess.run([*launcher, *commands[0]], env=dict(os.environ, OMP_NUM_THREADS="1"), capture_output=True,
+                          text=True, timeout=600)
     assert proc.returncode == 0, f"qad {' '.join(commands[0])}\n{proc.stderr[-2000:]}"
     for args in commands[1:]:
         assert main(args) == 0, f"qad {' '.join(args)}"
