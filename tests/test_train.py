@@ -268,28 +268,33 @@ def test_auto_cpu_autocast_follows_the_cpu_and_is_saved_resolved(data, tmp_path)
         TrainConfig.from_dict({"amp_cpu": "yes"})
 
 
-def test_a_fitted_schedule_is_fitted_once_and_resumes(data, tmp_path):
+def test_a_fitted_schedule_refits_to_the_recent_pace_and_resumes(data, tmp_path):
     cfg = _config(iters=50, time_budget_s=60.0, fit_schedule=True)
     trainer = Trainer(tiny_model(), cfg, data, tmp_path / "run", progress=False)
     assert trainer.total_iters == 50
     factor = trainer.scheduler.lr_lambdas[0]
     before = factor(20)
     trainer.iter = 20                                   # as if 20 iterations had taken 30 of the 60 seconds
-    trainer._fit_schedule(elapsed=30.0, done=20)
-    assert trainer.total_iters == 40
-    trainer._fit_schedule(elapsed=1.0, done=20)          # once per run
+    trainer._fit_schedule(elapsed=30.0, window_s=30.0, window_iters=20)
     assert trainer.total_iters == 40
     assert factor(20) == pytest.approx(before) and factor(30) == pytest.approx(before / 2)   # no jump, then linear
     assert factor(39) > 0 and factor(40) == 0 and factor(5) == WarmupLinearDecay(2, 50)(5)  # the past unchanged
+    trainer.iter = 30                                   # the next 10 took 20 s: 10 s left buy 5 more, not 10
+    at_30 = factor(30)
+    trainer._fit_schedule(elapsed=50.0, window_s=20.0, window_iters=10)
+    assert trainer.total_iters == 35
+    assert factor(30) == pytest.approx(at_30) and factor(34) > 0 and factor(35) == 0
     trainer.save("last")
     resumed = Trainer(Navigator.from_pretrained(tmp_path / "run" / "last"), cfg, data, tmp_path / "run",
                       progress=False, resume=True)
-    assert (resumed.iter, resumed.total_iters) == (20, 40)
-    assert resumed.scheduler.lr_lambdas[0](30) == pytest.approx(before / 2)
-    slow = Trainer(tiny_model(), cfg, data, tmp_path / "slow", progress=False)
-    slow.iter = 20
-    slow._fit_schedule(elapsed=10.0, done=20)             # the budget buys more than --iters: keep --iters
-    assert slow.total_iters == 50
+    assert (resumed.iter, resumed.total_iters) == (30, 35)
+    assert resumed.scheduler.lr_lambdas[0](32) == pytest.approx(factor(32))
+    fast = Trainer(tiny_model(), cfg, data, tmp_path / "fast", progress=False)
+    fast.iter = 20
+    fast._fit_schedule(elapsed=10.0, window_s=10.0, window_iters=20)   # the budget buys more than --iters: keep --iters
+    assert fast.total_iters == 50
+    fast._fit_schedule(elapsed=20.0, window_s=10.0, window_iters=1)    # then it slows: shorten
+    assert fast.total_iters == 24
 
 
 def test_a_fitted_run_ends_at_zero_learning_rate_inside_its_budget(data, tmp_path, monkeypatch):
@@ -308,11 +313,11 @@ def test_a_fitted_run_ends_at_zero_learning_rate_inside_its_budget(data, tmp_pat
     Trainer(tiny_model(), cfg, data, tmp_path / "run", progress=False).train()
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     fitted = [r["fitted_schedule_iters"] for r in log if "fitted_schedule_iters" in r]
-    assert len(fitted) == 1 and 4 < fitted[0] < 400
+    assert len(fitted) >= 2 and all(4 < f < 400 for f in fitted)     # refitted at every validation
     losses = [r for r in log if "loss" in r]
-    assert losses[-1]["iter"] == fitted[0] and losses[-1]["lr"] == 0.0
+    assert losses[-1]["iter"] == fitted[-1] and losses[-1]["lr"] == 0.0
     assert not any("stopped" in r for r in log)
-    assert json.loads((tmp_path / "run" / "last" / "trainer_state.json").read_text())["iter"] == fitted[0]
+    assert json.loads((tmp_path / "run" / "last" / "trainer_state.json").read_text())["iter"] == fitted[-1]
 
 
 class _Interrupted(Exception):

@@ -30,9 +30,9 @@ def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
     p.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
                    help="stop after this many minutes of training (then validate and checkpoint)")
     p.add_argument("--fit-schedule", action="store_true",
-                   help="with --time-budget: after the first validation, shorten the learning-rate schedule to the "
-                        "iterations the budget buys at the pace so far, so it decays to 0 as time runs out "
-                        "(--iters is then the most)")
+                   help="with --time-budget: at every validation, refit the learning-rate schedule to the "
+                        "iterations the rest of the budget buys at the recent pace, so it decays to 0 as time "
+                        "runs out (--iters is then the most)")
 
 
 def register(sub) -> None:

@@ -48,8 +48,8 @@ class TrainConfig:
     checkpoint_every: int | None = None   # also write last/ every N iterations (default: at validation)
     log_every: int = 10
     time_budget_s: float | None = None    # stop (validate, checkpoint) once this much training time has passed
-    fit_schedule: bool = False            # with time_budget_s: after the first validation, shorten iters to what
-                                          # the budget buys at the pace so far (the learning rate ends at 0)
+    fit_schedule: bool = False            # with time_budget_s: at every validation, refit iters to what the rest
+                                          # of the budget buys at the recent pace (the learning rate ends at 0)
     seed: int = 0
     amp: bool = True                      # bfloat16 autocast on CUDA
     amp_cpu: bool | str = False           # bfloat16 autocast on CPU too; "auto": where the CPU computes bfloat16

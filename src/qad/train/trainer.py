@@ -133,8 +133,8 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
 
 class WarmupLinearDecay:
     """Learning-rate factor: linear warm-up over ``warmup`` iterations, then linear decay to 0 at ``total``;
-    ``fit(it, total)`` decays from the factor at ``it`` to 0 at a new ``total`` instead. A callable object, so
-    the scheduler's state_dict keeps the fit."""
+    ``fit(it, total)`` decays from the factor at ``it`` to 0 at a new ``total`` instead (each fit replaces the
+    last from ``it`` on). A callable object, so the scheduler's state_dict keeps the fit."""
 
     def __init__(self, warmup: int, total: int):
         self.warmup, self.planned, self.total = warmup, total, total
@@ -325,6 +325,7 @@ class Trainer:
             bar = tqdm(total=self.total_iters, initial=self.iter, desc=f"train {self.out.name}", unit="it",
                        dynamic_ncols=True)
         t0, start_iter = time.time(), self.iter
+        fit_mark = (t0, start_iter)                    # the pace window of --fit-schedule
         while self.iter < self.total_iters:
             if cfg.time_budget_s is not None and time.time() - t0 > cfg.time_budget_s:
                 self.log({"iter": self.iter, "stopped": "time budget", "elapsed": round(time.time() - t0, 2)})
@@ -357,8 +358,11 @@ class Trainer:
             if cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == self.total_iters):
                 self.validate()
                 validated = True
-            if cfg.fit_schedule and self.iter - start_iter == (cfg.val_every or 20):
-                self._fit_schedule(time.time() - t0, self.iter - start_iter, bar)
+            if cfg.fit_schedule and (self.iter - start_iter) % (cfg.val_every or 20) == 0 \
+                    and self.iter < self.total_iters:
+                now = time.time()
+                self._fit_schedule(now - t0, now - fit_mark[0], self.iter - fit_mark[1], bar)
+                fit_mark = (now, self.iter)
             if validated or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0) \
                     or self.iter == self.total_iters:
                 self.save("last", resumable=self.iter < self.total_iters)
@@ -373,14 +377,16 @@ class Trainer:
         """Where the learning rate reaches 0 and training ends: ``cfg.iters``, or fewer once the schedule is fitted."""
         return self.scheduler.lr_lambdas[0].total
 
-    def _fit_schedule(self, elapsed: float, done: int, bar=None) -> None:
-        """Shorten the schedule to the iterations the time budget buys at the pace of the first ``done`` ones
-        (validation included), so that the learning rate decays to 0 as the time runs out. Once per run."""
+    def _fit_schedule(self, elapsed: float, window_s: float, window_iters: int, bar=None) -> None:
+        """Refit the schedule to the iterations the time budget buys at the pace of the last ``window_iters``
+        ones (``window_s`` seconds, validation included), so that the learning rate decays to 0 as the time
+        runs out; called at every validation, so a run whose iterations slow down still ends at 0. Never past
+        ``cfg.iters``; the factor is continuous at every refit."""
         schedule = self.scheduler.lr_lambdas[0]
-        if schedule.fitted or self.cfg.time_budget_s is None:
+        if self.cfg.time_budget_s is None or window_iters <= 0 or window_s <= 0 or self.iter < schedule.warmup:
             return
-        affordable = self.iter + int((self.cfg.time_budget_s - elapsed) * done / elapsed)
-        schedule.fit(self.iter, max(self.iter + 1, min(schedule.total, affordable)))   # one object, every group
+        affordable = self.iter + int((self.cfg.time_budget_s - elapsed) * window_iters / window_s)
+        schedule.fit(self.iter, max(self.iter + 1, min(schedule.planned, affordable)))   # one object, every group
         self.log({"iter": self.iter, "fitted_schedule_iters": schedule.total, "elapsed": round(elapsed, 2)})
         if bar is not None:
             bar.total = schedule.total
