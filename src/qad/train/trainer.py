@@ -358,8 +358,8 @@ class Trainer:
             if cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == self.total_iters):
                 self.validate()
                 validated = True
-            if cfg.fit_schedule and (self.iter - start_iter) % (cfg.val_every or 20) == 0 \
-                    and self.iter < self.total_iters:
+            if cfg.fit_schedule and self.iter < self.total_iters \
+                    and (validated if cfg.val_every else (self.iter - start_iter) % 20 == 0):
                 now = time.time()
                 self._fit_schedule(now - t0, now - fit_mark[0], self.iter - fit_mark[1], bar)
                 fit_mark = (now, self.iter)
