@@ -1,7 +1,7 @@
 """How far a built-in world route's description pins down its goal: the SR of an agent that understands the
 description perfectly and has nothing else to go on.
 
-For each R2R path of a split, every R2R-sized shortest path from the same start (4-6 edges, 5-20 m, as the
+For each R2R path of a split, every R2R-sized shortest path from the same start (R2R_HOPS edges, 5-20 m, as the
 generator samples them) whose description equals the reference's is a path such an agent cannot tell from it;
 it picks one of them, so its SR on the episode is the share of them that end within 3 m of the goal. The
 description compared is what the generator writes the instructions from (`Scene.route`): the start turn, the

@@ -18,9 +18,10 @@ from qad.data.graph import GraphStore
 from qad.data.objects import BBoxIndex
 from qad.data.world import build as world_build
 from qad.data.world import vocab
+from qad.data.world.episodes import R2R_HOPS, R2R_METRES
 from qad.data.world.language import turn_word
 from qad.data.world.layout import STAIRS, project_boxes
-from qad.data.world.stats import blind_success, world_statistics
+from qad.data.world.stats import blind_bound, blind_success, world_statistics
 from qad.errors import ConfigError
 
 SPLITS = ("train", "val_seen", "val_unseen", "test")
@@ -105,7 +106,7 @@ def test_paths_are_shortest_and_r2r_sized(small_world):
             for e in load_episodes(small_world, dataset, split, graphs):
                 g = graphs[e.scan]
                 assert e.path == g.path(e.start, e.path[-1]), (dataset, e.instr_id)
-                assert 5 <= len(e.path) <= (7 if dataset != "soon" else 9)
+                assert 4 <= len(e.path) <= (7 if dataset != "soon" else 9)
                 assert 5.0 <= g.distance(e.start, e.path[-1]) <= 25.0
     r2r = load_episodes(small_world, "r2r", "train", graphs)
     for e in r2r:
@@ -235,6 +236,24 @@ def test_goals_are_spread_over_rooms(small_world):
     assert same_room < 0.15 * len(eps)
 
 
+def test_r2r_goals_leave_an_instruction_blind_agent_little(small_world):
+    # the best stop for an agent that knows the house and the goal distribution, not the instruction
+    assert blind_bound(small_world, "val_unseen") <= 25.0
+    assert blind_bound(small_world, "train") <= 25.0
+    starts = {(e.scan, e.start) for e in load_episodes(small_world, "r2r", "train")}
+    for group, scene in world_build.world_scenes(small_world):
+        if group != "train":
+            continue
+        ok = scene.eligible(R2R_HOPS, R2R_METRES)
+        bounds = scene.blind_bounds(ok)
+        allowed = set(scene.r2r_starts(ok).tolist())
+        assert allowed and max(bounds[sorted(allowed)]) <= np.nanmedian(bounds)
+        used = {scene.graph.idx(vp) for scan, vp in starts if scan == scene.house.scan}
+        assert used and used <= allowed, scene.house.scan  # paths start where goals are least predictable
+        goals, p = scene.goal_weights(sorted(allowed)[0], ok)
+        assert p.sum() == pytest.approx(1.0) and len(set(np.round(p, 9))) > 1  # crowded goals weigh less
+
+
 def test_boxes_follow_the_view_geometry():
     camera = np.array([0.0, 0.0, 1.5])
     centres = np.array([[0.0, 2.0, 1.5], [2.0, 0.0, 1.5], [0.0, 1.0, 1.5], [0.0, 3.0, 1.5]])
@@ -274,8 +293,10 @@ def test_cli_build_and_stats(tmp_path, capsys):
     assert main(["world", "stats", "--data-root", str(tmp_path / "w"), "--json"]) == 0
     stats = json.loads(capsys.readouterr().out)
     assert stats["houses"] == 10 and stats["blind"]["r2r/val_unseen"]["random_walk"] <= 10
+    assert 5.0 <= stats["blind_bound"]["r2r/val_unseen"] <= 25.0
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "data.txt").write_text("x")
+    assert blind_bound(tmp_path / "other") is None  # not a built world: the bound is the generator's
     assert main(["world", "build", "--out", str(tmp_path / "other"), "--no-features"]) == 2  # not a world
     assert "not a built world" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:

@@ -43,7 +43,7 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _stats(args: argparse.Namespace) -> int:
-    from ..data.world.stats import blind_success, world_statistics
+    from ..data.world.stats import blind_bound, blind_success, world_statistics
 
     root = resolve_data_root(args.data_root)
     stats = world_statistics(root)
@@ -52,6 +52,8 @@ def _stats(args: argparse.Namespace) -> int:
         key = f"{dataset}/{args.split}"
         if key in stats["episodes"]:
             stats["blind"][key] = blind_success(root, dataset, args.split)
+    if f"r2r/{args.split}" in stats["episodes"]:
+        stats["blind_bound"] = {f"r2r/{args.split}": blind_bound(root, args.split)}
     if args.json:
         print(json.dumps(stats))
         return 0
@@ -62,4 +64,8 @@ def _stats(args: argparse.Namespace) -> int:
               f"metres {row['metres'].get('mean')}  words {row['words'].get('mean')}")
     for key, row in stats["blind"].items():
         print(f"  blind SR % {key:20s} " + ", ".join(f"{k} {v}" for k, v in row.items()))
+    for key, value in stats.get("blind_bound", {}).items():
+        if value is not None:
+            print(f"  blind bound % {key:17s} {value} (the best stop for an agent that knows the house and how "
+                  "goals are drawn, not the instruction)")
     return 0

@@ -1,8 +1,11 @@
 """Episodes of the built-in world: start/goal sampling on a house's graph and what each route passes.
 
 R2R, REVERIE and SOON paths are shortest paths; RxR paths go through a waypoint (not shortest).
-Goals are spread over the house's rooms (each room about equally likely, whatever its size) so
-that the start does not predict them.
+R2R goals are spread so that the start predicts them as little as the house allows: every 3 m
+neighbourhood at the right distance is about equally likely (a goal's weight is one over the eligible
+goals within the success radius of it), and paths start only where that spread is widest
+(``Scene.blind_bounds``: the success of the best stop an agent could choose knowing the house but not
+the instruction).
 """
 
 from __future__ import annotations
@@ -17,11 +20,13 @@ from . import vocab
 from .language import Leg, Route, Stop, Target, side_word, turn_word
 from .layout import STAIRS, House
 
-R2R_HOPS, R2R_METRES = (4, 6), (5.0, 20.0)        # edges (5-7 nodes) and path length of R2R/REVERIE
+R2R_HOPS, R2R_METRES = (3, 6), (5.0, 20.0)        # edges (4-7 nodes) and path length of R2R/REVERIE
 SOON_HOPS, SOON_METRES = (4, 8), (6.0, 25.0)
 RXR_NODES = (7, 14)
 LANDMARK_RANGE = 1.8     # metres from a path node to an object it passes
 STOP_RANGE = 2.0
+SUCCESS_M = 3.0           # the evaluators' success radius, along the graph
+START_ROOM_WEIGHT = 0.25  # a goal in the start's own room is this much less likely
 NOT_TARGETS = frozenset({"doorway", "stair", "light"})
 
 
@@ -155,20 +160,52 @@ class Scene:
         return (np.isfinite(d) & (d >= metres[0]) & (d <= metres[1]) & (self.hops >= hops[0])
                 & (self.hops <= hops[1]))
 
+    def goal_weights(self, start: int, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The eligible goals ``[G]`` from ``start`` (``ok``: ``eligible``'s matrix) and their probabilities
+        ``[G]``: one over the number of eligible goals within the success radius of each, times
+        ``START_ROOM_WEIGHT`` in the start's own room."""
+        goals = np.flatnonzero(ok[start])
+        if not len(goals):
+            return goals, np.zeros(0)
+        crowd = (self.graph.dist[np.ix_(goals, goals)] < SUCCESS_M).sum(axis=1)
+        own_room = self.house.region[goals] == self.house.region[start]
+        w = np.where(own_room, START_ROOM_WEIGHT, 1.0) / crowd
+        return goals, w / w.sum()
+
+    def blind_bounds(self, ok: np.ndarray) -> np.ndarray:
+        """``[N]``: per start, the probability that the best single stop, chosen knowing the house and the
+        goal distribution but not the instruction, lies within the success radius of the goal (NaN where
+        no goal is eligible): an upper bound on any instruction-blind agent from that start."""
+        near = self.graph.dist < SUCCESS_M
+        bounds = np.full(self.n, np.nan)
+        for s in range(self.n):
+            goals, p = self.goal_weights(s, ok)
+            if len(goals):
+                bounds[s] = float((near[:, goals] @ p).max())
+        return bounds
+
+    def r2r_starts(self, ok: np.ndarray) -> np.ndarray:
+        """The starts of R2R paths: the half of the viewpoints with eligible goals whose blind bound is
+        lowest (at most the median)."""
+        bounds = self.blind_bounds(ok)
+        has = np.isfinite(bounds)
+        return np.flatnonzero(has & (bounds <= np.median(bounds[has])))
+
     def sample_r2r(self, rng: np.random.Generator, n: int, used: set) -> list[list[int]]:
-        """``n`` shortest paths of 5-7 nodes and 5-20 m; goals spread evenly over rooms."""
+        """``n`` shortest paths of 4-7 nodes and 5-20 m from ``r2r_starts``, goals drawn by ``goal_weights``
+        (a start's goals already in ``used`` are left out)."""
         ok = self.eligible(R2R_HOPS, R2R_METRES)
+        starts = self.r2r_starts(ok)
         out, tries = [], 0
-        while len(out) < n and tries < 60 * n:
+        while len(out) < n and tries < 60 * n and len(starts):
             tries += 1
-            s = int(rng.integers(self.n))
-            goals = [int(g) for g in np.flatnonzero(ok[s]) if (s, int(g)) not in used]
-            if not goals:
+            s = int(starts[int(rng.integers(len(starts)))])
+            goals, p = self.goal_weights(s, ok)
+            fresh = np.array([(s, int(g)) not in used for g in goals], dtype=bool)
+            if not fresh.any():
                 continue
-            regions = self.house.region[goals]
-            counts = {r: int((regions == r).sum()) for r in set(regions.tolist())}
-            w = np.array([(0.25 if r == self.house.region[s] else 1.0) / counts[r] for r in regions.tolist()])
-            g = goals[int(rng.choice(len(goals), p=w / w.sum()))]
+            p = p * fresh
+            g = int(goals[int(rng.choice(len(goals), p=p / p.sum()))])
             used.add((s, g))
             out.append(self.graph.path_idx(s, g))
         return out

@@ -10,10 +10,10 @@ import os
 
 import numpy as np
 
+from ...errors import DataError
 from ..annotations import load_episodes
 from ..graph import GraphStore
-
-SUCCESS_M = 3.0
+from .episodes import R2R_HOPS, R2R_METRES, SUCCESS_M
 
 
 def _summary(values) -> dict:
@@ -102,3 +102,26 @@ def blind_success(root: str | os.PathLike, dataset: str = "r2r", split: str = "v
             for name, end in ends:
                 hits[name] += _success(g, end, goals, dataset)
     return {k: round(100.0 * v / max(trials, 1), 1) for k, v in hits.items()} | {"episodes": len(eps)}
+
+
+def blind_bound(root: str | os.PathLike, split: str = "val_unseen") -> float | None:
+    """The built-in world's map-aware blind bound (SR %): the mean over the split's R2R episodes of
+    ``Scene.blind_bounds`` at the episode's start, i.e. the success of an agent that knows the house and how
+    the world draws goals, but not the instruction, and stops at the best viewpoint for it. None for a root
+    that is not a built world of this generator's version (the bound is the generator's, not the files')."""
+    from .build import WORLD_VERSION, read_manifest, world_scenes
+
+    try:
+        if read_manifest(root).get("version") != WORLD_VERSION:
+            return None
+    except DataError:
+        return None
+    starts: dict[str, list[str]] = {}
+    for e in load_episodes(root, "r2r", split):
+        starts.setdefault(e.scan, []).append(e.start)
+    values = []
+    for _, scene in world_scenes(root):
+        if scene.house.scan in starts:
+            bounds = scene.blind_bounds(scene.eligible(R2R_HOPS, R2R_METRES))
+            values += [bounds[scene.graph.idx(vp)] for vp in starts[scene.house.scan]]
+    return round(100.0 * float(np.mean(values)), 1) if values else None

@@ -1,0 +1,48 @@
+"""The map-aware blind bound of the built-in world's R2R goal samplers, version 2 against the current one,
+on the same houses.
+
+The bound of a start is the success of the best single stop for an agent that knows the house and the
+sampler's goal distribution from that start, but not the instruction (`Scene.blind_bounds`); a sampler's
+bound is its mean over the starts the sampler draws from (uniformly). Version 2 drew any viewpoint as the
+start and its goal (4-6 edges, 5-20 m) with every room equally likely (a quarter in the start's room);
+the current sampler (`Scene.goal_weights`, `Scene.r2r_starts`) is described in `qad.data.world.episodes`.
+
+Usage: python scripts/blind_bound_samplers.py WORLD_ROOT [SPLIT_GROUP]   (train, val_unseen or test; default
+val_unseen; a `qad world build` root: its houses are regenerated from the manifest)
+"""
+import sys
+
+import numpy as np
+
+from qad.data.world.build import world_scenes
+from qad.data.world.episodes import R2R_HOPS, R2R_METRES, START_ROOM_WEIGHT, SUCCESS_M
+
+VERSION2_HOPS = (4, 6)
+
+
+def version2_bounds(scene) -> np.ndarray:
+    ok = scene.eligible(VERSION2_HOPS, R2R_METRES)
+    near = scene.graph.dist < SUCCESS_M
+    region = scene.house.region
+    out = []
+    for s in range(scene.n):
+        goals = np.flatnonzero(ok[s])
+        if not len(goals):
+            continue
+        rooms = region[goals]
+        size = np.array([(rooms == r).sum() for r in rooms])
+        w = np.where(rooms == region[s], START_ROOM_WEIGHT, 1.0) / size
+        out.append(float((near[:, goals] @ (w / w.sum())).max()))
+    return np.array(out)
+
+
+group = sys.argv[2] if len(sys.argv) > 2 else "val_unseen"
+old, new = [], []
+for g, scene in world_scenes(sys.argv[1]):
+    if g != group:
+        continue
+    old.append(version2_bounds(scene).mean())
+    ok = scene.eligible(R2R_HOPS, R2R_METRES)
+    new.append(scene.blind_bounds(ok)[scene.r2r_starts(ok)].mean())
+print(f"{group}: {len(old)} houses; blind bound (SR %, mean over houses) "
+      f"version 2 sampler {100 * np.mean(old):.1f}, current sampler {100 * np.mean(new):.1f}")
