@@ -43,6 +43,7 @@ for g, scene in world_scenes(sys.argv[1]):
         continue
     old.append(version2_bounds(scene).mean())
     ok = scene.eligible(R2R_HOPS, R2R_METRES)
-    new.append(scene.blind_bounds(ok)[scene.r2r_starts(ok)].mean())
+    bounds = scene.blind_bounds(ok)
+    new.append(bounds[scene.r2r_starts(bounds)].mean())
 print(f"{group}: {len(old)} houses; blind bound (SR %, mean over houses) "
       f"version 2 sampler {100 * np.mean(old):.1f}, current sampler {100 * np.mean(new):.1f}")

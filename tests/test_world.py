@@ -246,7 +246,7 @@ def test_r2r_goals_leave_an_instruction_blind_agent_little(small_world):
             continue
         ok = scene.eligible(R2R_HOPS, R2R_METRES)
         bounds = scene.blind_bounds(ok)
-        allowed = set(scene.r2r_starts(ok).tolist())
+        allowed = set(scene.r2r_starts(bounds).tolist())
         assert allowed and max(bounds[sorted(allowed)]) <= np.nanmedian(bounds)
         used = {scene.graph.idx(vp) for scan, vp in starts if scan == scene.house.scan}
         assert used and used <= allowed, scene.house.scan  # paths start where goals are least predictable

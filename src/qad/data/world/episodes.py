@@ -184,10 +184,10 @@ class Scene:
                 bounds[s] = float((near[:, goals] @ p).max())
         return bounds
 
-    def r2r_starts(self, ok: np.ndarray) -> np.ndarray:
-        """The starts of R2R paths: the half of the viewpoints with eligible goals whose blind bound is
-        lowest (at most the median)."""
-        bounds = self.blind_bounds(ok)
+    @staticmethod
+    def r2r_starts(bounds: np.ndarray) -> np.ndarray:
+        """The starts of R2R paths, given ``blind_bounds``: the half of the viewpoints with eligible goals
+        whose blind bound is lowest (at most the median)."""
         has = np.isfinite(bounds)
         return np.flatnonzero(has & (bounds <= np.median(bounds[has])))
 
@@ -195,12 +195,15 @@ class Scene:
         """``n`` shortest paths of 4-7 nodes and 5-20 m from ``r2r_starts``, goals drawn by ``goal_weights``
         (a start's goals already in ``used`` are left out)."""
         ok = self.eligible(R2R_HOPS, R2R_METRES)
-        starts = self.r2r_starts(ok)
+        starts = self.r2r_starts(self.blind_bounds(ok))
+        weights: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         out, tries = [], 0
         while len(out) < n and tries < 60 * n and len(starts):
             tries += 1
             s = int(starts[int(rng.integers(len(starts)))])
-            goals, p = self.goal_weights(s, ok)
+            if s not in weights:
+                weights[s] = self.goal_weights(s, ok)
+            goals, p = weights[s]
             fresh = np.array([(s, int(g)) not in used for g in goals], dtype=bool)
             if not fresh.any():
                 continue
