@@ -1,5 +1,5 @@
-"""The map-aware blind bound of the built-in world's R2R goal samplers, version 2 against the current one,
-on the same houses.
+"""The map-aware blind bound of the built-in world's R2R goal samplers, versions 2 and 3 against the current
+one, on the same houses.
 
 The bound of a start is the success of the best single stop for an agent that knows the house and the
 sampler's goal distribution from that start, but not the instruction (`Scene.blind_bounds`); a sampler's
@@ -15,7 +15,7 @@ import sys
 import numpy as np
 
 from qad.data.world.build import world_scenes
-from qad.data.world.episodes import R2R_HOPS, R2R_METRES, START_ROOM_WEIGHT, SUCCESS_M
+from qad.data.world.episodes import GOAL_GAME_ROUNDS, R2R_HOPS, R2R_METRES, START_ROOM_WEIGHT, SUCCESS_M
 
 VERSION2_HOPS = (4, 6)
 
@@ -37,13 +37,14 @@ def version2_bounds(scene) -> np.ndarray:
 
 
 group = sys.argv[2] if len(sys.argv) > 2 else "val_unseen"
-old, new = [], []
+old, v3, new = [], [], []
 for g, scene in world_scenes(sys.argv[1]):
     if g != group:
         continue
     old.append(version2_bounds(scene).mean())
     ok = scene.eligible(R2R_HOPS, R2R_METRES)
-    bounds = scene.blind_bounds(ok)
-    new.append(bounds[scene.r2r_starts(bounds)].mean())
-print(f"{group}: {len(old)} houses; blind bound (SR %, mean over houses) "
-      f"version 2 sampler {100 * np.mean(old):.1f}, current sampler {100 * np.mean(new):.1f}")
+    for out, rounds in ((v3, 1), (new, GOAL_GAME_ROUNDS)):
+        bounds = scene.blind_bounds(ok, scene.goal_distributions(ok, rounds))
+        out.append(bounds[scene.r2r_starts(bounds)].mean())
+print(f"{group}: {len(old)} houses; blind bound (SR %, mean over houses) version 2 sampler "
+      f"{100 * np.mean(old):.1f}, version 3 {100 * np.mean(v3):.1f}, current sampler {100 * np.mean(new):.1f}")

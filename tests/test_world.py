@@ -238,8 +238,8 @@ def test_goals_are_spread_over_rooms(small_world):
 
 def test_r2r_goals_leave_an_instruction_blind_agent_little(small_world):
     # the best stop for an agent that knows the house and the goal distribution, not the instruction
-    assert blind_bound(small_world, "val_unseen") <= 25.0
-    assert blind_bound(small_world, "train") <= 25.0
+    assert blind_bound(small_world, "val_unseen") <= 18.0
+    assert blind_bound(small_world, "train") <= 18.0
     starts = {(e.scan, e.start) for e in load_episodes(small_world, "r2r", "train")}
     for group, scene in world_build.world_scenes(small_world):
         if group != "train":
@@ -252,6 +252,18 @@ def test_r2r_goals_leave_an_instruction_blind_agent_little(small_world):
         assert used and used <= allowed, scene.house.scan  # paths start where goals are least predictable
         goals, p = scene.goal_weights(sorted(allowed)[0], ok)
         assert p.sum() == pytest.approx(1.0) and len(set(np.round(p, 9))) > 1  # crowded goals weigh less
+        assert (p > 0).all()                                                   # and every goal keeps a chance
+
+
+def test_the_goal_game_lowers_the_best_blind_stop_below_its_prior(small_world):
+    _, scene = next(iter(world_build.world_scenes(small_world)))
+    ok = scene.eligible(R2R_HOPS, R2R_METRES)
+    played = scene.blind_bounds(ok)
+    prior = scene.blind_bounds(ok, scene.goal_distributions(ok, rounds=1))   # one round: the prior itself
+    has = np.isfinite(prior)
+    assert has.sum() > 10 and np.array_equal(has, np.isfinite(played))
+    assert (played[has] <= prior[has] + 1e-9).mean() > 0.95
+    assert np.nanmean(played) < 0.8 * np.nanmean(prior)
 
 
 def test_boxes_follow_the_view_geometry():

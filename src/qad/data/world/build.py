@@ -23,7 +23,7 @@ from .episodes import R2R_HOPS, R2R_METRES, SOON_HOPS, SOON_METRES, Scene
 from .language import r2r_instructions, reverie_instructions, rxr_instruction, soon_instruction
 from .layout import connectivity_records, make_house, viewpoint_boxes, visibility
 
-WORLD_VERSION = 3
+WORLD_VERSION = 4
 MANIFEST = "WORLD.json"
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 DATASETS = ("r2r", "reverie", "soon", "rxr")

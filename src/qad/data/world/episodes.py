@@ -1,11 +1,14 @@
 """Episodes of the built-in world: start/goal sampling on a house's graph and what each route passes.
 
 R2R, REVERIE and SOON paths are shortest paths; RxR paths go through a waypoint (not shortest).
-R2R goals are spread so that the start predicts them as little as the house allows: every 3 m
-neighbourhood at the right distance is about equally likely (a goal's weight is one over the eligible
-goals within the success radius of it), and paths start only where that spread is widest
-(``Scene.blind_bounds``: the success of the best stop an agent could choose knowing the house but not
-the instruction).
+R2R goals are spread so that the start predicts them as little as the house allows. A start's goal
+distribution is the sampler's side of a game against an instruction-blind agent that picks one stop:
+from a prior in which every 3 m neighbourhood at the right distance is about equally likely (a goal's
+weight is one over the eligible goals within the success radius of it), multiplicative weights take
+chance away from the goals that the agent's best stop covers, round after round, and the rounds'
+average is kept (``Scene.goal_weights``). Paths start only where the spread is widest
+(``Scene.blind_bounds``: the success of the best stop an agent could choose knowing the house and the
+goal distribution but not the instruction).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ LANDMARK_RANGE = 1.8     # metres from a path node to an object it passes
 STOP_RANGE = 2.0
 SUCCESS_M = 3.0           # the evaluators' success radius, along the graph
 START_ROOM_WEIGHT = 0.25  # a goal in the start's own room is this much less likely
+GOAL_GAME_ROUNDS, GOAL_GAME_RATE = 300, 0.3  # multiplicative-weights rounds against the best blind stop
 NOT_TARGETS = frozenset({"doorway", "stair", "light"})
 
 
@@ -160,26 +164,43 @@ class Scene:
         return (np.isfinite(d) & (d >= metres[0]) & (d <= metres[1]) & (self.hops >= hops[0])
                 & (self.hops <= hops[1]))
 
-    def goal_weights(self, start: int, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def goal_weights(self, start: int, ok: np.ndarray,
+                     rounds: int = GOAL_GAME_ROUNDS) -> tuple[np.ndarray, np.ndarray]:
         """The eligible goals ``[G]`` from ``start`` (``ok``: ``eligible``'s matrix) and their probabilities
-        ``[G]``: one over the number of eligible goals within the success radius of each, times
-        ``START_ROOM_WEIGHT`` in the start's own room."""
+        ``[G]``. The prior weighs a goal one over the number of eligible goals within the success radius
+        of it, times ``START_ROOM_WEIGHT`` in the start's own room; then each of ``rounds`` rounds finds the
+        stop that covers the most probability and scales the goals within its radius by
+        ``exp(-GOAL_GAME_RATE)`` (one round: the prior itself, world version 3's weights); the result is
+        the average of the rounds' distributions, an approximate minimax strategy against a blind agent's
+        single stop that still gives every goal some chance."""
         goals = np.flatnonzero(ok[start])
         if not len(goals):
             return goals, np.zeros(0)
         crowd = (self.graph.dist[np.ix_(goals, goals)] < SUCCESS_M).sum(axis=1)
         own_room = self.house.region[goals] == self.house.region[start]
-        w = np.where(own_room, START_ROOM_WEIGHT, 1.0) / crowd
-        return goals, w / w.sum()
+        log_w = np.log(np.where(own_room, START_ROOM_WEIGHT, 1.0) / crowd)
+        covers = (self.graph.dist[:, goals] < SUCCESS_M).astype(np.float64)   # [N stops, G goals]
+        mean = np.zeros(len(goals))
+        for _ in range(rounds):
+            w = np.exp(log_w - log_w.max())
+            w /= w.sum()
+            mean += w
+            log_w -= GOAL_GAME_RATE * covers[int(np.argmax(covers @ w))]
+        return goals, mean / mean.sum()
 
-    def blind_bounds(self, ok: np.ndarray) -> np.ndarray:
+    def goal_distributions(self, ok: np.ndarray,
+                           rounds: int = GOAL_GAME_ROUNDS) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``goal_weights`` of every start, in node order."""
+        return [self.goal_weights(s, ok, rounds) for s in range(self.n)]
+
+    def blind_bounds(self, ok: np.ndarray, dists: list | None = None) -> np.ndarray:
         """``[N]``: per start, the probability that the best single stop, chosen knowing the house and the
-        goal distribution but not the instruction, lies within the success radius of the goal (NaN where
-        no goal is eligible): an upper bound on any instruction-blind agent from that start."""
+        goal distribution (``dists``: ``goal_distributions(ok)``, computed when not given) but not the
+        instruction, lies within the success radius of the goal (NaN where no goal is eligible): an upper
+        bound on any instruction-blind agent from that start."""
         near = self.graph.dist < SUCCESS_M
         bounds = np.full(self.n, np.nan)
-        for s in range(self.n):
-            goals, p = self.goal_weights(s, ok)
+        for s, (goals, p) in enumerate(dists if dists is not None else self.goal_distributions(ok)):
             if len(goals):
                 bounds[s] = float((near[:, goals] @ p).max())
         return bounds
@@ -195,15 +216,13 @@ class Scene:
         """``n`` shortest paths of 4-7 nodes and 5-20 m from ``r2r_starts``, goals drawn by ``goal_weights``
         (a start's goals already in ``used`` are left out)."""
         ok = self.eligible(R2R_HOPS, R2R_METRES)
-        starts = self.r2r_starts(self.blind_bounds(ok))
-        weights: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        dists = self.goal_distributions(ok)
+        starts = self.r2r_starts(self.blind_bounds(ok, dists))
         out, tries = [], 0
         while len(out) < n and tries < 60 * n and len(starts):
             tries += 1
             s = int(starts[int(rng.integers(len(starts)))])
-            if s not in weights:
-                weights[s] = self.goal_weights(s, ok)
-            goals, p = weights[s]
+            goals, p = dists[s]
             fresh = np.array([(s, int(g)) not in used for g in goals], dtype=bool)
             if not fresh.any():
                 continue
