@@ -38,13 +38,19 @@ def version2_bounds(scene) -> np.ndarray:
 
 group = sys.argv[2] if len(sys.argv) > 2 else "val_unseen"
 old, v3, new = [], [], []
+spread = {1: [], GOAL_GAME_ROUNDS: []}   # effective number of goals (exp of the entropy) over eligible goals
 for g, scene in world_scenes(sys.argv[1]):
     if g != group:
         continue
     old.append(version2_bounds(scene).mean())
     ok = scene.eligible(R2R_HOPS, R2R_METRES)
     for out, rounds in ((v3, 1), (new, GOAL_GAME_ROUNDS)):
-        bounds = scene.blind_bounds(ok, scene.goal_distributions(ok, rounds))
-        out.append(bounds[scene.r2r_starts(bounds)].mean())
+        dists = scene.goal_distributions(ok, rounds)
+        bounds = scene.blind_bounds(ok, dists)
+        starts = scene.r2r_starts(bounds)
+        out.append(bounds[starts].mean())
+        spread[rounds] += [np.exp(-(p * np.log(p)).sum()) / len(p) for p in (dists[s][1] for s in starts)]
 print(f"{group}: {len(old)} houses; blind bound (SR %, mean over houses) version 2 sampler "
-      f"{100 * np.mean(old):.1f}, version 3 {100 * np.mean(v3):.1f}, current sampler {100 * np.mean(new):.1f}")
+      f"{100 * np.mean(old):.1f}, version 3 {100 * np.mean(v3):.1f}, current sampler {100 * np.mean(new):.1f}; "
+      f"effective goals per start (share of the eligible ones) version 3 {np.mean(spread[1]):.2f}, "
+      f"current {np.mean(spread[GOAL_GAME_ROUNDS]):.2f}")
