@@ -1,12 +1,15 @@
 """The ``qad`` command line: one entry point, subcommands registered from ``qad.commands``.
 
-Exit codes: 0 success, 2 bad arguments or bad data (a one-line message), 1 anything else.
+Exit codes: 0 success, 2 bad arguments or bad data (a one-line message), 1 a fault met while working
+(``RunFault``, also one line) or anything unforeseen. Output closed early (``qad evaluate ... | head``) ends quietly
+with 0.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 
@@ -41,13 +44,27 @@ def main(argv=None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        return _closed_pipe()
     except QadError as exc:
         print(f"qad: error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_code
     except KeyboardInterrupt:
         print("qad: interrupted", file=sys.stderr)
         return 130
+
+
+def _closed_pipe() -> int:
+    """The reader of stdout went away (``| head``): nothing more to say, and no traceback at exit."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except OSError:
+        pass
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,10 +1,16 @@
-"""Errors that name the file and the record at fault."""
+"""Errors that name the file and the record at fault.
+
+On the command line every ``QadError`` is one line on stderr; its ``exit_code`` is 2 for bad input (data,
+configuration, flags) and 1 for a fault met while working (``RunFault``: a diverged run, a busy run directory).
+"""
 
 from __future__ import annotations
 
 
 class QadError(Exception):
     """Base class of qad's user-facing errors (exit code 2 on the command line)."""
+
+    exit_code = 2
 
 
 class DataError(QadError):
@@ -19,3 +25,9 @@ class DataError(QadError):
 
 class ConfigError(QadError):
     """A bad configuration, preset name or command-line combination."""
+
+
+class RunFault(QadError):
+    """A fault met while working (a run that diverged, a run directory held by another process): exit code 1."""
+
+    exit_code = 1

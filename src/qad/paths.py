@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shutil
 from pathlib import Path
@@ -51,3 +52,23 @@ def link_or_copy(src: str | os.PathLike, dst: str | os.PathLike) -> None:
         os.link(src, dst)
     except OSError:
         shutil.copy2(src, dst)
+
+
+def read_json(path: str | os.PathLike, missing: str = "file not found"):
+    """The JSON in ``path``; any failure to read it is a one-line DataError naming the file (``missing`` when it
+    does not exist): unreadable, not UTF-8, malformed, or nested too deeply to parse."""
+    from .errors import DataError
+
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DataError(path, missing) from None
+    except IsADirectoryError:
+        raise DataError(path, "is a directory, not a JSON file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(path, f"cannot read: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise DataError(path, f"malformed JSON: {exc}") from None
+    except RecursionError:
+        raise DataError(path, "JSON nested too deeply to read") from None

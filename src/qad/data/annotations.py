@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from ..errors import DataError
+from ..paths import read_json
 from .graph import GraphStore
 
 DATASETS = ("r2r", "r4r", "reverie", "soon", "rxr")
@@ -49,16 +50,6 @@ class Episode:
         return bool(self.goals)
 
 
-def read_json(path: Path, missing: str = "file not found"):
-    """The JSON in ``path``; a DataError naming the file (``missing`` when it does not exist)."""
-    try:
-        return json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise DataError(path, missing) from None
-    except json.JSONDecodeError as exc:
-        raise DataError(path, f"malformed JSON: {exc}") from None
-
-
 def read_jsonl(path: Path) -> list:
     out = []
     try:
@@ -71,6 +62,8 @@ def read_jsonl(path: Path) -> list:
                 out.append(json.loads(line))
             except json.JSONDecodeError as exc:
                 raise DataError(path, f"malformed JSON: {exc}", record=f"line {n}") from None
+            except RecursionError:
+                raise DataError(path, "JSON nested too deeply to read", record=f"line {n}") from None
     return out
 
 

@@ -20,7 +20,7 @@ from typing import Iterable, Mapping
 from ..data.annotations import Episode
 from ..data.graph import ScanGraph
 from ..errors import ConfigError, DataError
-from ..paths import atomic_write_text
+from ..paths import atomic_write_text, read_json
 from .metrics import outcome, score_episode, summarize, summarize_outcomes
 
 
@@ -79,13 +79,7 @@ def parse_predictions(records, source: str = "<predictions>") -> dict[str, Predi
 def load_predictions(path: str | os.PathLike) -> dict[str, Prediction]:
     """Read a submission file: ``{instr_id: Prediction}``."""
     path = Path(path)
-    try:
-        records = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataError(path, "predictions file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DataError(path, f"cannot read predictions JSON: {exc}") from None
-    return parse_predictions(records, str(path))
+    return parse_predictions(read_json(path, missing="predictions file not found"), str(path))
 
 
 def write_predictions(path: str | os.PathLike, records: Iterable[dict]) -> None:

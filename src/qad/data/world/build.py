@@ -175,7 +175,7 @@ def _write_world(tmp: Path, seed: int, size_name: str, size: WorldSize, report) 
 
 def read_manifest(root: str | os.PathLike) -> dict:
     """The WORLD.json of a built world; DataError if the folder is not one."""
-    from ..annotations import read_json
+    from ...paths import read_json
 
     return read_json(Path(root) / MANIFEST, missing="not a built world (no WORLD.json)")
 
