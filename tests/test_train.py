@@ -147,14 +147,24 @@ def test_greedy_dagger_acts_like_inference_and_still_gets_labels(data):
 
 
 def test_dagger_beta_one_walks_the_expert_and_zero_is_plain_sampling(data):
-    episodes, _, expert = _walks(data, max_steps=10, expert_prob=1.0)
-    for ep, walk in zip(episodes, expert):
-        assert walk[-1] in ep.goals, ep.instr_id              # the expert's every move, and its STOP
-        graph = data.graphs[ep.scan]                           # ... along a shortest path
-        assert sum(graph.distance(a, b) for a, b in zip(walk, walk[1:])) == pytest.approx(
-            graph.distance(walk[0], ep.goals[0]))
-    _, plain, plain_walks = _walks(data, max_steps=10)
-    assert _walks(data, max_steps=10, expert_prob=0.0)[1].trajectories == plain.trajectories
+    episodes, expert_result, expert = _walks(data, max_steps=10, expert_prob=1.0)
+    for ep, walk, stop in zip(episodes, expert, expert_result.stop_nodes):
+        graph = data.graphs[ep.scan]
+        # the expert's every move, and its STOP: exactly a shortest path from the start to the goal
+        assert walk == graph.path(ep.path[0], ep.goals[0]), ep.instr_id
+        assert stop == ep.goals[0]
+    # beta = 0: every move is the agent's own sample, re-drawn here from the recorded step scores with
+    # a generator of the same seed (an expert move taken, or a draw spent elsewhere, breaks the match)
+    episodes, plain, plain_walks = _walks(data, max_steps=10, expert_prob=0.0)
+    gen = torch.Generator().manual_seed(3)
+    for t, step in enumerate(plain.steps):
+        draws = torch.multinomial(torch.softmax(step.outputs.fused_logits.float(), -1), 1, generator=gen)
+        following = plain.steps[t + 1].current if t + 1 < len(plain.steps) else None
+        for b, k in enumerate(draws.squeeze(1).tolist()):
+            if not bool(step.active[b]) or following is None:
+                continue
+            assert following[b] == (step.current[b] if k == 0 else step.nodes[b][k - 1]), (t, b)
+    assert len(plain.steps) > 1 and any(len(w) > 1 for w in plain_walks)
     assert plain_walks != expert
 
 
