@@ -12,12 +12,14 @@ import numpy as np
 import pytest
 
 from qad.data import world as world_pkg
-from qad.data.annotations import load_episodes
+from qad.data.annotations import annotation_file, load_episodes
 from qad.data.geometry import view_index
 from qad.data.graph import GraphStore
 from qad.data.objects import BBoxIndex
 from qad.data.world import build as world_build
 from qad.data.world import vocab
+from qad.env.expert import spl_expert_action
+from qad.eval.metrics import score_episode
 from qad.data.world.episodes import R2R_HOPS, R2R_METRES
 from qad.data.world.language import turn_word
 from qad.data.world.layout import STAIRS, project_boxes
@@ -210,15 +212,57 @@ def test_object_goals_are_boxed_at_the_path_end(small_world):
                 assert not any(o.obj_id == e.obj_id for o in objs[e.start])  # not seen from the start
 
 
+def _boxed_from(root: Path) -> dict[tuple[str, str], set[str]]:
+    """``(scan, objId) -> viewpoints`` whose BBox file lists the object, read from the files themselves."""
+    seen: dict[tuple[str, str], set[str]] = {}
+    for f in (root / "REVERIE" / "BBox").glob("*.json"):
+        for vp, objs in json.loads(f.read_text()).items():
+            scan = f.stem[: -len(vp) - 1]
+            assert f.stem == f"{scan}_{vp}", f
+            for obj in objs:
+                seen.setdefault((scan, str(obj)), set()).add(vp)
+    return seen
+
+
 def test_blind_agents_fail_and_the_expert_succeeds(small_world):
     graphs = GraphStore(small_world)
+    boxed = _boxed_from(small_world)
     for dataset in ("r2r", "reverie"):
         for split in ("train", "val_unseen"):
             sr = blind_success(small_world, dataset, split, seed=1, repeats=3)
             assert sr["random_walk"] <= 10.0, (dataset, split, sr)
-            for e in load_episodes(small_world, dataset, split, graphs):  # the shortest-path expert
-                g = graphs[e.scan]
-                assert g.path(e.start, e.path[-1])[-1] in e.goals
+            raw = json.loads(annotation_file(small_world, dataset, split).read_text())
+            loaded: dict[str, list] = {}
+            for e in load_episodes(small_world, dataset, split, graphs):
+                loaded.setdefault(e.path_id, []).append(e)
+            assert raw and set(loaded) == {str(r["path_id"]) for r in raw}
+            for rec in raw:
+                g = graphs[rec["scan"]]
+                path = rec["path"]
+                assert len(path) > 1 and all(g.is_edge(a, b) for a, b in zip(path, path[1:])), rec["path_id"]
+                # the written distance is the written path's length on the graph
+                assert rec["distance"] == pytest.approx(sum(g.distance(a, b) for a, b in zip(path, path[1:])),
+                                                        abs=0.011)
+                if dataset == "r2r":
+                    goals = {path[-1]}
+                else:   # the written path ends where the BBox files show the target; those are the goals
+                    goals = boxed.get((rec["scan"], str(rec["objId"])), set())
+                    assert path[-1] in goals, (rec["id"], path[-1])
+                    assert path[0] not in goals, rec["id"]
+                episodes = loaded[str(rec["path_id"])]
+                assert [e.instruction for e in episodes] == rec["instructions"]
+                for e in episodes:
+                    assert e.path == path and set(e.goals) == goals, e.instr_id
+                # the shortest-path expert, one decision at a time, stops at a goal by a shortest route
+                e, node, walk = episodes[0], g.idx(path[0]), [path[0]]
+                for _ in range(len(g.viewpoints)):
+                    node = spl_expert_action(g, e, node, ())
+                    if node is None:
+                        break
+                    walk.append(g.viewpoints[node])
+                scores = score_episode(g, e, walk)
+                assert scores["sr"] == 1.0 and scores["spl"] == pytest.approx(1.0), (e.instr_id, walk)
+                assert walk[-1] in goals
 
 
 def test_goals_are_spread_over_rooms(small_world):
