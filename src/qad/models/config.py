@@ -25,13 +25,25 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..schema import at_least, between, check_dict, check_fields, one_of
 
 INTERACTIONS = ("qad", "dense", "shared")
 STATE_POOLINGS = ("mean", "slots")
+
+# Ranges and choices of NavigatorConfig's fields (the types come from its annotations): qad.schema.
+CONFIG_RULES = {
+    "interaction": one_of(*INTERACTIONS),
+    "state_pooling": one_of(*STATE_POOLINGS),
+    **{name: at_least(1) for name in ("hidden_size", "num_heads", "ffn_mult", "text_layers", "img_feat_dim",
+                                      "max_steps", "num_local_queries", "num_global_queries")},
+    **{name: at_least(0) for name in ("pano_layers", "nqg_layers", "iqa_layers", "cross_layers", "obj_feat_dim")},
+    "dropout": between(0, 1, hi_open=True),
+    "feat_dropout": between(0, 1, hi_open=True),
+}
 
 
 @dataclass
@@ -64,23 +76,11 @@ class NavigatorConfig:
     def __post_init__(self):
         self.validate()
 
-    def validate(self) -> None:
-        if self.interaction not in INTERACTIONS:
-            raise ConfigError(f"interaction {self.interaction!r}: expected one of {', '.join(INTERACTIONS)}")
-        for name in ("hidden_size", "num_heads", "ffn_mult", "text_layers", "img_feat_dim", "max_steps",
-                     "num_local_queries", "num_global_queries"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
-        for name in ("pano_layers", "nqg_layers", "iqa_layers", "cross_layers", "obj_feat_dim"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
-                raise ConfigError(f"{name} must be a non-negative integer, got {getattr(self, name)!r}")
+    def validate(self, source: str | None = None) -> None:
+        """Types and ranges of every field (``CONFIG_RULES``, qad.schema), then the rules between fields."""
+        check_fields(self, CONFIG_RULES, source)
         if self.hidden_size % self.num_heads:
             raise ConfigError(f"hidden_size {self.hidden_size} is not divisible by num_heads {self.num_heads}")
-        for name in ("dropout", "feat_dropout"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise ConfigError(f"{name} must lie in [0, 1), got {getattr(self, name)!r}")
-        if self.state_pooling not in STATE_POOLINGS:
-            raise ConfigError(f"state_pooling {self.state_pooling!r}: expected one of {', '.join(STATE_POOLINGS)}")
         if self.interaction == "dense" and self.cross_layers < 1:
             raise ConfigError("interaction 'dense' needs cross_layers >= 1")
         if self.interaction != "dense" and self.use_nqg and self.nqg_layers < 1:
@@ -93,10 +93,9 @@ class NavigatorConfig:
         """Width of ``view_feats``: views use the first img_feat_dim columns, objects the first obj_feat_dim."""
         return max(self.img_feat_dim, self.obj_feat_dim)
 
-    def replace(self, **changes) -> "NavigatorConfig":
-        unknown = sorted(set(changes) - {f.name for f in fields(self)})
-        if unknown:
-            raise ConfigError(f"unknown config key(s): {', '.join(unknown)}")
+    def replace(self, source: str | None = None, **changes) -> "NavigatorConfig":
+        """A copy with ``changes``: unknown names and bad values are a ConfigError (naming ``source``)."""
+        check_dict(type(self), changes, CONFIG_RULES, source)
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
@@ -104,15 +103,11 @@ class NavigatorConfig:
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "config") -> "NavigatorConfig":
-        if not isinstance(data, dict):
-            raise ConfigError(f"{source}: expected a JSON object")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"{source}: unknown config key(s): {', '.join(unknown)}")
+        """A config from a dict of its fields (the rest default); every value checked, errors name ``source``."""
+        check_dict(cls, data, CONFIG_RULES, source)
         try:
             return cls(**data)
-        except ConfigError as exc:
+        except ConfigError as exc:    # a rule between fields
             raise ConfigError(f"{source}: {exc}") from None
 
     def to_json(self) -> str:
@@ -120,14 +115,10 @@ class NavigatorConfig:
 
     @classmethod
     def from_json_file(cls, path: str | os.PathLike) -> "NavigatorConfig":
+        from ..paths import read_json
+
         path = Path(path)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: config file not found") from None
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"{path}: not valid JSON ({exc})") from None
-        return cls.from_dict(data, source=str(path))
+        return cls.from_dict(read_json(path, missing="config file not found"), source=str(path))
 
 
 _TEACHER = dict(hidden_size=768, num_heads=12, text_layers=6, pano_layers=2, nqg_layers=4, iqa_layers=3,
@@ -157,4 +148,4 @@ def get_config(name: str, **overrides) -> NavigatorConfig:
     """A fresh config of preset ``name`` with ``overrides`` applied (unknown keys are an error)."""
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}: choose from {', '.join(PRESETS)}")
-    return NavigatorConfig().replace(**{**PRESETS[name], **overrides})
+    return NavigatorConfig().replace(source=f"preset {name}", **{**PRESETS[name], **overrides})

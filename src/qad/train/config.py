@@ -8,9 +8,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..schema import (Rule, above, at_least, between, check_dict, check_fields, each, every, keys_in, not_empty,
+                      one_of, values)
+from .tasks import TASKS
 
 
 VAL_SUBSETS = ("prefix", "spread")
+TRAIN_ALGS = ("dagger", "imitation")
+OPTIMIZERS = ("adamw", "sgd")
+NTD_WEIGHTINGS = ("adaptive", "uniform")
+NTD_BRANCHES = ("local", "global")
+DISTILL_METHODS = ("ntd", "magic")
+PRETRAIN_TASKS = ("mlm", "sap", "og")
 
 
 def check_val_subset(how: str) -> str:
@@ -55,7 +64,7 @@ class TrainConfig:
     amp_cpu: bool | str = False           # bfloat16 autocast on CPU too; "auto": where the CPU computes bfloat16
                                           # natively (AVX512-BF16/AMX: ~1.7x faster; elsewhere ~2.5x slower)
     blind: bool = False                   # blank every instruction (the instruction-blind control)
-    train_split: str = "train"
+    train_splits: tuple[str, ...] = ("train",)   # episodes of every one join training: split names or annotation files
     # distillation (fine-tuning stage)
     distill_alpha: float = 0.5            # L_D = alpha * NTD + (1 - alpha) * KL
     distill_weight: float = 1.0           # weight of L_D beside the student's own loss
@@ -70,22 +79,24 @@ class TrainConfig:
     mask_prob: float = 0.15
 
     def __post_init__(self):
-        check_val_subset(self.val_subset)
-        if self.amp_cpu not in (True, False, "auto"):
-            raise ConfigError(f"amp_cpu {self.amp_cpu!r}: true, false or \"auto\"")
+        for name in ("val_splits", "ntd_branches", "train_splits"):   # JSON lists -> tuples
+            if isinstance(getattr(self, name, None), list):
+                setattr(self, name, tuple(getattr(self, name)))
+        check_fields(self, TRAIN_RULES)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "<config>") -> "TrainConfig":
-        names = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - set(names))
-        if unknown:
-            raise ConfigError(f"{source}: unknown training option(s) {', '.join(unknown)}")
-        kwargs = {k: tuple(v) if isinstance(v, list) and isinstance(getattr(cls(), k), tuple) else v
-                  for k, v in data.items()}
-        return cls(**kwargs)
+        """A config from a dict of its fields (the rest default); every value is checked against the annotations
+        and ``TRAIN_RULES``, errors name ``source`` (a file, or "command line")."""
+        data = _upgrade(data, source)
+        check_dict(cls, data, TRAIN_RULES, source)
+        try:
+            return cls(**data)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
 
     def save(self, path: str | Path) -> None:
         from ..paths import atomic_write_text
@@ -94,8 +105,62 @@ class TrainConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> "TrainConfig":
-        return cls.from_dict(json.loads(Path(path).read_text()), str(path))
+        from ..paths import read_json
 
+        return cls.from_dict(read_json(path), str(path))
+
+
+def _upgrade(data: dict, source: str) -> dict:
+    """Older saved configs: ``train_split: NAME`` is ``train_splits: [NAME]``."""
+    if not isinstance(data, dict) or "train_split" not in data:
+        return data
+    if "train_splits" in data:
+        raise ConfigError(f"{source}: give train_splits or the older train_split, not both")
+    data = dict(data)
+    old = data.pop("train_split")
+    data["train_splits"] = [old] if isinstance(old, str) else old
+    return data
+
+
+# Ranges and choices of TrainConfig's fields (the types come from its annotations; qad.schema checks both).
+TRAIN_RULES = {
+    "dataset": one_of(*TASKS),
+    "iters": at_least(1),
+    "batch_size": at_least(1),
+    "lr": above(0),
+    "optimizer": one_of(*OPTIMIZERS),
+    "weight_decay": at_least(0),
+    "text_lr_mult": at_least(0),          # 0 freezes the text encoder
+    "warmup_iters": at_least(0),
+    "grad_clip": at_least(0),             # 0: no clipping
+    "ema_decay": between(0, 1, hi_open=True),
+    "train_alg": one_of(*TRAIN_ALGS),
+    "ml_weight": at_least(0),
+    "imitation_iters": at_least(0),
+    "sample_temperature": at_least(0),    # 0: greedy
+    "dagger_expert_prob": between(0, 1),
+    "og_weight": at_least(0),
+    "progress_weight": at_least(0),
+    "max_steps": at_least(1),
+    "val_every": at_least(0),             # 0: no validation during training
+    "val_max_episodes": at_least(1),
+    "val_subset": one_of(*VAL_SUBSETS),
+    "checkpoint_every": at_least(1),
+    "log_every": at_least(1),
+    "time_budget_s": above(0),
+    "seed": between(0, 2**32 - 1),        # numpy's seed range
+    "amp_cpu": one_of(True, False, "auto"),
+    "train_splits": every(not_empty(), each(not_empty())),
+    "distill_alpha": between(0, 1),
+    "distill_weight": at_least(0),
+    "ntd_weighting": one_of(*NTD_WEIGHTINGS),
+    "ntd_branches": each(one_of(*NTD_BRANCHES)),
+    "distill_method": one_of(*DISTILL_METHODS),
+    "pretrain_tasks": every(keys_in(*PRETRAIN_TASKS), values(at_least(0)),
+                            Rule(lambda v: any(x > 0 for x in v.values()), "at least one ratio > 0")),
+    "mask_prob": between(0, 1, lo_open=True),
+    "max_nonfinite_steps": at_least(0),
+}
 
 # Named training recipes (``--train-config NAME``): the options docs/results.md's benchmark runs were made with.
 TRAIN_PRESETS: dict[str, dict] = {
@@ -121,17 +186,13 @@ def train_options(spec: str | None) -> dict:
     path = Path(spec)
     if not path.is_file():
         raise ConfigError(f"--train-config {spec}: neither a preset ({', '.join(TRAIN_PRESETS)}) nor a file")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ConfigError(f"{path}: not JSON ({err})") from None
+    from ..paths import read_json
+
+    data = read_json(path)
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: a JSON object of training options expected")
     TrainConfig.from_dict(data, str(path))   # unknown names are reported here, with the file
     return data
-
-
-PRETRAIN_TASKS = ("mlm", "sap", "og")
 
 
 def parse_task_mix(items) -> dict[str, float]:
