@@ -56,6 +56,7 @@ class TrainConfig:
     val_subset: str = "spread"            # which: "spread" (N evenly spaced, every house) or "prefix" (the first N)
     checkpoint_every: int | None = None   # also write last/ every N iterations (default: at validation)
     log_every: int = 10
+    max_nonfinite_steps: int = 5          # a NaN/inf loss or gradient norm skips the step; this many in a row stop the run
     time_budget_s: float | None = None    # stop (validate, checkpoint) once this much training time has passed
     fit_schedule: bool = False            # with time_budget_s: at every validation, refit iters to what the rest
                                           # of the budget buys at the recent pace (the learning rate ends at 0)
