@@ -46,10 +46,26 @@ def test_failed_detour_metrics_by_hand(line):
     assert scores["cls"] == pytest.approx(coverage * expected / (expected + abs(expected - 5)))
 
 
-def test_turning_in_place_changes_nothing(line):
+def _dtw_by_formula(graph, prediction, reference):
+    """DTW written from its definition (Ilharco et al.): cumulative cost over the raw lists."""
+    table = {(0, 0): 0.0}
+    for i in range(1, len(prediction) + 1):
+        for j in range(1, len(reference) + 1):
+            best = min(table.get((i - 1, j), math.inf), table.get((i, j - 1), math.inf),
+                       table.get((i - 1, j - 1), math.inf))
+            table[i, j] = graph.distance(prediction[i - 1], reference[j - 1]) + best
+    return table[len(prediction), len(reference)]
+
+
+def test_turning_in_place_changes_only_the_dtw_terms(line):
     plain = score_episode(line, r2r_episode(REFERENCE), ["n0", "n1", "m"])
-    turning = score_episode(line, r2r_episode(REFERENCE), ["n0", "n0", "n1", "n1", "n1", "m", "m"])
-    assert turning == pytest.approx(plain)
+    turns = ["n0", "n0", "n1", "n1", "n1", "m", "m"]
+    turning = score_episode(line, r2r_episode(REFERENCE), turns)
+    assert {k: v for k, v in turning.items() if k not in ("ndtw", "sdtw")} == \
+        pytest.approx({k: v for k, v in plain.items() if k not in ("ndtw", "sdtw")})
+    # the reference dtw.py runs on the raw list: each repeat of m adds its cost again
+    assert turning["ndtw"] == pytest.approx(math.exp(-_dtw_by_formula(line, turns, REFERENCE) / 12))
+    assert turning["ndtw"] < plain["ndtw"]
 
 
 def test_successful_detour_metrics_by_hand(line):
@@ -117,6 +133,7 @@ def test_summarize_reports_rates_times_100():
                           "cls": 0.25},
                          {"tl": 4.0, "ne": 5.0, "sr": 0.0, "osr": 1.0, "spl": 0.0, "ndtw": 0.1, "sdtw": 0.0,
                           "cls": 0.75}])
+    assert summary.pop("protocol") == "official"
     assert summary == pytest.approx({"tl": 3.0, "ne": 3.0, "sr": 50.0, "osr": 100.0, "spl": 25.0, "ndtw": 30.0,
                                      "sdtw": 25.0, "cls": 50.0, "num_episodes": 2})
 

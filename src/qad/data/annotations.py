@@ -7,6 +7,7 @@ instr_id conventions: R2R ``<path_id>_<k>``, REVERIE ``<path_id>_<objId>_<k>``, 
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,47 +76,86 @@ def _need(rec: dict, keys: Iterable[str], path: Path, name: str):
         raise DataError(path, f"missing field(s) {', '.join(missing)}", record=name)
 
 
+def _text(rec: dict, key: str, path: Path, name: str) -> str:
+    value = rec[key]
+    if not isinstance(value, (str, int)) or isinstance(value, bool):
+        raise DataError(path, f"field {key} must be a string or an integer, got {value!r}", record=name)
+    return str(value)
+
+
+def _angle(rec: dict, key: str, path: Path, name: str, default: float | None = None) -> float:
+    value = rec.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise DataError(path, f"field {key} must be a finite number (radians), got {value!r}", record=name)
+    return float(value)
+
+
+def _viewpoints(rec: dict, path: Path, name: str) -> list[str]:
+    vps = rec["path"]
+    if not isinstance(vps, list) or not vps or not all(isinstance(v, str) for v in vps):
+        raise DataError(path, "field path must be a non-empty list of viewpoint ids", record=name)
+    return list(vps)
+
+
+def _texts(rec: dict, path: Path, name: str) -> list:
+    texts = rec["instructions"]
+    if not isinstance(texts, list):
+        raise DataError(path, f"field instructions must be a list, got {type(texts).__name__}", record=name)
+    return texts
+
+
+def _instruction(text, k: int, path: Path, name: str) -> str:
+    if not isinstance(text, str):
+        raise DataError(path, f"instruction {k} must be a string, got {type(text).__name__}", record=name)
+    return text
+
+
+def _distance(rec: dict, path: Path, name: str) -> float | None:
+    return None if rec.get("distance") is None else _angle(rec, "distance", path, name)
+
+
 def parse_r2r(records: list, path: Path, dataset: str = "r2r") -> list[Episode]:
+    """R2R/R4R records (also the ``_enc`` files: their ``instr_encodings`` are not read, qad tokenizes itself)."""
     episodes = []
     for n, rec in enumerate(records):
         name = f"path_id {rec.get('path_id', '?')}" if isinstance(rec, dict) else f"#{n}"
         _need(rec, ("scan", "path_id", "path", "heading", "instructions"), path, name)
-        vps = [str(v) for v in rec["path"]]
-        if not vps:
-            raise DataError(path, "empty path", record=name)
-        for k, text in enumerate(rec["instructions"]):
+        vps, path_id, distance = _viewpoints(rec, path, name), _text(rec, "path_id", path, name), _distance(rec, path, name)
+        scan, heading = _text(rec, "scan", path, name), _angle(rec, "heading", path, name)
+        for k, text in enumerate(_texts(rec, path, name)):
             episodes.append(Episode(
-                instr_id=f"{rec['path_id']}_{k}", dataset=dataset, scan=rec["scan"], path=vps,
-                heading=float(rec["heading"]), instruction=str(text), path_id=str(rec["path_id"]),
-                goals=[vps[-1]] if len(vps) > 1 or rec.get("distance") is not None else [],
-                distance=float(rec["distance"]) if rec.get("distance") is not None else None,
+                instr_id=f"{path_id}_{k}", dataset=dataset, scan=scan, path=vps, heading=heading,
+                instruction=_instruction(text, k, path, name), path_id=path_id,
+                goals=[vps[-1]] if len(vps) > 1 or distance is not None else [], distance=distance,
             ))
     return episodes
 
 
 def parse_reverie(records: list, path: Path, object_viewpoints: Callable[[str, str], list[str]] | None = None
                   ) -> list[Episode]:
-    """REVERIE episodes; ``object_viewpoints(scan, obj_id)`` gives the goal set (else the path's end)."""
+    """REVERIE episodes; ``object_viewpoints(scan, obj_id)`` gives the goal set: the viewpoints from which the object
+    is boxed (the release's success rule; the path's end is not added when it does not see the object)."""
     episodes = []
     for n, rec in enumerate(records):
         name = f"id {rec.get('id', rec.get('path_id', '?'))}" if isinstance(rec, dict) else f"#{n}"
         _need(rec, ("scan", "path", "heading", "instructions"), path, name)
-        vps = [str(v) for v in rec["path"]]
-        if not vps:
-            raise DataError(path, "empty path", record=name)
-        obj = str(rec["objId"]) if rec.get("objId") is not None else None
-        path_id = str(rec.get("path_id", str(rec.get("id", n)).split("_")[0]))
-        base = f"{path_id}_{obj}" if obj is not None else str(rec.get("id", path_id))
+        vps, scan, heading = _viewpoints(rec, path, name), _text(rec, "scan", path, name), _angle(rec, "heading", path, name)
+        obj = _text(rec, "objId", path, name) if rec.get("objId") is not None else None
+        path_id = _text(rec, "path_id", path, name) if "path_id" in rec else str(rec.get("id", n)).split("_")[0]
+        base = str(rec["id"]) if "id" in rec and obj is None else f"{path_id}_{obj}" if obj is not None else path_id
         goals: list[str] = []
         if obj is not None and len(vps) > 1:
-            goals = list(object_viewpoints(rec["scan"], obj)) if object_viewpoints else []
-            if vps[-1] not in goals:
-                goals.append(vps[-1])
-        for k, text in enumerate(rec["instructions"]):
+            if object_viewpoints is None:
+                raise DataError(path, "REVERIE goal sets need the object boxes", record=name)
+            goals = list(object_viewpoints(scan, obj))
+            if not goals:
+                raise DataError(path, f"object {obj} is boxed from no viewpoint of scan {scan}: no goal to score",
+                                record=name)
+        for k, text in enumerate(_texts(rec, path, name)):
             episodes.append(Episode(
-                instr_id=f"{base}_{k}", dataset="reverie", scan=rec["scan"], path=vps,
-                heading=float(rec["heading"]), instruction=str(text), path_id=path_id, goals=goals,
-                distance=float(rec["distance"]) if rec.get("distance") is not None else None, obj_id=obj,
+                instr_id=f"{base}_{k}", dataset="reverie", scan=scan, path=vps, heading=heading,
+                instruction=_instruction(text, k, path, name), path_id=path_id, goals=goals,
+                distance=_distance(rec, path, name), obj_id=obj,
             ))
     return episodes
 
@@ -125,59 +165,90 @@ def parse_rxr(records: list, path: Path, languages=("en-US", "en-IN")) -> list[E
     for n, rec in enumerate(records):
         name = f"instruction_id {rec.get('instruction_id', '?')}" if isinstance(rec, dict) else f"line {n + 1}"
         _need(rec, ("instruction_id", "scan", "path", "heading", "instruction", "language"), path, name)
-        if not str(rec["language"]).startswith("en") or (languages and rec["language"] not in languages):
+        language = _text(rec, "language", path, name)
+        if not language.startswith("en") or (languages and language not in languages):
             continue
-        vps = [str(v) for v in rec["path"]]
-        if not vps:
-            raise DataError(path, "empty path", record=name)
+        vps = _viewpoints(rec, path, name)
         episodes.append(Episode(
-            instr_id=str(rec["instruction_id"]), dataset="rxr", scan=rec["scan"], path=vps,
-            heading=float(rec["heading"]), instruction=str(rec["instruction"]),
-            path_id=str(rec.get("path_id", "")), goals=[vps[-1]],
-            extras={"language": rec["language"]},
+            instr_id=_text(rec, "instruction_id", path, name), dataset="rxr", scan=_text(rec, "scan", path, name),
+            path=vps, heading=_angle(rec, "heading", path, name),
+            instruction=_instruction(rec["instruction"], 0, path, name),
+            path_id=str(rec.get("path_id", "")), goals=[vps[-1]], extras={"language": language},
         ))
     return episodes
 
 
+SOON_CORNERS = ("left_top", "right_top", "right_bottom", "left_bottom")
+
+
+def _soon_box(box, k: int, path: Path, name: str) -> tuple[str, tuple[tuple[float, float], ...] | None, str | None]:
+    """One SOON bbox: its viewpoint, the target's corner polygon ``((heading, elevation) x 4)`` (None when the
+    record has no ``target`` corners: then grounding cannot be scored) and its pseudo-label object id."""
+    where = f"{name}, bboxes[{k}]"
+    if not isinstance(box, dict) or not isinstance(box.get("image_id"), str):
+        raise DataError(path, "bbox without a string image_id", record=where)
+    target = box.get("target")
+    polygon = None
+    if isinstance(target, dict) and all(c in target for c in SOON_CORNERS):
+        try:
+            polygon = tuple((float(target[c]["heading"]), float(target[c]["elevation"])) for c in SOON_CORNERS)
+        except (KeyError, TypeError, ValueError):
+            raise DataError(path, "target corners must carry numeric heading and elevation", record=where) from None
+        if not all(math.isfinite(v) for corner in polygon for v in corner):
+            raise DataError(path, "target corners must be finite", record=where)
+    label = box.get("pseudo_label") or {}
+    obj = str(label["obj_id"]) if isinstance(label, dict) and label.get("obj_id") is not None else None
+    return box["image_id"], polygon, obj
+
+
 def parse_soon(records: list, path: Path, instr_type: str = "full") -> list[Episode]:
-    """SOON JSONL: ``instructions[k]`` are dicts keyed by type; goals are the bboxes' image_ids."""
+    """SOON JSONL: ``instructions[k]`` are dicts keyed by type; goals are the bboxes' image_ids, and
+    ``extras["goal_boxes"]`` maps each to its target polygon (for grounding, as the release scores it)."""
     episodes = []
     for n, rec in enumerate(records):
         name = f"path_id {rec.get('path_id', '?')}" if isinstance(rec, dict) else f"line {n + 1}"
         _need(rec, ("scan", "path_id", "path", "instructions", "bboxes"), path, name)
-        vps = [str(v) for v in rec["path"]]
-        if not vps:
-            raise DataError(path, "empty path", record=name)
-        goals, objs = [], {}
-        for box in rec["bboxes"]:
-            if not isinstance(box, dict) or "image_id" not in box:
-                raise DataError(path, "bbox without image_id", record=name)
-            goals.append(str(box["image_id"]))
-            label = box.get("pseudo_label") or {}
-            if "obj_id" in label:
-                objs[str(box["image_id"])] = str(label["obj_id"])
-        for k, instr in enumerate(rec["instructions"]):
+        vps, path_id = _viewpoints(rec, path, name), _text(rec, "path_id", path, name)
+        if not isinstance(rec["bboxes"], list):
+            raise DataError(path, "field bboxes must be a list", record=name)
+        goals, boxes, objs = [], {}, {}
+        for k, box in enumerate(rec["bboxes"]):
+            vp, polygon, obj = _soon_box(box, k, path, name)
+            if vp not in boxes:   # the release scores the first box of a viewpoint
+                goals.append(vp)
+                boxes[vp] = polygon
+            if obj is not None:
+                objs.setdefault(vp, obj)
+        if any(polygon is None for polygon in boxes.values()):
+            boxes = {}   # no corners in this record: grounding cannot be scored (the evaluator says so)
+        for k, instr in enumerate(_texts(rec, path, name)):
             text = instr.get(instr_type) if isinstance(instr, dict) else instr
             if not isinstance(text, str):
                 raise DataError(path, f"instruction {k} has no '{instr_type}' text", record=name)
             episodes.append(Episode(
-                instr_id=f"{rec['path_id']}_{k}", dataset="soon", scan=rec["scan"], path=vps,
-                heading=float(rec.get("heading", 1.52)), instruction=text, path_id=str(rec["path_id"]),
+                instr_id=f"{path_id}_{k}", dataset="soon", scan=_text(rec, "scan", path, name), path=vps,
+                heading=_angle(rec, "heading", path, name, default=1.52), instruction=text, path_id=path_id,
                 goals=goals, obj_id=next(iter(objs.values()), None),
-                extras={"goal_objects": objs},
+                extras={"goal_objects": objs, "goal_boxes": boxes},
             ))
     return episodes
 
 
 def annotation_file(data_root: str | os.PathLike, dataset: str, split: str) -> Path:
+    """A split's annotation file: the release name, else its ``_enc`` form (``R2R_<split>_enc.json``, also under
+    ``<dataset>/annotations/`` as DUET lays it out). The release name is returned when none exists."""
     root = Path(data_root)
-    return {
-        "r2r": root / "R2R" / f"R2R_{split}.json",
-        "r4r": root / "R4R" / f"R4R_{split}.json",
-        "reverie": root / "REVERIE" / f"REVERIE_{split}.json",
-        "rxr": root / "RxR" / f"rxr_{split}_guide.jsonl",
-        "soon": root / "SOON" / f"{split}.jsonl",
+    folder, name = {
+        "r2r": ("R2R", f"R2R_{split}.json"),
+        "r4r": ("R4R", f"R4R_{split}.json"),
+        "reverie": ("REVERIE", f"REVERIE_{split}.json"),
+        "rxr": ("RxR", f"rxr_{split}_guide.jsonl"),
+        "soon": ("SOON", f"{split}.jsonl"),
     }[dataset]
+    stem, dot, ext = name.rpartition(".")
+    candidates = [root / folder / name, root / folder / f"{stem}_enc.{ext}",
+                  root / folder / "annotations" / name, root / folder / "annotations" / f"{stem}_enc.{ext}"]
+    return next((p for p in candidates if p.is_file()), candidates[0])
 
 
 def validate_episodes(episodes: list[Episode], graphs: GraphStore, path: Path, strict: bool = True
@@ -208,13 +279,22 @@ def validate_episodes(episodes: list[Episode], graphs: GraphStore, path: Path, s
 
 def load_episodes(data_root: str | os.PathLike, dataset: str, split: str, graphs: GraphStore | None = None,
                   strict: bool = True, report: Callable[[str], None] | None = None) -> list[Episode]:
-    """Episodes of one split, validated against the root's graphs.
+    """Episodes of one split (``annotation_file``), validated against the root's graphs.
 
     ``strict=False`` drops invalid records and reports their count through ``report``.
     """
     if dataset not in DATASETS:
         raise DataError(data_root, f"unknown dataset {dataset!r}; choose from {', '.join(DATASETS)}")
-    path = annotation_file(data_root, dataset, split)
+    return load_episode_file(annotation_file(data_root, dataset, split), dataset, data_root, graphs, strict, report)
+
+
+def load_episode_file(path: str | os.PathLike, dataset: str, data_root: str | os.PathLike,
+                      graphs: GraphStore | None = None, strict: bool = True,
+                      report: Callable[[str], None] | None = None) -> list[Episode]:
+    """Episodes of one annotation file in ``dataset``'s release format (any name: augmentation files too),
+    validated against ``data_root``'s graphs (and, for REVERIE, its object boxes). Two records with one instr_id
+    are refused: they would be trained on, or scored, twice."""
+    path = Path(path)
     graphs = graphs or GraphStore(data_root)
     if dataset in ("r2r", "r4r"):
         records, parse = read_json(path), lambda recs: parse_r2r(recs, path, dataset)
@@ -222,11 +302,16 @@ def load_episodes(data_root: str | os.PathLike, dataset: str, split: str, graphs
         from .objects import BBoxIndex  # the REVERIE goal sets need the per-view boxes
 
         boxes = BBoxIndex(data_root)
+        if not boxes.scans():
+            raise DataError(Path(data_root) / "REVERIE", "REVERIE needs the object boxes for its goal sets and "
+                            "object ids: no BBox/<scan>_<viewpoint>.json files (nor a merged BBoxes.json) here")
         records, parse = read_json(path), lambda recs: parse_reverie(recs, path, boxes.object_viewpoints)
     elif dataset == "rxr":
         records, parse = read_jsonl(path), lambda recs: parse_rxr(recs, path)
-    else:
+    elif dataset == "soon":
         records, parse = read_jsonl(path), lambda recs: parse_soon(recs, path)
+    else:
+        raise DataError(path, f"unknown dataset {dataset!r}; choose from {', '.join(DATASETS)}")
     if not isinstance(records, list):
         raise DataError(path, "expected a list of records")
     if strict:
@@ -239,6 +324,11 @@ def load_episodes(data_root: str | os.PathLike, dataset: str, split: str, graphs
             except DataError:
                 bad += 1
     episodes, skipped = validate_episodes(episodes, graphs, path, strict)
+    seen: set[str] = set()
+    for ep in episodes:
+        if ep.instr_id in seen:
+            raise DataError(path, "two records give this instr_id (a duplicated record?)", record=ep.instr_id)
+        seen.add(ep.instr_id)
     skipped += bad
     if skipped and report is not None:
         report(f"{path}: skipped {skipped} invalid episode(s)")
@@ -246,6 +336,10 @@ def load_episodes(data_root: str | os.PathLike, dataset: str, split: str, graphs
 
 
 def available_splits(data_root: str | os.PathLike, dataset: str) -> list[str]:
+    """The splits a root has for a dataset (release or ``_enc`` names)."""
     template = annotation_file(data_root, dataset, "SPLIT")
     prefix, suffix = template.name.split("SPLIT")
-    return sorted(p.name[len(prefix): len(p.name) - len(suffix)] for p in template.parent.glob(f"{prefix}*{suffix}"))
+    names = {p.name[len(prefix): len(p.name) - len(suffix)] for p in template.parent.glob(f"{prefix}*{suffix}")}
+    enc_suffix = suffix.replace(".", "_enc.", 1)
+    names |= {p.name[len(prefix): len(p.name) - len(enc_suffix)] for p in template.parent.glob(f"{prefix}*{enc_suffix}")}
+    return sorted(n for n in names if not n.endswith("_enc"))

@@ -1,27 +1,25 @@
-"""Navigation metrics of one trajectory, and their aggregation over a split.
+"""Navigation metrics of one trajectory, and their aggregation over a split, under a named protocol.
 
-A trajectory is a list of viewpoint ids, start first; consecutive duplicates (turning in place)
-are allowed. Distances are the scan graph's shortest-path distances in metres.
+A trajectory is a list of viewpoint ids, start first; consecutive duplicates (turning in place) are allowed and
+kept, as the official tools keep them. Distances are the scan graph's shortest-path distances in metres. Per episode
+(``score_episode``) rates are fractions in [0, 1]; ``summarize`` reports them x100 and lengths/errors in metres.
+``docs/metrics.md`` has every definition with its source, one line each.
 
-Per episode (``score_episode``) rates are fractions in [0, 1]; ``summarize`` reports them x100 and
-lengths/errors in metres:
+Protocols (``PROTOCOLS``; ``official`` is the default everywhere):
 
-- TL: sum of ``d(p_k, p_k+1)`` over consecutive trajectory viewpoints.
-- NE: ``d(final, goal)`` (nearest goal when there are several).
-- SR: NE < 3 m. OSR: some trajectory viewpoint is within 3 m of the goal.
-- SPL (the official definition): ``SR * d(start, goal) / max(TL, d(start, goal))``. DUET uses the
-  annotated path length (and a 0.01 floor) instead of ``d(start, goal)``; the two agree on R2R up to
-  the annotation's rounding but differ on R4R/RxR, whose reference paths are not shortest paths.
-- nDTW: ``exp(-DTW(P, R) / (3 |R|))`` with DTW cost ``d``; sDTW = SR * nDTW.
-- CLS: ``PC * LS`` with ``PC = mean_r exp(-min_p d(r, p) / 3)``, ``EPL = PC * PL(R)`` and
-  ``LS = EPL / (EPL + |EPL - PL(P)|)``.
-  nDTW and CLS collapse consecutive duplicate viewpoints first, so turning in place changes neither.
-- REVERIE/SOON (goal sets): SR = the final viewpoint is a goal (no distance threshold), OSR = some
-  trajectory viewpoint is, SPL uses ``d(start, nearest goal)``; RGS = ``str(pred_objid) ==
-  str(obj_id)`` and RGSPL = RGS times SPL's length weight.
-
-``outcome`` sorts each episode into success / passed the goal / stopped short / left the path and counts the
-reference's decisions it followed before departing (the evaluator's ``outcomes``: departure rate per decision).
+- ``official``: each dataset's own evaluator. R2R/R4R/RxR: the simulator's ``tasks/R2R/eval.py`` (NE to the path's
+  end, SR = NE < 3 m, SPL = SR * sp / max(TL, sp) with sp = d(start, end)); nDTW / sDTW from Ilharco et al.'s
+  ``dtw.py`` (the RxR reference: DTW over the raw viewpoint list, sDTW's success d(final, end) <= 3 m); CLS from
+  Jain et al. REVERIE: the release's ``eval_release.py`` (SR = the final viewpoint sees the object, OSR = some
+  viewpoint does, NE = d(final, path's end), SPL = SR * sp / max(TL, sp) with sp = d(start, path's end), RGS =
+  ``str(objId) == str(predObjId)``, RGSPL = RGS * sp / max(TL, sp), without SR). SOON: the release's ``eval.py``
+  (the goal is the path's end, or the final viewpoint where that is one of the target's box viewpoints; SR = NE <
+  3 m; OSR from the trajectory viewpoint nearest the path's end; SPL = SR * sp / max(TL, sp, 0.01) with
+  sp = d(start, goal); RGS = the predicted object direction lies inside the target's box at the final viewpoint;
+  RGSPL = RGS * SPL).
+- ``duet``: DUET's ``*/env.py``, the variant most papers on these benchmarks report. It differs in the length
+  weight of SPL / RGSPL, ``L / max(TL, L, 0.01)`` with L the reference path's length (REVERIE, R2R, R4R, RxR), and
+  in sDTW = SR * nDTW. SOON is scored alike under both.
 """
 
 from __future__ import annotations
@@ -33,14 +31,23 @@ import numpy as np
 
 from ..data.annotations import Episode
 from ..data.graph import ScanGraph
+from ..errors import ConfigError
 
 SUCCESS_DISTANCE = 3.0
+PROTOCOLS = ("official", "duet")
+DEFAULT_PROTOCOL = "official"
 GOAL_SET_DATASETS = ("reverie", "soon")
 NAV_KEYS = ("tl", "ne", "sr", "osr", "spl", "ndtw", "sdtw", "cls")
 GROUNDING_KEYS = ("rgs", "rgspl")
 LABELS = {"tl": "TL", "ne": "NE", "sr": "SR", "osr": "OSR", "spl": "SPL", "ndtw": "nDTW", "sdtw": "sDTW",
           "cls": "CLS", "rgs": "RGS", "rgspl": "RGSPL"}
 RATE_KEYS = frozenset(("sr", "osr", "spl", "ndtw", "sdtw", "cls", "rgs", "rgspl"))
+
+
+def check_protocol(protocol: str) -> str:
+    if protocol not in PROTOCOLS:
+        raise ConfigError(f"protocol {protocol!r}: one of {', '.join(PROTOCOLS)}")
+    return protocol
 
 
 def _indices(graph: ScanGraph, viewpoints: Sequence[str]) -> np.ndarray:
@@ -70,6 +77,11 @@ def length_weight(shortest: float, length: float) -> float:
     return 1.0 if denom <= 0 else shortest / denom
 
 
+def floored_weight(reference: float, length: float) -> float:
+    """DUET's and SOON's weight ``reference / max(length, reference, 0.01)``."""
+    return reference / max(length, reference, 0.01)
+
+
 def _dtw(graph: ScanGraph, pred: np.ndarray, ref: np.ndarray) -> float:
     cost = graph.dist[np.ix_(ref, pred)]  # [R, P]
     acc = np.full((len(ref) + 1, len(pred) + 1), np.inf)
@@ -81,57 +93,84 @@ def _dtw(graph: ScanGraph, pred: np.ndarray, ref: np.ndarray) -> float:
 
 
 def ndtw(graph: ScanGraph, trajectory: Sequence[str], reference: Sequence[str]) -> float:
-    """Normalised dynamic time warping in [0, 1] between a trajectory and a reference path."""
-    pred = _collapse(_indices(graph, trajectory))
-    ref = _collapse(_indices(graph, reference))
+    """Normalised dynamic time warping in [0, 1] between a trajectory and a reference path, over the raw viewpoint
+    lists (a turn in place repeats a viewpoint and so adds its cost again, as in ``dtw.py``)."""
+    pred, ref = _indices(graph, trajectory), _indices(graph, reference)
     return math.exp(-_dtw(graph, pred, ref) / (SUCCESS_DISTANCE * len(ref)))
 
 
 def cls(graph: ScanGraph, trajectory: Sequence[str], reference: Sequence[str]) -> float:
-    """Coverage weighted by length score, in [0, 1]."""
-    pred = _collapse(_indices(graph, trajectory))
-    ref = _collapse(_indices(graph, reference))
+    """Coverage weighted by length score, in [0, 1] (Jain et al. 2019; DUET's ``cal_cls``)."""
+    pred, ref = _indices(graph, trajectory), _indices(graph, reference)
     coverage = float(np.exp(-graph.dist[np.ix_(ref, pred)].min(axis=1) / SUCCESS_DISTANCE).mean())
     expected = coverage * _path_length(graph, ref)
     denom = expected + abs(expected - _path_length(graph, pred))
     return coverage * (expected / denom if denom > 0 else 1.0)
 
 
-def score_episode(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Sequence[str],
-                  pred_objid=None) -> dict:
-    """Metrics of one trajectory (rates as fractions); RGS/RGSPL only for REVERIE/SOON episodes.
+def _inside(point: tuple[float, float], polygon: Sequence[tuple[float, float]]) -> bool:
+    """Whether ``point`` lies strictly inside ``polygon`` (its boundary excluded, as shapely's ``contains``)."""
+    x, y = point
+    n, inside = len(polygon), False
+    for k in range(n):
+        (x1, y1), (x2, y2) = polygon[k], polygon[(k + 1) % n]
+        cross = (x2 - x1) * (y - y1) - (y2 - y1) * (x - x1)
+        if cross == 0 and min(x1, x2) <= x <= max(x1, x2) and min(y1, y2) <= y <= max(y1, y2):
+            return False   # on an edge
+        if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
+            inside = not inside
+    return inside
 
-    The trajectory is trusted (the evaluator checks submissions); ``episode.goals`` must be non-empty.
-    """
+
+def score_episode(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Sequence[str],
+                  pred_objid=None, obj_direction: tuple[float, float] | None = None,
+                  protocol: str = DEFAULT_PROTOCOL) -> dict:
+    """Metrics of one trajectory (rates as fractions) under ``protocol`` (see the module docstring); RGS/RGSPL for
+    REVERIE (``pred_objid``) and SOON (``obj_direction``: the predicted object's heading and elevation, in the units
+    of the annotation's box corners). The trajectory is trusted (the evaluator checks submissions)."""
+    check_protocol(protocol)
     if not episode.goals:
         raise ValueError(f"episode {episode.instr_id} has no goal to score against")
     traj = _indices(graph, trajectory_viewpoints)
     if len(traj) == 0:
         raise ValueError(f"episode {episode.instr_id}: empty trajectory")
-    goals = _indices(graph, episode.goals)
-    to_goal = graph.dist[:, goals].min(axis=1)  # [N] distance of every node to the nearest goal
-    start = graph.idx(episode.start)
-    final = int(traj[-1])
+    start, final, end = graph.idx(episode.start), int(traj[-1]), graph.idx(episode.path[-1])
     tl = _path_length(graph, traj)
-    shortest = float(to_goal[start])
-    if episode.dataset in GOAL_SET_DATASETS:
-        goal_set = set(goals.tolist())
-        success = float(final in goal_set)
-        oracle = float(any(int(i) in goal_set for i in traj))
-    else:
-        success = float(to_goal[final] < SUCCESS_DISTANCE)
-        oracle = float(to_goal[traj].min() < SUCCESS_DISTANCE)
-    weight = length_weight(shortest, tl)
-    dtw_score = ndtw(graph, trajectory_viewpoints, episode.path)
-    out = {
-        "tl": tl, "ne": float(to_goal[final]), "sr": success, "osr": oracle, "spl": success * weight,
-        "ndtw": dtw_score, "sdtw": success * dtw_score, "cls": cls(graph, trajectory_viewpoints, episode.path),
-    }
-    if episode.dataset in GOAL_SET_DATASETS:
+    reference_length = path_length(graph, episode.path)
+    out: dict = {"tl": tl}
+    if episode.dataset == "reverie":
+        goal_set = set(_indices(graph, episode.goals).tolist())
+        success, oracle = float(final in goal_set), float(any(int(i) in goal_set for i in traj))
+        out["ne"] = float(graph.dist[final, end])
+        weight = length_weight(float(graph.dist[start, end]), tl) if protocol == "official" \
+            else floored_weight(reference_length, tl)
         grounded = float(pred_objid is not None and episode.obj_id is not None
                          and str(pred_objid) == str(episode.obj_id))
         out.update(rgs=grounded, rgspl=grounded * weight)
-    return out
+    elif episode.dataset == "soon":
+        nearest = int(traj[int(np.argmin(graph.dist[traj, end]))])   # the first of the nearest to the path's end
+        boxes = episode.extras.get("goal_boxes", {})
+        final_vp = graph.viewpoints[final]
+        goal = final if final_vp in boxes else end
+        out["ne"] = float(graph.dist[final, goal])
+        success = float(out["ne"] < SUCCESS_DISTANCE)
+        oracle = float(graph.dist[nearest, goal] < SUCCESS_DISTANCE)
+        weight = floored_weight(float(graph.dist[start, goal]), tl)
+        grounded = float(obj_direction is not None and final_vp in boxes
+                         and _inside(tuple(obj_direction), boxes[final_vp]))
+        out.update(rgs=grounded, rgspl=grounded * success * weight)
+    else:
+        to_end = graph.dist[:, end]
+        out["ne"] = float(to_end[final])
+        success = float(to_end[final] < SUCCESS_DISTANCE)
+        oracle = float(to_end[traj].min() < SUCCESS_DISTANCE)
+        weight = length_weight(float(to_end[start]), tl) if protocol == "official" \
+            else floored_weight(reference_length, tl)
+    dtw_score = ndtw(graph, trajectory_viewpoints, episode.path)
+    dtw_success = float(graph.dist[final, end] <= SUCCESS_DISTANCE) if protocol == "official" else success
+    out.update(sr=success, osr=oracle, spl=success * weight, ndtw=dtw_score, sdtw=dtw_success * dtw_score,
+               cls=cls(graph, trajectory_viewpoints, episode.path))
+    return {k: out[k] for k in (*NAV_KEYS, *GROUNDING_KEYS) if k in out}
 
 
 OUTCOMES = ("success", "passed the goal", "stopped short", "left the path")
@@ -188,9 +227,10 @@ def summarize_outcomes(outcomes: Sequence[dict], lengths: Sequence[int]) -> dict
     return out
 
 
-def summarize(per_episode: Sequence[dict]) -> dict:
-    """Means over episodes of every metric key they all share; rates x100, plus ``num_episodes``."""
-    summary: dict = {}
+def summarize(per_episode: Sequence[dict], protocol: str = DEFAULT_PROTOCOL) -> dict:
+    """Means over episodes of every metric key they all share; rates x100, plus ``num_episodes`` and the
+    ``protocol`` they were scored under."""
+    summary: dict = {"protocol": check_protocol(protocol)}
     if per_episode:
         keys = [k for k in NAV_KEYS + GROUNDING_KEYS if all(k in ep for ep in per_episode)]
         for key in keys:
