@@ -140,7 +140,17 @@ def test_int8_navigator_runs_an_episode(data, tmp_path):  # noqa: F811
         assert all(a == b or graph.is_edge(a, b) for a, b in zip(path, path[1:]))   # one edge per move
     # the evaluator drives it too (eval()/train(False) are no-ops): SR of a split, as for a Navigator
     summary, _, preds = evaluate_split(int8, data, "val_unseen", max_steps=6)
-    assert len(preds) == len(data.splits["val_unseen"]) and 0 <= summary["sr"] <= 100
+    episodes = data.splits["val_unseen"]
+    assert [p["instr_id"] for p in preds] == [ep.instr_id for ep in episodes]
+    for ep, p in zip(episodes, preds):                 # the walks it scored are the INT8 agent's own
+        path = [vp for vp, _, _ in p["trajectory"]]
+        assert path[0] == ep.path[0] and all(a == b or data.graphs[ep.scan].is_edge(a, b)
+                                             for a, b in zip(path, path[1:]))
+    # its SR is the share of those walks that end within 3 m of the goal, worked out here from the graph
+    ends = [data.graphs[ep.scan].distance(p["trajectory"][-1][0], ep.goals[0]) for ep, p in zip(episodes, preds)]
+    assert summary["num_episodes"] == len(episodes)
+    assert summary["sr"] == pytest.approx(100.0 * sum(d < 3.0 for d in ends) / len(ends))
+    assert summary["ne"] == pytest.approx(sum(ends) / len(ends), rel=1e-5)
     # quantised, not identical, yet close to the FP32 scores on the first step's inputs
     fp32 = OnnxNavigator(fp32_dir)
     with torch.no_grad():
@@ -220,7 +230,17 @@ def test_bench_cpu_clock_needs_one_thread(capsys):
 
 
 def test_predict_with_an_onnx_export_writes_the_pytorch_agents_predictions(tiny_root, tmp_path, capsys):
-    model = tiny_model().eval()
+    from qad.train.trainer import load_data
+
+    data = load_data(tiny_root, "r2r", ["val_unseen"])
+    env = NavEnv(data.graphs, data.features, max_steps=15)
+    for seed in range(50):          # an untrained agent that walks (most random ones stop at once)
+        torch.manual_seed(seed)
+        model = Navigator(get_config("student", **TINY_MODEL)).eval()
+        with torch.no_grad():
+            walks = rollout(model, env, data.splits["val_unseen"], data.tokenizer, mode="argmax").trajectories
+        if max(len(t["trajectory"]) for t in walks) >= 3:
+            break
     run = tmp_path / "run"
     model.save_pretrained(run / "best")
     assert cli.main(["export", "onnx", "--run", str(run), "--out", str(tmp_path / "deploy")]) == 0
@@ -231,3 +251,4 @@ def test_predict_with_an_onnx_export_writes_the_pytorch_agents_predictions(tiny_
     onnx_preds = json.loads((tmp_path / "onnx.json").read_text())
     assert len(torch_preds) == 9                      # 3 val_unseen paths x 3 instructions
     assert [p["trajectory"] for p in onnx_preds] == [p["trajectory"] for p in torch_preds]
+    assert max(len(p["trajectory"]) for p in torch_preds) >= 3          # the compared agents moved
