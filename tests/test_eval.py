@@ -415,25 +415,44 @@ def test_shortest_agents_score_perfectly_on_shared_data(shared_data, tmp_path):
 def test_cli_oracle_random_object_baseline_grounds_at_chance(tiny_root, tmp_path):
     from qad.data.objects import BBoxIndex
 
+    # two distractors beside the target at every goal viewpoint: chance is 1 in 3, not 1 in 1
+    for scan, vp in (("scanA", "a2"), ("scanA", "a3"), ("scanB", "b1"), ("scanB", "b2")):
+        bbox = tiny_root / "REVERIE" / "BBox" / f"{scan}_{vp}.json"
+        boxes = json.loads(bbox.read_text())
+        for obj_id, name in (("21", "wooden#chair"), ("22", "floor#lamp")):
+            boxes[vp][obj_id] = {"name": name, "visible_pos": [20], "bbox2d": [[300, 200, 50, 80]]}
+        bbox.write_text(json.dumps(boxes))
     root = str(tiny_root)
-    preds, out = tmp_path / "oracle.json", tmp_path / "scores.json"
-    assert main(["baseline", "--agent", "oracle-random-object", "--data-root", root, "--dataset", "reverie",
-                 "--split", "val_unseen", "--out", str(preds)]) == 0
-    assert main(["evaluate", "--data-root", root, "--dataset", "reverie", "--split", "val_unseen",
-                 "--preds", str(preds), "--out", str(out)]) == 0
-    summary = json.loads(out.read_text())["summary"]
-    assert summary["sr"] == pytest.approx(100.0)
     boxes = BBoxIndex(tiny_root)
     graphs = GraphStore(tiny_root)
     episodes = {ep.instr_id: ep for ep in load_episodes(tiny_root, "reverie", "val_unseen", graphs)}
-    records = json.loads(preds.read_text())
-    hits = 0
-    for rec in records:
-        ep = episodes[rec["instr_id"]]
-        around = boxes.object_ids(ep.scan, rec["trajectory"][-1][0])
-        assert rec["pred_objid"] in around                    # a real object at the stop viewpoint
-        hits += rec["pred_objid"] == ep.obj_id
-    assert summary["rgs"] == pytest.approx(100.0 * hits / len(records))
+    hits = picks = 0
+    picked: set[str] = set()
+    chance = []
+    for seed in ("0", "1", "2"):
+        preds, out = tmp_path / f"oracle{seed}.json", tmp_path / f"scores{seed}.json"
+        assert main(["baseline", "--agent", "oracle-random-object", "--data-root", root, "--dataset", "reverie",
+                     "--split", "val_unseen", "--seed", seed, "--out", str(preds)]) == 0
+        assert main(["evaluate", "--data-root", root, "--dataset", "reverie", "--split", "val_unseen",
+                     "--preds", str(preds), "--out", str(out)]) == 0
+        summary = json.loads(out.read_text())["summary"]
+        assert summary["sr"] == pytest.approx(100.0)
+        records = json.loads(preds.read_text())
+        assert len(records) == len(episodes) == 6
+        seed_hits = 0
+        for rec in records:
+            ep = episodes[rec["instr_id"]]
+            around = set(boxes.object_ids(ep.scan, rec["trajectory"][-1][0]))
+            assert around == {ep.obj_id, "21", "22"}              # the stop viewpoint shows all three
+            assert rec["pred_objid"] in around                    # a real object at the stop viewpoint
+            chance.append(1 / len(around))
+            picked.add(rec["pred_objid"])
+            seed_hits += rec["pred_objid"] == ep.obj_id
+        assert summary["rgs"] == pytest.approx(100.0 * seed_hits / len(records))
+        hits, picks = hits + seed_hits, picks + len(records)
+    assert sum(chance) / len(chance) == pytest.approx(1 / 3)
+    # 18 uniform draws among 3: some hit and some miss, and the distractors get picked too
+    assert 0 < hits < picks and picked >= {"21", "22"}
     assert main(["baseline", "--agent", "oracle-random-object", "--data-root", root, "--dataset", "r2r",
                  "--split", "val_unseen", "--out", str(tmp_path / "r2r.json")]) == 2
 
