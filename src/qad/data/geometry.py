@@ -61,3 +61,9 @@ def view_angle_features(agent_heading: float, agent_elevation: float = 0.0) -> n
     """Angle features of the 36 view centres relative to the agent: ``[36, 4]``."""
     heading, elevation = view_angles(np.arange(NUM_VIEWS))
     return angle_feature(heading - agent_heading, elevation - agent_elevation)
+
+
+def soon_angles(heading, elevation) -> tuple[float, float]:
+    """An absolute direction in the units of SOON's box corners, as DUET writes its SOON predictions:
+    ``(heading / 2pi mod 1, (elevation wrapped to (-pi, pi] + pi) / 2pi)``, both in [0, 1]."""
+    return float(np.mod(heading, TWO_PI) / TWO_PI), float((wrap_angle(elevation) + math.pi) / TWO_PI)

@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from ..data.annotations import Episode
+from ..data.geometry import soon_angles
 from ..env.env import NavEnv, Observation
 from ..env.expert import ExpertPolicy
 from ..models.map import TopoMap, global_batch, local_positions, pano_batch
@@ -132,7 +133,8 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
     grounding = env.objects is not None
     result.goal_dists = [a.graph.dist[:, [a.graph.index[g] for g in a.episode.goals]].min(1) if a.episode.goals
                          else None for a in env.agents]
-    node_objects: list[dict[int, str]] = [{} for _ in range(B)]   # best object seen at each node
+    node_objects: list[dict[int, tuple[str, tuple[float, float]]]] = [{} for _ in range(B)]
+    # the best object seen at each node: its id and absolute (heading, elevation)
     while not env.all_done:
         active = [not a.done for a in env.agents]
         out, gb = track.step(obs, active, attentions)
@@ -158,7 +160,8 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
                 ids = track.pano.obj_ids[b]
                 if ids:
                     first = track.pano.n_views[b]
-                    node_objects[b][a.node] = ids[int(out.obj_logits[b, first: first + len(ids)].argmax())]
+                    k = int(out.obj_logits[b, first: first + len(ids)].argmax())
+                    node_objects[b][a.node] = (ids[k], tuple(float(x) for x in obs[b].objects.directions[k]))
                     ep = a.episode
                     if ep.obj_id is not None and a.graph.viewpoints[a.node] in ep.goals and ep.obj_id in ids:
                         obj_labels[b] = first + ids.index(ep.obj_id)
@@ -186,7 +189,10 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
     result.trajectories = env.trajectories()
     if grounding:
         for b, (traj, a) in enumerate(zip(result.trajectories, env.agents)):
-            traj["pred_objid"] = node_objects[b].get(a.node)
+            objid, direction = node_objects[b].get(a.node, (None, None))
+            traj["pred_objid"] = objid
+            if a.episode.dataset == "soon" and direction is not None:   # SOON grounds by direction
+                traj["obj_heading"], traj["obj_elevation"] = soon_angles(*direction)
     return result
 
 

@@ -18,12 +18,13 @@ import numpy as np
 
 from ...errors import ConfigError
 from ...paths import cache_dir
+from ..geometry import soon_angles
 from ..graph import load_graph
 from .episodes import R2R_HOPS, R2R_METRES, SOON_HOPS, SOON_METRES, Scene
 from .language import r2r_instructions, reverie_instructions, rxr_instruction, soon_instruction
 from .layout import connectivity_records, make_house, viewpoint_boxes, visibility
 
-WORLD_VERSION = 4
+WORLD_VERSION = 5   # 5: SOON boxes carry target corners (the other datasets as in 4)
 MANIFEST = "WORLD.json"
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 DATASETS = ("r2r", "reverie", "soon", "rxr")
@@ -57,6 +58,23 @@ def _json(data) -> str:
 def _house_splits(size: WorldSize) -> list[str]:
     return (["train"] * size.train_houses + ["val_unseen"] * size.val_unseen_houses
             + ["test"] * size.test_houses)
+
+
+def soon_target(thing, viewer: np.ndarray) -> dict:
+    """A SOON box's ``target``: the centre and four corners of the thing as seen from ``viewer`` (its angular
+    half-width and half-height from its size and distance), in SOON's units (``geometry.soon_angles``)."""
+    rel = thing.pos - viewer
+    flat = math.hypot(rel[0], rel[1])
+    h, e = math.atan2(rel[0], rel[1]) % (2 * math.pi), math.atan2(rel[2], flat)
+    dist = max(float(np.linalg.norm(rel)), 0.1)
+    dh, de = math.atan2(thing.size[0] / 2, dist), math.atan2(thing.size[1] / 2, dist)
+
+    def point(heading: float, elevation: float) -> dict:
+        u, v = soon_angles(heading, elevation)
+        return {"heading": round(u, 5), "elevation": round(v, 5)}
+
+    return {"center": point(h, e), "left_top": point(h - dh, e + de), "right_top": point(h + dh, e + de),
+            "right_bottom": point(h + dh, e - de), "left_bottom": point(h - dh, e - de)}
 
 
 def _rng(*key: int) -> np.random.Generator:
@@ -113,11 +131,8 @@ class _Episodes:
                     close = [i for i in scene.seen_from[oid] if i == path[-1] or np.linalg.norm(
                         thing.pos[:2] - scene.house.pos[i, :2]) <= SOON_GOAL_RANGE]
                     for j, i in enumerate(sorted(close, key=lambda i: vps[i])):
-                        rel = thing.pos - scene.house.pos[i]
-                        h = math.atan2(rel[0], rel[1]) % (2 * math.pi)
-                        e = math.atan2(rel[2], math.hypot(rel[0], rel[1]))
                         boxes.append({"image_id": vps[i], "obj_name": thing.name.replace("#", " "),
-                                      "target": {"center": {"heading": round(h, 4), "elevation": round(e, 4)}},
+                                      "target": soon_target(thing, scene.house.pos[i]),
                                       "pseudo_label": {"obj_id": str(oid), "idx": j}})
                     out.append({"path_id": self.path_id(), "scan": scan, "path": [vps[i] for i in path],
                                 "heading": heading, "distance": round(scene.path_metres(path), 2),
@@ -212,8 +227,7 @@ def build_world(out_dir: str | os.PathLike, seed: int = 0, size: str = "small", 
     if size not in SIZES:
         raise ConfigError(f"unknown world size {size!r}; choose from {', '.join(SIZES)}")
     out = Path(out_dir)
-    if out.exists() and not (out.is_dir() and (not any(out.iterdir()) or (out / MANIFEST).exists())):
-        raise ConfigError(f"{out}: exists and is not a built world; choose another --out")
+    check_out_dir(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.building-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -225,6 +239,29 @@ def build_world(out_dir: str | os.PathLike, seed: int = 0, size: str = "small", 
     if features:
         build_features_for(out, progress=report is not None)
     return out
+
+
+def is_world(root: Path) -> bool:
+    """Whether ``root`` holds a world a previous build wrote (its WORLD.json manifest)."""
+    from ...errors import DataError
+
+    try:
+        manifest = read_manifest(root)
+    except DataError:
+        return False
+    return isinstance(manifest, dict) and manifest.get("format") == "qad built-in world"
+
+
+def check_out_dir(out: Path) -> None:
+    """``out`` may be built into: absent, an empty folder, or a previous world (which the build replaces).
+    Anything else is refused before anything is written or deleted."""
+    if not out.exists() and not out.is_symlink():
+        return
+    if not out.is_dir():
+        raise ConfigError(f"{out}: exists and is not a folder; choose another --out")
+    if any(out.iterdir()) and not is_world(out):
+        raise ConfigError(f"{out}: a folder that is not empty and holds no qad world (no {MANIFEST} of a previous "
+                          "build); nothing was changed: choose another --out")
 
 
 def _move_into_place(tmp: Path, out: Path) -> None:
