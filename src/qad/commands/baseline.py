@@ -10,7 +10,7 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("baseline", help="write the predictions of a shortest/random/stop agent",
                               description="Write a baseline agent's trajectories in the submission format "
-                              "(see `qad evaluate`). random: a seeded walk of 3-7 moves; "
+                              "(see `qad evaluate`). random: a seeded walk of 3-7 moves; reference: the annotated path; "
                               "oracle-random-object: the shortest route plus a random object at the goal.")
     p.add_argument("--agent", required=True, choices=AGENTS, help="which baseline agent")
     add_data_args(p)
@@ -32,6 +32,6 @@ def handler(args) -> int:
     episodes = load_episodes(root, args.dataset, args.split, graphs)
     objects_at = BBoxIndex(root).object_ids if get_task(args.dataset).grounding else None
     records = run_baseline(args.agent, graphs, episodes, seed=args.seed, objects_at=objects_at)
-    write_predictions(args.out, records)
+    write_predictions(args.out, records, args.dataset)
     print(f"wrote {len(records)} {args.agent} predictions to {args.out}")
     return 0

@@ -6,6 +6,8 @@
   uniformly chosen neighbour, excluding the viewpoint just left unless it is the only one. It is
   seeded per episode from ``(seed, instr_id)``, so a subset of a split gets the same walks.
 - ``stop``: stays at the start.
+- ``reference``: walks the annotated reference path and names the target object (the scorer's own ceiling: under
+  REVERIE's official protocol it is below 100 SPL where the reference is not a shortest path).
 - ``oracle-random-object``: the shortest route, then a uniformly drawn object among those boxed
   around the goal viewpoint (REVERIE/SOON: navigation solved, grounding at chance).
 
@@ -30,7 +32,7 @@ if TYPE_CHECKING:
     from ..data.annotations import Episode
     from ..data.graph import ScanGraph
 
-AGENTS = ("shortest", "random", "stop", "oracle-random-object")
+AGENTS = ("shortest", "random", "stop", "oracle-random-object", "reference")
 RANDOM_MOVES = (3, 7)
 
 
@@ -75,12 +77,14 @@ def baseline_prediction(agent: str, graph: ScanGraph, episode: Episode, seed: in
         route = random_route(graph, episode, seed)
     elif agent == "stop":
         route = [episode.start]
+    elif agent == "reference":
+        route = list(episode.path)
     else:
         raise ConfigError(f"unknown baseline agent {agent!r}; choose from {', '.join(AGENTS)}")
     record = {"instr_id": episode.instr_id, "trajectory": route_trajectory(graph, route, episode.heading)}
     if episode.obj_id is None:
         return record
-    if agent == "shortest":
+    if agent in ("shortest", "reference"):
         record["pred_objid"] = episode.obj_id
     elif objects_at is not None:
         around = sorted(objects_at(episode.scan, route[-1]))
