@@ -339,7 +339,8 @@ def available_splits(data_root: str | os.PathLike, dataset: str) -> list[str]:
     """The splits a root has for a dataset (release or ``_enc`` names)."""
     template = annotation_file(data_root, dataset, "SPLIT")
     prefix, suffix = template.name.split("SPLIT")
-    names = {p.name[len(prefix): len(p.name) - len(suffix)] for p in template.parent.glob(f"{prefix}*{suffix}")}
-    enc_suffix = suffix.replace(".", "_enc.", 1)
-    names |= {p.name[len(prefix): len(p.name) - len(enc_suffix)] for p in template.parent.glob(f"{prefix}*{enc_suffix}")}
+    names = set()
+    for folder in (template.parent, template.parent / "annotations"):
+        for end in (suffix, suffix.replace(".", "_enc.", 1)):
+            names |= {p.name[len(prefix): len(p.name) - len(end)] for p in folder.glob(f"{prefix}*{end}")}
     return sorted(n for n in names if not n.endswith("_enc"))
