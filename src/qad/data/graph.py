@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -108,6 +109,17 @@ class ScanGraph:
             h = shortest_path(mat, method="D", directed=False, unweighted=True)
             cached = self.__dict__["_hops"] = np.where(np.isfinite(h), h, -1).astype(np.int32)
         return cached
+
+    def ndtw(self, trajectory: list[int], reference: list[int], threshold: float = 3.0) -> float:
+        """Normalised dynamic time warping ``exp(-DTW / (threshold |R|))`` between two node-index lists, taken raw
+        (repeats kept), with shortest distances as the cost (Ilharco et al. 2019, ``dtw.py``)."""
+        cost = self.dist[np.ix_(reference, trajectory)]  # [R, P]
+        acc = np.full((len(reference) + 1, len(trajectory) + 1), np.inf)
+        acc[0, 0] = 0.0
+        for i in range(1, len(reference) + 1):
+            for j in range(1, len(trajectory) + 1):
+                acc[i, j] = cost[i - 1, j - 1] + min(acc[i - 1, j], acc[i, j - 1], acc[i - 1, j - 1])
+        return math.exp(-float(acc[-1, -1]) / (threshold * len(reference)))
 
     def neighbors(self, viewpoint: str) -> list[str]:
         return [self.viewpoints[j] for j in self.adjacency[self.idx(viewpoint)]]

@@ -64,20 +64,15 @@ def teacher_path_action(graph: ScanGraph, episode: Episode, node: int, step: int
 def ndtw_expert_action(graph: ScanGraph, episode: Episode, node: int, frontier: Iterable[int],
                        history: list[int]) -> int | None:
     """The frontier node maximising nDTW(history + path to it + path on to the end, reference); None at the end."""
-    from ..eval.metrics import ndtw
-
     end = graph.index[episode.path[-1]]
     if node == end:
         return None
     frontier = [int(n) for n in frontier if n != node]
     if not frontier:
         return graph.next_hop(node, end)
-    walked = [graph.viewpoints[i] for i in history]
-
-    def completed(c: int) -> list[str]:
-        return walked + [graph.viewpoints[i] for i in graph.path_idx(node, c)[1:] + graph.path_idx(c, end)[1:]]
-
-    scores = [ndtw(graph, completed(c), episode.path) for c in frontier]
+    reference = [graph.index[vp] for vp in episode.path]
+    scores = [graph.ndtw(list(history) + graph.path_idx(node, c)[1:] + graph.path_idx(c, end)[1:], reference)
+              for c in frontier]
     return frontier[int(np.argmax(scores))]
 
 

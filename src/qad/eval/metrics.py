@@ -82,21 +82,10 @@ def floored_weight(reference: float, length: float) -> float:
     return reference / max(length, reference, 0.01)
 
 
-def _dtw(graph: ScanGraph, pred: np.ndarray, ref: np.ndarray) -> float:
-    cost = graph.dist[np.ix_(ref, pred)]  # [R, P]
-    acc = np.full((len(ref) + 1, len(pred) + 1), np.inf)
-    acc[0, 0] = 0.0
-    for i in range(1, len(ref) + 1):
-        for j in range(1, len(pred) + 1):
-            acc[i, j] = cost[i - 1, j - 1] + min(acc[i - 1, j], acc[i, j - 1], acc[i - 1, j - 1])
-    return float(acc[-1, -1])
-
-
 def ndtw(graph: ScanGraph, trajectory: Sequence[str], reference: Sequence[str]) -> float:
     """Normalised dynamic time warping in [0, 1] between a trajectory and a reference path, over the raw viewpoint
     lists (a turn in place repeats a viewpoint and so adds its cost again, as in ``dtw.py``)."""
-    pred, ref = _indices(graph, trajectory), _indices(graph, reference)
-    return math.exp(-_dtw(graph, pred, ref) / (SUCCESS_DISTANCE * len(ref)))
+    return graph.ndtw(_indices(graph, trajectory).tolist(), _indices(graph, reference).tolist(), SUCCESS_DISTANCE)
 
 
 def cls(graph: ScanGraph, trajectory: Sequence[str], reference: Sequence[str]) -> float:
