@@ -59,6 +59,77 @@ def test_policy_kl_is_zero_for_identical_policies_and_finite_under_masking():
     assert torch.isfinite(student.grad).all() and float(student.grad[1, 3:].abs().sum()) == 0.0
 
 
+def _softmax(xs):
+    z = [math.exp(x - max(xs)) for x in xs]
+    return [v / sum(z) for v in z]
+
+
+def _kl(p, q):
+    return sum(a * math.log(a / b) for a, b in zip(p, q))
+
+
+# a batch of two: row 0 with its last action masked, row 1 with its first two masked
+TEACHER = [[2.0, 1.0, 0.0, 9.0], [7.0, -3.0, 0.5, 1.5]]
+STUDENT = [[0.0, 1.0, 3.0, -9.0], [-5.0, 4.0, 2.0, -1.0]]
+VALID = [[True, True, True, False], [False, False, True, True]]
+
+
+def _by_hand(teacher, student, temperature=1.0):
+    """KL(pi_T || pi_S) of each row over its valid actions, at ``temperature`` (scaled by T^2), with plain math."""
+    out = []
+    for t, s, v in zip(teacher, student, VALID):
+        p = _softmax([x / temperature for x, ok in zip(t, v) if ok])
+        q = _softmax([x / temperature for x, ok in zip(s, v) if ok])
+        out.append(temperature ** 2 * _kl(p, q))
+    return out
+
+
+def test_policy_kl_matches_a_hand_computed_example_under_masking():
+    valid = torch.tensor(VALID)
+    teacher = torch.tensor(TEACHER, requires_grad=True)
+    student = torch.tensor(STUDENT, requires_grad=True)
+    kl = policy_kl(teacher, student, valid)
+    # row 0 by hand: p = softmax(2, 1, 0), q = softmax(0, 1, 3); the masked 9 and -9 take no part
+    p, q = _softmax([2.0, 1.0, 0.0]), _softmax([0.0, 1.0, 3.0])
+    row0 = p[0] * math.log(p[0] / q[0]) + p[1] * math.log(p[1] / q[1]) + p[2] * math.log(p[2] / q[2])
+    assert row0 > 0.5
+    assert kl.tolist() == pytest.approx([row0, _by_hand(TEACHER, STUDENT)[1]], rel=1e-5)
+    assert float(kl[1].detach()) > 0.5
+    # ``active`` zeroes a finished agent's row and leaves the other
+    assert policy_kl(teacher, student, valid, active=torch.tensor([False, True])).tolist() == pytest.approx(
+        [0.0, float(kl[1].detach())], rel=1e-6)
+    kl.sum().backward()
+    assert teacher.grad is None                       # the teacher is a fixed target
+    # d KL / d student logits = q - p on the valid actions, 0 on the masked ones
+    q_full = torch.softmax(torch.tensor(STUDENT).masked_fill(~valid, -1e9), -1)
+    p_full = torch.softmax(torch.tensor(TEACHER).masked_fill(~valid, -1e9), -1)
+    torch.testing.assert_close(student.grad, (q_full - p_full).masked_fill(~valid, 0.0), atol=1e-5, rtol=1e-4)
+
+
+def test_policy_kl_runs_from_teacher_to_student_as_the_paper_says():
+    # the paper's L_pi = sum_t KL(pi_T || pi_S): the teacher's distribution weighs the log-ratio
+    forward = _by_hand(TEACHER, STUDENT)
+    reverse = _by_hand(STUDENT, TEACHER)              # KL(pi_S || pi_T)
+    for f, r in zip(forward, reverse):
+        assert abs(f - r) > 0.1                       # asymmetric enough to tell the two apart
+    kl = policy_kl(torch.tensor(TEACHER), torch.tensor(STUDENT), torch.tensor(VALID)).tolist()
+    assert kl == pytest.approx(forward, rel=1e-5)
+    assert kl != pytest.approx(reverse, rel=1e-2)
+
+
+def test_policy_kl_temperature_softens_both_and_rescales_by_t_squared():
+    valid = torch.tensor(VALID)
+    teacher, student = torch.tensor(TEACHER), torch.tensor(STUDENT)
+    plain = policy_kl(teacher, student, valid).tolist()
+    for temperature in (2.0, 0.5):
+        kl = policy_kl(teacher, student, valid, temperature=temperature).tolist()
+        assert kl == pytest.approx(_by_hand(TEACHER, STUDENT, temperature), rel=1e-5)
+        assert kl != pytest.approx(plain, rel=1e-2)
+    # at T = 100 the softened distributions differ only a little: the unscaled KL is tiny, the T^2 one is not
+    far = policy_kl(teacher, student, valid, temperature=100.0)
+    assert float(far.min()) > 0.1 and float((far / 100.0 ** 2).max()) < 1e-3
+
+
 def _tiny(width: int, seed: int) -> Navigator:
     torch.manual_seed(seed)
     return Navigator(get_config("student", **{**TINY_MODEL, "hidden_size": width}))
@@ -77,10 +148,21 @@ def test_distillation_trains_the_student_and_leaves_the_teacher(tiny_root, tmp_p
                       extra_modules=projection_for(student, teacher))
     trainer.step_fn = distill_step_factory(teacher)(trainer)
     batch = data.splits["train"][:3]
-    first, _ = trainer.step_fn(batch, 0)
+    first, first_logs = trainer.step_fn(batch, 0)
     trainer.train()
     last, logs = trainer.step_fn(batch, 0)
     assert float(last.detach()) < float(first.detach())
+    # the step's loss is the student's own loss plus the logged distillation terms, combined as configured
+    for loss, terms in ((first, first_logs), (last, logs)):
+        if method == "ntd":     # L = own + w * (alpha * NTD + (1 - alpha) * KL), alpha = 0.5
+            assert terms["ntd_teacher"] > 0 and terms["kl_teacher"] > 0
+            distill = cfg.distill_alpha * terms["ntd_teacher"] + (1 - cfg.distill_alpha) * terms["kl_teacher"]
+        else:
+            assert terms["magic_teacher"] > 0
+            distill = terms["magic_teacher"]
+        assert float(loss.detach()) == pytest.approx(terms["loss_teacher"] + cfg.distill_weight * distill, rel=1e-4)
+    if method == "ntd":   # the student's (projected) queries came closer to the teacher's; the untrained
+        assert logs["ntd_teacher"] < first_logs["ntd_teacher"]   # teacher's near-uniform policy is no target
     for k, v in teacher.state_dict().items():
         assert torch.equal(v, before[k]), k
     assert not teacher.training
