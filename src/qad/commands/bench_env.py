@@ -4,12 +4,13 @@ from __future__ import annotations
 
 
 def register_bench(bench) -> None:
-    from .common import add_data_args
+    from .common import add_data_args, add_feature_args
 
     p = bench.add_parser("env", help="environment agent-steps/s with features in memory (no model)",
                          description="Random-walk agents in batches over a split's episodes: reset, observe and "
                          "step only, features held in memory. Reports agent-steps per second on one thread.")
     add_data_args(p)
+    add_feature_args(p)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--batches", type=int, default=40, help="batches to run (default 40)")
     p.add_argument("--max-steps", type=int, default=15)
@@ -25,7 +26,7 @@ def run(args) -> int:
     import torch
 
     from ..data.annotations import load_episodes
-    from ..data.feature_builder import ensure_features
+    from ..data.feature_builder import resolve_features
     from ..data.features import FeatureStore
     from ..data.graph import GraphStore
     from ..env import NavEnv
@@ -38,7 +39,7 @@ def run(args) -> int:
     episodes = load_episodes(root, args.dataset, args.split, graphs)
     if not episodes:
         raise ConfigError(f"{args.split}: no episodes")
-    features = FeatureStore(ensure_features(root).views)
+    features = FeatureStore(resolve_features(root, args.view_features, args.object_features).views)
     env = NavEnv(graphs, features, max_steps=args.max_steps)
     rng = random.Random(args.seed)
     steps, t0 = 0, time.perf_counter()

@@ -24,6 +24,17 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
 
 
+def add_feature_args(p: argparse.ArgumentParser) -> None:
+    """``--view-features`` / ``--object-features``: feature files of any name (docs/features.md)."""
+    p.add_argument("--view-features", metavar="FILE", default=None,
+                   help="view features [36, D] per <scan>_<viewpoint> (HDF5, any name, e.g. DUET's "
+                   "pth_vit_base_patch16_224_imagenet.hdf5); default: the root's features/views.h5, else built "
+                   "from its object boxes; a run's recorded file on --resume/predict")
+    p.add_argument("--object-features", metavar="FILE", default=None,
+                   help="object features (REVERIE layout, or SOON's with bboxes) per <scan>_<viewpoint>; default: "
+                   "the root's features/objects.h5, else built from its object boxes")
+
+
 def resolve_data_root(arg: str | None) -> Path:
     """The data root named on the command line, or the built-in world (built once, cached)."""
     if arg is None:

@@ -5,11 +5,15 @@ from __future__ import annotations
 import argparse
 
 from ..train.config import TRAIN_PRESETS
-from .common import add_data_args, add_run_args
+from .common import add_data_args, add_feature_args, add_run_args
 
 
 def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
     add_data_args(p, split=None)
+    add_feature_args(p)
+    p.add_argument("--train-splits", nargs="+", default=None, metavar="NAME|FILE",
+                   help="training episodes: splits of the dataset (R2R/R2R_<NAME>.json, ...) and/or annotation files "
+                   "in its release format, e.g. train prevalent_aug or train aug/my_paths.json (default: train)")
     add_run_args(p)
     p.add_argument("--config", default="teacher-small", metavar="PRESET|FILE",
                    help="model preset (see `qad models`) or a model config JSON (default teacher-small)")
@@ -48,6 +52,7 @@ def register(sub) -> None:
                        "format that `qad evaluate` scores.")
     q.add_argument("--run", required=True, metavar="RUN_DIR")
     add_data_args(q, split="val_unseen", dataset=False)
+    add_feature_args(q)
     q.add_argument("--out", required=True, metavar="FILE")
     q.add_argument("--checkpoint", default="best", help="checkpoint folder inside the run (default best)")
     q.add_argument("--device", default="cpu")

@@ -38,7 +38,7 @@ from ..paths import atomic_write_bytes, cache_dir, root_cache
 from .features import ObjectFeatures, feature_key, write_object_features, write_view_features
 from .geometry import NUM_VIEWS, TWO_PI, heading_elevation, view_angles, view_index
 from .graph import GraphStore, ScanGraph
-from .objects import IMAGE_H, IMAGE_W, BBoxIndex, ObjectBox
+from .objects import IMAGE_H, IMAGE_W, MERGED_FILE, BBoxIndex, ObjectBox
 from .text import resolve_encoder_dir
 
 BUILDER_VERSION = 1
@@ -52,10 +52,11 @@ VIEWS_FILE, OBJECTS_FILE = "views.h5", "objects.h5"
 
 @dataclass(frozen=True)
 class FeaturePaths:
-    """The view and object feature files of a data root; ``skipped`` bad records, ``built`` if just written."""
+    """The view and object feature files of a data root (``objects`` None: none at all); ``skipped`` bad
+    records, ``built`` if just written."""
 
     views: Path
-    objects: Path
+    objects: Path | None
     skipped: int = 0
     built: bool = False
 
@@ -130,15 +131,18 @@ def name_embeddings(names: list[str], encoder=None) -> np.ndarray:
 
 
 def _bbox_files(index: BBoxIndex, scan: str) -> list[Path]:
-    return index._index_files().get(scan, [])
+    """A scan's box files: its per-viewpoint files, and ``BBoxes.json`` where that names the scan."""
+    return index.source_files(scan)
 
 
 def _fingerprint(root: Path, graphs: GraphStore, index: BBoxIndex, scans: list[str], options: dict) -> str:
-    """sha1 over the bytes of the input files (connectivity + BBox) and the options."""
+    """sha1 over the bytes of the input files (connectivity, BBox files, BBoxes.json) and the options."""
     digest = hashlib.sha1(json.dumps(options, sort_keys=True).encode())
     files = [graphs.conn_dir / f"{s}_connectivity.json" for s in scans]
     bbox_scans = index.scans() if options["scans"] is None else scans
-    files += [p for s in bbox_scans for p in _bbox_files(index, s)]
+    files += [p for s in bbox_scans for p in index._index_files().get(s, [])]
+    if index.merged_file.is_file():
+        files.append(index.merged_file)   # once, whichever scans it names
     for p in files:
         data = p.read_bytes() if p.exists() else b""
         digest.update(f"{p.relative_to(root)}\0{len(data)}\0".encode())
@@ -175,7 +179,7 @@ def _read_scans(graphs: GraphStore, index: BBoxIndex, scans: list[str], check_or
         for vp, objs in index.scan_objects(scan).items():
             if vp not in graph:
                 if strict:
-                    raise DataError(index.dir / f"{scan}_{vp}.json",
+                    raise DataError(index.source(scan, vp),
                                     f"names viewpoint {vp}, which scan {scan} does not include", record=vp)
                 skipped += 1
                 continue
@@ -300,19 +304,52 @@ def build_features(data_root: str | os.PathLike, out_dir: str | os.PathLike | No
     return FeaturePaths(paths.views, paths.objects, skipped, built=True)
 
 
-def ensure_features(data_root: str | os.PathLike, progress: bool = True) -> FeaturePaths:
-    """The feature files of a root: user-supplied ones as they are, the builder's rebuilt if missing or stale
-    (keeping the encoder, dim and strictness of the last build into the default folder)."""
-    paths = feature_paths(data_root)
-    out = default_out_dir(data_root)
-    if paths.views.parent != out and paths.objects.parent != out:
-        return paths
+def _no_features_message(root: Path) -> str:
+    """Why a root has no view features, and what to provide (one line)."""
+    user = root / "features"
+    others = sorted(p.name for p in user.glob("*") if p.suffix.lower() in (".h5", ".hdf5", ".hdf")
+                    and p.name not in (VIEWS_FILE, OBJECTS_FILE)) if user.is_dir() else []
+    if others:
+        names = ", ".join(others)
+        return (f"no features/{VIEWS_FILE}, but features/ holds {names}: pass --view-features "
+                f"{user / others[0]} (and --object-features for object features)")
+    return (f"no view features and no object boxes: provide a feature file (--view-features FILE, or "
+            f"features/{VIEWS_FILE} in the root) or object boxes (REVERIE/BBox/<scan>_<viewpoint>.json or "
+            f"REVERIE/{MERGED_FILE}) to build them from")
+
+
+def resolve_features(data_root: str | os.PathLike, views: str | os.PathLike | None = None,
+                     objects: str | os.PathLike | None = None, progress: bool = True) -> FeaturePaths:
+    """The feature files a command reads: ``views``/``objects`` where given (any name), else the root's
+    ``features/views.h5`` / ``objects.h5``, else the builder's (built from the root's boxes if missing or
+    stale). ``objects`` is None when there are no object features at all (no file and no boxes). A root
+    with neither a view-feature file nor boxes raises DataError saying which to provide (never all-zero
+    features)."""
+    root = Path(data_root)
+    given = [None if p is None else Path(p) for p in (views, objects)]
+    for p in given:
+        if p is not None and not p.is_file():
+            raise DataError(p, "feature file not found" if not p.exists() else "is not a file")
+    user = [given[k] or (root / "features" / name if (root / "features" / name).is_file() else None)
+            for k, name in enumerate((VIEWS_FILE, OBJECTS_FILE))]
+    if all(user):
+        return FeaturePaths(user[0], user[1])
+    if not BBoxIndex(root).has_boxes():
+        if user[0] is None:
+            raise DataError(root, _no_features_message(root))
+        return FeaturePaths(user[0], None)
+    out = default_out_dir(root)
     try:
         last = json.loads(_recorded(out / VIEWS_FILE).get("options", "{}"))
     except (TypeError, ValueError):
         last = {}
-    built = build_features(data_root, encoder=last.get("encoder"), dim=last.get("dim"),
+    built = build_features(root, encoder=last.get("encoder"), dim=last.get("dim"),
                            strict=bool(last.get("strict", True)), progress=progress)
-    return FeaturePaths(built.views if paths.views.parent == out else paths.views,
-                        built.objects if paths.objects.parent == out else paths.objects,
-                        built.skipped, built.built)
+    return FeaturePaths(user[0] or built.views, user[1] or built.objects, built.skipped, built.built)
+
+
+def ensure_features(data_root: str | os.PathLike, progress: bool = True) -> FeaturePaths:
+    """The feature files of a root: user-supplied ones (``features/``) as they are, the builder's rebuilt if
+    missing or stale (keeping the encoder, dim and strictness of the last build into the default folder).
+    ``resolve_features`` with no files given."""
+    return resolve_features(data_root, progress=progress)

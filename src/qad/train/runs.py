@@ -62,12 +62,62 @@ def train_config_from_args(args, stage: str) -> TrainConfig:
         base["blind"] = True
     if getattr(args, "tasks", None):
         base["pretrain_tasks"] = parse_task_mix(args.tasks)
+    if getattr(args, "train_splits", None):
+        from .trainer import is_split_file
+
+        base["train_splits"] = [str(Path(s).resolve()) if is_split_file(s) else s for s in args.train_splits]
     return TrainConfig.from_dict(base, "command line")
 
 
-def build_model(args, out: Path, device: str, obj_feat_dim: int = 0):
-    """The model a run starts from: ``--init``'s weights, or a fresh one of ``--config`` (with an object
-    projection of width ``obj_feat_dim`` for goal-oriented data)."""
+def run_feature_files(args, info: dict | None = None) -> tuple[Path | None, Path | None]:
+    """The feature files a command names (``--view-features``/``--object-features``), else those a run
+    recorded in its run.json (``info``), else None (the data root's own)."""
+    info = info or {}
+    out = []
+    for flag, key in (("view_features", "view_features"), ("object_features", "object_features")):
+        value = getattr(args, flag, None) or info.get(key)
+        out.append(Path(value) if value else None)
+    return out[0], out[1]
+
+
+def _config_states(spec: str | None, name: str) -> bool:
+    """Whether a model config file (not a preset) sets ``name`` itself."""
+    if not spec or not (spec.endswith(".json") or Path(spec).is_file()):
+        return False
+    try:
+        return name in json.loads(Path(spec).read_text())
+    except (OSError, ValueError):
+        return False
+
+
+def feature_widths(args, out: Path, paths, grounding: bool, model=None) -> tuple[int, int | None, dict]:
+    """The widths the run's model reads: (img_feat_dim, obj_feat_dim or None for the file's width, the
+    changes a fresh model's config takes). A trained model (``--resume``, ``--init``, ``model``) keeps its
+    widths; a fresh one takes the view file's width unless its config file states img_feat_dim, except
+    that a file ``img_feat_dim + 1000`` wide (DUET's features + logits) is read as ``img_feat_dim``."""
+    from ..data.features import LOGITS, first_width, note
+    from ..models import NavigatorConfig
+
+    if model is not None or args.resume or args.init:
+        cfg = model.config if model is not None else NavigatorConfig.from_json_file(
+            (out / "last" if args.resume else checkpoint_dir(args.init)) / "config.json")
+        return cfg.img_feat_dim, cfg.obj_feat_dim or cfg.img_feat_dim, {}
+    cfg, changes = model_config(args.config), {}
+    img = cfg.img_feat_dim
+    width = first_width(paths.views)
+    if not _config_states(args.config, "img_feat_dim") and width not in (None, img, img + LOGITS):
+        note(f"{paths.views}: view features {width} wide: the new model reads all {width} columns "
+             f"(img_feat_dim {width}; {args.config} has {img})")
+        img = changes["img_feat_dim"] = width
+    obj = cfg.obj_feat_dim or None
+    if obj is None and grounding and paths.objects is not None and first_width(paths.objects, True) == img + LOGITS:
+        obj = img
+    return img, obj, changes
+
+
+def build_model(args, out: Path, device: str, obj_feat_dim: int = 0, changes: dict | None = None):
+    """The model a run starts from: ``--init``'s weights, or a fresh one of ``--config`` (with ``changes``,
+    and an object projection of width ``obj_feat_dim`` for goal-oriented data)."""
     from ..models import Navigator
 
     if args.resume:
@@ -76,15 +126,31 @@ def build_model(args, out: Path, device: str, obj_feat_dim: int = 0):
         src = checkpoint_dir(args.init)
         model = Navigator.from_pretrained(src)
         return model.to(device)
-    cfg = model_config(args.config)
+    cfg = model_config(args.config).replace(**(changes or {}))
     if obj_feat_dim and not cfg.obj_feat_dim:
         cfg = cfg.replace(obj_feat_dim=obj_feat_dim)
     return Navigator(cfg).to(device)
 
 
-def write_run_info(out: Path, args, stage: str, data_root: Path) -> None:
+def used_feature_files(data) -> dict:
+    """run.json's record of the feature files a run read: ``view_features``/``object_features`` are the
+    user-supplied files (a flag or the root's features/), None where the builder's output was read (found
+    again from the data root); ``features_read`` lists the files actually read."""
+    from ..data.feature_builder import default_out_dir
+
+    built = default_out_dir(data.root).resolve()
+    read = {"views": str(Path(data.features.path).resolve()),
+            "objects": str(Path(data.objects.path).resolve()) if data.objects is not None else None}
+    return {"view_features": None if Path(read["views"]).parent == built else read["views"],
+            "object_features": None if read["objects"] is None or Path(read["objects"]).parent == built
+            else read["objects"],
+            "features_read": read}
+
+
+def write_run_info(out: Path, args, stage: str, data_root: Path, data=None) -> None:
     info = {"stage": stage, "data_root": str(data_root.resolve()), "dataset": args.dataset,
             "config": getattr(args, "config", None), "init": getattr(args, "init", None),
+            **(used_feature_files(data) if data is not None else {}),
             "command": " ".join(sys.argv), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
     atomic_write_text(out / "run.json", json.dumps(info, indent=1))
 
@@ -97,10 +163,12 @@ def train_from_args(args, stage: str = "train", step_factory=None, modules_fn=No
 
     out = Path(args.out)
     cfg = train_config_from_args(args, stage)
+    info = {}
     if args.resume:
         if not (out / "last").exists():
             raise ConfigError(f"--resume {out}: no last/ checkpoint there")
-        data_root = Path(json.loads((out / "run.json").read_text())["data_root"])
+        info = json.loads((out / "run.json").read_text())
+        data_root = Path(info["data_root"])
     else:
         data_root = resolve_data_root(args.data_root)
         if (out / "last").exists():
@@ -109,20 +177,28 @@ def train_from_args(args, stage: str = "train", step_factory=None, modules_fn=No
     device = args.device
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("--device cuda: no CUDA device is available")
-    data = load_data(data_root, cfg.dataset, [cfg.train_split, *cfg.val_splits], blind=cfg.blind)
+    from ..data.feature_builder import resolve_features
+
+    views, objects = run_feature_files(args, info)
+    paths = resolve_features(data_root, views, objects, progress=not getattr(args, "no_progress", False))
+    img_dim, obj_dim, changes = feature_widths(args, out, paths, get_task(cfg.dataset).grounding, model)
+    data = load_data(data_root, cfg.dataset, [*cfg.train_splits, *cfg.val_splits], blind=cfg.blind,
+                     view_features=paths.views, object_features=paths.objects, img_feat_dim=img_dim,
+                     obj_feat_dim=obj_dim)
     if args.resume:
         from ..models import Navigator
 
         model = Navigator.from_pretrained(out / "last").to(device)
     elif model is None:
-        model = build_model(args, out, device, obj_feat_dim=data.objects.dim if data.objects is not None else 0)
+        model = build_model(args, out, device, obj_feat_dim=data.objects.dim if data.objects is not None else 0,
+                            changes=changes)
     trainer = Trainer(model, cfg, data, out, device=device, resume=args.resume,
                       progress=not getattr(args, "no_progress", False),
                       extra_modules=modules_fn(model) if modules_fn else None)
     if step_factory is not None:
         trainer.step_fn = step_factory(trainer)
     if trainer.rank == 0 and not args.resume:
-        write_run_info(out, args, stage, data_root)
+        write_run_info(out, args, stage, data_root, data)
     t0 = time.time()
     summary = trainer.train()
     summary["seconds"] = round(time.time() - t0, 1)
@@ -158,7 +234,11 @@ def predict_from_args(args) -> int:
         model = OnnxNavigator(args.onnx, threads=torch.get_num_threads())
     else:
         model = load_run_model(run, args.checkpoint, args.device)
-    data = load_data(data_root, cfg.dataset, [args.split], blind=cfg.blind)
+    views, objects = run_feature_files(args, info)
+    mcfg = model.config
+    data = load_data(data_root, cfg.dataset, [args.split], blind=cfg.blind, view_features=views,
+                     object_features=objects, img_feat_dim=mcfg.img_feat_dim,
+                     obj_feat_dim=mcfg.obj_feat_dim or mcfg.img_feat_dim)
     if getattr(args, "sample", None) is not None:
         episodes = data.splits[args.split]
         if not 0 < args.sample <= len(episodes):
