@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import pytest
@@ -119,11 +120,20 @@ def make_graph(tmp_path):
     return build
 
 
+def running_in_ci() -> bool:
+    """CI sets ``CI=true``; there a test that needs the shared data must not pass by skipping."""
+    return os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
+
+
 @pytest.fixture
 def shared_data() -> Path:
-    """The real shared data root, or skip."""
+    """The real shared data root; if it is missing, a skip with the reason, or under ``CI=true`` a failure."""
     if not (SHARED_DATA / "connectivity").is_dir():
-        pytest.skip(f"shared data not found at {SHARED_DATA}")
+        reason = f"shared data not found: {SHARED_DATA} has no connectivity/ folder"
+        if running_in_ci():
+            pytest.fail(f"{reason}; CI (CI=true) runs the shared-data tests, so they may not skip: "
+                        "provide ../shared/data beside the checkout", pytrace=False)
+        pytest.skip(reason)
     return SHARED_DATA
 
 
