@@ -3,8 +3,32 @@
 import json
 
 import pytest
+import torch
 
-from qad.pipeline import TABLES, run_reproduce
+from qad.pipeline import TABLES, _slug, run_reproduce
+
+
+def _greedy_scores(run, root, max_steps: int) -> dict:
+    """SR and SPL (%) of a run's best weights on val_unseen, rolled out and scored here, not by the pipeline."""
+    from qad.env import NavEnv
+    from qad.eval.metrics import score_episode
+    from qad.train.rollout import rollout
+    from qad.train.runs import load_run_model
+    from qad.train.trainer import load_data
+
+    data = load_data(root, "r2r", ["val_unseen"])
+    episodes = data.splits["val_unseen"]
+    with torch.no_grad():
+        res = rollout(load_run_model(run), NavEnv(data.graphs, data.features, max_steps=max_steps), episodes,
+                      data.tokenizer, mode="argmax")
+    scores = [score_episode(data.graphs[ep.scan], ep, [t[0] for t in traj["trajectory"]])
+              for ep, traj in zip(episodes, res.trajectories)]
+    return {k: 100.0 * sum(s[k] for s in scores) / len(scores) for k in ("sr", "spl")}
+
+
+def _files(root) -> dict:
+    return {str(p.relative_to(root)): (p.stat().st_mtime_ns, p.stat().st_size)
+            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 @pytest.mark.slow
@@ -23,18 +47,35 @@ def test_reproduce_writes_every_table_row(tiny_root, tmp_path, monkeypatch):
     tables = run_reproduce(tiny_root, tmp_path / "repro", budget="tiny", seeds=(0,), student_preset=str(student),
                            log=lambda msg: None)
     assert set(tables) == set(TABLES)
+    n_episodes = 9                                   # val_unseen: 3 paths x 3 instructions
     for title, rows in tables.items():
         assert [r["model"] for r in rows] == TABLES[title]
         for row in rows:
-            assert 0 <= row["sr"] <= 100 and row["gflops"] > 0 and row["steps_per_s"] > 0
+            successes = row["sr"] * n_episodes / 100     # one seed: a whole number of successful episodes
+            assert successes == pytest.approx(round(successes), abs=0.01), row
+            assert row["spl"] <= row["sr"] + 1e-9 and row["osr"] >= row["sr"] - 1e-9, row
+            assert row["gflops"] > 0 and row["steps_per_s"] > 0
+    rows = {r["model"]: r for rows in tables.values() for r in rows}
+    for name in ("teacher (QAD)", "student (NTD + KL)"):
+        mine = _greedy_scores(tmp_path / "repro" / "seed0" / _slug(name), tiny_root, 15)
+        assert rows[name]["sr"] == pytest.approx(mine["sr"], abs=0.01), name
+        assert rows[name]["spl"] == pytest.approx(mine["spl"], abs=0.01), name
     config = json.loads((tmp_path / "repro" / "seed0" / "teacher-w-o-iqa" / "best" / "config.json").read_text())
     assert config["hidden_size"] == TINY_MODEL["hidden_size"] and config["use_iqa"] is False
     saved = json.loads((tmp_path / "repro" / "tables.json").read_text())
     assert saved["tables"]["core ablations"][0]["model"] == "teacher (QAD)"
     assert "## distillation targets" in (tmp_path / "repro" / "tables.md").read_text()
-    # a second run reuses every finished run (no training): it must not change the numbers
+    # a second run reuses every finished run: no run is trained again, no checkpoint or log is rewritten
+    runs = tmp_path / "repro" / "seed0"
+    before = _files(runs)
+    assert any(k.endswith("best/model.safetensors") for k in before) and any(k.endswith("log.jsonl") for k in before)
+    messages = []
     again = run_reproduce(tiny_root, tmp_path / "repro", budget="tiny", seeds=(0,), student_preset=str(student),
-                          log=lambda msg: None)
+                          log=messages.append)
+    assert _files(runs) == before
+    reused = {m.split()[-1] for m in messages if m.startswith("reusing")}
+    assert reused == {str(runs / p.name) for p in runs.iterdir() if not p.name.endswith("-pretrain")}
+    assert not [m for m in messages if m.startswith(("training", "resuming", "distilling"))]
     assert [r["sr"] for r in again["core ablations"]] == [r["sr"] for r in tables["core ablations"]]
 
 
@@ -59,11 +100,18 @@ def test_demo_runs_end_to_end_and_reuses_its_steps(tiny_root, tmp_path, capsys):
         assert pixels.size[0] > 200 and pixels.getextrema()[0] < pixels.getextrema()[1]   # not blank
     results = json.loads((out / "results.json").read_text())["results"]
     assert set(results) == {"teacher", "student", "random"}
-    assert all(0 <= r["sr"] <= 100 for r in results.values())
+    for name, run in (("teacher", out / "teacher"), ("student", out / "student")):
+        mine = _greedy_scores(run, tiny_root, 15)       # the reported numbers, recomputed from the weights
+        assert results[name]["sr"] == pytest.approx(mine["sr"], abs=1e-6), name
+        assert results[name]["spl"] == pytest.approx(mine["spl"], abs=1e-6), name
+    assert results["random"]["num_episodes"] == 9 and results["random"]["spl"] <= results["random"]["sr"]
+    before = {p: s for p, s in _files(out).items() if p.startswith(("teacher/", "student/"))}
+    assert any(p.endswith("log.jsonl") for p in before)
     capsys.readouterr()
     assert main(argv) == 0                              # the second run trains nothing again
     log = capsys.readouterr()
     assert "reusing" in log.out + log.err and "training teacher" not in log.out + log.err
+    assert {p: s for p, s in _files(out).items() if p.startswith(("teacher/", "student/"))} == before
 
 
 @pytest.mark.slow
