@@ -13,6 +13,7 @@ import pkgutil
 from pathlib import Path
 
 from ..errors import ConfigError
+from .common import nonnegative_int, positive_int
 
 DEFAULT_PRESETS = ("teacher", "student", "dense", "shared", "teacher-small", "student-small")
 
@@ -39,9 +40,9 @@ def _register_efficiency(bench) -> None:
     p.add_argument("--presets", nargs="+", metavar="NAME", default=list(DEFAULT_PRESETS),
                    help=f"presets to measure (default: {' '.join(DEFAULT_PRESETS)})")
     p.add_argument("--out", metavar="JSON", default=None, help="also write the results as JSON")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
-    p.add_argument("--repeats", type=int, default=50, help="timed steps per preset (default 50)")
-    p.add_argument("--warmup", type=int, default=10, help="untimed steps first (default 10)")
+    p.add_argument("--threads", type=positive_int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--repeats", type=positive_int, default=50, help="timed steps per preset (default 50)")
+    p.add_argument("--warmup", type=nonnegative_int, default=10, help="untimed steps first (default 10)")
     p.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch",
                    help="torch: PyTorch eager only (default). onnxruntime: also export every preset to ONNX "
                    "(qad.export.onnx) and time it in onnxruntime (CPU, same threads) in FP32 and after dynamic "
@@ -59,8 +60,6 @@ def _run_efficiency(args) -> int:
     unknown = [name for name in args.presets if name not in list_presets()]
     if unknown:
         raise ConfigError(f"unknown preset(s) {', '.join(unknown)}: choose from {', '.join(list_presets())}")
-    if args.threads < 1 or args.repeats < 1 or args.warmup < 0:
-        raise ConfigError("--threads and --repeats must be >= 1, --warmup >= 0")
     from ..eval.efficiency import backend_table, benchmark, markdown_table, ratio_lines
     from ..paths import atomic_write_text
 

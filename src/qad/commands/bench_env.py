@@ -4,17 +4,17 @@ from __future__ import annotations
 
 
 def register_bench(bench) -> None:
-    from .common import add_data_args, add_feature_args
+    from .common import add_data_args, add_feature_args, positive_int, seed_int
 
     p = bench.add_parser("env", help="environment agent-steps/s with features in memory (no model)",
                          description="Random-walk agents in batches over a split's episodes: reset, observe and "
                          "step only, features held in memory. Reports agent-steps per second on one thread.")
     add_data_args(p)
     add_feature_args(p)
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--batches", type=int, default=40, help="batches to run (default 40)")
-    p.add_argument("--max-steps", type=int, default=15)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=positive_int, default=64)
+    p.add_argument("--batches", type=positive_int, default=40, help="batches to run (default 40)")
+    p.add_argument("--max-steps", type=positive_int, default=15)
+    p.add_argument("--seed", type=seed_int, default=0)
     p.set_defaults(func=run)
 
 

@@ -3,11 +3,82 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from ..errors import ConfigError
 
 DATASET_CHOICES = ("r2r", "reverie", "soon", "rxr", "r4r")
+
+
+# argparse ``type=`` functions for numeric flags: a bad value is argparse's one-line error (exit code 2).
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+    return value
+
+
+def int_at_least(lo: int):
+    """The ``type=`` of an integer flag >= ``lo``."""
+    def parse(text: str) -> int:
+        value = _int(text)
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"{value}: expected an integer >= {lo}")
+        return value
+    return parse
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1."""
+    return int_at_least(1)(text)
+
+
+def nonnegative_int(text: str) -> int:
+    """An integer >= 0."""
+    return int_at_least(0)(text)
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0."""
+    value = _finite(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text}: expected a finite number > 0")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    """A finite number >= 0."""
+    value = _finite(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text}: expected a finite number >= 0")
+    return value
+
+
+def unit_float(text: str) -> float:
+    """A finite number in [0, 1]."""
+    value = _finite(text)
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"{text}: expected a number in [0, 1]")
+    return value
+
+
+def seed_int(text: str) -> int:
+    """A random seed: an integer in [0, 2**32 - 1] (numpy's range)."""
+    value = _int(text)
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"{value}: expected an integer in [0, 4294967295]")
+    return value
 
 
 def add_data_args(p: argparse.ArgumentParser, split: str | None = "val_unseen", dataset: bool = True) -> None:
@@ -20,7 +91,7 @@ def add_data_args(p: argparse.ArgumentParser, split: str | None = "val_unseen", 
 
 
 def add_run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed (default 0)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from .common import positive_int, seed_int
+
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="build the world, train a teacher, distil a student, evaluate, report",
@@ -10,19 +12,16 @@ def register(sub) -> None:
                        "Params/GFLOPs/steps-per-second, and write report.md and report.html with every picture. "
                        "A second run reuses what the first built.")
     p.add_argument("--out", default="runs/demo", metavar="RUN_DIR", help="run directory (default runs/demo)")
-    p.add_argument("--iters", type=int, default=60, help="teacher training iterations (default 60)")
-    p.add_argument("--distill-iters", type=int, default=60, help="student fine-tuning iterations (default 60)")
+    p.add_argument("--iters", type=positive_int, default=60, help="teacher training iterations (default 60)")
+    p.add_argument("--distill-iters", type=positive_int, default=60, help="student fine-tuning iterations (default 60)")
     p.add_argument("--data-root", default=None, metavar="DIR",
                    help="dataset root to run on (default: the built-in world, built once and cached)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_int, default=0)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from ..errors import ConfigError
     from ..pipeline import run_demo
 
-    if args.iters < 1 or args.distill_iters < 1:
-        raise ConfigError("--iters and --distill-iters must be >= 1")
     run_demo(args.out, iters=args.iters, distill_iters=args.distill_iters, seed=args.seed, data_root=args.data_root)
     return 0

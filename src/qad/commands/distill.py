@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from .common import nonnegative_int, unit_float
 from .train import add_train_args
 
 
@@ -12,12 +13,12 @@ def register(sub) -> None:
                        "alpha * NTD + (1 - alpha) * policy KL, the teacher scoring exactly the student's states. "
                        "The final student lands in RUN_DIR/best/.")
     add_train_args(p, default_iters=2000)
-    p.set_defaults(config=None)
+    p.set_defaults(config=None)   # the student's model is --student-config; --config is refused
     p.add_argument("--teacher", required=True, metavar="RUN_DIR", help="trained teacher run (its best/ is used)")
     p.add_argument("--student-config", default="student-small", metavar="PRESET|FILE")
-    p.add_argument("--pretrain-iters", type=int, default=None,
+    p.add_argument("--pretrain-iters", type=nonnegative_int, default=None,
                    help="iterations of the pretraining-distillation stage (default: --iters; 0 skips it)")
-    p.add_argument("--alpha", type=float, default=None, help="NTD weight in L_D (default 0.5)")
+    p.add_argument("--alpha", type=unit_float, default=None, help="NTD weight in L_D (default 0.5)")
     p.add_argument("--weighting", choices=("adaptive", "uniform"), default=None, help="NTD slot weights")
     p.add_argument("--branches", nargs="+", choices=("local", "global"), default=None,
                    help="which navigable queries NTD matches (default both)")
@@ -26,11 +27,23 @@ def register(sub) -> None:
     p.add_argument("--method", choices=("ntd", "magic"), default=None,
                    help="ntd: the paper's NTD + policy KL (default); magic: a MAGIC-style attention + feature + "
                    "logit baseline in the fine-tuning stage")
-    p.set_defaults(func=run)
+    p.set_defaults(func=lambda args: run(args, p))
 
 
-def run(args) -> int:
+def run(args, parser=None) -> int:
+    from ..errors import ConfigError
     from ..train.runs import distill_from_args
+    from .train import check_train_flags
+
+    if args.config is not None:
+        raise ConfigError(f"qad distill names the student's model with --student-config: use --student-config "
+                          f"{args.config}, not --config")
+    if args.init is not None:
+        raise ConfigError("qad distill starts the student from its own pretraining stage: drop --init "
+                          "(--pretrain-iters 0 skips that stage)")
+    if parser is not None:
+        check_train_flags(args, parser, single_run=False)
+    args.config = None   # stage_args sets each stage's model config from --student-config
 
     distill_from_args(args)
     return 0

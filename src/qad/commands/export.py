@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import ConfigError
+from .common import int_at_least
 
 
 def register(subparsers) -> None:
@@ -22,8 +23,9 @@ def register(subparsers) -> None:
                    help="run folder (best/ or last/ with model.safetensors) or a checkpoint folder")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output folder (created; an existing one must be empty or a previous export)")
-    p.add_argument("--checkpoint", choices=("best", "last"), default="best", help="which checkpoint (default best)")
-    p.add_argument("--opset", type=int, default=None, help="ONNX opset (default 17; at least 16)")
+    p.add_argument("--checkpoint", choices=("best", "last"), default=None,
+                   help="which checkpoint (default best/, else last/); a named one must exist")
+    p.add_argument("--opset", type=int_at_least(16), default=None, help="ONNX opset (default 17; at least 16)")
     p.add_argument("--int8", action="store_true",
                    help="also write a dynamically INT8-quantised copy to DIR_int8 (onnxruntime quantize_dynamic)")
     p.set_defaults(func=handler)

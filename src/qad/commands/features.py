@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from .common import add_data_args, resolve_data_root
+from .common import add_data_args, positive_int, resolve_data_root
 
 
 def register(subparsers) -> None:
@@ -19,7 +19,7 @@ def register(subparsers) -> None:
                    help="output folder (default: the data root's folder in qad's cache, used by every command)")
     b.add_argument("--encoder", metavar="PATH", default=None,
                    help="local BERT-style folder for the name embeddings (default: packaged MiniLM-L6)")
-    b.add_argument("--dim", type=int, metavar="D", default=None,
+    b.add_argument("--dim", type=positive_int, metavar="D", default=None,
                    help="feature width D via a fixed random orthogonal projection (default 2 x encoder width)")
     b.add_argument("--force", action="store_true", help="rebuild even when the files are up to date")
     b.add_argument("--skip-bad", action="store_true",

@@ -14,12 +14,16 @@ def register(sub) -> None:
     add_train_args(p, default_iters=2000)
     p.add_argument("--tasks", nargs="+", default=None, metavar="TASK=RATIO",
                    help="task mix, e.g. mlm=1 sap=1 (default)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=lambda args: run(args, p))
 
 
-def run(args) -> int:
+def run(args, parser=None) -> int:
     from ..train.runs import train_from_args
     from ..train.stages import pretrain_modules, pretrain_step_factory
+    from .train import check_train_flags
+
+    if parser is not None:
+        check_train_flags(args, parser)
 
     train_from_args(args, stage="pretrain", step_factory=pretrain_step_factory(), modules_fn=pretrain_modules)
     return 0

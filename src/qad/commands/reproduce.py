@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def register(sub) -> None:
-    from .common import DATASET_CHOICES
+    from .common import DATASET_CHOICES, seed_int
 
     p = sub.add_parser("reproduce", help="train teachers and student variants, evaluate, write paper-style tables",
                        description="Teachers (QAD, DUET-style dense, shared queries, w/o NQG, w/o IQA; pretraining "
@@ -16,7 +16,7 @@ def register(sub) -> None:
     p.add_argument("--dataset", choices=DATASET_CHOICES, default="r2r")
     p.add_argument("--budget", choices=("tiny", "small", "full"), default="small",
                    help="iterations per stage: tiny (smoke test), small (CPU, hours), full (GPU)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds; several give mean and std")
+    p.add_argument("--seeds", type=seed_int, nargs="+", default=[0], help="seeds; several give mean and std")
     p.add_argument("--student-config", default="student-small", metavar="PRESET|FILE")
     p.add_argument("--out", default="runs/reproduce", metavar="RUN_DIR")
     p.set_defaults(func=run)

@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
+from ..errors import ConfigError
 from ..train.config import TRAIN_PRESETS
-from .common import add_data_args, add_feature_args, add_run_args
+from .common import (add_data_args, add_feature_args, add_run_args, nonnegative_int, positive_float, positive_int,
+                     seed_int)
+
+DEFAULT_MODEL = "teacher-small"
+# What --resume may change: where the run goes on and what it shows, not what it trains (the feature-file flags
+# may point a resumed run at its recorded files' new place).
+RESUME_MAY_CHANGE = {"out", "resume", "device", "no_progress", "teacher", "view_features", "object_features"}
 
 
 def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
@@ -15,23 +23,28 @@ def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
                    help="training episodes: splits of the dataset (R2R/R2R_<NAME>.json, ...) and/or annotation files "
                    "in its release format, e.g. train prevalent_aug or train aug/my_paths.json (default: train)")
     add_run_args(p)
-    p.add_argument("--config", default="teacher-small", metavar="PRESET|FILE",
-                   help="model preset (see `qad models`) or a model config JSON (default teacher-small)")
-    p.add_argument("--iters", type=int, default=default_iters, help=f"training iterations (default {default_iters})")
+    p.add_argument("--config", default=None, metavar="PRESET|FILE",
+                   help=f"model preset (listed by `qad models`) or a model config JSON (default {DEFAULT_MODEL}); "
+                   "with --init, only the config that run has")
+    p.add_argument("--iters", type=positive_int, default=default_iters, help=f"training iterations (default {default_iters})")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (config, logs, checkpoints)")
-    p.add_argument("--init", metavar="RUN_DIR", help="start from this run's best/ (or last/) weights")
-    p.add_argument("--resume", action="store_true", help="continue RUN_DIR exactly where it stopped")
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--lr", type=float, default=None)
-    p.add_argument("--val-every", type=int, default=None, help="validate every N iterations")
-    p.add_argument("--val-max-episodes", type=int, default=None, help="validate on N episodes of a split, evenly spaced over it (with the "
+    p.add_argument("--init", metavar="RUN_DIR",
+                   help="start from this run's best/ (or last/) weights and model config (a --config beside it must "
+                   "be the same)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue RUN_DIR exactly where it stopped, with its saved configuration: no other flag "
+                   "but --device and --no-progress")
+    p.add_argument("--batch-size", type=positive_int, default=None)
+    p.add_argument("--lr", type=positive_float, default=None)
+    p.add_argument("--val-every", type=nonnegative_int, default=None, help="validate every N iterations (0: never)")
+    p.add_argument("--val-max-episodes", type=positive_int, default=None, help="validate on N episodes of a split, evenly spaced over it (with the "
                         "option \"val_subset\": \"prefix\", its first N)")
     p.add_argument("--train-config", metavar="PRESET|FILE",
                    help=f"training options: a recipe ({', '.join(TRAIN_PRESETS)}; docs/results.md) or a JSON file "
                         "of TrainConfig fields; the command-line flags override them")
     p.add_argument("--blind", action="store_true", help="blank every instruction (instruction-blind control)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
+    p.add_argument("--time-budget", type=positive_float, default=None, metavar="MINUTES",
                    help="stop after this many minutes of training (then validate and checkpoint)")
     p.add_argument("--fit-schedule", action="store_true",
                    help="with --time-budget: at every validation, refit the learning-rate schedule to the "
@@ -45,7 +58,7 @@ def register(sub) -> None:
                        "supervised by the expert) with validation, best-checkpoint selection and exact resume.")
     add_train_args(p, default_iters=2000)
     p.add_argument("--alg", choices=("dagger", "imitation"), default=None, help="training algorithm (default dagger)")
-    p.set_defaults(func=run_train)
+    p.set_defaults(func=lambda args: run_train(args, p))
 
     q = sub.add_parser("predict", help="write submission-format predictions of a trained run",
                        description="Greedy rollouts of RUN_DIR/best (or last) on a split, in the submission "
@@ -54,21 +67,101 @@ def register(sub) -> None:
     add_data_args(q, split="val_unseen", dataset=False)
     add_feature_args(q)
     q.add_argument("--out", required=True, metavar="FILE")
-    q.add_argument("--checkpoint", default="best", help="checkpoint folder inside the run (default best)")
+    q.add_argument("--checkpoint", choices=("best", "last"), default=None,
+                   help="checkpoint folder inside the run (default best/, else last/)")
     q.add_argument("--device", default="cpu")
-    q.add_argument("--sample", type=int, default=None, metavar="N",
+    q.add_argument("--sample", type=positive_int, default=None, metavar="N",
                    help="only N episodes of the split, drawn at random with --seed (score them with "
                    "`qad evaluate --only-present`)")
-    q.add_argument("--seed", type=int, default=0, help="seed of --sample (default 0)")
+    q.add_argument("--seed", type=seed_int, default=0, help="seed of --sample (default 0)")
     q.add_argument("--onnx", default=None, metavar="EXPORT_DIR",
                    help="drive the agent with an ONNX export of the run (`qad export onnx`, FP32 or --int8) in "
                    "onnxruntime instead of the PyTorch checkpoint")
     q.set_defaults(func=run_predict)
 
 
-def run_train(args) -> int:
+def check_train_flags(args, parser: argparse.ArgumentParser, single_run: bool = True) -> None:
+    """Refuse flags that a run would ignore (before any data is read), then fill in the default model config.
+
+    ``--resume`` continues with the run's saved configuration: any other flag given a value other than its
+    default and other than the run saved (except ``RESUME_MAY_CHANGE``) is refused, all named in one line. ``--init`` brings its model config:
+    ``--config`` beside it is refused. The model config and the training options are checked here too, and
+    (``single_run``: RUN_DIR is one run, not distillation's two stages) that ``--resume`` names a run."""
+    if args.resume:
+        out = Path(args.out)
+        if single_run and not (out / "train_config.json").is_file():
+            raise ConfigError(f"--resume {args.out}: no train_config.json there (not a run to continue)")
+        saved = _saved_run(out) if single_run else None
+        changed = [action.option_strings[-1] for action in parser._actions
+                   if action.option_strings and action.dest not in RESUME_MAY_CHANGE | {"help"}
+                   and getattr(args, action.dest, action.default) != action.default
+                   and not (saved and _same_as_saved(args, action.dest, *saved))]
+        if changed:
+            raise ConfigError(f"--resume continues {args.out} with its saved configuration: drop "
+                              f"{', '.join(changed)} (only --device and --no-progress may change)")
+    from ..train.config import train_options
+    from ..train.runs import model_config
+
+    if getattr(args, "init", None) and args.config is not None:
+        differ = init_config_differences(args.init, model_config(args.config))
+        if differ:
+            raise ConfigError(f"--init {args.init} brings that run's model config, and --config {args.config} "
+                              f"differs from it ({', '.join(differ)}): drop --config")
+    if args.config is None and not args.resume and not getattr(args, "init", None):
+        args.config = DEFAULT_MODEL
+
+    for spec in (args.config, getattr(args, "student_config", None)):
+        if spec is not None and not args.resume:
+            model_config(spec)            # a bad preset name or config file fails here, before data is read
+    if not args.resume:
+        train_options(args.train_config)  # likewise the training options
+
+
+# Flags whose value a run saves in its train_config.json: on --resume, a flag equal to the saved value is no change.
+SAVED_AS = {"iters": "iters", "batch_size": "batch_size", "lr": "lr", "val_every": "val_every",
+            "val_max_episodes": "val_max_episodes", "seed": "seed", "dataset": "dataset", "alg": "train_alg",
+            "blind": "blind", "fit_schedule": "fit_schedule"}
+
+
+def _saved_run(out: Path) -> tuple[dict, dict]:
+    """A run's saved training options and its run.json (empty when absent)."""
+    from ..paths import read_json
+
+    info = read_json(out / "run.json") if (out / "run.json").is_file() else {}
+    return read_json(out / "train_config.json"), info if isinstance(info, dict) else {}
+
+
+def _same_as_saved(args, dest: str, saved: dict, info: dict) -> bool:
+    value = getattr(args, dest)
+    if dest in SAVED_AS:
+        return isinstance(saved, dict) and saved.get(SAVED_AS[dest]) == value
+    if dest == "time_budget":
+        return isinstance(saved, dict) and saved.get("time_budget_s") == value * 60
+    if dest == "config":
+        return info.get("config") == value
+    if dest == "data_root":
+        return info.get("data_root") == str(Path(value).resolve())
+    return False
+
+
+def init_config_differences(init: str, named) -> list[str]:
+    """The fields in which the model config ``named`` differs from the one the run ``init`` brings (the feature
+    widths, which a new model takes from the data, and ``text_init`` aside)."""
+    import dataclasses
+
+    from ..models import NavigatorConfig
+    from ..train.runs import checkpoint_dir
+
+    brought = NavigatorConfig.from_json_file(checkpoint_dir(init) / "config.json")
+    return [f.name for f in dataclasses.fields(brought) if f.name not in ("img_feat_dim", "obj_feat_dim", "text_init")
+            and getattr(brought, f.name) != getattr(named, f.name)]
+
+
+def run_train(args, parser: argparse.ArgumentParser | None = None) -> int:
     from ..train.runs import train_from_args
 
+    if parser is not None:
+        check_train_flags(args, parser)
     train_from_args(args, stage="train")
     return 0
 

@@ -6,7 +6,7 @@ import argparse
 import json
 import time
 
-from .common import add_data_args, resolve_data_root
+from .common import add_data_args, resolve_data_root, seed_int
 
 
 def register(subparsers) -> None:
@@ -14,8 +14,10 @@ def register(subparsers) -> None:
                               description="The built-in world: synthetic houses written in the real data formats.")
     sub = p.add_subparsers(dest="world_command", metavar="ACTION")
     b = sub.add_parser("build", help="generate a world into a folder")
-    b.add_argument("--out", required=True, metavar="DIR", help="folder to write (replaced if it holds a world)")
-    b.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    b.add_argument("--out", required=True, metavar="DIR",
+                   help="folder to write: new, empty, or a previous world build (its WORLD.json), which is replaced "
+                   "with everything in it; any other existing folder is refused and left as it is")
+    b.add_argument("--seed", type=seed_int, default=0, help="random seed (default 0)")
     b.add_argument("--size", choices=("small", "full"), default="small",
                    help="small: 10 houses in seconds; full: 56 houses, R2R-sized (default small)")
     b.add_argument("--no-features", action="store_true", help="skip building the observation features")

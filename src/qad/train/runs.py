@@ -25,11 +25,23 @@ def model_config(spec: str):
     return get_config(spec)
 
 
-def checkpoint_dir(run: str | Path, prefer: str = "best") -> Path:
+def checkpoint_dir(run: str | Path, prefer: str | None = None) -> Path:
+    """The checkpoint folder of a run: ``prefer`` (``best`` or ``last``) exactly when named — a missing one is
+    an error naming those that exist, never the other silently — else ``best/``, else ``last/``, else the
+    folder itself when it is a checkpoint."""
     run = Path(run)
-    for name in (prefer, "best", "last"):
-        if (run / name / "model.safetensors").exists():
-            return run / name
+    names = [name for name in ("best", "last") if (run / name / "model.safetensors").exists()]
+    if prefer is not None:
+        if prefer not in ("best", "last"):
+            raise ConfigError(f"checkpoint {prefer!r}: expected best or last")
+        if prefer in names:
+            return run / prefer
+        has = f"it has {names[0]}/" if names else (
+            "it is a checkpoint folder itself: name no checkpoint" if (run / "model.safetensors").exists()
+            else "it has no checkpoint")
+        raise ConfigError(f"{run}: no {prefer}/ checkpoint ({prefer}/model.safetensors); {has}")
+    if names:
+        return run / names[0]
     if (run / "model.safetensors").exists():
         return run
     raise ConfigError(f"{run}: no checkpoint (best/ or last/ with model.safetensors)")
@@ -212,7 +224,7 @@ def train_from_args(args, stage: str = "train", step_factory=None, modules_fn=No
     return summary
 
 
-def load_run_model(run: str | Path, prefer: str = "best", device: str = "cpu"):
+def load_run_model(run: str | Path, prefer: str | None = None, device: str = "cpu"):
     from ..models import Navigator
 
     return Navigator.from_pretrained(checkpoint_dir(run, prefer)).to(device).eval()

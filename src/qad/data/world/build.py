@@ -260,8 +260,8 @@ def check_out_dir(out: Path) -> None:
     if not out.is_dir():
         raise ConfigError(f"{out}: exists and is not a folder; choose another --out")
     if any(out.iterdir()) and not is_world(out):
-        raise ConfigError(f"{out}: a folder that is not empty and holds no qad world (no {MANIFEST} of a previous "
-                          "build); nothing was changed: choose another --out")
+        raise ConfigError(f"{out}: not a built world (a folder that is not empty, without the {MANIFEST} of a "
+                          "previous build); nothing was changed: choose another --out")
 
 
 def _move_into_place(tmp: Path, out: Path) -> None:
