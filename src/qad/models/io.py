@@ -27,7 +27,7 @@ def load_pretrained(directory: str | os.PathLike, map_location="cpu"):
     """Build the navigator of ``config.json`` and load ``model.safetensors`` strictly.
 
     Raises ConfigError for a bad config and DataError naming every missing, unexpected or
-    mis-shaped tensor.
+    mis-shaped tensor, or a tensor holding NaN/inf.
     """
     from safetensors import SafetensorError
     from safetensors.torch import load_file
@@ -55,5 +55,9 @@ def load_pretrained(directory: str | os.PathLike, map_location="cpu"):
         + [f"mis-shaped tensors: {', '.join(misshaped)}"] * bool(misshaped)
     if problems:
         raise DataError(weights, "does not match config.json: " + "; ".join(problems))
+    nonfinite = [k for k, t in tensors.items() if t.is_floating_point() and not bool(t.isfinite().all())]
+    if nonfinite:
+        more = f" (and {len(nonfinite) - 1} more)" if len(nonfinite) > 1 else ""
+        raise DataError(weights, f"non-finite values (NaN/inf) in tensor {nonfinite[0]}{more}")
     model.load_state_dict(tensors, strict=True)
     return model.to(map_location)

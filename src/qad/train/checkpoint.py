@@ -3,9 +3,18 @@
 A checkpoint directory holds ``model.safetensors`` + ``config.json`` (the model's own
 ``save_pretrained``), ``optimizer.safetensors`` (every tensor of the optimizer state, the torch RNG
 states and the trained side modules) and ``trainer_state.json`` (iteration, scheduler, sampler position,
-Python/NumPy RNG states, best score). The directory is built beside its destination and renamed into place.
-Checkpoints nothing resumes from (``best/``, the ``last/`` of a finished run) leave the optimizer's moments
-out, and one whose weights equal another checkpoint's hard-links that one's model file instead of a copy.
+Python/NumPy RNG states, best score). Checkpoints nothing resumes from (``best/``, the ``last/`` of a finished
+run) leave the optimizer's moments out, and one whose weights equal another checkpoint's hard-links that one's
+model file instead of a copy.
+
+Crash safety: ``run/last`` and ``run/best`` are relative symlinks to versioned directories
+``run/.ckpt/<name>.<n>``. A save builds ``.ckpt/.<name>.<n>.tmp<pid>`` (every file fsynced), renames it to
+``.ckpt/<name>.<n>`` and then swaps the symlink with one ``os.replace``, so that at every instant ``run/<name>``
+is either the old or the new complete checkpoint; the old version is removed afterwards. ``recover_checkpoints``
+(at every start and resume) removes what a killed save left behind (temp folders, temp links, versions no link
+names), points a missing link at its newest complete version, and converts a pre-symlink run's real
+``last/``/``best/`` folders. Weights (and every other floating tensor) are checked finite before anything is
+written (``RunFault``) and when loaded (``DataError`` naming the file and the tensor).
 """
 
 from __future__ import annotations
@@ -13,15 +22,20 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import shutil
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load as load_bytes
+from safetensors.torch import save as save_bytes
 
-from ..errors import DataError
-from ..paths import link_or_copy
+from ..errors import DataError, RunFault
+from ..paths import link_or_copy, read_json
+
+STORE = ".ckpt"
 
 
 def _flatten_optimizer(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
@@ -68,47 +82,225 @@ def set_rng_state(tensors: dict, meta: dict) -> None:
     np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))
 
 
-def save_checkpoint(path: str | os.PathLike, model, optimizer, trainer_state: dict,
-                    extra_tensors: dict[str, torch.Tensor] | None = None, same_weights_as: Path | None = None) -> Path:
-    """Write a checkpoint directory atomically; ``trainer_state`` must be JSON-serialisable. ``optimizer``
-    None leaves the moments out; ``same_weights_as`` names a checkpoint holding this model's weights."""
+def nonfinite_tensors(tensors: dict, prefix: str = "") -> list[str]:
+    """Names of the floating-point tensors of ``tensors`` holding a NaN or an infinity."""
+    return [prefix + k for k, v in tensors.items()
+            if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+
+
+def _write(path: Path, data: bytes) -> None:
+    with open(path, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _discard(path: Path) -> None:
+    """Remove a folder, file or link, quietly (the cleanup of a failed save; recovery redoes it)."""
+    try:
+        if path.is_symlink() or path.is_file():
+            path.unlink()
+        elif path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+    except OSError:
+        pass
+
+
+_VERSION = re.compile(r"^(?P<name>[A-Za-z0-9_-]+)\.(?P<n>\d+)$")
+_NUMBER = re.compile(r"^\.?[A-Za-z0-9_-]+\.(\d+)")
+
+
+def _next_number(store: Path) -> int:
+    numbers = [int(m.group(1)) for p in store.iterdir() if (m := _NUMBER.match(p.name))]
+    return max(numbers, default=0) + 1
+
+
+def _target(link: Path) -> Path | None:
+    """The folder a checkpoint link names (``None`` for a missing link or a real folder)."""
+    if not link.is_symlink():
+        return None
+    return link.parent / os.readlink(link)
+
+
+def _point(path: Path, version: Path) -> None:
+    """Make ``path`` a symlink to ``version`` in one ``os.replace``."""
+    link = path.with_name(f".{path.name}.link{os.getpid()}")
+    _discard(link)
+    os.symlink(os.path.relpath(version, path.parent), link)
+    os.replace(link, path)
+    _fsync_dir(path.parent)
+
+
+def _adopt(path: Path) -> None:
+    """A real ``last/``/``best/`` folder (a run from before the symlinks) becomes a version with a link."""
+    store = path.parent / STORE
+    store.mkdir(exist_ok=True)
+    version = store / f"{path.name}.{_next_number(store)}"
+    os.rename(path, version)        # a kill here leaves the version, which recovery links
+    _point(path, version)
+
+
+def publish(path: str | os.PathLike, build: Callable[[Path], None]) -> Path:
+    """Build a new version of the checkpoint ``path`` with ``build(folder)`` and make ``path`` name it atomically
+    (see the module's docstring); the old version is removed once nothing names it."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    if same_weights_as is not None and (Path(same_weights_as) / "model.safetensors").exists():
-        tmp.mkdir(parents=True)
-        for name in ("model.safetensors", "config.json"):
-            link_or_copy(Path(same_weights_as) / name, tmp / name)
-    else:
-        model.save_pretrained(tmp)
-    tensors, meta = ({}, None) if optimizer is None else _flatten_optimizer(optimizer.state_dict())
-    rng_t, rng_m = rng_state()
-    tensors.update(rng_t)
-    tensors.update(extra_tensors or {})
-    save_file(tensors, str(tmp / "optimizer.safetensors"))
-    state = dict(trainer_state, optimizer=meta, rng=rng_m)
-    (tmp / "trainer_state.json").write_text(json.dumps(state, indent=1))
-    old = path.with_name(f".{path.name}.old{os.getpid()}")
-    if path.exists():
-        os.replace(path, old)
-    os.replace(tmp, path)
-    if old.exists():
-        shutil.rmtree(old)
+    store = path.parent / STORE
+    store.mkdir(parents=True, exist_ok=True)
+    if path.is_dir() and not path.is_symlink():
+        _adopt(path)
+    old = _target(path)
+    n = _next_number(store)
+    tmp, version = store / f".{path.name}.{n}.tmp{os.getpid()}", store / f"{path.name}.{n}"
+    try:
+        tmp.mkdir()
+        build(tmp)
+        _fsync_dir(tmp)
+        os.rename(tmp, version)
+        _fsync_dir(store)
+        _point(path, version)
+    except BaseException:
+        _discard(tmp)
+        _discard(path.with_name(f".{path.name}.link{os.getpid()}"))
+        if _target(path) != version:
+            _discard(version)
+        raise
+    if old is not None and old != version and old.parent == store:
+        _discard(old)
     return path
 
 
+def _complete(folder: Path) -> bool:
+    return (folder / "model.safetensors").is_file() and (folder / "config.json").is_file()
+
+
+def recover_checkpoints(run: str | os.PathLike) -> list[str]:
+    """Repair what a killed save left in ``run`` (see the module's docstring); returns one note per repair."""
+    run = Path(run)
+    notes: list[str] = []
+    if not run.is_dir():
+        return notes
+    for name in ("last", "best"):                 # the pre-symlink scheme: .<name>.tmp<pid> / .<name>.old<pid>
+        path = run / name
+        leftovers = sorted(run.glob(f".{name}.tmp*")) + sorted(run.glob(f".{name}.old*"))
+        if not path.exists() and not path.is_symlink():
+            for cand in leftovers:              # the new copy (complete once trainer_state.json is in), else the old
+                if cand.is_dir() and _complete(cand) and (cand / "trainer_state.json").is_file():
+                    os.rename(cand, path)
+                    notes.append(f"{path}: recovered from {cand.name}")
+                    break
+        for cand in leftovers:
+            if cand.exists():
+                _discard(cand)
+                notes.append(f"{run}: removed {cand.name} (an interrupted save)")
+        if path.is_dir() and not path.is_symlink():
+            _adopt(path)
+    for link in run.glob(".*.link*"):
+        _discard(link)
+    store = run / STORE
+    if not store.is_dir():
+        return notes
+    versions: dict[str, list[tuple[int, Path]]] = {}
+    for entry in store.iterdir():
+        m = _VERSION.match(entry.name)
+        if m and entry.is_dir() and _complete(entry):
+            versions.setdefault(m["name"], []).append((int(m["n"]), entry))
+        else:
+            _discard(entry)
+            notes.append(f"{run}: removed {STORE}/{entry.name} (an interrupted save)")
+    keep = set()
+    for name, found in versions.items():
+        path = run / name
+        target = _target(path)
+        if target is None or not target.is_dir():
+            if path.exists() and not path.is_symlink():
+                continue                         # not ours
+            target = max(found)[1]
+            _point(path, target)
+            notes.append(f"{path}: recovered, now {STORE}/{target.name}")
+        keep.add(target.resolve())
+    for found in versions.values():
+        for _, entry in found:
+            if entry.resolve() not in keep:
+                _discard(entry)
+    return notes
+
+
+def save_checkpoint(path: str | os.PathLike, model, optimizer, trainer_state: dict,
+                    extra_tensors: dict[str, torch.Tensor] | None = None, same_weights_as: Path | None = None) -> Path:
+    """Write a checkpoint atomically (see the module's docstring); ``trainer_state`` must be JSON-serialisable.
+    ``optimizer`` None leaves the moments out; ``same_weights_as`` names a checkpoint holding this model's weights.
+    RunFault, with nothing written, when a tensor to save is not finite."""
+    path = Path(path)
+    tensors, meta = ({}, None) if optimizer is None else _flatten_optimizer(optimizer.state_dict())
+    bad = nonfinite_tensors(model.state_dict()) + nonfinite_tensors(tensors, "optimizer ") \
+        + nonfinite_tensors(extra_tensors or {})
+    if bad:
+        more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
+        raise RunFault(f"{path}: not written: non-finite values (NaN/inf) in {', '.join(bad[:3])}{more}")
+    rng_t, rng_m = rng_state()
+    tensors.update(rng_t)
+    tensors.update(extra_tensors or {})
+    tensor_bytes = save_bytes(tensors)
+    state_bytes = json.dumps(dict(trainer_state, optimizer=meta, rng=rng_m), indent=1).encode("utf-8")
+    shared = Path(same_weights_as) if same_weights_as is not None else None
+
+    def build(folder: Path) -> None:
+        if shared is not None and (shared / "model.safetensors").exists():
+            for name in ("model.safetensors", "config.json"):
+                link_or_copy(shared / name, folder / name)
+        else:
+            model.save_pretrained(folder)
+        _write(folder / "optimizer.safetensors", tensor_bytes)
+        _write(folder / "trainer_state.json", state_bytes)   # last: a folder with it is complete
+
+    return publish(path, build)
+
+
+STATE_KEYS = ("iter", "sampler", "scheduler", "rng")
+
+
 def load_checkpoint(path: str | os.PathLike, optimizer=None, restore_rng: bool = True) -> tuple[dict, dict]:
-    """Restore optimizer and RNG states from a checkpoint; returns (trainer_state, extra tensors)."""
+    """Restore optimizer and RNG states from a checkpoint; returns (trainer_state, extra tensors). A file that
+    cannot be read, is malformed or holds a non-finite tensor is a DataError naming it."""
+    from safetensors import SafetensorError
+
     path = Path(path)
     state_file, tensor_file = path / "trainer_state.json", path / "optimizer.safetensors"
     if not state_file.exists() or not tensor_file.exists():
         raise DataError(path, "not a training checkpoint (trainer_state.json / optimizer.safetensors missing)")
-    state = json.loads(state_file.read_text())
-    tensors = load_file(str(tensor_file))
+    state = read_json(state_file)
+    if not isinstance(state, dict) or any(k not in state for k in STATE_KEYS):
+        raise DataError(state_file, f"not a trainer state (needs {', '.join(STATE_KEYS)})")
+    try:
+        with open(tensor_file, "rb") as fh:
+            tensors = load_bytes(fh.read())
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise DataError(tensor_file, f"cannot read safetensors: {exc}") from None
+    bad = nonfinite_tensors(tensors)
+    if bad:
+        raise DataError(tensor_file, f"non-finite values (NaN/inf) in tensor {bad[0]}")
     if optimizer is not None and state.get("optimizer") is not None:
-        optimizer.load_state_dict(_unflatten_optimizer(tensors, state["optimizer"]))
+        try:
+            optimizer.load_state_dict(_unflatten_optimizer(tensors, state["optimizer"]))
+        except (KeyError, ValueError, TypeError, AttributeError, RuntimeError) as exc:
+            raise DataError(tensor_file, f"optimizer state does not fit this model/trainer_state.json: {exc}") from None
     if restore_rng:
-        set_rng_state(tensors, state["rng"])
+        try:
+            set_rng_state(tensors, state["rng"])
+        except (KeyError, ValueError, TypeError, IndexError, RuntimeError) as exc:
+            raise DataError(state_file, f"bad RNG state: {exc}") from None
     extra = {k: v for k, v in tensors.items() if not k.startswith(("state.", "rng."))}
     return state, extra

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
-from ..paths import atomic_write_text, link_or_copy
+from ..paths import atomic_write_text, link_or_copy, read_json
 from .config import TrainConfig, parse_task_mix, train_options
 from .tasks import get_task
 
@@ -169,11 +169,23 @@ def write_run_info(out: Path, args, stage: str, data_root: Path, data=None) -> N
 
 def train_from_args(args, stage: str = "train", step_factory=None, modules_fn=None, model=None) -> dict:
     """Run one training stage into ``args.out``; ``step_factory(trainer) -> step_fn`` selects the stage's
-    losses, ``modules_fn(model) -> {name: module}`` adds trained modules (heads, projections)."""
+    losses, ``modules_fn(model) -> {name: module}`` adds trained modules (heads, projections). The directory is
+    checked writable and locked first (``rundir.run_directory``); SIGTERM ends the run like SIGINT."""
+    from .rundir import run_directory
+
+    with run_directory(args.out):
+        return _train_from_args(args, stage, step_factory, modules_fn, model)
+
+
+def _train_from_args(args, stage, step_factory, modules_fn, model) -> dict:
     from ..commands.common import resolve_data_root
+    from .checkpoint import recover_checkpoints
+    from .rundir import launch_rank
     from .trainer import Trainer, load_data, seed_everything
 
     out = Path(args.out)
+    for note in recover_checkpoints(out) if launch_rank() == 0 else ():   # what a killed save left behind
+        print(f"qad: note: {note}", file=sys.stderr, flush=True)
     cfg = train_config_from_args(args, stage)
     info = {}
     if args.resume:
@@ -235,9 +247,13 @@ def predict_from_args(args) -> int:
     from ..eval.evaluator import write_predictions
     from .trainer import evaluate_split, load_data
 
+    from .rundir import check_out_file
+
+    check_out_file(args.out)        # before any rollout: a bad --out fails first, in one line
     run = Path(args.run)
     info_file = run / "run.json"
-    info = json.loads(info_file.read_text()) if info_file.exists() else {}
+    info = read_json(info_file) if info_file.exists() else {}
+    info = info if isinstance(info, dict) else {}
     data_root = resolve_data_root(args.data_root) if args.data_root else Path(info.get("data_root") or resolve_data_root(None))
     cfg = TrainConfig.load(run / "train_config.json") if (run / "train_config.json").exists() else TrainConfig()
     if getattr(args, "onnx", None):
@@ -271,18 +287,34 @@ def stage_done(run: Path) -> bool:
     state = run / "last" / "trainer_state.json"
     if not state.exists():
         return False
-    data = json.loads(state.read_text())
-    return data["iter"] >= data["train_config"]["iters"]
+    data = read_json(state)
+    try:
+        return data["iter"] >= data["train_config"]["iters"]
+    except (KeyError, TypeError) as exc:
+        from ..errors import DataError
+
+        raise DataError(state, f"not a trainer state ({exc!r} missing)") from None
 
 
 def distill_from_args(args) -> dict:
-    """Both distillation stages into ``args.out/pretrain`` and ``args.out/finetune``; ``best/`` at the top."""
+    """Both distillation stages into ``args.out/pretrain`` and ``args.out/finetune``; ``best/`` at the top. The
+    whole of ``args.out`` is locked for both (each stage locks its own folder too)."""
+    from .rundir import run_directory
+
+    with run_directory(args.out):
+        return _distill_from_args(args)
+
+
+def _distill_from_args(args) -> dict:
     import argparse
     import shutil
 
+    from .checkpoint import publish, recover_checkpoints
     from .stages import distill_step_factory, freeze, pretrain_modules, pretrain_step_factory, projection_for
 
     out = Path(args.out)
+    for note in recover_checkpoints(out):
+        print(f"qad: note: {note}", file=sys.stderr, flush=True)
     teacher = freeze(load_run_model(args.teacher, "best", args.device))
     overrides = {}
     for flag, key in (("alpha", "distill_alpha"), ("weighting", "ntd_weighting"), ("branches", "ntd_branches"),
@@ -323,13 +355,10 @@ def distill_from_args(args) -> dict:
             stage_args("finetune", args.iters, init), stage="distill",
             step_factory=distill_step_factory(teacher), modules_fn=lambda m: projection_for(m, teacher))
     src = checkpoint_dir(fin)
-    tmp = out / ".best.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    shutil.copytree(src, tmp, copy_function=link_or_copy)
-    if (out / "best").exists():
-        shutil.rmtree(out / "best")
-    tmp.rename(out / "best")
+    stale = out / ".best.tmp"                 # the copy of the pre-symlink scheme
+    if stale.exists():
+        shutil.rmtree(stale)
+    publish(out / "best", lambda folder: shutil.copytree(src, folder, copy_function=link_or_copy, dirs_exist_ok=True))
     if (fin / "train_config.json").exists():
         shutil.copy(fin / "train_config.json", out / "train_config.json")
     shutil.copy(fin / "run.json", out / "run.json")

@@ -5,6 +5,13 @@ validation), ``tb/`` (TensorBoard), ``last/`` (the resumable checkpoint), ``best
 selection metric on val_unseen) and ``preds/<split>_iter<N>.json`` (predictions of every validation).
 With ``ema_decay`` set, validation (and so ``best/``) uses the moving average of the weights; ``last/`` holds
 the trained weights and, while resumable, the average beside them.
+
+A step whose loss or gradient norm is not finite (or whose sampled rollout meets NaN/+inf logits) is skipped:
+no optimizer, scheduler or average update, while the iteration and the sampler advance; it is counted
+(``nonfinite_steps`` in the log and the checkpoint); a validation or checkpoint due right after one is left out.
+``max_nonfinite_steps`` in a row, or a run that ends on one, stop with ``RunFault`` and leave ``best/`` and
+``last/`` as they were. On resume ``log.jsonl`` (and TensorBoard, ``purge_step``) drop the records past the
+checkpoint's iteration.
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ import dataclasses
 import json
 import math
 import random
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,8 +34,8 @@ from ..data.annotations import Episode, load_episodes
 from ..data.graph import GraphStore
 from ..env.env import NavEnv
 from ..env.expert import ExpertPolicy
-from ..errors import ConfigError
-from .checkpoint import load_checkpoint, save_checkpoint
+from ..errors import ConfigError, DataError, RunFault
+from .checkpoint import load_checkpoint, recover_checkpoints, save_checkpoint
 from .config import TrainConfig, check_val_subset
 from .distributed import average_gradients, barrier, gather_lists, init_from_env, shard
 from .rollout import ProgressMonitor, encode_instructions, grounding_loss, imitation_loss, progress_loss, rollout
@@ -284,12 +292,35 @@ def finetune_modes(cfg: TrainConfig, it: int) -> list[tuple[str, float]]:
     return [("teacher", cfg.ml_weight)] * (cfg.ml_weight > 0) + [("sample", 1.0)]
 
 
+class NonFiniteStep(Exception):
+    """Raised inside a step whose numbers are no longer finite (e.g. NaN logits to sample from); the trainer
+    skips that step."""
+
+
+class _FiniteLogits:
+    """The model, except that ``navigate`` raises NonFiniteStep when its fused logits hold NaN or +inf (what
+    a sampled rollout would otherwise hand to ``torch.multinomial``)."""
+
+    def __init__(self, model):
+        self._model = model
+
+    def __getattr__(self, name):
+        return getattr(self._model, name)
+
+    def navigate(self, *args, **kwargs):
+        out = self._model.navigate(*args, **kwargs)
+        logits = out.fused_logits.detach()
+        if bool((logits.isnan() | logits.isposinf()).any()):
+            raise NonFiniteStep("non-finite logits")
+        return out
+
+
 def finetune_rollouts(trainer: "Trainer", batch: list[Episode], it: int, txt_embeds, followers=(),
                       attentions: bool = False):
     """Yield (mode, weight, RolloutResult) for each rollout of one fine-tuning iteration."""
     for mode, weight in finetune_modes(trainer.cfg, it):
         sample = mode == "sample"
-        yield mode, weight, rollout(trainer.model, trainer.env, batch, trainer.data.tokenizer, mode=mode,
+        yield mode, weight, rollout(_FiniteLogits(trainer.model) if sample else trainer.model, trainer.env, batch, trainer.data.tokenizer, mode=mode,
                                     followers=followers, generator=trainer.gen if sample else None,
                                     txt_embeds=txt_embeds, attentions=attentions,
                                     temperature=trainer.cfg.sample_temperature,
@@ -338,6 +369,12 @@ class Trainer:
         self.progress = progress
         self.env = NavEnv(data.graphs, data.features, max_steps=cfg.max_steps, objects=data.objects)
         self.train_eps = [ep for split in cfg.train_splits for ep in data.splits[split]]
+        if cfg.batch_size > len(self.train_eps) >= self.world:   # larger batches only repeat episodes
+            capped = len(self.train_eps) - len(self.train_eps) % self.world
+            if self.rank == 0:
+                print(f"qad: note: batch size {cfg.batch_size} capped at {capped}, the number of training "
+                      "episodes", file=sys.stderr, flush=True)
+            cfg = self.cfg = dataclasses.replace(cfg, batch_size=capped)
         if cfg.batch_size % self.world:
             raise ConfigError(f"batch size {cfg.batch_size} does not split over {self.world} processes")
         self.sampler = EpisodeSampler(len(self.train_eps), cfg.batch_size, cfg.seed)
@@ -345,13 +382,18 @@ class Trainer:
         self.optimizer, self.scheduler = make_optimizer(self.trained, cfg)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)
         self.iter, self.best = 0, None
+        self.nonfinite, self.nonfinite_run = 0, 0       # skipped steps: in all, and in a row now
         self.ema = WeightAverage(model, cfg.ema_decay) if cfg.ema_decay else None
+        self._tb, self._purge_step = None, None
+        if self.rank == 0:
+            for note in recover_checkpoints(self.out):
+                print(f"qad: note: {note}", file=sys.stderr, flush=True)
+        barrier()
         if resume:
             self._resume()
         elif self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)
             cfg.save(self.out / "train_config.json")
-        self._tb = None
 
     # ----------------------------------------------------------------- steps
     def finetune_step(self, batch: list[Episode], it: int) -> tuple[torch.Tensor, dict]:
@@ -364,6 +406,15 @@ class Trainer:
 
     # ----------------------------------------------------------------- loop
     def train(self) -> dict:
+        """The loop; TensorBoard is flushed and closed however it ends (an interrupt, a fault)."""
+        try:
+            return self._train()
+        finally:
+            if self._tb is not None:
+                self._tb.close()
+                self._tb = None
+
+    def _train(self) -> dict:
         cfg = self.cfg
         bar = None
         if self.progress and self.rank == 0:
@@ -376,31 +427,42 @@ class Trainer:
         while self.iter < self.total_iters:
             if cfg.time_budget_s is not None and time.time() - t0 > cfg.time_budget_s:
                 self.log({"iter": self.iter, "stopped": "time budget", "elapsed": round(time.time() - t0, 2)})
+                if self.nonfinite_run:
+                    self._diverged(f"the time budget ran out after {self.nonfinite_run} non-finite step(s)")
                 self.validate()
                 self.save("last")
                 break
             self.model.train()
             idx = self.sampler.next()
             batch = shard([self.train_eps[i] for i in idx], self.rank, self.world)
-            with self._autocast():
-                loss, logs = self.step_fn(batch, self.iter)
-            self.optimizer.zero_grad(set_to_none=True)
-            if torch.is_tensor(loss) and loss.requires_grad:
-                loss.backward()
-            average_gradients(self.trained)
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(self.trained.parameters(), cfg.grad_clip)
-            self.optimizer.step()
-            self.scheduler.step()
+            skipped = self._step(batch)
+            logs = skipped if isinstance(skipped, dict) else {}
+            if isinstance(skipped, str):
+                self.nonfinite, self.nonfinite_run = self.nonfinite + 1, self.nonfinite_run + 1
+                logs = {"loss": None, "skipped": skipped}
+            else:
+                self.nonfinite_run = 0
             self.iter += 1
-            if self.ema is not None:
-                self.ema.update(self.iter)
-            logs = dict(logs, loss=float(loss.detach()) if torch.is_tensor(loss) else float(loss), lr=self.scheduler.get_last_lr()[0])
+            logs = dict(logs, lr=self.scheduler.get_last_lr()[0])
+            if self.nonfinite:
+                logs["nonfinite_steps"] = self.nonfinite
+            if self.nonfinite_run:
+                self.log(dict(logs, iter=self.iter, elapsed=round(time.time() - t0, 2)))
+                if self.nonfinite_run >= max(1, cfg.max_nonfinite_steps):
+                    self._diverged(f"{self.nonfinite_run} non-finite steps in a row (max_nonfinite_steps "
+                                   f"{cfg.max_nonfinite_steps}; last: {skipped})")
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{logs['loss']:.3f}")
-            if self.iter % cfg.log_every == 0 or self.iter == self.total_iters:
+                bar.set_postfix(loss="skipped" if logs["loss"] is None else f"{logs['loss']:.3f}")
+            if (self.iter % cfg.log_every == 0 or self.iter == self.total_iters) and not self.nonfinite_run:
                 self.log(dict(logs, iter=self.iter, elapsed=round(time.time() - t0, 2)))
+            due = (cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == self.total_iters)) \
+                or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0) or self.iter == self.total_iters
+            if due and self.nonfinite_run:     # weights that just gave a NaN: neither validated nor saved
+                if self.iter >= self.total_iters:
+                    self._diverged(f"its last {self.nonfinite_run} step(s) were non-finite")
+                self.log({"iter": self.iter, "not_validated_or_saved": "the step before was non-finite"})
+                continue
             validated = False
             if cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == self.total_iters):
                 self.validate()
@@ -415,9 +477,50 @@ class Trainer:
                 self.save("last", resumable=self.iter < self.total_iters)
         if bar is not None:
             bar.close()
-        if self._tb is not None:
-            self._tb.close()
         return {"iter": self.iter, "best": self.best}
+
+    def _step(self, batch: list[Episode]) -> dict | str:
+        """One optimizer step on ``batch``: the step function's logs, or why the step was skipped (a string)."""
+        cfg = self.cfg
+        self.optimizer.zero_grad(set_to_none=True)
+        try:
+            with self._autocast():
+                loss, logs = self.step_fn(batch, self.iter)
+        except NonFiniteStep as exc:
+            return str(exc)
+        value = float(loss.detach()) if torch.is_tensor(loss) else float(loss)
+        if not self._all_finite(value):
+            return "non-finite loss"
+        if torch.is_tensor(loss) and loss.requires_grad:
+            loss.backward()
+        average_gradients(self.trained)
+        params = [p for p in self.trained.parameters() if p.grad is not None]
+        if params:
+            norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip if cfg.grad_clip else math.inf))
+            if not self._all_finite(norm):
+                self.optimizer.zero_grad(set_to_none=True)
+                return "non-finite gradient norm"
+        self.optimizer.step()
+        self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update(self.iter + 1)
+        return dict(logs, loss=value)
+
+    def _all_finite(self, value: float) -> bool:
+        """Whether ``value`` is finite on every process (all of them skip a step together)."""
+        ok = math.isfinite(value)
+        if self.world > 1:
+            import torch.distributed as dist
+
+            flag = torch.tensor([0.0 if ok else 1.0], device=self.device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            ok = float(flag) == 0.0
+        return ok
+
+    def _diverged(self, why: str) -> None:
+        kept = [name for name in ("best", "last") if (self.out / name).exists()]
+        raise RunFault(f"{self.out}: training diverged at iteration {self.iter}: {why}; "
+                       + (f"{' and '.join(n + '/' for n in kept)} kept as they were" if kept else "no checkpoint written"))
 
     @property
     def total_iters(self) -> int:
@@ -485,7 +588,7 @@ class Trainer:
             if self._tb is None:
                 from torch.utils.tensorboard import SummaryWriter
 
-                self._tb = SummaryWriter(str(self.out / "tb"))
+                self._tb = SummaryWriter(str(self.out / "tb"), purge_step=self._purge_step)
             for k, v in record.items():
                 if k != "iter" and isinstance(v, (int, float)) and math.isfinite(v):
                     self._tb.add_scalar(k, v, record["iter"])
@@ -498,7 +601,7 @@ class Trainer:
         barrier()
         if self.rank == 0:
             state = {"iter": self.iter, "sampler": self.sampler.state(), "scheduler": self.scheduler.state_dict(),
-                     "best": self.best, "train_config": self.cfg.to_dict()}
+                     "best": self.best, "train_config": self.cfg.to_dict(), "nonfinite_steps": self.nonfinite}
             extra = {"generator.sample": self.gen.get_state()}
             extra.update({f"module.{k}": v.detach().cpu().clone() for k, v in self.extra_modules.state_dict().items()})
             if self.ema is not None and resumable:
@@ -512,10 +615,17 @@ class Trainer:
     def _resume(self) -> None:
         last = self.out / "last"
         state, extra = load_checkpoint(last, self.optimizer)  # the model itself was built from last/
-        self.iter = state["iter"]
-        self.sampler.load(state["sampler"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        self.best = state["best"]
+        try:
+            self.iter = int(state["iter"])
+            self.sampler.load(state["sampler"])
+            self.scheduler.load_state_dict(state["scheduler"])
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise DataError(last / "trainer_state.json", f"bad trainer state: {exc!r}") from None
+        self.best = state.get("best")
+        self.nonfinite = int(state.get("nonfinite_steps", 0))
+        if self.rank == 0:
+            self._trim_log()
+        self._purge_step = self.iter + 1            # TensorBoard drops the steps >= this
         if "generator.sample" in extra:
             self.gen.set_state(extra["generator.sample"])
         if self.ema is not None:
@@ -526,3 +636,25 @@ class Trainer:
         modules = {k[len("module."):]: v for k, v in extra.items() if k.startswith("module.")}
         if modules or len(self.extra_modules):
             self.extra_modules.load_state_dict(modules, strict=True)
+
+    def _trim_log(self) -> None:
+        """Drop the log records past the checkpoint's iteration (and a line cut short by a kill), atomically."""
+        from ..paths import atomic_write_text
+
+        path = self.out / "log.jsonl"
+        if not path.exists():
+            return
+        kept, dropped = [], 0
+        for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+            try:
+                record = json.loads(line)
+                late = isinstance(record, dict) and isinstance(record.get("iter"), (int, float)) \
+                    and record["iter"] > self.iter
+            except ValueError:
+                late = True
+            if late:
+                dropped += 1
+            else:
+                kept.append(line)
+        if dropped:
+            atomic_write_text(path, "".join(k + "\n" for k in kept))

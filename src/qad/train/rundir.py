@@ -1,0 +1,204 @@
+"""What a run directory needs before any work starts: a writable place, one owner (``<out>/.lock``), and SIGTERM
+handled like SIGINT so that an interrupted run ends through the same cleanup (and resumes exactly).
+
+The lock file holds ``{"pid", "host", "started"}``; it is created with ``O_CREAT | O_EXCL`` (one winner), removed
+at exit (also on an exception or a signal turned into one), and taken over, with a note on stderr, when it was left
+by a process of this host that no longer runs. A lock of another host is never taken over: remove it by hand.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+from ..errors import ConfigError, RunFault
+
+LOCK_NAME = ".lock"
+
+
+def _probe(folder: Path, flag: str, what: Path) -> None:
+    probe = folder / f".qad-write-probe.{os.getpid()}"
+    try:
+        with open(probe, "wb") as fh:
+            fh.write(b"x")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"{flag} {what}: not writable ({exc.strerror or exc})") from None
+
+
+def check_out_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """Create the output directory ``path`` if needed and check that files can be written there (ConfigError)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{flag} {path}: is a file, not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{flag} {path}: cannot create the directory ({exc.strerror or exc})") from None
+    _probe(path, flag, path)
+    return path
+
+
+def check_out_file(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """Check that the output file ``path`` can be written (its folder is created if needed; ConfigError)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{flag} {path}: is a directory, not a file")
+    parent = path.parent
+    if parent.exists() and not parent.is_dir():
+        raise ConfigError(f"{flag} {path}: {parent} is a file, not a directory")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{flag} {path}: cannot create {parent} ({exc.strerror or exc})") from None
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ConfigError(f"{flag} {path}: not writable")
+    _probe(parent, flag, path)
+    return path
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class RunLock:
+    """``with RunLock(out):`` holds ``out/.lock`` for the block; RunFault when another live process holds it."""
+
+    def __init__(self, out: str | os.PathLike):
+        self.path = Path(out) / LOCK_NAME
+        self.held = False
+
+    def _create(self) -> bool:
+        try:
+            fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            return False
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+        with os.fdopen(fd, "w") as fh:
+            fh.write(json.dumps(info))
+            fh.flush()
+            os.fsync(fh.fileno())
+        self.held = True
+        return True
+
+    def _read(self) -> dict | None:
+        try:
+            info = json.loads(self.path.read_text())
+        except FileNotFoundError:
+            return {}
+        except (OSError, ValueError):
+            return None
+        return info if isinstance(info, dict) else None
+
+    def acquire(self) -> "RunLock":
+        for _ in range(3):
+            if self._create():
+                return self
+            info = self._read()
+            if info == {}:                    # removed meanwhile: try again
+                continue
+            if info is None:                  # being written just now, or garbage: a live writer needs a moment
+                time.sleep(0.2)
+                info = self._read()
+                if info is None:
+                    age = time.time() - self.path.stat().st_mtime
+                    if age < 60:
+                        raise RunFault(f"{self.path.parent} is in use (unreadable lock file {self.path}, "
+                                       f"{age:.0f} s old; remove it if no run uses the directory)")
+                    info = {"pid": None, "host": socket.gethostname()}
+                elif info == {}:
+                    continue
+            pid, host = info.get("pid"), info.get("host")
+            here = host == socket.gethostname()
+            if here and isinstance(pid, int) and pid == os.getpid():
+                raise RunFault(f"{self.path.parent} is already in use by this process (pid {pid})")
+            if not here or (isinstance(pid, int) and _alive(pid)):
+                raise RunFault(f"{self.path.parent} is in use by pid {pid} on host {host} "
+                               f"(since {info.get('started', '?')}; lock {self.path})")
+            # stale: this host, the process is gone. Move it aside, check it is the one judged, take over.
+            aside = self.path.with_name(f"{LOCK_NAME}.stale{os.getpid()}")
+            try:
+                os.rename(self.path, aside)
+            except FileNotFoundError:
+                continue
+            moved = None
+            with contextlib.suppress(OSError, ValueError):
+                moved = json.loads(aside.read_text())
+            if isinstance(moved, dict) and moved.get("pid") not in (pid, None) and _alive(moved["pid"]):
+                with contextlib.suppress(OSError):
+                    os.link(aside, self.path)    # a live owner's fresh lock: put it back
+                aside.unlink(missing_ok=True)
+                continue
+            aside.unlink(missing_ok=True)
+            print(f"qad: note: {self.path}: took over a stale lock of pid {pid} on {host} (no longer running)",
+                  file=sys.stderr, flush=True)
+        if self._create():
+            return self
+        raise RunFault(f"{self.path.parent} is in use (could not take its lock {self.path})")
+
+    def release(self) -> None:
+        if not self.held:
+            return
+        self.held = False
+        info = self._read()
+        if isinstance(info, dict) and info.get("pid") == os.getpid() and info.get("host") == socket.gethostname():
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+
+    def __enter__(self) -> "RunLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process is, so that it unwinds like Ctrl-C (cleanup, lock released)."""
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """Inside the block SIGTERM raises ``Terminated`` (a KeyboardInterrupt); the old handler comes back after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Terminated(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def launch_rank() -> int:
+    """This process's rank in a ``torchrun`` launch (0 outside one)."""
+    try:
+        return int(os.environ.get("RANK", "0"))
+    except ValueError:
+        return 0
+
+
+@contextlib.contextmanager
+def run_directory(out: str | os.PathLike, flag: str = "--out"):
+    """Everything a run into ``out`` holds for its duration: a writable ``out`` (checked first, exit 2), its lock
+    (exit 1 when busy; taken by rank 0 of a ``torchrun`` launch for all its processes), and SIGTERM turned into
+    an interrupt."""
+    path = check_out_dir(out, flag)
+    with sigterm_as_interrupt(), (RunLock(path) if launch_rank() == 0 else contextlib.nullcontext()):
+        yield path
