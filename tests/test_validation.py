@@ -62,8 +62,7 @@ def test_annotated_types(value, tp, ok):
 
 def test_every_rule_names_a_field():
     assert set(CONFIG_RULES) <= set(field_types(NavigatorConfig))
-    pending = {"max_nonfinite_steps"} - set(field_types(TrainConfig))   # another engineer's field, when it lands
-    assert set(TRAIN_RULES) - pending <= set(field_types(TrainConfig))
+    assert set(TRAIN_RULES) <= set(field_types(TrainConfig))
 
 
 def test_presets_validate_and_a_valid_config_round_trips(tmp_path):
@@ -107,7 +106,7 @@ def test_a_bad_model_config_field_is_refused_naming_the_file(tiny_root, tmp_path
     ("val_max_episodes", 0), ("time_budget_s", -1), ("optimizer", "adam"), ("ntd_weighting", "softmax"),
     ("distill_method", "kd"), ("val_subset", "random"), ("ntd_branches", ["local", "up"]),
     ("pretrain_tasks", {"mlm": 1, "xyz": 1}), ("pretrain_tasks", {"mlm": -1}), ("amp_cpu", "yes"), ("seed", -1),
-    ("blind", 1), ("ema_decay", 1.0), ("dagger_expert_prob", 2), ("mask_prob", 0), ("log_every", 0),
+    ("blind", 1), ("max_nonfinite_steps", 0), ("ema_decay", 1.0), ("dagger_expert_prob", 2), ("mask_prob", 0), ("log_every", 0),
     ("dataset", "xyz"),
 ])
 def test_a_bad_training_option_is_refused_naming_the_file(tiny_root, tmp_path, capsys, field, value):

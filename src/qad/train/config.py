@@ -160,7 +160,7 @@ TRAIN_RULES = {
     "pretrain_tasks": every(keys_in(*PRETRAIN_TASKS), values(at_least(0)),
                             Rule(lambda v: any(x > 0 for x in v.values()), "at least one ratio > 0")),
     "mask_prob": between(0, 1, lo_open=True),
-    "max_nonfinite_steps": at_least(0),
+    "max_nonfinite_steps": at_least(1),   # the trainer stops at max(1, N) non-finite steps in a row
 }
 
 # Named training recipes (``--train-config NAME``): the options docs/results.md's benchmark runs were made with.
