@@ -274,7 +274,7 @@ def predict_from_args(args) -> int:
         keep = np.sort(np.random.default_rng(args.seed).choice(len(episodes), args.sample, replace=False))
         data.splits[args.split] = [episodes[i] for i in keep]
     summary, _, preds = evaluate_split(model, data, args.split, max_steps=cfg.max_steps)
-    write_predictions(args.out, preds)
+    write_predictions(args.out, preds, cfg.dataset)
     line = f"wrote {len(preds)} predictions to {args.out}"
     if summary:
         line += f" (SR {summary['sr']:.2f} SPL {summary['spl']:.2f})"

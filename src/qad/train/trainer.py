@@ -275,8 +275,9 @@ def evaluate_split(model, data: Data, split: str, batch_size: int = 16, max_step
             for ep, traj in zip(batch, res.trajectories):
                 preds.append(traj)
                 if ep.has_goal:
+                    direction = (traj["obj_heading"], traj["obj_elevation"]) if "obj_heading" in traj else None
                     s = score_episode(data.graphs[ep.scan], ep, [t[0] for t in traj["trajectory"]],
-                                      pred_objid=traj.get("pred_objid"))
+                                      pred_objid=traj.get("pred_objid"), obj_direction=direction)
                     scores.append(dict(s, instr_id=ep.instr_id))
     model.train(was_training)
     preds, scores = gather_lists(preds), gather_lists(scores)
