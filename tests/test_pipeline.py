@@ -68,7 +68,7 @@ def test_reproduce_writes_every_table_row(tiny_root, tmp_path, monkeypatch):
     # a second run reuses every finished run: no run is trained again, no checkpoint or log is rewritten
     runs = tmp_path / "repro" / "seed0"
     before = _files(runs)
-    assert any(k.endswith("best/model.safetensors") for k in before) and any(k.endswith("log.jsonl") for k in before)
+    assert any("/.ckpt/best." in k for k in before) and any(k.endswith("log.jsonl") for k in before)
     messages = []
     again = run_reproduce(tiny_root, tmp_path / "repro", budget="tiny", seeds=(0,), student_preset=str(student),
                           log=messages.append)
