@@ -314,6 +314,22 @@ def test_a_stale_lock_is_taken_over_and_a_live_or_foreign_one_is_not(tmp_path, c
     assert json.loads((run / ".lock").read_text())["host"] == "elsewhere"   # not ours to take
 
 
+def test_distill_locks_its_whole_directory_before_any_work(tiny_root, tmp_path, capsys):
+    out = tmp_path / "distilled"
+    out.mkdir()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        (out / ".lock").write_text(json.dumps({"pid": live.pid, "host": socket.gethostname(), "started": "x"}))
+        # the teacher does not exist: refused for the lock (exit 1), not for the teacher (exit 2)
+        assert main(["distill", "--data-root", str(tiny_root), "--teacher", str(tmp_path / "no-teacher"),
+                     "--out", str(out)]) == 1
+    finally:
+        live.kill()
+        live.wait()
+    assert f"is in use by pid {live.pid}" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == [".lock"]
+
+
 # ------------------------------------------------------------------------------------------ NaN / inf
 def _trainer(data, out, **kw):
     seed_everything(0)

@@ -173,6 +173,8 @@ def train_from_args(args, stage: str = "train", step_factory=None, modules_fn=No
     checked writable and locked first (``rundir.run_directory``); SIGTERM ends the run like SIGINT."""
     from .rundir import run_directory
 
+    if args.resume and not Path(args.out).is_dir():
+        raise ConfigError(f"--resume {args.out}: no such run directory")
     with run_directory(args.out):
         return _train_from_args(args, stage, step_factory, modules_fn, model)
 

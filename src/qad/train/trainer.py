@@ -488,6 +488,7 @@ class Trainer:
             with self._autocast():
                 loss, logs = self.step_fn(batch, self.iter)
         except NonFiniteStep as exc:
+            self._all_finite(math.nan)              # the other processes learn it at their loss check
             return str(exc)
         value = float(loss.detach()) if torch.is_tensor(loss) else float(loss)
         if not self._all_finite(value):
