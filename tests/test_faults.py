@@ -244,8 +244,8 @@ def test_sigterm_mid_run_then_resume_gives_the_uninterrupted_weights(tiny_root, 
     _wait_for(part / "last" / "trainer_state.json", proc)
     proc.send_signal(signal.SIGTERM)                     # mid-run
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err[-2000:]
-    assert "Traceback" not in err and "interrupted" in err
+    assert proc.returncode == 143 and "qad: terminated (SIGTERM)" in err, err[-2000:]
+    assert "Traceback" not in err
     stopped = load_checkpoint(part / "last", restore_rng=False)[0]["iter"]
     assert 1 <= stopped < iters
     assert not (part / ".lock").exists()                 # released on the signal

@@ -13,7 +13,7 @@ import os
 import pkgutil
 import sys
 
-from .errors import QadError
+from .errors import QadError, Terminated
 
 
 class _Parser(argparse.ArgumentParser):
@@ -52,6 +52,9 @@ def main(argv=None) -> int:
     except QadError as exc:
         print(f"qad: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except Terminated:
+        print("qad: terminated (SIGTERM)", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("qad: interrupted", file=sys.stderr)
         return 130

@@ -31,3 +31,8 @@ class RunFault(QadError):
     """A fault met while working (a run that diverged, a run directory held by another process): exit code 1."""
 
     exit_code = 1
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process is, so that it unwinds like Ctrl-C (cleanup, lock released); the command
+    line exits 143 (128 + SIGTERM) instead of Ctrl-C's 130."""

@@ -18,7 +18,7 @@ import threading
 import time
 from pathlib import Path
 
-from ..errors import ConfigError, RunFault
+from ..errors import ConfigError, RunFault, Terminated
 
 LOCK_NAME = ".lock"
 
@@ -163,10 +163,6 @@ class RunLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised where the process is, so that it unwinds like Ctrl-C (cleanup, lock released)."""
 
 
 @contextlib.contextmanager
