@@ -527,3 +527,26 @@ def test_a_batch_larger_than_the_split_is_capped_and_recorded(data, tmp_path, ca
     assert json.loads((tmp_path / "run" / "train_config.json").read_text())["batch_size"] == n
     trainer.train()
     assert load_checkpoint(tmp_path / "run" / "last", restore_rng=False)[0]["train_config"]["batch_size"] == n
+
+
+# ------------------------------------------------------------------------------------------ memory
+def test_a_batch_that_would_not_fit_is_refused_before_it_is_allocated(data, tmp_path, monkeypatch):
+    """Two probe steps (2 and 4 episodes) measure the memory an episode takes; a batch whose step would exceed the
+    available memory is refused in one line, and the probes leave weights, gradients and random state as they were."""
+    from qad.errors import ConfigError
+    from qad.train import memory
+
+    trainer = _trainer(data, tmp_path / "run")
+    weights = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    rng, gen = torch.get_rng_state(), trainer.gen.get_state()
+    need = memory.check_batch_memory(trainer, 64)
+    if need is None:
+        pytest.skip("peak memory cannot be read on this system (/proc/self/status, clear_refs)")
+    assert need > 0
+    monkeypatch.setattr(memory, "available_bytes", lambda device: need // 2)
+    with pytest.raises(ConfigError, match=r"batch size 64 needs about .* GiB .* use --batch-size \d+ or less"):
+        memory.check_batch_memory(trainer, 64)
+    assert memory.check_batch_memory(trainer, memory.PROBE_FROM - 1) is None     # small batches are not probed
+    assert all(torch.equal(v, weights[k]) for k, v in trainer.model.state_dict().items())
+    assert all(p.grad is None for p in trainer.model.parameters())
+    assert torch.equal(torch.get_rng_state(), rng) and torch.equal(trainer.gen.get_state(), gen)
