@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from qad import cli
-from qad.eval.efficiency import (benchmark, flopcounter_gflops, make_protocol_inputs, parameter_counts,
-                                 thop_gflops)
+from qad.eval.efficiency import benchmark, flopcounter_gflops, parameter_counts, thop_gflops
 from qad.models import Navigator, NavigatorConfig
 from qad.models import config as config_module
+from qad.models.protocol import make_protocol_inputs
 
 TINY = dict(hidden_size=32, num_heads=4, text_init=False, text_layers=1, pano_layers=1, nqg_layers=1,
             iqa_layers=1, num_local_queries=4, num_global_queries=4, img_feat_dim=16)

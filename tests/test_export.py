@@ -13,7 +13,7 @@ from test_train import TINY_MODEL, data, tiny_model  # noqa: F401  (``data`` is 
 from qad import cli
 from qad.env import NavEnv
 from qad.errors import DataError
-from qad.eval.efficiency import make_protocol_inputs
+from qad.models.protocol import make_protocol_inputs
 from qad.export.onnx import SIDECAR, OnnxNavigator, export_onnx, quantize_int8
 from qad.models import Navigator, NavOutputs, get_config
 from qad.models import config as config_module

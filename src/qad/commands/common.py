@@ -6,7 +6,7 @@ import argparse
 import math
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..data.root import resolve_data_root  # noqa: F401  (the commands' --data-root)
 
 DATASET_CHOICES = ("r2r", "reverie", "soon", "rxr", "r4r")
 
@@ -104,19 +104,3 @@ def add_feature_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--object-features", metavar="FILE", default=None,
                    help="object features (REVERIE layout, or SOON's with bboxes) per <scan>_<viewpoint>; default: "
                    "the root's features/objects.h5, else built from its object boxes")
-
-
-def resolve_data_root(arg: str | None) -> Path:
-    """The data root named on the command line, or the built-in world (built once, cached)."""
-    if arg is None:
-        try:
-            from ..data.world import default_world_root
-        except ImportError:
-            raise ConfigError("no --data-root given and the built-in world is not available") from None
-        return default_world_root()
-    root = Path(arg)
-    if not root.is_dir():
-        raise ConfigError(f"--data-root {root}: not a directory")
-    if not (root / "connectivity").is_dir():
-        raise ConfigError(f"--data-root {root}: has no connectivity/ folder (see README: dataset-root layout)")
-    return root

@@ -169,4 +169,13 @@ def run_train(args, parser: argparse.ArgumentParser | None = None) -> int:
 def run_predict(args) -> int:
     from ..train.runs import predict_from_args
 
-    return predict_from_args(args)
+    model = None
+    if args.onnx:
+        import torch
+
+        from ..export.onnx import OnnxNavigator
+        from ..train.rundir import check_out_file
+
+        check_out_file(args.out)    # before the export is read: a bad --out fails first, in one line
+        model = OnnxNavigator(args.onnx, threads=torch.get_num_threads())
+    return predict_from_args(args, model=model)

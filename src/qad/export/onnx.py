@@ -38,6 +38,7 @@ from torch import nn
 
 from ..errors import ConfigError, DataError
 from ..models.config import NavigatorConfig
+from ..models.protocol import make_protocol_inputs
 from ..models.qad import Navigator, NavInputs, NavOutputs
 from ..paths import atomic_write_text
 
@@ -99,8 +100,6 @@ class _Navigate(_Method):
 
 def _example_inputs(config: NavigatorConfig, batch: int, txt_len: int, n_cand: int, n_visited: int, seed: int):
     """Protocol-style text and panorama inputs with a padded instruction in row 0 (the mask path is traced)."""
-    from ..eval.efficiency import make_protocol_inputs
-
     x = make_protocol_inputs(config, batch, txt_len=txt_len, n_cand=n_cand, n_visited=n_visited, seed=seed)
     x.txt_mask[0, txt_len // 2:] = False
     return x

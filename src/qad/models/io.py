@@ -23,16 +23,14 @@ def save_pretrained(model, directory: str | os.PathLike) -> None:
     atomic_write_text(directory / CONFIG_NAME, model.config.to_json())
 
 
-def load_pretrained(directory: str | os.PathLike, map_location="cpu"):
-    """Build the navigator of ``config.json`` and load ``model.safetensors`` strictly.
+def load_pretrained(cls, directory: str | os.PathLike, map_location="cpu"):
+    """Build ``cls`` (the navigator class) of ``config.json`` and load ``model.safetensors`` strictly.
 
     Raises ConfigError for a bad config and DataError naming every missing, unexpected or
     mis-shaped tensor, or a tensor holding NaN/inf.
     """
     from safetensors import SafetensorError
     from safetensors.torch import load_file
-
-    from .qad import Navigator
 
     directory = Path(directory)
     config = NavigatorConfig.from_json_file(directory / CONFIG_NAME)
@@ -43,7 +41,7 @@ def load_pretrained(directory: str | os.PathLike, map_location="cpu"):
         tensors = load_file(str(weights), device=str(map_location))
     except (SafetensorError, OSError) as exc:
         raise DataError(weights, f"cannot read safetensors: {exc}") from None
-    model = Navigator(config.replace(text_init=False))  # the file supplies every weight
+    model = cls(config.replace(text_init=False))  # the file supplies every weight
     model.config = config
     expected = model.state_dict()
     missing = sorted(set(expected) - set(tensors))

@@ -25,6 +25,7 @@ from torch import nn
 
 from .config import NavigatorConfig
 from .encoders import PanoramaEncoder, TextEncoder
+from .io import load_pretrained, save_pretrained
 from .layers import MASK_VALUE, Block, ClsHead, key_bias
 
 LOCAL_POS_DIM = 14   # start node relative to current (7) + candidate node relative to current (7)
@@ -355,12 +356,8 @@ class Navigator(nn.Module):
 
     # ---- persistence ----------------------------------------------------------------------------
     def save_pretrained(self, directory) -> None:
-        from .io import save_pretrained
-
         save_pretrained(self, directory)
 
     @classmethod
     def from_pretrained(cls, directory, map_location="cpu") -> "Navigator":
-        from .io import load_pretrained
-
-        return load_pretrained(directory, map_location=map_location)
+        return load_pretrained(cls, directory, map_location=map_location)

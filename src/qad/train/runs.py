@@ -180,7 +180,7 @@ def train_from_args(args, stage: str = "train", step_factory=None, modules_fn=No
 
 
 def _train_from_args(args, stage, step_factory, modules_fn, model) -> dict:
-    from ..commands.common import resolve_data_root
+    from ..data.root import resolve_data_root
     from .checkpoint import recover_checkpoints
     from .rundir import launch_rank
     from .trainer import Trainer, load_data, seed_everything
@@ -244,8 +244,9 @@ def load_run_model(run: str | Path, prefer: str | None = None, device: str = "cp
     return Navigator.from_pretrained(checkpoint_dir(run, prefer)).to(device).eval()
 
 
-def predict_from_args(args) -> int:
-    from ..commands.common import resolve_data_root
+def predict_from_args(args, model=None) -> int:
+    """``model``: what drives the agent instead of the run's checkpoint (e.g. an ``OnnxNavigator``)."""
+    from ..data.root import resolve_data_root
     from ..eval.evaluator import write_predictions
     from .trainer import evaluate_split, load_data
 
@@ -258,11 +259,7 @@ def predict_from_args(args) -> int:
     info = info if isinstance(info, dict) else {}
     data_root = resolve_data_root(args.data_root) if args.data_root else Path(info.get("data_root") or resolve_data_root(None))
     cfg = TrainConfig.load(run / "train_config.json") if (run / "train_config.json").exists() else TrainConfig()
-    if getattr(args, "onnx", None):
-        from ..export.onnx import OnnxNavigator
-
-        model = OnnxNavigator(args.onnx, threads=torch.get_num_threads())
-    else:
+    if model is None:
         model = load_run_model(run, args.checkpoint, args.device)
     views, objects = run_feature_files(args, info)
     mcfg = model.config
