@@ -1,37 +1,55 @@
 """Greedy rollouts of a run's best checkpoint with the action space cut to STOP and the current viewpoint's
 neighbours (no jumps to far frontier nodes of the map): does the global branch cause the errors?
 
-Usage: python scripts/local_only_eval.py RUN_DIR DATA_ROOT OUT.json [SPLIT]   (default val_unseen)
+Usage: python research/local_only_eval.py RUN_DIR DATA_ROOT OUT.json [SPLIT]   (default val_unseen), e.g.
+`runs/world-ema data/world-full local.json`
+
+It replaces the private `_Track.step` of the rollout module for the whole process (no public hook exists
+to cut the action space; see research/README.md): do not import it into other code.
 Writes the predictions in the submission format; score them with `qad evaluate --preds OUT.json`.
 """
+import argparse
 import json
-import sys
 
 import torch
 
 from qad.models import Navigator
-from qad.train import rollout as rollout_module
+try:   # train/rollout.py is moving to qad.agent
+    from qad.agent import rollout as rollout_module
+except ImportError:
+    from qad.train import rollout as rollout_module
 from qad.train.trainer import evaluate_split, load_data
 
-run, root, out = sys.argv[1:4]
-split = sys.argv[4] if len(sys.argv) > 4 else "val_unseen"
-full_step = rollout_module._Track.step
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run", help="run directory whose best/ is loaded, e.g. runs/world-ema")
+    parser.add_argument("data_root", help="e.g. data/world-full")
+    parser.add_argument("out", help="predictions file to write, e.g. local.json")
+    parser.add_argument("split", nargs="?", default="val_unseen", help="default val_unseen")
+    args = parser.parse_args(argv)
+    run, root, out, split = args.run, args.data_root, args.out, args.split
+    full_step = rollout_module._Track.step
 
 
-def local_step(self, obs, active, attentions=False):
-    outputs, gb = full_step(self, obs, active, attentions)
-    for b, rows in enumerate(gb.nodes):
-        neighbours = set(self.pano.cand_nodes[b])
-        far = [k + 1 for k, node in enumerate(rows) if node not in neighbours]
-        outputs.fused_logits[b, far] = float("-inf")
-    return outputs, gb
+    def local_step(self, obs, active, attentions=False):
+        outputs, gb = full_step(self, obs, active, attentions)
+        for b, rows in enumerate(gb.nodes):
+            neighbours = set(self.pano.cand_nodes[b])
+            far = [k + 1 for k, node in enumerate(rows) if node not in neighbours]
+            outputs.fused_logits[b, far] = float("-inf")
+        return outputs, gb
 
 
-rollout_module._Track.step = local_step
-data = load_data(root, "r2r", [split])
-model = Navigator.from_pretrained(f"{run}/best").eval()
-with torch.no_grad():
-    summary, _, preds = evaluate_split(model, data, split)
-print({k: round(v, 2) for k, v in summary.items()})
-with open(out, "w") as fh:
-    json.dump(preds, fh)
+    rollout_module._Track.step = local_step
+    data = load_data(root, "r2r", [split])
+    model = Navigator.from_pretrained(f"{run}/best").eval()
+    with torch.no_grad():
+        summary, _, preds = evaluate_split(model, data, split)
+    print({k: round(v, 2) for k, v in summary.items()})
+    with open(out, "w") as fh:
+        json.dump(preds, fh)
+
+
+if __name__ == "__main__":
+    main()

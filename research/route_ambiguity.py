@@ -9,11 +9,11 @@ rooms entered in order with their entry turns, inner turns and stairs, and the s
 landmarks passed in each room too. Instructions need not say all of it, so this is a ceiling on what they tell,
 not a floor.
 
-Usage: python scripts/route_ambiguity.py WORLD_ROOT [SPLIT]   (default val_unseen; a `qad world build` root)
+Usage: python research/route_ambiguity.py WORLD_ROOT [SPLIT]   (default val_unseen; a `qad world build` root)
 """
 import collections
+import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -29,29 +29,37 @@ def description(route, landmarks: bool) -> tuple:
     return route.orient, legs, (route.stop.kind, route.stop.room, route.stop.name)
 
 
-root = Path(sys.argv[1])
-split = sys.argv[2] if len(sys.argv) > 2 else "val_unseen"
-by_scan = collections.defaultdict(list)
-for ep in json.loads((root / "R2R" / f"R2R_{split}.json").read_text()):
-    by_scan[ep["scan"]].append(ep)
-scores = {False: [], True: []}
-matches = {False: [], True: []}
-for _, scene in world_scenes(root):
-    graph = scene.graph
-    ok = scene.eligible(R2R_HOPS, R2R_METRES)
-    for ep in by_scan.get(scene.house.scan, []):
-        path = [graph.idx(v) for v in ep["path"]]
-        start, goal = path[0], path[-1]
-        routes = {g: scene.route(graph.path_idx(start, g), ep["heading"]) for g in np.flatnonzero(ok[start]).tolist()}
-        reference = scene.route(path, ep["heading"])
-        for landmarks in (False, True):
-            want = description(reference, landmarks)
-            same = [g for g, r in routes.items() if description(r, landmarks) == want] or [goal]
-            scores[landmarks].append(np.mean([graph.dist[g, goal] <= SUCCESS_DISTANCE for g in same]))
-            matches[landmarks].append(len(same))
-n = len(scores[False])
-print(f"{root} {split}: {n} paths")
-for landmarks in (False, True):
-    what = "rooms, turns, stairs, stop and landmarks" if landmarks else "rooms, turns, stairs and stop"
-    print(f"  description = {what}: SR ceiling {100 * np.mean(scores[landmarks]):.1f}; paths alike per reference: "
-          f"mean {np.mean(matches[landmarks]):.2f}, only itself {100 * np.mean(np.array(matches[landmarks]) == 1):.1f}%")
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("world_root", help="a `qad world build` root, e.g. data/world-full")
+    parser.add_argument("split", nargs="?", default="val_unseen", help="default val_unseen")
+    args = parser.parse_args(argv)
+    root, split = Path(args.world_root), args.split
+    by_scan = collections.defaultdict(list)
+    for ep in json.loads((root / "R2R" / f"R2R_{split}.json").read_text()):
+        by_scan[ep["scan"]].append(ep)
+    scores = {False: [], True: []}
+    matches = {False: [], True: []}
+    for _, scene in world_scenes(root):
+        graph = scene.graph
+        ok = scene.eligible(R2R_HOPS, R2R_METRES)
+        for ep in by_scan.get(scene.house.scan, []):
+            path = [graph.idx(v) for v in ep["path"]]
+            start, goal = path[0], path[-1]
+            routes = {g: scene.route(graph.path_idx(start, g), ep["heading"]) for g in np.flatnonzero(ok[start]).tolist()}
+            reference = scene.route(path, ep["heading"])
+            for landmarks in (False, True):
+                want = description(reference, landmarks)
+                same = [g for g, r in routes.items() if description(r, landmarks) == want] or [goal]
+                scores[landmarks].append(np.mean([graph.dist[g, goal] <= SUCCESS_DISTANCE for g in same]))
+                matches[landmarks].append(len(same))
+    n = len(scores[False])
+    print(f"{root} {split}: {n} paths")
+    for landmarks in (False, True):
+        what = "rooms, turns, stairs, stop and landmarks" if landmarks else "rooms, turns, stairs and stop"
+        print(f"  description = {what}: SR ceiling {100 * np.mean(scores[landmarks]):.1f}; paths alike per reference: "
+              f"mean {np.mean(matches[landmarks]):.2f}, only itself {100 * np.mean(np.array(matches[landmarks]) == 1):.1f}%")
+
+
+if __name__ == "__main__":
+    main()
