@@ -316,3 +316,67 @@ def test_viz_trajectory_command_reverie_goal_set(tiny_root, tmp_path):
     assert main(["viz", "trajectory", "--data-root", str(tiny_root), "--dataset", "reverie", "--preds", str(preds),
                  "--instr-id", "9_7_0", "--out", str(out)]) == 0
     assert pixels_near(picture(out), PATH_COLORS[0]) > 200
+
+
+def _texts_outside(fig) -> list[str]:
+    """Every visible text and legend of ``fig`` whose rendered bbox leaves the figure's bbox (after layout)."""
+    from matplotlib.legend import Legend
+    from matplotlib.text import Text
+
+    fig.draw_without_rendering()
+    renderer = fig.canvas.get_renderer()
+    box = fig.bbox
+    bad = []
+    for artist in fig.findobj(lambda a: isinstance(a, (Text, Legend))):
+        if not artist.get_visible() or (isinstance(artist, Text) and not artist.get_text()):
+            continue
+        bb = artist.get_window_extent(renderer)
+        if bb.x0 < box.x0 - 0.5 or bb.x1 > box.x1 + 0.5 or bb.y0 < box.y0 - 0.5 or bb.y1 > box.y1 + 0.5:
+            bad.append(f"{type(artist).__name__} {getattr(artist, 'get_text', lambda: '')()!r}: {bb.bounds}")
+    return bad
+
+
+@pytest.mark.parametrize("case", ["five-handles", "long-names", "long-instruction", "two-floors"])
+def test_trajectory_legend_and_labels_lie_inside_the_figure(make_graph, case):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from qad.viz.trajectory import trajectory_figure
+
+    graph = make_graph(TWO_FLOORS, TWO_FLOOR_EDGES)
+    ground = ["g0", "g1", "g2"]
+    kwargs = {
+        "five-handles": dict(paths={"teacher": ["g0", "g3", "g2"], "student": ["g0", "g1"]}, reference=ground,
+                             instruction="walk " * 30),
+        "long-names": dict(paths={"a model with a rather long descriptive name": ["g0", "g3", "g2"],
+                                  "another model, also with a long name": ["g0", "g1"], "x": ["g0"]},
+                           reference=ground, instruction="Turn left."),
+        "long-instruction": dict(paths={"agent": ground}, reference=ground,
+                                 instruction="Exit the bedroom, walk past the staircase and wait by the window. " * 8),
+        "two-floors": dict(paths={"agent": UP_PATH, "lost": ["g0", "g3", "g2"]}, reference=UP_PATH,
+                           instruction="Go up the stairs and stop by the far window. " * 4),
+    }[case]
+    fig = trajectory_figure(graph, **kwargs, title="r2r val_unseen 11_0 (scan house)")
+    FigureCanvasAgg(fig)
+    assert _texts_outside(fig) == []
+    legend = fig.axes[-1].get_legend()
+    assert legend is not None and len(legend.get_texts()) >= 3
+    caption = [t for t in fig.axes[-1].texts if t.get_text()]
+    renderer = fig.canvas.get_renderer()
+    if caption:   # the instruction sits below the legend, not over it
+        assert caption[0].get_window_extent(renderer).y1 <= legend.get_window_extent(renderer).y0 + 1.0
+
+
+def test_the_unfixed_layout_would_be_caught(make_graph):
+    """The bbox check itself: a legend of the old layout (three wide columns) leaves a 720-px-wide figure."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.lines import Line2D
+
+    from qad.viz import figure
+
+    fig = figure(6.0, 3.0)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.axis("off")
+    handles = [Line2D([], [], label=f"route {k}: 12.3 m, stops 4.5 m from goal") for k in range(5)]
+    ax.legend(handles=handles, loc="upper center", ncol=3, fontsize=8, frameon=False)
+    assert _texts_outside(fig)

@@ -85,6 +85,18 @@ def plot_trajectory(graph: ScanGraph, paths: dict[str, list[str]], out: str | os
                     reference: list[str] | None = None, instruction: str | None = None,
                     goals: list[str] | None = None, title: str | None = None, all_floors: bool = False,
                     success_radius: float | None = SUCCESS_DISTANCE) -> Path:
+    """Draw :func:`trajectory_figure` and write it to ``out`` (format from the suffix); returns the path."""
+    from . import picture_format
+
+    picture_format(out)
+    fig = trajectory_figure(graph, paths, reference=reference, instruction=instruction, goals=goals, title=title,
+                            all_floors=all_floors, success_radius=success_radius)
+    return save_figure(fig, out)
+
+
+def trajectory_figure(graph: ScanGraph, paths: dict[str, list[str]], reference: list[str] | None = None,
+                      instruction: str | None = None, goals: list[str] | None = None, title: str | None = None,
+                      all_floors: bool = False, success_radius: float | None = SUCCESS_DISTANCE):
     """Top-down view of ``graph`` (x, y of ``graph.positions``) with routes drawn over it.
 
     ``paths`` maps a name to a viewpoint route (consecutive repeats are dropped), ``reference`` is the
@@ -127,9 +139,10 @@ def plot_trajectory(graph: ScanGraph, paths: dict[str, list[str]], out: str | os
     ratios = [float(np.clip((hi[0] - lo[0]) / (hi[1] - lo[1]), 0.4, 2.5)) for lo, hi in limits]
     panel_h = 5.0
     n_handles = len(named) + 1 + bool(goal_idx)
-    caption = textwrap.fill(instruction.strip(), int(15 * max(6.0, panel_h * sum(ratios)))) if instruction else ""
-    info_h = 0.25 + 0.27 * math.ceil(n_handles / 3) + 0.19 * (caption.count("\n") + 1 if caption else 0)
-    fig = figure(max(6.0, panel_h * sum(ratios) + 0.8), panel_h + 0.5 + info_h)
+    width = max(6.0, panel_h * sum(ratios) + 0.8)
+    caption = textwrap.fill(instruction.strip(), int(12 * width)) if instruction else ""
+    info_h = _info_height(math.ceil(n_handles / 3), caption)
+    fig = figure(width, panel_h + 0.5 + info_h)
     grid = fig.add_gridspec(2, len(floors), width_ratios=ratios, height_ratios=[panel_h, info_h])
     axes = [fig.add_subplot(grid[0, k]) for k in range(len(floors))]
     info = fig.add_subplot(grid[1, :])
@@ -195,11 +208,56 @@ def plot_trajectory(graph: ScanGraph, paths: dict[str, list[str]], out: str | os
     if goal_idx:
         handles.append(Line2D([], [], ls="", marker="*", color="gold", markeredgecolor="black", markersize=13,
                               label=f"goal ({success_radius:g} m circle)" if success_radius else "goal"))
-    info.legend(handles=handles, loc="upper center", ncol=min(3, len(handles)), fontsize=8, frameon=False)
-    if caption:
-        info.text(0.5, 0.0, caption, transform=info.transAxes, ha="center", va="bottom", fontsize=9, style="italic")
     fig.suptitle(title or f"scan {graph.scan}", fontsize=11)
-    return save_figure(fig, out)
+    _fit_legend_and_caption(fig, grid, info, handles, instruction.strip() if instruction else "", panel_h)
+    return fig
+
+
+def _info_height(rows: int, caption: str) -> float:
+    """Inches below the panels for ``rows`` legend rows and the wrapped ``caption``."""
+    return 0.25 + 0.27 * rows + 0.19 * (caption.count("\n") + 1 if caption else 0)
+
+
+MARGIN = 0.15   # inches kept free on each side of the legend and the caption
+
+
+def _fit_legend_and_caption(fig, grid, info, handles, instruction: str, panel_h: float) -> None:
+    """Place the legend (at the top of the ``info`` axes) and the instruction (below it) inside the figure:
+    measured with the renderer, the legend loses columns until it fits the figure's width (the figure
+    widens when one column is still too wide), the instruction is re-wrapped until every line fits, and the
+    figure's height follows the legend's rows and the caption's lines."""
+    if not hasattr(fig.canvas, "get_renderer"):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+        FigureCanvasAgg(fig)
+    renderer = fig.canvas.get_renderer()
+    width = fig.get_figwidth()
+    ncol = min(3, len(handles))
+    chars = max(20, int(12 * width))
+    caption_artist = legend = None
+    for _ in range(12):
+        caption = textwrap.fill(instruction, chars) if instruction else ""
+        if legend is not None:
+            legend.remove()
+        if caption_artist is not None:
+            caption_artist.remove()
+        legend = info.legend(handles=handles, loc="upper center", ncol=ncol, fontsize=8, frameon=False)
+        caption_artist = info.text(0.5, 0.0, caption, transform=info.transAxes, ha="center", va="bottom",
+                                   fontsize=9, style="italic") if caption else None
+        info_h = _info_height(math.ceil(len(handles) / ncol), caption)
+        fig.set_size_inches(width, panel_h + 0.5 + info_h)
+        grid.set_height_ratios([panel_h, info_h])
+        avail = width - 2 * MARGIN   # sizes (not places) are measured: no layout pass with an oversized legend
+        legend_w = legend.get_window_extent(renderer).width / fig.dpi
+        caption_w = caption_artist.get_window_extent(renderer).width / fig.dpi if caption_artist else 0.0
+        if legend_w > avail and ncol > 1:
+            ncol -= 1
+        elif legend_w > avail:
+            width = legend_w + 2 * MARGIN + 0.05
+        elif caption_w > avail and chars > 20:
+            chars = max(20, int(chars * avail / caption_w) - 1)
+        else:
+            return
 
 
 def _circle(center: np.ndarray, radius: float):
