@@ -17,7 +17,7 @@ from qad.models.protocol import make_protocol_inputs
 from qad.export.onnx import SIDECAR, OnnxNavigator, export_onnx, quantize_int8
 from qad.models import Navigator, NavOutputs, get_config
 from qad.models import config as config_module
-from qad.train.rollout import rollout
+from qad.agent.rollout import rollout
 from qad.train.trainer import evaluate_split
 
 TOL = 1e-4

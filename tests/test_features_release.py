@@ -217,7 +217,7 @@ def test_bboxes_json_reads_as_the_per_viewpoint_files(tiny_root, tmp_path):
 
 
 def test_soon_bboxes_attribute_gives_soons_box_feature(tmp_path, capsys):
-    from qad.models.map import _object_tokens
+    from qad.agent.map import _object_tokens
 
     path = tmp_path / "filtered_butd_bboxes.hdf5"
     feats = np.random.default_rng(1).standard_normal((2, 2048)).astype(np.float32)

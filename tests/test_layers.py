@@ -88,3 +88,10 @@ def test_no_import_circle():
         if node not in state:
             visit(node, [])
     assert circles == []
+
+
+def test_models_are_tensors_in_tensors_out():
+    """The network reads tensors: the environment and the scan graphs are the agent's (``qad.agent``)."""
+    world = sorted(f"{m} -> {d}" for m, deps in graph().items() if m.startswith("qad.models")
+                   for d in deps if d.startswith(("qad.env", "qad.data.graph")))
+    assert world == []

@@ -12,7 +12,7 @@ def _greedy_scores(run, root, max_steps: int) -> dict:
     """SR and SPL (%) of a run's best weights on val_unseen, rolled out and scored here, not by the pipeline."""
     from qad.env import NavEnv
     from qad.eval.metrics import score_episode
-    from qad.train.rollout import rollout
+    from qad.agent.rollout import rollout
     from qad.train.runs import load_run_model
     from qad.train.trainer import load_data
 

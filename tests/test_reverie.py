@@ -8,7 +8,8 @@ import torch
 
 from qad.env import NavEnv
 from qad.models import Navigator, get_config
-from qad.train.rollout import IGNORE, grounding_loss, rollout
+from qad.agent.rollout import IGNORE, rollout
+from qad.train.losses import grounding_loss
 from qad.train.trainer import evaluate_split, load_data
 from test_train import TINY_MODEL
 

@@ -16,7 +16,8 @@ from qad.errors import ConfigError
 from qad.models import Navigator, get_config
 from qad.train.config import TrainConfig
 from qad.train.pretrain import PrefixStates, mask_tokens
-from qad.train.rollout import encode_instructions, imitation_loss, progress_labels, rollout
+from qad.agent.rollout import encode_instructions, rollout
+from qad.train.losses import imitation_loss, progress_labels
 from qad.train.trainer import Trainer, WarmupLinearDecay, finetune_modes, load_data, seed_everything
 
 TINY_MODEL = dict(hidden_size=32, num_heads=2, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1,
@@ -103,7 +104,7 @@ def test_progress_labels_run_from_zero_at_the_start_to_one_at_the_goal(data):
 
 
 def test_the_progress_monitor_learns_and_joins_the_loss(data, tmp_path):
-    from qad.train.rollout import progress_loss
+    from qad.train.losses import progress_loss
 
     seed_everything(0)
     model = tiny_model(dropout=0.0, feat_dropout=0.0)

@@ -98,7 +98,7 @@ def query_pairs(teacher_run: Path, student_run: Path, data, split: str, n_episod
     """Teacher and student navigable queries at the first step of the student's greedy rollout on the same
     states: ``{"local": (T [K,d], S [K,d]), "global": ...}`` (student queries through its NTD projection)."""
     from .env import NavEnv
-    from .train.rollout import rollout
+    from .agent.rollout import rollout
     from .train.runs import load_run_model
 
     from .train.distill import load_query_projection

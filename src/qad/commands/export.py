@@ -18,7 +18,7 @@ def register(subparsers) -> None:
         "dynamic batch, word, view and node axes: text.onnx (encode_text, once per episode), panorama.onnx "
         "(encode_panorama) and navigate.onnx (navigate; the map update between the two runs on the agent "
         "side), and onnx_export.json (config, input/output names, opset). Load it with "
-        "qad.export.onnx.OnnxNavigator(OUT), which qad.train.rollout drives like a Navigator.")
+        "qad.export.onnx.OnnxNavigator(OUT), which qad.agent.rollout drives like a Navigator.")
     p.add_argument("--run", required=True, metavar="RUN_DIR",
                    help="run folder (best/ or last/ with model.safetensors) or a checkpoint folder")
     p.add_argument("--out", required=True, metavar="DIR",

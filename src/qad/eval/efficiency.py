@@ -25,7 +25,7 @@ import torch
 
 from ..errors import ConfigError
 from ..models.protocol import PANO_VIEWS, ProtocolInputs, make_protocol_inputs
-from ..models.qad import Navigator
+from ..models.navigator import Navigator
 
 class DecisionStep(torch.nn.Module):
     """Panorama encoding + ``navigate`` as one module over the protocol tensors (for thop/timing)."""

@@ -39,7 +39,7 @@ from torch import nn
 from ..errors import ConfigError, DataError
 from ..models.config import NavigatorConfig
 from ..models.protocol import make_protocol_inputs
-from ..models.qad import Navigator, NavInputs, NavOutputs
+from ..models.navigator import Navigator, NavInputs, NavOutputs
 from ..paths import atomic_write_text
 
 SIDECAR = "onnx_export.json"

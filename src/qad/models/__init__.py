@@ -2,6 +2,6 @@
 
 from .config import NavigatorConfig, get_config, list_presets
 from .layers import MASK_VALUE
-from .qad import Navigator, NavInputs, NavOutputs
+from .navigator import Navigator, NavInputs, NavOutputs
 
 __all__ = ["MASK_VALUE", "NavInputs", "NavOutputs", "Navigator", "NavigatorConfig", "get_config", "list_presets"]

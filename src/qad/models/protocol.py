@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 
 from .encoders import LOC_DIM
-from .qad import GLOBAL_POS_DIM, LOCAL_POS_DIM, NavInputs
+from .navigator import GLOBAL_POS_DIM, LOCAL_POS_DIM, NavInputs
 
 PANO_VIEWS = 36
 

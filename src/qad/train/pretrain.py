@@ -20,8 +20,8 @@ import torch.nn.functional as F
 
 from ..data.annotations import Episode
 from ..env.env import NavEnv
-from ..models.map import TopoMap, pano_batch
-from .rollout import IGNORE, encode_instructions, nav_inputs
+from ..agent.map import TopoMap, pano_batch
+from ..agent.rollout import IGNORE, encode_instructions, nav_inputs
 
 
 class MLMHead(nn.Module):

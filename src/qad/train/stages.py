@@ -14,7 +14,7 @@ import torch
 from ..env.env import NavEnv
 from .distill import QueryProjection, distillation_terms, magic_terms
 from .pretrain import PrefixStates, Pretrainer, build_heads
-from .rollout import encode_instructions
+from ..agent.rollout import encode_instructions
 from .trainer import finetune_rollouts, own_loss
 
 

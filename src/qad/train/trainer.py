@@ -38,7 +38,8 @@ from ..errors import ConfigError, DataError, RunFault
 from .checkpoint import load_checkpoint, recover_checkpoints, save_checkpoint
 from .config import TrainConfig, check_val_subset
 from .distributed import average_gradients, barrier, gather_lists, init_from_env, shard
-from .rollout import ProgressMonitor, encode_instructions, grounding_loss, imitation_loss, progress_loss, rollout
+from ..agent.rollout import encode_instructions, rollout
+from .losses import ProgressMonitor, grounding_loss, imitation_loss, progress_loss
 from .tasks import get_task
 
 
