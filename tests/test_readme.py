@@ -32,7 +32,7 @@ def shrink(argv: list[str], root: Path, instr_id: str) -> list[str]:
     """Point a README command at the tiny root and give it a tiny budget."""
     out, i = [], 0
     while i < len(argv):
-        arg = {"../shared/data": str(root), "4332_0": instr_id}.get(argv[i], argv[i])
+        arg = {"../shared/data": str(root), "data/world-full": "data/world-small", "4332_0": instr_id}.get(argv[i], argv[i])
         i += 1
         if arg in TINY_BUDGET:                      # replace the flag's values by the tiny budget
             out += [arg, TINY_BUDGET[arg]]
@@ -71,8 +71,8 @@ def _episodes(root, dataset: str, split: str):
     return graphs, load_episodes(root, dataset, split, graphs)
 
 
-def _scores(root, dataset: str, split: str, preds: Path) -> dict:
-    """The summary of a predictions file, scored here episode by episode (rates in %)."""
+def _scores(root, dataset: str, split: str, preds: Path, protocol: str = "official") -> dict:
+    """The summary of a predictions file, scored here episode by episode under ``protocol`` (rates in %)."""
     from qad.eval.metrics import score_episode
 
     graphs, episodes = _episodes(root, dataset, split)
@@ -83,7 +83,7 @@ def _scores(root, dataset: str, split: str, preds: Path) -> dict:
         walk = [t[0] for t in records[ep.instr_id]["trajectory"]]
         graph = graphs[ep.scan]
         assert walk[0] == ep.start and all(a == b or graph.is_edge(a, b) for a, b in zip(walk, walk[1:]))
-        rows.append(score_episode(graph, ep, walk, pred_objid=records[ep.instr_id].get("pred_objid")))
+        rows.append(score_episode(graph, ep, walk, pred_objid=records[ep.instr_id].get("pred_objid"), protocol=protocol))
     return {k: 100.0 * sum(r[k] for r in rows) / len(rows) for k in rows[0] if k in ("sr", "spl", "osr", "rgs")} | {
         "ne": sum(r["ne"] for r in rows) / len(rows), "num_episodes": len(rows)}
 
@@ -154,9 +154,9 @@ def check_output(args: list[str], text: str, root: Path, datasets: dict) -> None
         assert all(("pred_objid" in r) == (ds == "reverie") for r in json.loads(out.read_text()))
         datasets[str(out)] = ds
     elif name == "evaluate":
-        preds = Path(_opt(args, "--preds"))
-        mine = _scores(root, dataset, split, preds)
-        assert f"{dataset} {split}: {mine['num_episodes']} episodes" in text
+        preds, protocol = Path(_opt(args, "--preds")), _opt(args, "--protocol", "official")
+        mine = _scores(root, dataset, split, preds, protocol)
+        assert f"{dataset} {split}: {mine['num_episodes']} episodes, {protocol} protocol" in text
         printed = _printed_table(text)
         for key in ("SR", "SPL", "OSR", "NE") + (("RGS",) if dataset == "reverie" else ()):
             assert printed[key] == pytest.approx(mine[key.lower()], abs=0.006), key
@@ -164,7 +164,7 @@ def check_output(args: list[str], text: str, root: Path, datasets: dict) -> None
             summary = json.loads(out.read_text())["summary"]
             assert summary["sr"] == pytest.approx(mine["sr"]) and summary["spl"] == pytest.approx(mine["spl"])
         if "--against" in args:   # SR of both files and their difference
-            other = _scores(root, dataset, split, Path(_opt(args, "--against")))
+            other = _scores(root, dataset, split, Path(_opt(args, "--against")), protocol)
             row = next(line.split() for line in text.splitlines() if line.split()[:1] == ["SR"])
             assert [float(v) for v in row[1:4]] == pytest.approx(
                 [mine["sr"], other["sr"], mine["sr"] - other["sr"]], abs=0.006), row
