@@ -25,6 +25,18 @@ def register(subparsers) -> None:
     t.add_argument("--out", required=True, metavar="FILE", help="picture to write")
     t.set_defaults(func=trajectory_handler)
 
+    e = sub.add_parser("episode", help="an HTML page stepping through one episode's decisions",
+                       description="Run a model greedily on one episode and write a self-contained HTML viewer: "
+                                   "a step slider over its decisions with the map, the candidates' fused/local/"
+                                   "global scores, the instruction's attention and (with --student) the "
+                                   "teacher/student query-slot similarity.")
+    add_data_args(e)
+    e.add_argument("--run", required=True, metavar="RUN", help="run (or checkpoint) folder of the model that drives")
+    e.add_argument("--student", default=None, metavar="RUN2", help="a second model scored on the same states")
+    e.add_argument("--instr-id", required=True, metavar="ID", help="the episode, e.g. 4332_0")
+    e.add_argument("--out", required=True, metavar="FILE", help="HTML page to write (.html)")
+    e.set_defaults(func=episode_handler)
+
     c = sub.add_parser("curves", help="training curves from a JSONL log (one dict with 'iter' per line)")
     c.add_argument("--log", required=True, metavar="FILE", help="the JSONL log")
     c.add_argument("--keys", nargs="+", default=None, metavar="KEY", help="only these metrics")
@@ -75,6 +87,21 @@ def trajectory_handler(args) -> int:
                           all_floors=args.all_floors,
                           success_radius=None if episode.dataset in GOAL_SET_DATASETS else SUCCESS_DISTANCE)
     print(f"wrote {out}")
+    return 0
+
+
+def episode_handler(args) -> int:
+    from ..train.rundir import check_out_file
+    from ..viz.episode import episode_record_from_runs, write_episode_html
+
+    if Path(args.out).suffix.lower() not in (".html", ".htm"):
+        raise ConfigError(f"--out {args.out}: the episode viewer is an HTML page; name a .html file")
+    check_out_file(args.out)
+    root = resolve_data_root(args.data_root)
+    record = episode_record_from_runs(args.run, root, args.split, args.instr_id, student_run=args.student,
+                                      dataset=args.dataset)
+    out = write_episode_html(record, args.out)
+    print(f"wrote {out} ({len(record['steps'])} decisions)")
     return 0
 
 
