@@ -11,11 +11,16 @@ import torch
 
 from qad.models import Navigator
 from qad.train.config import TrainConfig
-try:   # train/rollout.py is moving to qad.agent
-    from qad.agent.rollout import imitation_loss, rollout
-except ImportError:
+try:   # the rollout in qad.agent, its losses in train/losses.py (after the train/ split)
+    from qad.agent.rollout import rollout
+    from qad.train.losses import imitation_loss
+except ImportError:   # before it
     from qad.train.rollout import imitation_loss, rollout
-from qad.train.trainer import Trainer, load_data
+from qad.train.trainer import Trainer
+try:   # train/data.py after the train/ split, trainer.py before it
+    from qad.train.data import load_data
+except ImportError:
+    from qad.train.trainer import load_data
 
 
 def main(argv=None):

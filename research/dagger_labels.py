@@ -12,11 +12,14 @@ import torch
 from qad.env import NavEnv
 from qad.env.expert import ExpertPolicy
 from qad.models import Navigator
-try:   # train/rollout.py is moving to qad.agent
+try:   # qad.agent after the train/ split, train/rollout.py before it
     from qad.agent.rollout import IGNORE, rollout
 except ImportError:
     from qad.train.rollout import IGNORE, rollout
-from qad.train.trainer import load_data
+try:   # train/data.py after the train/ split, trainer.py before it
+    from qad.train.data import load_data
+except ImportError:
+    from qad.train.trainer import load_data
 
 
 def main(argv=None):

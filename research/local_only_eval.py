@@ -14,11 +14,18 @@ import json
 import torch
 
 from qad.models import Navigator
-try:   # train/rollout.py is moving to qad.agent
+try:   # qad.agent after the train/ split, train/rollout.py before it
     from qad.agent import rollout as rollout_module
 except ImportError:
     from qad.train import rollout as rollout_module
-from qad.train.trainer import evaluate_split, load_data
+try:   # train/data.py after the train/ split, trainer.py before it
+    from qad.train.data import load_data
+except ImportError:
+    from qad.train.trainer import load_data
+try:   # eval/rollouts.py after the train/ split, trainer.py before it
+    from qad.eval.rollouts import evaluate_split
+except ImportError:
+    from qad.train.trainer import evaluate_split
 
 
 def main(argv=None):

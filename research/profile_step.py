@@ -15,7 +15,11 @@ from torch.profiler import ProfilerActivity, profile
 from qad.data.text import load_text_encoder
 from qad.models import Navigator, get_config
 from qad.train.config import TrainConfig
-from qad.train.trainer import Trainer, load_data
+from qad.train.trainer import Trainer
+try:   # train/data.py after the train/ split, trainer.py before it
+    from qad.train.data import load_data
+except ImportError:
+    from qad.train.trainer import load_data
 
 
 def main(argv=None):
