@@ -204,6 +204,8 @@ def run_demo(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: in
         sections.append(Section("Query alignment", "Cosine similarity of the teacher's and the student's navigable "
                                 "queries at the first step (diagonal = same slot), and their PCA.",
                                 images=[pictures["query_similarity"], pictures["query_pca"]]))
+    from .viz.episode import episode_pages   # the shown episode, step by step (episodes/<id>.html)
+    sections.append(episode_pages(out, teacher, data, "val_unseen", [ep], student_run=student / "best"))
     md, html = write_report(out, "qad demo", sections)
     log(f"[demo] done in {time.time() - t0:.0f} s: {md} and {html}")
     return out
