@@ -67,6 +67,13 @@ class NavigatorConfig:
     use_iqa: bool = True              # False: no aligner; the policy head reads [queries; instruction]
     state_scoring: bool = True        # qad/shared: policy head adds bilinear token-vs-pooled-F* scores
     state_pooling: str = "mean"       # state scores against the mean of F* ("mean") or each slot ("slots")
+    # Additions to the paper, each on by default and off by name (``PAPER_SWITCHES`` turns them all off):
+    slot_dist_bias: bool = True       # NQG: per-slot graph-distance bias a_k * dist(current, j) on global keys
+    nqg_attn_residual: bool = True    # NQG: Q + CoAttn(Q, v, v); False: eq. 1 as written, Q~ = CoAttn(Q, v, v)
+    iqa_self_residual: bool = True    # IQA: Q + MHSA(Q); False: eq. 3 as written, Q^ = MHSA(Q)
+    query_norm: bool = True           # a final LayerNorm on the NQG's queries (the distilled ones); False: as emitted
+    state_norm: bool = True           # a final LayerNorm on the IQA's F*; False: F* as eq. 5 writes it
+    obj_text_match: bool = True       # goal tasks: object tokens also scored by a bilinear instruction match
     img_feat_dim: int = 768
     obj_feat_dim: int = 0             # 0: object tokens share the view projection (same width)
     max_steps: int = 100              # size of the step-id embedding table
@@ -121,6 +128,10 @@ class NavigatorConfig:
         return cls.from_dict(read_json(path, missing="config file not found"), source=str(path))
 
 
+# The paper's formulas as written and none of the additions (docs/design.md "Paper mode").
+PAPER_SWITCHES = dict(state_scoring=False, slot_dist_bias=False, nqg_attn_residual=False, iqa_self_residual=False,
+                      query_norm=False, state_norm=False, obj_text_match=False)
+
 _TEACHER = dict(hidden_size=768, num_heads=12, text_layers=6, pano_layers=2, nqg_layers=4, iqa_layers=3,
                 num_local_queries=32, num_global_queries=32)
 _STUDENT = dict(_TEACHER, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1)
@@ -137,6 +148,12 @@ PRESETS: dict[str, dict] = {
     "dense-small": dict(interaction="dense", hidden_size=384, num_heads=6, text_layers=6, pano_layers=2,
                         cross_layers=2),
     "shared-small": dict(_TEACHER, **_SMALL, interaction="shared", nqg_layers=2, iqa_layers=2),
+    # paper mode: the formulas as written (PAPER_SWITCHES); teacher-paper at the paper's stated sizes,
+    # student-paper the paper's depths at the width nearest its 9.56 M / 1.92 GFLOPs (docs/results-efficiency.md)
+    "teacher-paper": dict(_TEACHER, **PAPER_SWITCHES),
+    "student-paper": dict(_STUDENT, **PAPER_SWITCHES, hidden_size=256, num_heads=4),
+    "teacher-paper-small": dict(_TEACHER, **_SMALL, nqg_layers=2, iqa_layers=2, **PAPER_SWITCHES),
+    "student-paper-small": {**_STUDENT, **_SMALL, "hidden_size": 128, "num_heads": 4, **PAPER_SWITCHES},
 }
 
 
@@ -144,8 +161,10 @@ def list_presets() -> list[str]:
     return list(PRESETS)
 
 
-def get_config(name: str, **overrides) -> NavigatorConfig:
-    """A fresh config of preset ``name`` with ``overrides`` applied (unknown keys are an error)."""
+def get_config(name: str, paper: bool = False, **overrides) -> NavigatorConfig:
+    """A fresh config of preset ``name`` with ``overrides`` applied (unknown keys are an error);
+    ``paper=True`` also applies ``PAPER_SWITCHES`` (before ``overrides``)."""
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}: choose from {', '.join(PRESETS)}")
-    return NavigatorConfig().replace(source=f"preset {name}", **{**PRESETS[name], **overrides})
+    switches = PAPER_SWITCHES if paper else {}
+    return NavigatorConfig().replace(source=f"preset {name}", **{**PRESETS[name], **switches, **overrides})

@@ -92,11 +92,14 @@ class Block(nn.Module):
 
     ``forward(x [B,Lq,d], ctx_bias, ctx [B,Lk,d], self_bias) -> (x, probs)`` where ``probs`` is the
     cross-attention map (or the self-attention map of a block without cross-attention).
+    ``attn_residual=False``: the attention's output replaces ``x`` instead of being added to it
+    (``x = Attn(LN(x))``, the paper's eq. 1 and eq. 3); the FFN keeps its residual.
     """
 
     def __init__(self, d: int, heads: int, dropout: float, cross: bool = False, self_attn: bool = False,
-                 ffn: bool = True, ffn_mult: int = 4):
+                 ffn: bool = True, ffn_mult: int = 4, attn_residual: bool = True):
         super().__init__()
+        self.attn_residual = attn_residual
         self.cross = MultiHeadAttention(d, heads, dropout) if cross else None
         self.cross_norm = nn.LayerNorm(d) if cross else None
         self.attn = MultiHeadAttention(d, heads, dropout) if self_attn else None
@@ -109,11 +112,11 @@ class Block(nn.Module):
         probs = None
         if self.cross is not None:
             update, probs = self.cross(self.cross_norm(x), ctx, ctx_bias)
-            x = x + self.dropout(update)
+            x = x + self.dropout(update) if self.attn_residual else self.dropout(update)
         if self.attn is not None:
             h = self.attn_norm(x)
             update, self_probs = self.attn(h, h, self_bias)
-            x = x + self.dropout(update)
+            x = x + self.dropout(update) if self.attn_residual else self.dropout(update)
             probs = self_probs if probs is None else probs
         if self.ffn is not None:
             x = x + self.ffn(self.ffn_norm(x))

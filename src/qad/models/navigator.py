@@ -105,6 +105,8 @@ class Navigator(nn.Module):
         def block(**kind):
             return Block(d, cfg.num_heads, cfg.dropout, ffn_mult=cfg.ffn_mult, **kind)
 
+        norm = (lambda: nn.LayerNorm(d)) if cfg.query_norm else nn.Identity   # the distilled queries' last LN
+
         self.text = TextEncoder(cfg)
         self.pano = PanoramaEncoder(cfg)
 
@@ -127,20 +129,26 @@ class Navigator(nn.Module):
             if cfg.use_nqg and cfg.interaction == "qad":
                 self.local_queries = nn.Parameter(torch.zeros(k_l, d))
                 self.global_queries = nn.Parameter(torch.zeros(k_g, d))
-                self.nqg_local = nn.ModuleList(block(cross=True) for _ in range(cfg.nqg_layers))
-                self.nqg_global = nn.ModuleList(block(cross=True) for _ in range(cfg.nqg_layers))
-                self.nqg_local_norm = nn.LayerNorm(d)
-                self.nqg_global_norm = nn.LayerNorm(d)
-                self.slot_dist_scale = nn.Parameter(torch.zeros(k_g))  # per-slot a_k in a_k * dist(cur, j)
+                self.nqg_local = nn.ModuleList(block(cross=True, attn_residual=cfg.nqg_attn_residual)
+                                               for _ in range(cfg.nqg_layers))
+                self.nqg_global = nn.ModuleList(block(cross=True, attn_residual=cfg.nqg_attn_residual)
+                                                for _ in range(cfg.nqg_layers))
+                self.nqg_local_norm = norm()
+                self.nqg_global_norm = norm()
+                if cfg.slot_dist_bias:
+                    self.slot_dist_scale = nn.Parameter(torch.zeros(k_g))  # per-slot a_k in a_k * dist(cur, j)
             elif cfg.use_nqg:
                 self.queries = nn.Parameter(torch.zeros(k_l + k_g, d))
-                self.nqg_shared = nn.ModuleList(block(cross=True) for _ in range(cfg.nqg_layers))
-                self.nqg_shared_norm = nn.LayerNorm(d)
-                self.slot_dist_scale = nn.Parameter(torch.zeros(k_l + k_g))
+                self.nqg_shared = nn.ModuleList(block(cross=True, attn_residual=cfg.nqg_attn_residual)
+                                                for _ in range(cfg.nqg_layers))
+                self.nqg_shared_norm = norm()
+                if cfg.slot_dist_bias:
+                    self.slot_dist_scale = nn.Parameter(torch.zeros(k_l + k_g))
             if cfg.use_iqa:
-                self.iqa_self = nn.ModuleList(block(self_attn=True) for _ in range(cfg.iqa_layers))
+                self.iqa_self = nn.ModuleList(block(self_attn=True, attn_residual=cfg.iqa_self_residual)
+                                              for _ in range(cfg.iqa_layers))
                 self.iqa_text = nn.ModuleList(block(cross=True) for _ in range(cfg.iqa_layers))
-                self.iqa_norm = nn.LayerNorm(d)
+                self.iqa_norm = nn.LayerNorm(d) if cfg.state_norm else nn.Identity()
             self.head_local_attn = block(cross=True, ffn=False)
             self.head_global_attn = block(cross=True, ffn=False)
             if cfg.state_scoring:
@@ -152,7 +160,7 @@ class Navigator(nn.Module):
         self.gate = ClsHead(d, 2 * d)
         self.obj_head = ClsHead(d)
         # goal-oriented data: object tokens also match the instruction's tokens directly
-        self.obj_text = nn.Linear(d, d) if cfg.obj_feat_dim else None
+        self.obj_text = nn.Linear(d, d) if cfg.obj_feat_dim and cfg.obj_text_match else None
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -260,15 +268,18 @@ class Navigator(nn.Module):
                 q_local, probs = layer(q_local, local_bias, local)
                 self._record(attn, "nqg_local", probs)
             q_global = self.global_queries.expand(batch, -1, -1)
-            global_bias = key_bias(global_mask) + self.slot_dist_scale[None, None, :, None] * cur_dist
+            global_bias = key_bias(global_mask)
+            if cfg.slot_dist_bias:
+                global_bias = global_bias + self.slot_dist_scale[None, None, :, None] * cur_dist
             for layer in self.nqg_global:
                 q_global, probs = layer(q_global, global_bias, glob)
                 self._record(attn, "nqg_global", probs)
             return self.nqg_local_norm(q_local), self.nqg_global_norm(q_global)
         tokens = torch.cat([local, glob], dim=1)
         no_dist = cur_dist.new_zeros(batch, 1, 1, local.shape[1])
-        bias = key_bias(torch.cat([local_mask, global_mask], dim=1)) \
-            + self.slot_dist_scale[None, None, :, None] * torch.cat([no_dist, cur_dist], dim=-1)
+        bias = key_bias(torch.cat([local_mask, global_mask], dim=1))
+        if cfg.slot_dist_bias:
+            bias = bias + self.slot_dist_scale[None, None, :, None] * torch.cat([no_dist, cur_dist], dim=-1)
         queries = self.queries.expand(batch, -1, -1)
         for layer in self.nqg_shared:
             queries, probs = layer(queries, bias, tokens)
@@ -277,8 +288,9 @@ class Navigator(nn.Module):
         return queries[:, : cfg.num_local_queries], queries[:, cfg.num_local_queries:]
 
     def _align(self, slots, slot_mask, x, attn):
-        """IQA as the paper writes it: (self-attention + FFN, then instruction cross-attention + FFN) x N
-        -> F* ``[B,K,d]``."""
+        """IQA: (self-attention + FFN, then instruction cross-attention + FFN) x N -> F* ``[B,K,d]``; the
+        self-attention without its residual (eq. 3) where ``iqa_self_residual`` is off, a last LayerNorm
+        where ``state_norm`` is on."""
         slot_bias, txt_bias = key_bias(slot_mask), key_bias(x.txt_mask)
         for self_layer, text_layer in zip(self.iqa_self, self.iqa_text):
             slots, _ = self_layer(slots, self_bias=slot_bias)
