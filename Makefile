@@ -4,7 +4,7 @@ PYTHON ?= python3
 BIN := $(VENV)/bin
 export PIP_NO_CACHE_DIR := 1
 
-.PHONY: setup demo test clean
+.PHONY: setup demo test browser clean
 
 setup: $(VENV)/.installed
 
@@ -18,8 +18,17 @@ $(VENV)/.installed: pyproject.toml
 demo: setup
 	$(BIN)/qad demo
 
+# headless Chromium for the browser checks of tests/test_viewer.py: Debian's chromium, installed through
+# apt-get when no chromium/chromium-browser is on PATH (as root, or with sudo); machines without apt-get skip it
+browser:
+	@if command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1; then :; \
+	elif command -v apt-get >/dev/null 2>&1; then \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -q && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q chromium; \
+	else echo "make browser: no apt-get here; install Chromium yourself (the browser tests skip without it)"; fi
+
 # one worker per core, one thread each (threads on top of workers would oversubscribe the cores)
-test: setup
+test: setup $(if $(shell command -v apt-get),browser)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n auto --dist worksteal
 
 clean:

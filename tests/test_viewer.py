@@ -21,7 +21,7 @@ try:
 except ImportError:   # before train/trainer.py was split
     from qad.train.trainer import load_data
 from qad.viz import Section, write_report
-from qad.viz.episode import episode_html, episode_record, write_episode_html
+from qad.viz.episode import episode_html, episode_pages, episode_record, write_episode_html
 
 TINY_MODEL = dict(hidden_size=32, num_heads=2, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1,
                   num_local_queries=4, num_global_queries=4, text_init=False)
@@ -248,3 +248,18 @@ def test_demo_style_report_in_the_browser(record, tmp_path):
     linked = (tmp_path / "episodes" / "4_0.html").as_uri()
     dom, console = browse(linked, "--dump-dom")
     assert console == [] and 'data-rendered="1"' in dom
+
+
+def test_episode_pages_for_the_demo_report(data, tmp_path):
+    """What the demo's report step calls: one page per shown episode, and the section that links them."""
+    from qad.viz.report import markdown_to_html
+
+    tiny(0, cls=Navigator).save_pretrained(tmp_path / "teacher" / "best")
+    tiny(1, cls=Navigator).save_pretrained(tmp_path / "student" / "best")
+    eps = data.splits["val_seen"][:2]
+    section = episode_pages(tmp_path, tmp_path / "teacher", data, "val_seen", eps, student_run=tmp_path / "student" / "best")
+    for ep in eps:
+        page = tmp_path / "episodes" / f"{ep.instr_id}.html"
+        assert page.is_file() and f'href="episodes/{ep.instr_id}.html"' in markdown_to_html(section.text)
+        rec = json.loads(re.search(r'id="qad-record">(.*?)</script>', page.read_text(), re.S)[1])
+        assert rec["instr_id"] == ep.instr_id and rec["models"] == ["teacher", "student"]
