@@ -11,7 +11,8 @@ from qad.models import Navigator, get_config
 from qad.train.config import TrainConfig
 from qad.train.distill import QueryProjection, ntd_loss, ntd_weights, policy_kl
 from qad.train.stages import distill_step_factory, freeze, projection_for
-from qad.train.trainer import Trainer, load_data, seed_everything
+from qad.train.data import load_data
+from qad.train.trainer import Trainer, seed_everything
 from test_train import TINY_MODEL
 
 

@@ -18,7 +18,7 @@ from qad.export.onnx import SIDECAR, OnnxNavigator, export_onnx, quantize_int8
 from qad.models import Navigator, NavOutputs, get_config
 from qad.models import config as config_module
 from qad.agent.rollout import rollout
-from qad.train.trainer import evaluate_split
+from qad.eval.rollouts import evaluate_split
 
 TOL = 1e-4
 
@@ -230,7 +230,7 @@ def test_bench_cpu_clock_needs_one_thread(capsys):
 
 
 def test_predict_with_an_onnx_export_writes_the_pytorch_agents_predictions(tiny_root, tmp_path, capsys):
-    from qad.train.trainer import load_data
+    from qad.train.data import load_data
 
     data = load_data(tiny_root, "r2r", ["val_unseen"])
     env = NavEnv(data.graphs, data.features, max_steps=15)

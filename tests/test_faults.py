@@ -29,7 +29,8 @@ from qad.train import checkpoint
 from qad.train.checkpoint import load_checkpoint, recover_checkpoints, save_checkpoint
 from qad.train.config import TrainConfig
 from qad.train.rundir import RunLock
-from qad.train.trainer import Trainer, load_data, seed_everything
+from qad.train.data import load_data
+from qad.train.trainer import Trainer, seed_everything
 
 TINY = dict(hidden_size=32, num_heads=2, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1,
             num_local_queries=4, num_global_queries=4, text_init=False)
@@ -488,9 +489,9 @@ def test_an_unwritable_or_file_out_fails_first_in_one_line(tiny_root, tmp_path, 
     assert afile.read_text() == "x" and sorted(p.name for p in tmp_path.iterdir() if p.name != "qad_cache") \
         == [n for n in listing if n != "qad_cache"]                  # nothing was created
     # predict: a directory or an unwritable --out is refused before any rollout (and leaves no temp file)
-    import qad.train.trainer as trainer_module
+    import qad.eval.rollouts as rollouts_module
 
-    monkeypatch.setattr(trainer_module, "evaluate_split", lambda *a, **k: pytest.fail("rolled out"))
+    monkeypatch.setattr(rollouts_module, "evaluate_split", lambda *a, **k: pytest.fail("rolled out"))
     (tmp_path / "adir").mkdir()
     for out in (tmp_path / "adir", afile / "preds.json"):
         assert main(["predict", "--run", str(tmp_path / "no-run"), "--data-root", str(tiny_root),

@@ -84,7 +84,7 @@ def test_duet_file_trains_predicts_and_evaluates_from_the_cli(tiny_root, tmp_pat
     assert main(["train", "--out", str(run), "--resume", "--no-progress"]) == 0
 
     # the store holds the file's values (float16 on disk, float32 in memory)
-    from qad.train.trainer import load_data
+    from qad.train.data import load_data
 
     data = load_data(root, "r2r", ["val_unseen"], view_features=views, img_feat_dim=768)
     got = data.features.get("scanB", "b1")
@@ -100,7 +100,7 @@ def test_1768_wide_duet_file_is_sliced_with_a_note(tiny_root, tmp_path, tiny_con
     notes = [line for line in err.splitlines() if DUET_NOTE in line]
     assert len(notes) == 1 and str(views) in notes[0]
 
-    from qad.train.trainer import load_data
+    from qad.train.data import load_data
 
     data = load_data(tiny_root, "r2r", ["val_seen"], view_features=views, img_feat_dim=768)
     assert data.features.dim == 768 and data.features.width == 1768
@@ -255,7 +255,8 @@ def test_soon_bboxes_attribute_gives_soons_box_feature(tmp_path, capsys):
 
 def test_train_splits_add_the_episodes_of_named_splits_and_files(tiny_root, tmp_path, tiny_config):
     from qad.train.config import TrainConfig
-    from qad.train.trainer import Trainer, load_data
+    from qad.train.data import load_data
+    from qad.train.trainer import Trainer
     from test_train import tiny_model
 
     aug = {"distance": 3.0, "scan": "scanA", "path_id": 100, "path": ["a2", "a3"], "heading": 0.3,

@@ -10,7 +10,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 
 # Low to high: a module may import its own layer's modules and those of lower layers only.
 LAYERS = [
-    ["qad.errors"], ["qad.paths"], ["qad.schema"],
+    ["qad.errors"], ["qad.paths"], ["qad.schema"], ["qad.distributed"],
     ["qad.data"], ["qad.env"], ["qad.models"], ["qad.export"], ["qad.agent"], ["qad.eval"], ["qad.train"],
     ["qad.viz"], ["qad.pipeline"], ["qad.demo"], ["qad.commands"], ["qad.cli"], ["qad.__main__"],
 ]

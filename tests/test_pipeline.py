@@ -14,7 +14,7 @@ def _greedy_scores(run, root, max_steps: int) -> dict:
     from qad.eval.metrics import score_episode
     from qad.agent.rollout import rollout
     from qad.train.runs import load_run_model
-    from qad.train.trainer import load_data
+    from qad.train.data import load_data
 
     data = load_data(root, "r2r", ["val_unseen"])
     episodes = data.splits["val_unseen"]

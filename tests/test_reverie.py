@@ -10,7 +10,8 @@ from qad.env import NavEnv
 from qad.models import Navigator, get_config
 from qad.agent.rollout import IGNORE, rollout
 from qad.train.losses import grounding_loss
-from qad.train.trainer import evaluate_split, load_data
+from qad.eval.rollouts import evaluate_split
+from qad.train.data import load_data
 from test_train import TINY_MODEL
 
 

@@ -11,14 +11,16 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from qad.agent.rollout import encode_instructions, rollout
 from qad.env import NavEnv
 from qad.errors import ConfigError
 from qad.models import Navigator, get_config
 from qad.train.config import TrainConfig
+from qad.train.data import load_data
+from qad.train.losses import finetune_modes, imitation_loss, progress_labels
+from qad.train.optim import WarmupLinearDecay
 from qad.train.pretrain import PrefixStates, mask_tokens
-from qad.agent.rollout import encode_instructions, rollout
-from qad.train.losses import imitation_loss, progress_labels
-from qad.train.trainer import Trainer, WarmupLinearDecay, finetune_modes, load_data, seed_everything
+from qad.train.trainer import Trainer, seed_everything
 
 TINY_MODEL = dict(hidden_size=32, num_heads=2, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1,
                   num_local_queries=4, num_global_queries=4, text_init=False)
@@ -236,7 +238,7 @@ def test_train_config_names_a_recipe_or_a_file_and_keeps_the_task_defaults(tmp_p
 
 
 def test_a_spread_validation_subset_visits_every_house():
-    from qad.train.trainer import validation_episodes
+    from qad.eval.rollouts import validation_episodes
 
     episodes = [(house, k) for house in "abcd" for k in range(30)]          # grouped by house, as the splits are
     assert {h for h, _ in validation_episodes(episodes, 12, "prefix")} == {"a"}   # the first 12: one house

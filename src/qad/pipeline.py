@@ -77,7 +77,7 @@ class Evaluation:
 
 def evaluate_run(run: Path, data, split: str, max_steps: int) -> Evaluation:
     from .train.runs import load_run_model
-    from .train.trainer import evaluate_split
+    from .eval.rollouts import evaluate_split
 
     model = load_run_model(run)
     summary, _, preds = evaluate_split(model, data, split, max_steps=max_steps)
@@ -132,7 +132,7 @@ def run_demo(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: in
     from .data.world import default_world_root
     from .eval.efficiency import benchmark
     from .models import NavigatorConfig
-    from .train.trainer import load_data
+    from .train.data import load_data
     from .viz import Section, write_report
     from .viz.charts import plot_curves, plot_tradeoff
     from .viz.queries import plot_query_pca, plot_query_similarity
@@ -261,7 +261,7 @@ def run_reproduce(data_root, out, budget: str = "small", seeds=(0,), dataset: st
     from .models import NavigatorConfig
     from .train.runs import model_config
     from .train.tasks import get_task
-    from .train.trainer import load_data
+    from .train.data import load_data
 
     if budget not in BUDGETS:
         from .errors import ConfigError

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-from pathlib import Path
 
 from ..data.root import resolve_data_root  # noqa: F401  (the commands' --data-root)
 

@@ -10,22 +10,16 @@ from pathlib import Path
 from ..errors import ConfigError
 from ..schema import (Rule, above, at_least, between, check_dict, check_fields, each, every, keys_in, not_empty,
                       one_of, values)
+from ..eval.rollouts import VAL_SUBSETS
 from .tasks import TASKS
 
 
-VAL_SUBSETS = ("prefix", "spread")
 TRAIN_ALGS = ("dagger", "imitation")
 OPTIMIZERS = ("adamw", "sgd")
 NTD_WEIGHTINGS = ("adaptive", "uniform")
 NTD_BRANCHES = ("local", "global")
 DISTILL_METHODS = ("ntd", "magic")
 PRETRAIN_TASKS = ("mlm", "sap", "og")
-
-
-def check_val_subset(how: str) -> str:
-    if how not in VAL_SUBSETS:
-        raise ConfigError(f"val_subset {how!r}: one of {', '.join(VAL_SUBSETS)}")
-    return how
 
 
 @dataclass
@@ -75,6 +69,7 @@ class TrainConfig:
     ntd_per_dim: bool = True              # divide NTD by the query width d (paper: raw sum; see docs)
     use_ntd: bool = True
     use_kl: bool = True
+    distill_obj_kl: bool = True           # goal tasks: the KL term also matches the object scores (paper: actions only)
     # pretraining
     pretrain_tasks: dict[str, float] = field(default_factory=lambda: {"mlm": 1.0, "sap": 1.0})
     mask_prob: float = 0.15
@@ -175,6 +170,19 @@ TRAIN_PRESETS["cpu-ema"] = {**TRAIN_PRESETS["cpu"], "ema_decay": 0.999}   # plus
 # student-small distilled from it (docs/results.md "Distillation on the built-in world"): twice the learning rate
 TRAIN_PRESETS["cpu-student"] = {"lr": 1e-3, "text_lr_mult": 0.1, "warmup_iters": 10, "train_alg": "imitation",
                                 "amp_cpu": "auto", "val_splits": ["val_unseen"], "log_every": 10}
+
+
+# The paper's recipes ("Implementation Details"): fine-tuning at batch 12 (R2R, REVERIE) or 5 (RxR, SOON), learning
+# rate 2e-5, up to 100k iterations; pretraining on MLM + SAP (+ OG for the goal tasks); NTD unnormalised, alpha 0.5,
+# policy KL over the actions only. Pair them with the teacher-paper / student-paper model presets.
+_PAPER = {"lr": 2e-5, "iters": 100_000, "ntd_per_dim": False, "distill_alpha": 0.5, "distill_obj_kl": False,
+          "ntd_weighting": "adaptive", "distill_method": "ntd"}
+for _name, _batch, _tasks in (("r2r", 12, ("mlm", "sap")), ("reverie", 12, ("mlm", "sap", "og")),
+                              ("rxr", 5, ("mlm", "sap")), ("soon", 5, ("mlm", "sap", "og"))):
+    TRAIN_PRESETS[f"paper-{_name}"] = {**_PAPER, "dataset": _name, "batch_size": _batch,
+                                       "pretrain_tasks": {task: 1.0 for task in _tasks}}
+# the paper's pretraining stage itself (``qad pretrain --train-config paper-pretrain``): batch 48, lr 5e-5, 300k
+TRAIN_PRESETS["paper-pretrain"] = {**_PAPER, "lr": 5e-5, "iters": 300_000, "batch_size": 48}
 
 
 def train_options(spec: str | None) -> dict:

@@ -75,7 +75,7 @@ def train_config_from_args(args, stage: str) -> TrainConfig:
     if getattr(args, "tasks", None):
         base["pretrain_tasks"] = parse_task_mix(args.tasks)
     if getattr(args, "train_splits", None):
-        from .trainer import is_split_file
+        from .data import is_split_file
 
         base["train_splits"] = [str(Path(s).resolve()) if is_split_file(s) else s for s in args.train_splits]
     return TrainConfig.from_dict(base, "command line")
@@ -183,7 +183,8 @@ def _train_from_args(args, stage, step_factory, modules_fn, model) -> dict:
     from ..data.root import resolve_data_root
     from .checkpoint import recover_checkpoints
     from .rundir import launch_rank
-    from .trainer import Trainer, load_data, seed_everything
+    from .data import load_data
+    from .trainer import Trainer, seed_everything
 
     out = Path(args.out)
     for note in recover_checkpoints(out) if launch_rank() == 0 else ():   # what a killed save left behind
@@ -248,7 +249,8 @@ def predict_from_args(args, model=None) -> int:
     """``model``: what drives the agent instead of the run's checkpoint (e.g. an ``OnnxNavigator``)."""
     from ..data.root import resolve_data_root
     from ..eval.evaluator import write_predictions
-    from .trainer import evaluate_split, load_data
+    from ..eval.rollouts import evaluate_split
+    from .data import load_data
 
     from .rundir import check_out_file
 

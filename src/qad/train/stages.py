@@ -15,7 +15,7 @@ from ..env.env import NavEnv
 from .distill import QueryProjection, distillation_terms, magic_terms
 from .pretrain import PrefixStates, Pretrainer, build_heads
 from ..agent.rollout import encode_instructions
-from .trainer import finetune_rollouts, own_loss
+from .losses import finetune_rollouts, own_loss
 
 
 def freeze(model):

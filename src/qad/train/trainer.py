@@ -23,23 +23,23 @@ import math
 import random
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
-from ..data.annotations import Episode, load_episodes
-from ..data.graph import GraphStore
+from ..agent.rollout import encode_instructions
+from ..data.annotations import Episode
+from ..distributed import average_gradients, barrier, init_from_env, shard
 from ..env.env import NavEnv
-from ..env.expert import ExpertPolicy
 from ..errors import ConfigError, DataError, RunFault
+from ..eval.rollouts import evaluate_split
 from .checkpoint import load_checkpoint, recover_checkpoints, save_checkpoint
-from .config import TrainConfig, check_val_subset
-from .distributed import average_gradients, barrier, gather_lists, init_from_env, shard
-from ..agent.rollout import encode_instructions, rollout
-from .losses import ProgressMonitor, grounding_loss, imitation_loss, progress_loss
+from .config import TrainConfig
+from .data import Data
+from .losses import NonFiniteStep, ProgressMonitor, finetune_rollouts, own_loss
+from .optim import WeightAverage, make_optimizer
 from .tasks import get_task
 
 
@@ -88,261 +88,6 @@ def cpu_has_bf16() -> bool:
     except OSError:
         return False
     return any(flag in flags for flag in (" avx512_bf16", " amx_bf16"))
-
-
-class WeightAverage:
-    """Exponential moving average of a model's floating-point weights (FP32 copies, keyed as its state dict).
-
-    Update ``t`` (1-based) uses decay ``min(decay, (1 + t) / (10 + t))``, so early averages are not dominated by
-    the initial weights."""
-
-    def __init__(self, model: torch.nn.Module, decay: float):
-        if not 0.0 < decay < 1.0:
-            raise ConfigError(f"ema_decay must lie in (0, 1), got {decay}")
-        self.decay = decay
-        self.shadow = {k: v.detach().float().clone() for k, v in model.state_dict().items() if v.is_floating_point()}
-        live = model.state_dict(keep_vars=True)   # the model's own tensors: updated in place, also by load_state_dict
-        self._live = [live[k] for k in self.shadow]
-
-    def update(self, step: int) -> None:
-        weight = 1.0 - min(self.decay, (1 + step) / (10 + step))
-        with torch.no_grad():
-            torch._foreach_lerp_(list(self.shadow.values()), [t.detach().float() for t in self._live], weight)
-
-    @contextlib.contextmanager
-    def applied(self, model: torch.nn.Module):
-        """Inside the block the model holds the average; its own weights come back exactly afterwards."""
-        own = {k: v.detach().clone() for k, v in model.state_dict().items() if k in self.shadow}
-        model.load_state_dict(self.shadow, strict=False)
-        try:
-            yield
-        finally:
-            model.load_state_dict(own, strict=False)
-
-
-def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
-    groups: dict[tuple[bool, bool], list] = {}
-    for name, p in model.named_parameters():
-        if p.requires_grad:
-            no_decay = p.ndim < 2 or "norm" in name.lower() or name.endswith(".bias")
-            groups.setdefault((".text.bert." in f".{name}", no_decay), []).append(p)
-    groups = [{"params": params, "weight_decay": 0.0 if no_decay else cfg.weight_decay,
-               "lr": cfg.lr * (cfg.text_lr_mult if text else 1.0)}
-              for (text, no_decay), params in sorted(groups.items())]
-    if cfg.optimizer == "adamw":
-        # one fused kernel over all parameters: ~4x faster updates on CPU than the per-tensor loop
-        opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.98), fused=True)
-    elif cfg.optimizer == "sgd":
-        opt = torch.optim.SGD(groups, lr=cfg.lr, momentum=0.9)
-    else:
-        raise ConfigError(f"unknown optimizer {cfg.optimizer!r} (adamw or sgd)")
-
-    return opt, torch.optim.lr_scheduler.LambdaLR(opt, WarmupLinearDecay(cfg.warmup_iters, cfg.iters))
-
-
-class WarmupLinearDecay:
-    """Learning-rate factor: linear warm-up over ``warmup`` iterations, then linear decay to 0 at ``total``;
-    ``fit(it, total)`` decays from the factor at ``it`` to 0 at a new ``total`` instead (each fit replaces the
-    last from ``it`` on). A callable object, so the scheduler's state_dict keeps the fit."""
-
-    def __init__(self, warmup: int, total: int):
-        self.warmup, self.planned, self.total = warmup, total, total
-        self.fit_at, self.fit_factor = None, None
-
-    @property
-    def fitted(self) -> bool:
-        return self.fit_at is not None
-
-    def __call__(self, it: int) -> float:
-        if self.fitted and it >= self.fit_at:
-            return max(0.0, self.fit_factor * (self.total - it) / max(1, self.total - self.fit_at))
-        if it < self.warmup:
-            return (it + 1) / max(1, self.warmup)
-        return max(0.0, (self.planned - it) / max(1, self.planned - self.warmup))
-
-    def fit(self, it: int, total: int) -> None:
-        self.fit_at, self.fit_factor, self.total = it, self(it), total
-
-
-@dataclass
-class Data:
-    """Everything a run reads: graphs, features, tokenizer, episodes per split."""
-
-    root: Path
-    graphs: GraphStore
-    features: object
-    tokenizer: object
-    splits: dict[str, list[Episode]]
-    objects: object = None
-
-
-def is_split_file(name) -> bool:
-    """Whether a ``splits`` entry names an annotation file (a path) rather than a split of the dataset."""
-    text = str(name)
-    return isinstance(name, Path) or "/" in text or "\\" in text or text.endswith((".json", ".jsonl"))
-
-
-def _episodes_of_file(path: Path, root: Path, dataset: str, graphs: GraphStore) -> list[Episode]:
-    """Episodes of an annotation file of any name in ``dataset``'s release format (e.g. augmentation data)."""
-    from ..data import annotations
-    from ..errors import DataError
-
-    if hasattr(annotations, "load_episode_file"):
-        return annotations.load_episode_file(path, dataset, root, graphs)
-    if dataset in ("rxr", "soon"):
-        parse = annotations.parse_rxr if dataset == "rxr" else annotations.parse_soon
-        episodes = parse(annotations.read_jsonl(path), path)
-    else:
-        from ..paths import read_json
-
-        records = read_json(path)
-        if not isinstance(records, list):
-            raise DataError(path, "expected a list of records")
-        if dataset == "reverie":
-            from ..data.objects import BBoxIndex
-
-            episodes = annotations.parse_reverie(records, path, BBoxIndex(root).object_viewpoints)
-        else:
-            episodes = annotations.parse_r2r(records, path, dataset)
-    return annotations.validate_episodes(episodes, graphs, path)[0]
-
-
-def load_data(root, dataset: str, splits, blind: bool = False, tokenizer_path=None,
-              view_features: str | Path | None = None, object_features: str | Path | None = None,
-              img_feat_dim: int | None = None, obj_feat_dim: int | None = None, progress: bool = True) -> Data:
-    """Graphs, features, tokenizer and the episodes of ``splits`` (split names of the dataset, or paths of
-    annotation files in its release format, keyed as given). Features: ``view_features``/``object_features``
-    where given, else the root's (``qad.data.feature_builder.resolve_features``); ``img_feat_dim`` /
-    ``obj_feat_dim`` (the model's widths; None: the file's) keep a wider file's first columns and refuse
-    a narrower one. Goal-oriented datasets need object features."""
-    from ..data.feature_builder import resolve_features
-    from ..data.features import FeatureStore, ObjectFeatureStore
-    from ..data.text import load_tokenizer
-    from ..errors import DataError
-
-    root = Path(root)
-    graphs = GraphStore(root)
-    paths = resolve_features(root, view_features, object_features, progress=progress)
-    features = FeatureStore(paths.views, dim=img_feat_dim)
-    tokenizer = load_tokenizer(tokenizer_path)
-    loaded = {}
-    for split in dict.fromkeys(splits):
-        if is_split_file(split):
-            eps = _episodes_of_file(Path(split), root, dataset, graphs)
-        else:
-            eps = load_episodes(root, dataset, split, graphs)
-        if blind:
-            for ep in eps:
-                ep.instruction, ep.token_ids = "", None
-        for scan in {e.scan for e in eps}:
-            features.check_covers(scan, graphs[scan].viewpoints)
-        loaded[str(split)] = eps
-    objects = None
-    if get_task(dataset).grounding:
-        if paths.objects is None or not Path(paths.objects).exists():
-            raise DataError(root, f"{dataset} needs object features: pass --object-features FILE, or put "
-                            "features/objects.h5 or object boxes (REVERIE/BBox/ or REVERIE/BBoxes.json) in the root")
-        objects = ObjectFeatureStore(paths.objects, dim=obj_feat_dim)
-    return Data(root, graphs, features, tokenizer, loaded, objects)
-
-
-def validation_episodes(episodes: list, n: int | None, how: str = "spread") -> list:
-    """``n`` of a split's episodes: its first ``n`` ("prefix"), or ``n`` evenly spaced over the whole split
-    ("spread": every house of a split whose episodes are grouped by house)."""
-    check_val_subset(how)
-    if not n or n >= len(episodes):
-        return list(episodes)
-    if how == "prefix":
-        return list(episodes[:n])
-    return [episodes[i * len(episodes) // n] for i in range(n)]
-
-
-def evaluate_split(model, data: Data, split: str, batch_size: int = 16, max_steps: int = 15,
-                   max_episodes: int | None = None, rank: int = 0, world: int = 1, subset: str = "spread"):
-    """Greedy rollouts on a split (or ``max_episodes`` of it, see ``validation_episodes``); returns
-    (summary, per_episode, predictions) gathered over ranks."""
-    from ..eval.metrics import score_episode, summarize
-
-    episodes = validation_episodes(data.splits[split], max_episodes, subset)
-    mine = shard(episodes, rank, world)
-    was_training = model.training
-    model.eval()
-    env = NavEnv(data.graphs, data.features, max_steps=max_steps, objects=data.objects)
-    preds, scores = [], []
-    with torch.no_grad():
-        for start in range(0, len(mine), batch_size):
-            batch = mine[start: start + batch_size]
-            res = rollout(model, env, batch, data.tokenizer, mode="argmax")
-            for ep, traj in zip(batch, res.trajectories):
-                preds.append(traj)
-                if ep.has_goal:
-                    direction = (traj["obj_heading"], traj["obj_elevation"]) if "obj_heading" in traj else None
-                    s = score_episode(data.graphs[ep.scan], ep, [t[0] for t in traj["trajectory"]],
-                                      pred_objid=traj.get("pred_objid"), obj_direction=direction)
-                    scores.append(dict(s, instr_id=ep.instr_id))
-    model.train(was_training)
-    preds, scores = gather_lists(preds), gather_lists(scores)
-    summary = summarize(scores) if scores else {}
-    return summary, scores, preds
-
-
-def finetune_modes(cfg: TrainConfig, it: int) -> list[tuple[str, float]]:
-    """The rollouts of fine-tuning iteration ``it`` as (mode, loss weight): teacher forcing alone for
-    imitation (and the first ``imitation_iters`` of DAgger), else teacher forcing x ml_weight + sampling."""
-    if cfg.train_alg == "imitation" or it < cfg.imitation_iters:
-        return [("teacher", 1.0)]
-    return [("teacher", cfg.ml_weight)] * (cfg.ml_weight > 0) + [("sample", 1.0)]
-
-
-class NonFiniteStep(Exception):
-    """Raised inside a step whose numbers are no longer finite (e.g. NaN logits to sample from); the trainer
-    skips that step."""
-
-
-class _FiniteLogits:
-    """The model, except that ``navigate`` raises NonFiniteStep when its fused logits hold NaN or +inf (what
-    a sampled rollout would otherwise hand to ``torch.multinomial``)."""
-
-    def __init__(self, model):
-        self._model = model
-
-    def __getattr__(self, name):
-        return getattr(self._model, name)
-
-    def navigate(self, *args, **kwargs):
-        out = self._model.navigate(*args, **kwargs)
-        logits = out.fused_logits.detach()
-        if bool((logits.isnan() | logits.isposinf()).any()):
-            raise NonFiniteStep("non-finite logits")
-        return out
-
-
-def finetune_rollouts(trainer: "Trainer", batch: list[Episode], it: int, txt_embeds, followers=(),
-                      attentions: bool = False):
-    """Yield (mode, weight, RolloutResult) for each rollout of one fine-tuning iteration."""
-    for mode, weight in finetune_modes(trainer.cfg, it):
-        sample = mode == "sample"
-        yield mode, weight, rollout(_FiniteLogits(trainer.model) if sample else trainer.model, trainer.env, batch, trainer.data.tokenizer, mode=mode,
-                                    followers=followers, generator=trainer.gen if sample else None,
-                                    txt_embeds=txt_embeds, attentions=attentions,
-                                    temperature=trainer.cfg.sample_temperature,
-                                    expert_prob=trainer.cfg.dagger_expert_prob if sample else 0.0,
-                                    expert=ExpertPolicy(trainer.task.expert if sample else "path"))
-
-
-def own_loss(trainer: "Trainer", res, local_batch: int, mode: str, logs: dict) -> torch.Tensor:
-    """The model's own imitation + grounding (+ progress monitor) loss of one rollout, per episode of the
-    global batch; ``logs`` gets ``loss_<mode>`` (imitation + grounding) and ``progress_<mode>`` (the monitor's
-    unweighted error)."""
-    cfg, world = trainer.cfg, trainer.world
-    n = local_batch * world
-    loss = imitation_loss(res, n) + cfg.og_weight * grounding_loss(res, n)
-    logs[f"loss_{mode}"] = float(loss.detach()) * world
-    if cfg.progress_weight:
-        progress = progress_loss(res, trainer.extra_modules["progress"], n)
-        logs[f"progress_{mode}"] = float(progress.detach()) * world
-        loss = loss + cfg.progress_weight * progress
-    return loss * world
 
 
 StepFn = Callable[[list[Episode], int], tuple[torch.Tensor, dict]]
