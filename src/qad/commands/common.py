@@ -94,12 +94,15 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
 
 
-def add_feature_args(p: argparse.ArgumentParser) -> None:
-    """``--view-features`` / ``--object-features``: feature files of any name (docs/features.md)."""
-    p.add_argument("--view-features", metavar="FILE", default=None,
+def add_feature_args(p: argparse.ArgumentParser, several: bool = False) -> None:
+    """``--view-features`` / ``--object-features``: feature files of any name (docs/features.md); ``several``
+    (training commands): ``--view-features`` takes one file or more (EnvEdit-style augmentation)."""
+    p.add_argument("--view-features", metavar="FILE", default=None, nargs="+" if several else None,
                    help="view features [36, D] per <scan>_<viewpoint> (HDF5, any name, e.g. DUET's "
                    "pth_vit_base_patch16_224_imagenet.hdf5); default: the root's features/views.h5, else built "
-                   "from its object boxes; a run's recorded file on --resume/predict")
+                   "from its object boxes; a run's recorded file on --resume/predict"
+                   + ("; several files (e.g. EnvEdit's edited environments): each training episode reads one, "
+                      "drawn with --seed, validation the first; recorded in run.json" if several else ""))
     p.add_argument("--object-features", metavar="FILE", default=None,
                    help="object features (REVERIE layout, or SOON's with bboxes) per <scan>_<viewpoint>; default: "
                    "the root's features/objects.h5, else built from its object boxes")

@@ -15,6 +15,9 @@ def register(sub) -> None:
     add_train_args(p, default_iters=2000)
     p.set_defaults(config=None)   # the student's model is --student-config; --config is refused
     p.add_argument("--teacher", required=True, metavar="RUN_DIR", help="trained teacher run (its best/ is used)")
+    p.add_argument("--pretrain-teacher", default=None, metavar="RUN_DIR",
+                   help="the teacher of stage 1: a pretrained teacher run (its best/, else last/), as the paper "
+                   "distils pretraining from the pretrained teacher (default: --teacher for both stages)")
     p.add_argument("--student-config", default="student-small", metavar="PRESET|FILE")
     p.add_argument("--pretrain-iters", type=nonnegative_int, default=None,
                    help="iterations of the pretraining-distillation stage (default: --iters; 0 skips it)")

@@ -13,12 +13,21 @@ from .common import (add_data_args, add_feature_args, add_run_args, nonnegative_
 DEFAULT_MODEL = "teacher-small"
 # What --resume may change: where the run goes on and what it shows, not what it trains (the feature-file flags
 # may point a resumed run at its recorded files' new place).
-RESUME_MAY_CHANGE = {"out", "resume", "device", "no_progress", "teacher", "view_features", "object_features"}
+RESUME_MAY_CHANGE = {"out", "resume", "device", "no_progress", "teacher", "pretrain_teacher", "view_features",
+                     "object_features"}
+
+
+class _Given(argparse.Action):
+    """Stores the value and notes that the flag was given (``<dest>_given``)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        setattr(namespace, f"{self.dest}_given", True)
 
 
 def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
     add_data_args(p, split=None)
-    add_feature_args(p)
+    add_feature_args(p, several=True)
     p.add_argument("--train-splits", nargs="+", default=None, metavar="NAME|FILE",
                    help="training episodes: splits of the dataset (R2R/R2R_<NAME>.json, ...) and/or annotation files "
                    "in its release format, e.g. train prevalent_aug or train aug/my_paths.json (default: train)")
@@ -26,7 +35,12 @@ def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
     p.add_argument("--config", default=None, metavar="PRESET|FILE",
                    help=f"model preset (listed by `qad models`) or a model config JSON (default {DEFAULT_MODEL}); "
                    "with --init, only the config that run has")
-    p.add_argument("--iters", type=positive_int, default=default_iters, help=f"training iterations (default {default_iters})")
+    p.add_argument("--text-encoder", default=None, metavar="DIR",
+                   help="a local BERT-family checkpoint folder (config.json, weights, vocab) for the instruction "
+                   "encoder and tokenizer of a fresh model, recorded in its config (default: the packaged MiniLM)")
+    p.add_argument("--iters", type=positive_int, default=default_iters, action=_Given,
+                   help=f"training iterations (default {default_iters}, or the --train-config recipe's own)")
+    p.set_defaults(iters_given=False)
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (config, logs, checkpoints)")
     p.add_argument("--init", metavar="RUN_DIR",
                    help="start from this run's best/ (or last/) weights and model config (a --config beside it must "

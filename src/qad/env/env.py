@@ -21,6 +21,7 @@ def _wrap(angle: float) -> float:
     """A scalar angle in (-pi, pi] (the env's hot path; geometry.wrap_angle is the array version)."""
     out = (angle + math.pi) % _TWO_PI - math.pi
     return math.pi if out == -math.pi else out
+from ..data.augment import store_for
 from ..data.graph import GraphStore, ScanGraph
 
 
@@ -66,6 +67,7 @@ class AgentState:
     stopped: bool = False
     trajectory: list[list] = field(default_factory=list)
     visited: list[int] = field(default_factory=list)
+    features: object = None          # the view features this agent reads (one of an augmentation's files)
 
 
 class NavEnv:
@@ -90,7 +92,8 @@ class NavEnv:
         for ep in episodes:
             graph = self.graphs[ep.scan]
             node = graph.idx(ep.start)
-            agent = AgentState(ep, graph, node, float(ep.heading) % (2 * math.pi))
+            agent = AgentState(ep, graph, node, float(ep.heading) % (2 * math.pi),
+                               features=store_for(self.features, ep) if self.features is not None else None)
             agent.trajectory.append([ep.start, agent.heading, 0.0])
             agent.visited.append(node)
             self.agents.append(agent)
@@ -107,7 +110,7 @@ class NavEnv:
             for c in g.candidates_idx(a.node)
         ]
         vp = g.viewpoints[a.node]
-        feats = self.features.get(a.episode.scan, vp) if self.features is not None else None
+        feats = a.features.get(a.episode.scan, vp) if a.features is not None else None
         objs = self.objects.get(a.episode.scan, vp) if self.objects is not None else None
         return Observation(a.episode.instr_id, a.episode.scan, vp, a.node, a.heading, a.elevation,
                            g.positions[a.node], feats, cands, a.step, a.done, objs)

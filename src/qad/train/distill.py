@@ -70,10 +70,11 @@ class QueryProjection(nn.Module):
 
 
 def distillation_terms(student_steps, teacher_steps, weighting: str = "adaptive",
-                       branches=("local", "global"), projection: nn.Module | None = None):
+                       branches=("local", "global"), projection: nn.Module | None = None, obj_kl: bool = True):
     """Summed NTD and policy KL over the steps of a rollout, per episode ``[B]`` each.
 
-    For goal-oriented tasks the KL term also holds KL(teacher || student) over the object scores.
+    For goal-oriented tasks (``obj_kl``, an addition to the paper) the KL term also holds KL(teacher || student)
+    over the object scores; without it the KL is the paper's, over the actions only.
 
     ``student_steps``/``teacher_steps``: per step ``(NavOutputs, active [B])`` pairs on the same states.
     """
@@ -90,7 +91,7 @@ def distillation_terms(student_steps, teacher_steps, weighting: str = "adaptive"
             step_ntd = step_ntd + ntd_loss(q_t, q_s, weighting, active)
         valid = s_out.fused_mask & t_out.fused_mask
         step_kl = policy_kl(t_out.fused_logits, s_out.fused_logits, valid, active)
-        if bool(s_out.obj_mask.any()):   # grounding: the same KL over the object scores
+        if obj_kl and bool(s_out.obj_mask.any()):   # grounding: the same KL over the object scores
             step_kl = step_kl + policy_kl(t_out.obj_logits, s_out.obj_logits, s_out.obj_mask & t_out.obj_mask, active)
         ntd = step_ntd if ntd is None else ntd + step_ntd
         kl = step_kl if kl is None else kl + step_kl

@@ -54,10 +54,15 @@ def train_config_from_args(args, stage: str) -> TrainConfig:
             raise ConfigError(f"--resume {out}: no train_config.json there")
         return TrainConfig.load(out / "train_config.json")
     base = train_options(args.train_config)
+    if base.get("dataset", args.dataset) != args.dataset:   # a recipe made for one dataset (the paper's)
+        raise ConfigError(f"--train-config {args.train_config} is the {base['dataset']} recipe: pass --dataset "
+                          f"{base['dataset']}")
     task = get_task(args.dataset)
     base.setdefault("max_steps", task.max_steps)
     base.setdefault("pretrain_tasks", {name: 1.0 for name in task.pretrain_tasks})
-    base.update(dataset=args.dataset, iters=args.iters, seed=args.seed)
+    # --iters given on the command line wins; left at its default, a recipe's own iters (the paper's 100k) stand
+    iters = base["iters"] if "iters" in base and not getattr(args, "iters_given", True) else args.iters
+    base.update(dataset=args.dataset, iters=iters, seed=args.seed)
     for flag, key in (("batch_size", "batch_size"), ("lr", "lr"), ("val_every", "val_every"),
                       ("val_max_episodes", "val_max_episodes")):
         if getattr(args, flag, None) is not None:
@@ -88,8 +93,32 @@ def run_feature_files(args, info: dict | None = None) -> tuple[Path | None, Path
     out = []
     for flag, key in (("view_features", "view_features"), ("object_features", "object_features")):
         value = getattr(args, flag, None) or info.get(key)
+        if isinstance(value, (list, tuple)):   # an augmentation's files: validation and prediction read the first
+            value = value[0]
         out.append(Path(value) if value else None)
     return out[0], out[1]
+
+
+def feature_mix_files(args, info: dict | None = None) -> list[Path]:
+    """The view-feature files of an augmentation (two or more ``--view-features``, else run.json's
+    ``view_feature_mix``); [] for none."""
+    given = getattr(args, "view_features", None)
+    files = given if isinstance(given, (list, tuple)) else (info or {}).get("view_feature_mix") or []
+    return [Path(f) for f in files] if len(files) > 1 else []
+
+
+def mix_features(data, files, cfg, img_dim) -> None:
+    """``data.features`` becomes a FeatureMix of its own store and ``files[1:]``: each training episode reads
+    one drawn with ``cfg.seed`` (validation the first); every file must cover the training scans."""
+    from ..data.augment import FeatureMix
+    from ..data.features import FeatureStore
+
+    stores = [data.features, *(FeatureStore(f, dim=img_dim or data.features.dim) for f in files[1:])]
+    train = [ep for split in cfg.train_splits for ep in data.splits[str(split)]]
+    mix = FeatureMix(stores, seed=cfg.seed, train_ids={ep.instr_id for ep in train})
+    for scan in {ep.scan for ep in train}:
+        mix.check_covers(scan, data.graphs[scan].viewpoints)
+    data.features = mix
 
 
 def _config_states(spec: str | None, name: str) -> bool:
@@ -127,6 +156,30 @@ def feature_widths(args, out: Path, paths, grounding: bool, model=None) -> tuple
     return img, obj, changes
 
 
+def run_text_encoder(args, out: Path, model=None, changes: dict | None = None) -> str | None:
+    """The text encoder (and tokenizer) folder of a run: ``--text-encoder DIR`` for a fresh model (recorded, as
+    an absolute path, in ``changes`` and so in its config.json, where ``from_pretrained`` finds it), else the
+    model's own config's (None: the packaged MiniLM)."""
+    from ..data.text import resolve_encoder_dir
+    from ..models import NavigatorConfig
+
+    given = getattr(args, "text_encoder", None)
+    if given:
+        if model is not None or args.resume or args.init:
+            raise ConfigError("--text-encoder builds a fresh model's text encoder: a run continued or started "
+                              "from another (--resume, --init) keeps its own")
+        path = str(resolve_encoder_dir(given).resolve())
+        if changes is not None:
+            changes["text_encoder"] = path
+        return path
+    if model is not None:
+        return model.config.text_encoder
+    if args.resume or args.init:
+        folder = out / "last" if args.resume else checkpoint_dir(args.init)
+        return NavigatorConfig.from_json_file(folder / "config.json").text_encoder
+    return model_config(args.config).text_encoder
+
+
 def build_model(args, out: Path, device: str, obj_feat_dim: int = 0, changes: dict | None = None):
     """The model a run starts from: ``--init``'s weights, or a fresh one of ``--config`` (with ``changes``,
     and an object projection of width ``obj_feat_dim`` for goal-oriented data)."""
@@ -160,9 +213,13 @@ def used_feature_files(data) -> dict:
 
 
 def write_run_info(out: Path, args, stage: str, data_root: Path, data=None) -> None:
+    mix = getattr(data, "features", None) if data is not None else None
+    mix = {"view_feature_mix": [str(Path(p).resolve()) for p in mix.paths], "feature_mix_seed": mix.seed,
+           "feature_mix_rule": "one file per training episode, drawn uniformly; validation the first"
+           } if hasattr(mix, "for_episode") else {}
     info = {"stage": stage, "data_root": str(data_root.resolve()), "dataset": args.dataset,
             "config": getattr(args, "config", None), "init": getattr(args, "init", None),
-            **(used_feature_files(data) if data is not None else {}),
+            **(used_feature_files(data) if data is not None else {}), **mix,
             "command": " ".join(sys.argv), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
     atomic_write_text(out / "run.json", json.dumps(info, indent=1))
 
@@ -209,9 +266,13 @@ def _train_from_args(args, stage, step_factory, modules_fn, model) -> dict:
     views, objects = run_feature_files(args, info)
     paths = resolve_features(data_root, views, objects, progress=not getattr(args, "no_progress", False))
     img_dim, obj_dim, changes = feature_widths(args, out, paths, get_task(cfg.dataset).grounding, model)
+    text_encoder = run_text_encoder(args, out, model, changes)
     data = load_data(data_root, cfg.dataset, [*cfg.train_splits, *cfg.val_splits], blind=cfg.blind,
                      view_features=paths.views, object_features=paths.objects, img_feat_dim=img_dim,
-                     obj_feat_dim=obj_dim)
+                     obj_feat_dim=obj_dim, tokenizer_path=text_encoder)
+    mix = feature_mix_files(args, info)
+    if mix:
+        mix_features(data, mix, cfg, img_dim)
     if args.resume:
         from ..models import Navigator
 
@@ -267,7 +328,8 @@ def predict_from_args(args, model=None) -> int:
     mcfg = model.config
     data = load_data(data_root, cfg.dataset, [args.split], blind=cfg.blind, view_features=views,
                      object_features=objects, img_feat_dim=mcfg.img_feat_dim,
-                     obj_feat_dim=mcfg.obj_feat_dim or mcfg.img_feat_dim)
+                     obj_feat_dim=mcfg.obj_feat_dim or mcfg.img_feat_dim,
+                     tokenizer_path=getattr(mcfg, "text_encoder", None))
     if getattr(args, "sample", None) is not None:
         episodes = data.splits[args.split]
         if not 0 < args.sample <= len(episodes):
@@ -306,6 +368,21 @@ def distill_from_args(args) -> dict:
         return _distill_from_args(args)
 
 
+def _check_same_tokenizer(args, teachers) -> None:
+    """Teacher and student read the same token ids: their text encoders must share one tokenizer folder."""
+    from ..data.text import resolve_encoder_dir
+
+    if args.resume:
+        return
+    student = getattr(args, "text_encoder", None) or model_config(args.student_config).text_encoder
+    mine = resolve_encoder_dir(student).resolve()
+    for teacher in teachers:
+        theirs = resolve_encoder_dir(teacher.config.text_encoder).resolve()
+        if theirs != mine:
+            raise ConfigError(f"the teacher's text encoder ({theirs}) and the student's ({mine}) differ: they must "
+                              f"read the same token ids (give the student --text-encoder {theirs})")
+
+
 def _distill_from_args(args) -> dict:
     import argparse
     import shutil
@@ -317,6 +394,10 @@ def _distill_from_args(args) -> dict:
     for note in recover_checkpoints(out):
         print(f"qad: note: {note}", file=sys.stderr, flush=True)
     teacher = freeze(load_run_model(args.teacher, "best", args.device))
+    # the paper distils pretraining from the pretrained teacher and fine-tuning from the fine-tuned one
+    pre_spec = getattr(args, "pretrain_teacher", None)
+    pre_teacher = freeze(load_run_model(pre_spec, None, args.device)) if pre_spec else teacher
+    _check_same_tokenizer(args, [teacher, pre_teacher])
     overrides = {}
     for flag, key in (("alpha", "distill_alpha"), ("weighting", "ntd_weighting"), ("branches", "ntd_branches"),
                       ("method", "distill_method")):
@@ -332,6 +413,9 @@ def _distill_from_args(args) -> dict:
     cfg_file = out / "distill_config.json"   # the options given; each stage adds the task's defaults
     if not args.resume:
         atomic_write_text(cfg_file, json.dumps(base, indent=1))
+        atomic_write_text(out / "teachers.json", json.dumps(
+            {"pretrain": str(checkpoint_dir(pre_spec or args.teacher, None if pre_spec else "best").resolve()),
+             "finetune": str(checkpoint_dir(args.teacher, "best").resolve())}, indent=1))
 
     def stage_args(name: str, iters: int, init):
         ns = argparse.Namespace(**vars(args))
@@ -348,7 +432,8 @@ def _distill_from_args(args) -> dict:
         if not stage_done(pre):
             summaries["pretrain"] = train_from_args(
                 stage_args("pretrain", pre_iters, None), stage="distill-pretrain",
-                step_factory=pretrain_step_factory(teacher), modules_fn=lambda m: pretrain_modules(m, teacher))
+                step_factory=pretrain_step_factory(pre_teacher),
+                modules_fn=lambda m: pretrain_modules(m, pre_teacher))
         init = str(pre)
     fin = out / "finetune"
     if not stage_done(fin):

@@ -83,7 +83,8 @@ def distill_step_factory(teacher):
                     continue
                 ntd, kl = distillation_terms([(s.outputs, s.active) for s in res.steps],
                                              [(s.follower_outputs[0], s.active) for s in res.steps],
-                                             cfg.ntd_weighting, cfg.ntd_branches if cfg.use_ntd else (), proj)
+                                             cfg.ntd_weighting, cfg.ntd_branches if cfg.use_ntd else (), proj,
+                                             obj_kl=cfg.distill_obj_kl)
                 width = res.steps[0].follower_outputs[0].q_local.shape[-1] if cfg.ntd_per_dim and cfg.use_ntd else 1
                 ntd = ntd.sum() / n * trainer.world / width if torch.is_tensor(ntd) else torch.zeros(())
                 kl = kl.sum() / n * trainer.world
