@@ -263,3 +263,16 @@ def test_episode_pages_for_the_demo_report(data, tmp_path):
         assert page.is_file() and f'href="episodes/{ep.instr_id}.html"' in markdown_to_html(section.text)
         rec = json.loads(re.search(r'id="qad-record">(.*?)</script>', page.read_text(), re.S)[1])
         assert rec["instr_id"] == ep.instr_id and rec["models"] == ["teacher", "student"]
+
+
+def test_a_narrower_student_meets_the_teacher_through_its_projection(data):
+    from qad.train.distill import QueryProjection
+
+    ep = data.splits["val_seen"][0]
+    student = tiny(2, hidden_size=16)
+    torch.manual_seed(0)
+    projection = QueryProjection(16, 32)
+    rec = episode_record(tiny(0), data, ep, student=student, projection=projection, max_steps=2)
+    sims = [np.array(s["query_similarity"]["matrix"]) for s in rec["steps"]]
+    assert all(m.shape == (8, 8) and np.all(np.abs(m) <= 1 + 1e-6) for m in sims)
+    assert episode_record(tiny(0), data, ep, student=student, max_steps=2)["steps"][0]["query_similarity"] is None

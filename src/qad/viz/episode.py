@@ -81,10 +81,11 @@ def _similarity(teacher_out, student_out, projection) -> dict | None:
     if t is None or s is None:
         return None
     if projection is not None and s.shape[-1] != t.shape[-1]:
-        s = projection(s[None])[0].float()
+        with torch.no_grad():
+            s = projection(s[None])[0].float()
     if s.shape[-1] != t.shape[-1]:
         return None
-    m = cosine_matrix(t.numpy(), s.numpy())
+    m = cosine_matrix(t.detach().numpy(), s.detach().numpy())
     return {"matrix": [[_num(x) for x in row] for row in m.tolist()],
             "teacher_local": int(teacher_out.q_local.shape[1]), "student_local": int(student_out.q_local.shape[1])}
 
