@@ -51,6 +51,12 @@ def _register_efficiency(bench) -> None:
     p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                    help="wall: elapsed time (default). cpu: CPU time of the timing thread, with --threads 1 "
                    "only; robust to other processes holding the cores")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu; cuda: torch backend, wall clock)")
+    p.add_argument("--map-sizes", nargs="+", type=positive_int, default=[6, 30, 90], metavar="N",
+                   help="visited-node counts of the map-size table (default 6 30 90)")
+    p.add_argument("--no-field", action="store_true",
+                   help="skip the field's reading (raw thop MACs per module, with and without the text encoder, "
+                   "and the map-size table)")
     p.set_defaults(func=_run_efficiency)
 
 
@@ -64,7 +70,7 @@ def _run_efficiency(args) -> int:
     from ..paths import atomic_write_text
 
     result = benchmark(args.presets, threads=args.threads, repeats=args.repeats, warmup=args.warmup,
-                       backend=args.backend, clock=args.clock)
+                       backend=args.backend, clock=args.clock, device=args.device)
     proto = result["protocol"]
     print(f"One decision step; GFLOPs at batch {proto['gflops_batch']}, latency at batch 1 FP32 ({proto['clock']} "
           f"clock), {proto['threads']} threads, median of {proto['repeats']}, torch {proto['torch']}.\n")
@@ -75,6 +81,12 @@ def _run_efficiency(args) -> int:
         print(f"\nBackends at batch 1 (onnxruntime {proto['onnxruntime']}, CPUExecutionProvider; INT8: "
               f"{proto['int8']}):\n")
         print(backend_table(result))
+    if not args.no_field:
+        from ..eval.efficiency import field_report, field_tables
+
+        result["field"] = field_report(args.presets, map_sizes=args.map_sizes, device=args.device)
+        print("\nThe field's reading (MAGIC, GOAT, the paper's tables print thop's MACs as \"GFLOPs\"):\n")
+        print(field_tables(result["field"]))
     if args.out:
         atomic_write_text(Path(args.out), json.dumps(result, indent=2) + "\n")
     return 0

@@ -51,7 +51,7 @@ def parameter_counts(model: Navigator) -> dict:
 
 
 def _step_module(model: Navigator, batch: int) -> tuple[DecisionStep, tuple]:
-    inputs = make_protocol_inputs(model.config, batch)
+    inputs = _inputs_to(make_protocol_inputs(model.config, batch), next(model.parameters()).device)
     with torch.no_grad():
         txt_embeds = model.encode_text(inputs.txt_ids, inputs.txt_mask)
     return DecisionStep(model, inputs), (txt_embeds, inputs.view_feats)
@@ -91,8 +91,14 @@ def step_latencies_ms(models: dict, repeats: int = 50, warmup: int = 10, chunk: 
     (elapsed time) or "cpu" (CPU time of the calling thread: all the work at 1 thread, and blind to
     time spent waiting for a core another process holds).
     """
-    now = CLOCKS[clock]
+    clock_fn = CLOCKS[clock]
     steps = {name: _step_module(model, 1) for name, model in models.items()}
+    cuda = any(args[1].is_cuda for _, args in steps.values() if torch.is_tensor(args[1]))
+
+    def now():   # CUDA runs asynchronously: a step's time ends when the device is done
+        if cuda:
+            torch.cuda.synchronize()
+        return clock_fn()
     times: dict[str, list[float]] = {name: [] for name in models}
     with torch.no_grad():
         for step, args in steps.values():
@@ -124,7 +130,7 @@ def _onnx_navigators(models: dict, directory, threads: int) -> dict:
 
 
 def benchmark(presets: list[str], threads: int = 2, repeats: int = 50, warmup: int = 10, configs=None,
-              backend: str = "torch", clock: str = "wall") -> dict:
+              backend: str = "torch", clock: str = "wall", device: str = "cpu") -> dict:
     """Measure each preset (or ``configs[name]``, a NavigatorConfig) with random weights.
 
     Returns ``{"protocol": {...}, "models": {name: {params, params_no_embed, gflops, gflops_flopcounter,
@@ -141,6 +147,10 @@ def benchmark(presets: list[str], threads: int = 2, repeats: int = 50, warmup: i
         raise ConfigError(f"backend {backend!r}: choose from {', '.join(BACKENDS)}")
     if clock not in CLOCKS or (clock == "cpu" and threads != 1):
         raise ConfigError(f"clock {clock!r}: choose wall, or cpu with 1 thread (it sees the calling thread only)")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: no CUDA device is available")
+    if device != "cpu" and (backend != "torch" or clock != "wall"):
+        raise ConfigError(f"--device {device}: the torch backend and the wall clock only")
     torch.set_num_threads(threads)
     result = {"protocol": {
         "step": "panorama encoding + navigate (instruction encoded once per episode, excluded)",
@@ -149,12 +159,13 @@ def benchmark(presets: list[str], threads: int = 2, repeats: int = 50, warmup: i
         "flopcounter: FlopCounterMode total (every matmul, 2 x MACs)",
         "latency_batch": 1, "dtype": "float32", "threads": threads, "repeats": repeats, "warmup": warmup,
         "latency_order": "presets take turns (rounds of 1 untimed + 5 timed steps)", "clock": clock,
-        "torch": torch.__version__, "weights": "random (text_init=False)", "backend": backend}, "models": {}}
+        "torch": torch.__version__, "weights": "random (text_init=False)", "backend": backend, "device": device,
+        **({"gpu": torch.cuda.get_device_name(device)} if device.startswith("cuda") else {})}, "models": {}}
     models = {}
     for name in presets:
         config = (configs or {}).get(name) or get_config(name)
         torch.manual_seed(0)
-        models[name] = model = Navigator(config.replace(text_init=False)).eval()
+        models[name] = model = Navigator(config.replace(text_init=False)).to(device).eval()
         result["models"][name] = {"interaction": config.interaction, **parameter_counts(model),
                                   "gflops": thop_gflops(model), "gflops_flopcounter": flopcounter_gflops(model)}
     timed = {(name, "torch"): model for name, model in models.items()}
@@ -196,6 +207,104 @@ def backend_table(result: dict) -> str:
         for variant, r in variants.items():
             rows.append(f"| {name} | {variant} | {r['latency_ms']:.1f} ({r['latency_min_ms']:.1f}) "
                         f"| {r['steps_per_s']:.1f} | {r['speedup']:.2f} ({r['speedup_min']:.2f}) |")
+    return "\n".join(rows)
+
+
+# ---- the field's reading: raw thop MACs per module, with and without the text encoder --------------------------
+
+# Navigator children -> module of the per-module table (parameters held directly by the Navigator, the slots and
+# [STOP] vectors, do no MACs)
+MODULE_GROUPS = {
+    "text": ("text",),
+    "panorama": ("pano",),
+    "tokens": ("local_pos", "local_norm", "step_embed", "global_pos", "global_norm"),
+    "nqg": ("nqg_local", "nqg_global", "nqg_local_norm", "nqg_global_norm", "nqg_shared", "nqg_shared_norm"),
+    "iqa": ("iqa_self", "iqa_text", "iqa_norm"),
+    "cross": ("local_layers", "global_layers", "local_out_norm", "global_out_norm", "graph_bias"),   # dense
+    "heads": ("head_local_attn", "head_global_attn", "state_local", "state_global", "local_head", "global_head",
+              "gate", "obj_head", "obj_text"),
+}
+MAP_SIZES = (6, 30, 90)
+
+
+class EpisodeStep(torch.nn.Module):
+    """Instruction encoding + panorama encoding + ``navigate``: one step with the text encoder counted in, as
+    the field's thop figures count a whole forward."""
+
+    def __init__(self, model: Navigator, inputs: ProtocolInputs):
+        super().__init__()
+        self.model = model
+        self.inputs = inputs
+
+    def forward(self, txt_ids, view_feats):
+        x = self.inputs
+        txt_embeds = self.model.encode_text(txt_ids, x.txt_mask)
+        view_embeds = self.model.encode_panorama(view_feats, x.view_loc, x.nav_types, x.view_mask)
+        return self.model.navigate(x.nav_inputs(txt_embeds, view_embeds)).fused_logits
+
+
+def _inputs_to(inputs: ProtocolInputs, device) -> ProtocolInputs:
+    import dataclasses
+
+    return dataclasses.replace(inputs, **{f.name: getattr(inputs, f.name).to(device)
+                                          for f in dataclasses.fields(inputs)})
+
+
+def module_macs(model: Navigator, batch: int = 8, n_visited: int = 6, device: str = "cpu") -> dict:
+    """Raw thop MACs (not doubled) of one step with the text encoder, per ``MODULE_GROUPS`` module, and the
+    totals with (``total``) and without (``total_no_text``) it; a private copy of the model is hooked."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import thop
+
+        net = copy.deepcopy(model).to(device).eval()
+        inputs = _inputs_to(make_protocol_inputs(net.config, batch, n_visited=n_visited), device)
+        with torch.no_grad():
+            total, _, layers = thop.profile(EpisodeStep(net, inputs), inputs=(inputs.txt_ids, inputs.view_feats),
+                                            verbose=False, ret_layer_info=True)
+    children = layers["model"][2]
+    out = {group: float(sum(children[name][0] for name in names if name in children))
+           for group, names in MODULE_GROUPS.items()}
+    out["other"] = float(total) - sum(out.values())
+    out.update(total=float(total), total_no_text=float(total) - out["text"])
+    return out
+
+
+def field_report(presets: list[str], configs=None, batch: int = 8, map_sizes=MAP_SIZES, device: str = "cpu"
+                 ) -> dict:
+    """``{"modules": {name: module_macs at 6 visited nodes}, "scaling": {name: {n_visited: total_no_text}},
+    "params": {name: parameter_counts}}``: raw thop MACs at ``batch`` (divide by it for one episode's step)."""
+    from ..models.config import get_config
+
+    report = {"batch": batch, "rule": "thop MACs, not doubled (the figure VLN papers print as GFLOPs)",
+              "modules": {}, "scaling": {}, "params": {}}
+    for name in presets:
+        config = (configs or {}).get(name) or get_config(name)
+        torch.manual_seed(0)
+        model = Navigator(config.replace(text_init=False)).eval()
+        report["params"][name] = parameter_counts(model)
+        report["modules"][name] = module_macs(model, batch, device=device)
+        report["scaling"][name] = {n: module_macs(model, batch, n_visited=n, device=device)["total_no_text"]
+                                   for n in map_sizes}
+    return report
+
+
+def field_tables(report: dict) -> str:
+    """The per-module and the map-size tables of ``field_report`` (GMACs)."""
+    b, groups = report["batch"], [g for g in MODULE_GROUPS if g != "text"]
+    head = " | ".join(groups)
+    rows = [f"Raw thop GMACs of one step at batch {b} ({report['rule']}); per episode: divide by {b}.", "",
+            f"| preset | Params (M) | with text | without text | text | {head} |",
+            "|---|---:|---:|---:|---:|" + "---:|" * len(groups)]
+    for name, m in report["modules"].items():
+        cells = " | ".join(f"{m[g] / 1e9:.2f}" for g in groups)
+        rows.append(f"| {name} | {report['params'][name]['params'] / 1e6:.2f} | {m['total'] / 1e9:.2f} "
+                    f"| {m['total_no_text'] / 1e9:.2f} | {m['text'] / 1e9:.2f} | {cells} |")
+    sizes = list(next(iter(report["scaling"].values())))
+    rows += ["", f"Map size (visited nodes; + 1 [STOP] + 3 frontier): GMACs without text at batch {b}", "",
+             "| preset | " + " | ".join(str(n) for n in sizes) + " |", "|---|" + "---:|" * len(sizes)]
+    for name, by_size in report["scaling"].items():
+        rows.append(f"| {name} | " + " | ".join(f"{by_size[n] / 1e9:.2f}" for n in sizes) + " |")
     return "\n".join(rows)
 
 
