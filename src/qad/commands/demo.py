@@ -21,7 +21,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..pipeline import run_demo
+    from ..demo import run as run_demo
 
     run_demo(args.out, iters=args.iters, distill_iters=args.distill_iters, seed=args.seed, data_root=args.data_root)
     return 0

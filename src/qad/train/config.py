@@ -183,6 +183,12 @@ for _name, _batch, _tasks in (("r2r", 12, ("mlm", "sap")), ("reverie", 12, ("mlm
                                        "pretrain_tasks": {task: 1.0 for task in _tasks}}
 # the paper's pretraining stage itself (``qad pretrain --train-config paper-pretrain``): batch 48, lr 5e-5, 300k
 TRAIN_PRESETS["paper-pretrain"] = {**_PAPER, "lr": 5e-5, "iters": 300_000, "batch_size": 48}
+# ``qad demo`` and ``qad reproduce`` (a minutes-to-hours CPU budget): teacher forcing only, a 5-iteration warm-up,
+# the text encoder at a tenth of the learning rate, bfloat16 autocast where the CPU computes it natively; the student
+# at twice the teacher's learning rate
+TRAIN_PRESETS["demo-teacher"] = {"train_alg": "imitation", "lr": 5e-4, "text_lr_mult": 0.1, "warmup_iters": 5,
+                                 "amp_cpu": "auto", "val_splits": ["val_unseen"]}
+TRAIN_PRESETS["demo-student"] = {**TRAIN_PRESETS["demo-teacher"], "lr": 1e-3}
 
 
 def train_options(spec: str | None) -> dict:
