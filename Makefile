@@ -4,7 +4,7 @@ PYTHON ?= python3
 BIN := $(VENV)/bin
 export PIP_NO_CACHE_DIR := 1
 
-.PHONY: setup demo test browser clean
+.PHONY: setup demo test browser clean device-check
 
 setup: $(VENV)/.installed
 
@@ -30,6 +30,14 @@ browser:
 # one worker per core, one thread each (threads on top of workers would oversubscribe the cores)
 test: setup $(if $(shell command -v apt-get),browser)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n auto --dist worksteal
+
+# The GPU path on one GPU in at most ~8 minutes (src/qad/device_check.py): CUDA-marked tests, bench train and
+# efficiency on cuda, 4 minutes of paper-size teacher training on ../shared/data; results in $OUT (else
+# runs/device-check). Without CUDA every stage is skipped with the reason. Dry run: DEVICE=cpu (tiny budget).
+DEVICE ?= cuda
+# (no setup: a GPU machine without network uses the python it has where .venv is absent)
+device-check:
+	PYTHONPATH=$(CURDIR)/src$${PYTHONPATH:+:$$PYTHONPATH} $(if $(wildcard $(BIN)/python),$(BIN)/python,$(PYTHON)) -m qad.device_check --device $(DEVICE) $(if $(OUT),--out $(OUT),)
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info

@@ -414,8 +414,8 @@ def _distill_from_args(args) -> dict:
     if not args.resume:
         atomic_write_text(cfg_file, json.dumps(base, indent=1))
         atomic_write_text(out / "teachers.json", json.dumps(
-            {"pretrain": str(checkpoint_dir(pre_spec or args.teacher, None if pre_spec else "best").resolve()),
-             "finetune": str(checkpoint_dir(args.teacher, "best").resolve())}, indent=1))
+            {"pretrain": str(checkpoint_dir(pre_spec or args.teacher, None if pre_spec else "best").absolute()),
+             "finetune": str(checkpoint_dir(args.teacher, "best").absolute())}, indent=1))
 
     def stage_args(name: str, iters: int, init):
         ns = argparse.Namespace(**vars(args))

@@ -62,6 +62,15 @@ def pretrain_modules(model, teacher=None) -> dict:
     return mods
 
 
+def distill_objective(cfg, ntd, kl, episodes: float, width: int = 1):
+    """``L_D = alpha * NTD + (1 - alpha) * KL`` from the per-episode sums ``ntd``/``kl`` ``[B]`` (``ntd`` None
+    without NTD): each averaged over ``episodes``, NTD divided by the query ``width`` (1: the paper's raw sum;
+    ``ntd_per_dim`` passes d). Returns ``(L_D, NTD, KL)``."""
+    ntd = ntd.sum() / episodes / width if torch.is_tensor(ntd) else torch.zeros(())
+    kl = kl.sum() / episodes
+    return cfg.distill_alpha * ntd * cfg.use_ntd + (1 - cfg.distill_alpha) * kl * cfg.use_kl, ntd, kl
+
+
 def distill_step_factory(teacher):
     def factory(trainer):
         cfg, model = trainer.cfg, trainer.model
@@ -86,9 +95,7 @@ def distill_step_factory(teacher):
                                              cfg.ntd_weighting, cfg.ntd_branches if cfg.use_ntd else (), proj,
                                              obj_kl=cfg.distill_obj_kl)
                 width = res.steps[0].follower_outputs[0].q_local.shape[-1] if cfg.ntd_per_dim and cfg.use_ntd else 1
-                ntd = ntd.sum() / n * trainer.world / width if torch.is_tensor(ntd) else torch.zeros(())
-                kl = kl.sum() / n * trainer.world
-                ld = cfg.distill_alpha * ntd * cfg.use_ntd + (1 - cfg.distill_alpha) * kl * cfg.use_kl
+                ld, ntd, kl = distill_objective(cfg, ntd, kl, n / trainer.world, width)
                 loss = loss + weight * (own + cfg.distill_weight * ld)
                 logs.update({f"ntd_{mode}": float(ntd.detach()), f"kl_{mode}": float(kl.detach())})
             return loss, logs
