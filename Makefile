@@ -31,13 +31,13 @@ browser:
 test: setup $(if $(shell command -v apt-get),browser)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n auto --dist worksteal
 
-# The GPU path on one GPU in at most ~8 minutes (src/qad/device_check.py): CUDA-marked tests, bench train and
+# The GPU path on one GPU in at most ~8 minutes (src/qad/commands/device_check.py): CUDA-marked tests, bench train and
 # efficiency on cuda, 4 minutes of paper-size teacher training on ../shared/data; results in $OUT (else
 # runs/device-check). Without CUDA every stage is skipped with the reason. Dry run: DEVICE=cpu (tiny budget).
 DEVICE ?= cuda
 # (no setup: a GPU machine without network uses the python it has where .venv is absent)
 device-check:
-	PYTHONPATH=$(CURDIR)/src$${PYTHONPATH:+:$$PYTHONPATH} $(if $(wildcard $(BIN)/python),$(BIN)/python,$(PYTHON)) -m qad.device_check --device $(DEVICE) $(if $(OUT),--out $(OUT),)
+	PYTHONPATH=$(CURDIR)/src$${PYTHONPATH:+:$$PYTHONPATH} $(if $(wildcard $(BIN)/python),$(BIN)/python,$(PYTHON)) -m qad.commands.device_check --device $(DEVICE) $(if $(OUT),--out $(OUT),)
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info

@@ -332,7 +332,7 @@ def test_bench_train_reports_rates_and_memory(tiny_root, tmp_path, capsys):
 
 
 def test_device_check_dry_run_on_cpu(tiny_root, tmp_path):
-    from qad.device_check import main
+    from qad.commands.device_check import main
 
     out = tmp_path / "check"
     assert main(["--device", "cpu", "--data-root", str(tiny_root), "--out", str(out)]) == 0
@@ -347,7 +347,7 @@ def test_device_check_dry_run_on_cpu(tiny_root, tmp_path):
 
 
 def test_device_check_without_cuda_skips_with_the_reason(tmp_path, monkeypatch):
-    from qad.device_check import main
+    from qad.commands.device_check import main
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert main(["--device", "cuda", "--out", str(tmp_path)]) == 0

@@ -15,7 +15,7 @@ Stages, each a subprocess with its own time limit, its output in ``OUT/<stage>.l
 presets and a few iterations; the CUDA tests skip with their reason. ``--device cuda`` on a machine without
 CUDA writes a summary that says so and skips every stage (exit 0).
 
-    python -m qad.device_check --out DIR [--device cuda] [--data-root ../shared/data] [--train-minutes 4]
+    python -m qad.commands.device_check --out DIR [--device cuda] [--data-root ../shared/data] [--train-minutes 4]
 """
 
 from __future__ import annotations
@@ -74,16 +74,16 @@ def run_stage(name: str, command: list[str], timeout: float, out: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m qad.device_check", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m qad.commands.device_check", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default=os.environ.get("OUT") or "runs/device-check", metavar="DIR",
                         help="output folder (default $OUT, else runs/device-check)")
     parser.add_argument("--device", default="cuda", help="cuda (default) or cpu (the dry run)")
     parser.add_argument("--budget", choices=("full", "tiny"), default=None,
                         help="full (the GPU check) or tiny (a few iterations); default full on cuda, tiny on cpu")
-    parser.add_argument("--data-root", default=str(Path(__file__).resolve().parents[2].parent / "shared" / "data"),
+    parser.add_argument("--data-root", default=str(Path(__file__).resolve().parents[3].parent / "shared" / "data"),
                         help="real data root (default ../shared/data)")
     parser.add_argument("--train-minutes", type=float, default=4.0, help="paper-teacher training budget (default 4)")
-    parser.add_argument("--tests-dir", default=str(Path(__file__).resolve().parents[2] / "tests" / "test_paper.py"),
+    parser.add_argument("--tests-dir", default=str(Path(__file__).resolve().parents[3] / "tests" / "test_paper.py"),
                         help="where the CUDA-marked tests are (default tests/test_paper.py)")
     parser.add_argument("--only", nargs="+", default=None, metavar="STAGE", help="run only these stages")
     args = parser.parse_args(argv)
