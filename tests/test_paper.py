@@ -338,12 +338,30 @@ def test_device_check_dry_run_on_cpu(tiny_root, tmp_path):
     assert main(["--device", "cpu", "--data-root", str(tiny_root), "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["budget"] == "tiny"
-    assert list(summary["stages"]) == ["tests", "bench-train", "bench-efficiency", "features", "paper-teacher"]
+    assert list(summary["stages"]) == ["tests", "features", "bench-train", "bench-efficiency", "paper-teacher"]
     assert all(stage["rc"] == 0 for stage in summary["stages"].values()), summary
     assert "SKIPPED [1]" in (out / "tests.log").read_text() and "needs a CUDA device" in (out / "tests.log").read_text()
     assert json.loads((out / "bench_train.json").read_text())["runs"][0]["device"] == "cpu"
     assert "field" in json.loads((out / "efficiency.json").read_text())
     assert (out / "paper-teacher" / "last" / "model.safetensors").exists()
+
+
+def test_device_check_training_budget_is_cut_to_what_is_left():
+    import argparse
+
+    from qad.commands.device_check import stages
+
+    args = argparse.Namespace(out="o", device="cuda", budget="full", data_root="d", tests_dir="t", train_minutes=4.0)
+
+    def training(remaining=None):
+        (_, command, timeout), = [stage for stage in stages(args, remaining) if stage[0] == "paper-teacher"]
+        return float(command[command.index("--time-budget") + 1]), timeout, command
+
+    minutes, timeout, command = training()
+    assert minutes == 4.0 and "teacher-paper" in command and "paper-r2r" in command and "cuda" in command
+    minutes, timeout, _ = training(remaining=200)           # 200 s left: 75 s for start-up and the final validation
+    assert minutes == pytest.approx(125 / 60, abs=0.01) and timeout == pytest.approx(200, abs=1)
+    assert training(remaining=1000)[0] == 4.0               # never more than --train-minutes
 
 
 def test_device_check_without_cuda_skips_with_the_reason(tmp_path, monkeypatch):

@@ -5,11 +5,11 @@ Stages, each a subprocess with its own time limit, its output in ``OUT/<stage>.l
 
 1. ``tests``: the CUDA-marked tests (``pytest -m cuda``: bf16 training steps, a save/resume, ``predict`` on the
    GPU equal to the CPU within tolerance);
-2. ``bench-train``: ``qad bench train`` for teacher / student / dense;
-3. ``bench-efficiency``: ``qad bench efficiency --device <device>`` for the same presets;
-4. ``features``: the view features of the real data root (built from its REVERIE boxes when it has none);
+2. ``features``: the view features of the real data root (built from its REVERIE boxes when it has none);
+3. ``bench-train``: ``qad bench train`` for teacher / student / dense on that root;
+4. ``bench-efficiency``: ``qad bench efficiency --device <device>`` for the same presets;
 5. ``paper-teacher``: ``--train-minutes`` (4) of paper-size teacher training (``teacher-paper``, recipe
-   ``paper-r2r``) on the real R2R graphs.
+   ``paper-r2r``) on the real R2R graphs, cut to what ``--total-minutes`` (8) leaves.
 
 ``--device cpu --budget tiny`` is the dry run (a test runs it on the tiny root): the same stages with the small
 presets and a few iterations; the CUDA tests skip with their reason. ``--device cuda`` on a machine without
@@ -32,29 +32,36 @@ FULL_PRESETS = ("teacher", "student", "dense")
 TINY_PRESETS = ("student-small",)
 
 
-def stages(args) -> list[tuple[str, list[str], float]]:
-    """``(name, command, timeout_s)`` of every stage."""
+TRAIN_TAIL_S = 75   # paper-teacher: start-up, data, the final validation and checkpoint after its time budget
+
+
+def stages(args, remaining_s: float | None = None) -> list[tuple[str, list[str], float]]:
+    """``(name, command, timeout_s)`` of every stage, in order. ``remaining_s`` (the total budget left when the
+    training stage starts) shortens its time budget so that the whole check ends within ``--total-minutes``."""
     qad = [sys.executable, "-m", "qad"]
     out, device, tiny = Path(args.out), args.device, args.budget == "tiny"
     presets = list(TINY_PRESETS if tiny else FULL_PRESETS)
     root = ["--data-root", str(args.data_root)]
     tests = [sys.executable, "-m", "pytest", "-q", "-n", "0", "-m", "cuda", "-rs", "-p", "no:cacheprovider",
              str(Path(args.tests_dir)), "--junitxml", str(out / "tests.xml")]
+    minutes = args.train_minutes
+    if remaining_s is not None:
+        minutes = max(0.5, min(minutes, (remaining_s - TRAIN_TAIL_S) / 60))
     train_iters = ["--iters", "2", "--val-every", "0", "--val-max-episodes", "2"] if tiny else \
-        ["--time-budget", str(args.train_minutes), "--val-every", "0", "--val-max-episodes", "200"]
+        ["--iters", "100000", "--time-budget", f"{minutes:.2f}", "--val-every", "0", "--val-max-episodes", "100"]
     return [
-        ("tests", tests, 60 if tiny else 120),
-        ("bench-train", [*qad, "bench", "train", "--presets", *presets, "--device", device, "--batch-size",
+        ("tests", tests, 60 if tiny else 90),
+        ("features", [*qad, "features", "build", *root], 60 if tiny else 100),
+        ("bench-train", [*qad, "bench", "train", "--presets", *presets, "--device", device, *root, "--batch-size",
                          "2" if tiny else "12", "--iters", "1" if tiny else "5", "--warmup", "0" if tiny else "2",
-                         *(root if tiny else []), "--out", str(out / "bench_train.json")], 120),
+                         "--out", str(out / "bench_train.json")], 60 if tiny else 70),
         ("bench-efficiency", [*qad, "bench", "efficiency", "--presets", *presets, "--device", device,
                               "--repeats", "1" if tiny else "20", "--warmup", "0" if tiny else "5",
                               "--map-sizes", *(("6",) if tiny else ("6", "30", "90")),
-                              "--out", str(out / "efficiency.json")], 120),
-        ("features", [*qad, "features", "build", *root], 60 if tiny else 150),
+                              "--out", str(out / "efficiency.json")], 60 if tiny else 70),
         ("paper-teacher", [*qad, "train", *root, "--config", "teacher-paper-small" if tiny else "teacher-paper",
                            "--train-config", "paper-r2r", "--device", device, *train_iters, "--no-progress",
-                           "--out", str(out / "paper-teacher")], 120 if tiny else 60 * args.train_minutes + 90),
+                           "--out", str(out / "paper-teacher")], 120 if tiny else 60 * minutes + TRAIN_TAIL_S),
     ]
 
 
@@ -83,6 +90,9 @@ def main(argv=None) -> int:
     parser.add_argument("--data-root", default=str(Path(__file__).resolve().parents[3].parent / "shared" / "data"),
                         help="real data root (default ../shared/data)")
     parser.add_argument("--train-minutes", type=float, default=4.0, help="paper-teacher training budget (default 4)")
+    parser.add_argument("--total-minutes", type=float, default=8.0,
+                        help="the whole check's budget: every stage's limit is cut to what is left, the training "
+                        "budget too (default 8)")
     parser.add_argument("--tests-dir", default=str(Path(__file__).resolve().parents[3] / "tests" / "test_paper.py"),
                         help="where the CUDA-marked tests are (default tests/test_paper.py)")
     parser.add_argument("--only", nargs="+", default=None, metavar="STAGE", help="run only these stages")
@@ -98,8 +108,14 @@ def main(argv=None) -> int:
     cuda_missing = args.device.startswith("cuda") and not torch.cuda.is_available()
     if args.device.startswith("cuda") and not cuda_missing:
         summary["gpu"] = torch.cuda.get_device_name(0)
-    for name, command, timeout in stages(args):
+    deadline = time.monotonic() + 60 * args.total_minutes
+    for index, name in enumerate([stage[0] for stage in stages(args)]):
         if args.only and name not in args.only:
+            continue
+        _, command, timeout = stages(args, deadline - time.monotonic())[index]
+        timeout = min(timeout, deadline - time.monotonic())
+        if timeout <= 5:
+            summary["stages"][name] = {"skipped": f"the {args.total_minutes:g}-minute budget is spent"}
             continue
         if cuda_missing:
             summary["stages"][name] = {"skipped": "no CUDA device is available (torch.cuda.is_available() is "
