@@ -2,6 +2,8 @@
 VENV ?= .venv
 PYTHON ?= python3
 BIN := $(VENV)/bin
+# torch's one pin lives in pyproject.toml; installed first, alone, so that pip takes this machine's local CPU build
+TORCH := $(shell grep -o 'torch==[0-9.]*' pyproject.toml)
 export PIP_NO_CACHE_DIR := 1
 
 .PHONY: setup demo test browser clean device-check
@@ -11,7 +13,7 @@ setup: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q '$(TORCH)'
 	$(BIN)/pip install -q -e '.[test,export]'
 	touch $@
 
