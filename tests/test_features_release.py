@@ -3,7 +3,6 @@ BBoxes.json, SOON's object files with ``bboxes``), no silent all-zero fallback, 
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 from pathlib import Path
@@ -136,8 +135,7 @@ def test_widths_of_a_fresh_model(tiny_root, tmp_path, tiny_config):
         write_duet_views(path, tiny_root, width)
 
     def widths(config, views):
-        args = argparse.Namespace(resume=False, init=None, config=config)
-        return feature_widths(args, tmp_path / "out", FeaturePaths(views, None), grounding=False)
+        return feature_widths(config, tmp_path / "out", FeaturePaths(views, None), grounding=False)
 
     assert widths("student-small", narrow) == (512, None, {"img_feat_dim": 512})   # a preset takes the file's
     assert widths("student-small", wide) == (1024, None, {"img_feat_dim": 1024})

@@ -95,3 +95,15 @@ def test_models_are_tensors_in_tensors_out():
     world = sorted(f"{m} -> {d}" for m, deps in graph().items() if m.startswith("qad.models")
                    for d in deps if d.startswith(("qad.env", "qad.data.graph")))
     assert world == []
+
+
+def test_flags_are_parsed_only_by_the_command_line():
+    """``argparse`` lives in ``cli.py`` and ``commands/``: the library takes typed configs."""
+    mods = modules()
+    parsing = sorted(name for name, path in mods.items()
+                     if not (name == "qad.cli" or name.startswith("qad.commands"))
+                     and any(isinstance(node, (ast.Import, ast.ImportFrom))
+                             and "argparse" in ([a.name for a in node.names] if isinstance(node, ast.Import)
+                                                else [node.module or ""])
+                             for node in ast.walk(ast.parse(path.read_text()))))
+    assert parsing == []

@@ -177,20 +177,19 @@ def test_paper_recipes():
 def test_paper_recipe_iters_stand_unless_given_and_its_dataset_is_checked(tmp_path):
     import argparse
 
-    from qad.commands.train import add_train_args
+    from qad.commands.train import add_train_args, train_config_from_args
     from qad.errors import ConfigError
-    from qad.train.runs import train_config_from_args
 
     parser = argparse.ArgumentParser()
     add_train_args(parser, default_iters=2000)
     args = parser.parse_args(["--out", str(tmp_path / "r"), "--train-config", "paper-r2r"])
-    assert train_config_from_args(args, "train").iters == 100_000
+    assert train_config_from_args(args).iters == 100_000
     args = parser.parse_args(["--out", str(tmp_path / "r"), "--train-config", "paper-r2r", "--iters", "7"])
-    assert train_config_from_args(args, "train").iters == 7
-    assert train_config_from_args(parser.parse_args(["--out", str(tmp_path / "r")]), "train").iters == 2000
+    assert train_config_from_args(args).iters == 7
+    assert train_config_from_args(parser.parse_args(["--out", str(tmp_path / "r")])).iters == 2000
     args = parser.parse_args(["--out", str(tmp_path / "r"), "--train-config", "paper-reverie"])
     with pytest.raises(ConfigError, match="pass --dataset reverie"):
-        train_config_from_args(args, "train")
+        train_config_from_args(args)
 
 
 # ---- two teachers ------------------------------------------------------------------------------------------------

@@ -211,7 +211,7 @@ def test_train_config_names_a_recipe_or_a_file_and_keeps_the_task_defaults(tmp_p
     import argparse
 
     from qad.train.config import TRAIN_PRESETS, train_options
-    from qad.train.runs import train_config_from_args
+    from qad.commands.train import train_config_from_args
 
     for name, options in TRAIN_PRESETS.items():
         assert TrainConfig.from_dict(options, name).to_dict().items() >= {
@@ -222,10 +222,10 @@ def test_train_config_names_a_recipe_or_a_file_and_keeps_the_task_defaults(tmp_p
     args = argparse.Namespace(out=str(tmp_path / "run"), resume=False, train_config=str(recipe), dataset="rxr",
                               iters=7, seed=1, batch_size=None, lr=None, val_every=None, val_max_episodes=None,
                               time_budget=None, alg=None, blind=False, tasks=None)
-    cfg = train_config_from_args(args, "train")
+    cfg = train_config_from_args(args)
     assert (cfg.lr, cfg.iters, cfg.max_steps) == (3e-4, 7, 28)        # RxR's longer episodes survive a file
     args.train_config, args.dataset = "cpu", "reverie"
-    cfg = train_config_from_args(args, "pretrain")
+    cfg = train_config_from_args(args)
     assert cfg.lr == 5e-4 and cfg.amp_cpu and set(cfg.pretrain_tasks) == {"mlm", "sap", "og"}
     recipe.write_text(json.dumps({"lr": 3e-4, "lr_decay": 2}))
     with pytest.raises(ConfigError, match=r"recipe\.json.*lr_decay"):

@@ -11,7 +11,8 @@ from pathlib import Path
 import torch
 
 from .paths import atomic_write_text
-from .pipeline import _log, distill_stage, evaluate_baseline, evaluate_run, train_stage
+from .pipeline import _log, distill_stage, evaluate_baseline, evaluate_run, stage_config, train_stage
+from .train.config import train_options
 
 
 def query_pairs(teacher_run: Path, student_run: Path, data, split: str, n_episodes: int = 8) -> dict:
@@ -58,14 +59,16 @@ def run(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: int = 0
     t0 = time.time()
     root = Path(data_root) if data_root else default_world_root()
     log(f"[demo] {'data root' if data_root else 'built-in world'}: {root}")
-    common = dict(data_root=str(root), seed=seed, val_every=max(1, iters // 2), val_max_episodes=40, batch_size=16,
-                  no_progress=False)
-    teacher = train_stage(out / "teacher", log, config="teacher-small", iters=iters,
-                          train_config="demo-teacher", **common)
-    student = distill_stage(out / "student", teacher, log, student_config="student-small", iters=distill_iters,
-                            pretrain_iters=max(1, distill_iters // 6),
-                            train_config="demo-student",
-                            **{**common, "val_every": max(1, distill_iters // 2)})
+    fields = dict(seed=seed, val_max_episodes=40, batch_size=16)
+    teacher = train_stage(out / "teacher", log, "teacher-small",
+                          stage_config("demo-teacher", iters=iters, val_every=max(1, iters // 2), **fields),
+                          data_root=str(root))
+    student_options = train_options("demo-student")   # recorded in distill_config.json
+    student_fields = dict(val_every=max(1, distill_iters // 2), **fields)
+    student = distill_stage(out / "student", teacher, log, "student-small",
+                            stage_config(student_options, iters=distill_iters, **student_fields),
+                            stage_config(student_options, iters=max(1, distill_iters // 6), **student_fields),
+                            student_options, data_root=str(root))
     log("[demo] evaluating on val_unseen")
     data = load_data(root, "r2r", ["val_unseen"])
     evals = [evaluate_run(teacher, data, "val_unseen", 15), evaluate_run(student / "best", data, "val_unseen", 15),

@@ -6,7 +6,6 @@ holds a finished result, so a second run reuses what the first built (and a kill
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,43 +15,40 @@ import torch
 from .paths import atomic_write_text
 from .train.runs import stage_done
 
-STAGE_DEFAULTS = dict(data_root=None, dataset="r2r", seed=0, device="cpu", config="teacher-small", iters=100,
-                      init=None, resume=False, batch_size=None, lr=None, val_every=None, val_max_episodes=None,
-                      train_config=None, blind=False, no_progress=False, alg=None, tasks=None, time_budget=None)
+def stage_config(recipe=None, dataset: str = "r2r", iters: int = 100, seed: int = 0, **fields):
+    """A stage's TrainConfig: the ``recipe`` (a ``TRAIN_PRESETS`` name or a dict of options), the stage's
+    ``fields`` over it (None: not given), the dataset's defaults for the rest."""
+    from .train.config import make_train_config
+
+    given = {k: v for k, v in fields.items() if v is not None}
+    return make_train_config(recipe, "command line", dataset=dataset, iters=iters, seed=seed, **given)
 
 
-def stage_args(**kw) -> argparse.Namespace:
-    """The arguments a training stage reads, as the command line would give them."""
-    unknown = set(kw) - set(STAGE_DEFAULTS) - {"out", "teacher", "student_config", "pretrain_iters", "alpha",
-                                               "weighting", "branches", "no_ntd", "no_kl", "method"}
-    if unknown:
-        raise TypeError(f"unknown stage option(s): {', '.join(sorted(unknown))}")
-    return argparse.Namespace(**{**STAGE_DEFAULTS, "teacher": None, "student_config": "student-small",
-                                 "pretrain_iters": None, "alpha": None, "weighting": None, "branches": None,
-                                 "no_ntd": False, "no_kl": False, "method": None, **kw})
-
-
-def train_stage(out: Path, log, **kw) -> Path:
-    """Train (or resume, or reuse) one run; returns its directory."""
-    from .train.runs import train_from_args
+def train_stage(out: Path, log, model_cfg, train_cfg, data_root=None, init=None, progress: bool = True, **run_kw
+                ) -> Path:
+    """Train (or resume, or reuse) one run of ``model_cfg`` with ``train_cfg``; returns its directory."""
+    from .train.runs import run
 
     if stage_done(out):
         log(f"reusing {out}")
         return out
     resume = (out / "last").exists()
-    log(f"{'resuming' if resume else 'training'} {out.name} ({kw.get('config')}, {kw.get('iters')} iterations)")
-    train_from_args(stage_args(out=str(out), resume=resume, **kw), stage="train")
+    log(f"{'resuming' if resume else 'training'} {out.name} ({model_cfg}, {train_cfg.iters} iterations)")
+    run(out, train_cfg, model_cfg, data_root, init=init, resume=resume, progress=progress, **run_kw)
     return out
 
 
-def distill_stage(out: Path, teacher: Path, log, **kw) -> Path:
-    from .train.runs import distill_from_args
+def distill_stage(out: Path, teacher: Path, log, student_cfg, train_cfg, pretrain_cfg, options: dict,
+                  data_root=None, progress: bool = True) -> Path:
+    """Distil (or resume, or reuse) ``teacher`` into a ``student_cfg`` student (``qad.train.runs.distill``)."""
+    from .train.runs import distill
 
     if (out / "best").exists() and stage_done(out / "finetune"):
         log(f"reusing {out}")
         return out
-    log(f"distilling {teacher.name} into {kw.get('student_config', 'student-small')} at {out}")
-    distill_from_args(stage_args(out=str(out), teacher=str(teacher), resume=(out / "finetune").exists(), **kw))
+    log(f"distilling {teacher.name} into {student_cfg} at {out}")
+    distill(out, teacher, student_cfg, train_cfg, pretrain_cfg, options=options, data_root=data_root,
+            resume=(out / "finetune").exists(), progress=progress)
     return out
 
 
@@ -99,15 +95,15 @@ TEACHERS = {  # name: (preset, overrides)
     "teacher w/o NQG": ("teacher-small", {"use_nqg": False}),
     "teacher w/o IQA": ("teacher-small", {"use_iqa": False}),
 }
-STUDENTS = {  # name: distillation options (None: trained without a teacher)
+STUDENTS = {  # name: distillation options, TrainConfig fields (None: trained without a teacher)
     "student (NTD + KL)": {},
-    "student w/o NTD": {"no_ntd": True},
-    "student w/o policy KL": {"no_kl": True},
+    "student w/o NTD": {"use_ntd": False},
+    "student w/o policy KL": {"use_kl": False},
     "student w/o distillation": None,
-    "student, uniform NTD weights": {"weighting": "uniform"},
-    "student, MAGIC-style": {"method": "magic"},
-    "student, NTD global only": {"branches": ["global"]},
-    "student, NTD local only": {"branches": ["local"]},
+    "student, uniform NTD weights": {"ntd_weighting": "uniform"},
+    "student, MAGIC-style": {"distill_method": "magic"},
+    "student, NTD global only": {"ntd_branches": ["global"]},
+    "student, NTD local only": {"ntd_branches": ["local"]},
 }
 TABLES = {
     "interaction designs": ["dense (DUET-style)", "shared queries", "teacher (QAD)"],
@@ -153,8 +149,8 @@ def run_reproduce(data_root, out, budget: str = "small", seeds=(0,), dataset: st
     configs: dict[str, NavigatorConfig] = {}
     teacher_recipe, student_recipe = "demo-teacher", "demo-student"   # TRAIN_PRESETS
     for seed in seeds:
-        common = dict(data_root=str(data_root), dataset=dataset, seed=seed, batch_size=b["batch"],
-                      val_max_episodes=b["val_max"], no_progress=True)
+        fields = dict(dataset=dataset, seed=seed, batch_size=b["batch"], val_max_episodes=b["val_max"])
+        where = dict(data_root=str(data_root), progress=False)
         runs: dict[str, Path] = {}
         for name, (preset, overrides) in TEACHERS.items():
             cfg_file = out / "configs" / f"{_slug(name)}.json"
@@ -162,27 +158,32 @@ def run_reproduce(data_root, out, budget: str = "small", seeds=(0,), dataset: st
             run = out / f"seed{seed}" / _slug(name)
             init = None
             if b["pretrain"]:
-                from .train.runs import train_from_args
+                from .train.runs import run as run_stage
                 from .train.stages import pretrain_modules, pretrain_step_factory
 
                 pre = run.parent / f"{run.name}-pretrain"
                 if not stage_done(pre):
-                    train_from_args(stage_args(out=str(pre), config=str(cfg_file), iters=b["pretrain"],
-                                               val_every=b["pretrain"], resume=(pre / "last").exists(), **common),
-                                    stage="pretrain", step_factory=pretrain_step_factory(), modules_fn=pretrain_modules)
+                    run_stage(pre, stage_config(None, iters=b["pretrain"], val_every=b["pretrain"], **fields),
+                              str(cfg_file), resume=(pre / "last").exists(), stage="pretrain",
+                              step_factory=pretrain_step_factory(), modules_fn=pretrain_modules, **where)
                 init = str(pre)
-            runs[name] = train_stage(run, log, config=str(cfg_file), init=init, iters=b["teacher"],
-                                     val_every=b["teacher"], train_config=teacher_recipe, **common)
+            runs[name] = train_stage(run, log, str(cfg_file),
+                                     stage_config(teacher_recipe, iters=b["teacher"], val_every=b["teacher"], **fields),
+                                     init=init, **where)
         for name, options in STUDENTS.items():
             run = out / f"seed{seed}" / _slug(name)
             if options is None:
-                runs[name] = train_stage(run, log, config=student_preset, iters=b["student"], val_every=b["student"],
-                                         train_config=student_recipe, **common)
+                runs[name] = train_stage(run, log, student_preset, stage_config(
+                    student_recipe, iters=b["student"], val_every=b["student"], **fields), **where)
             else:
-                runs[name] = distill_stage(run, runs["teacher (QAD)"], log, student_config=student_preset,
-                                           iters=b["student"], pretrain_iters=b["distill_pretrain"],
-                                           val_every=b["student"], train_config=student_recipe,
-                                           **{**common, **options})
+                from .train.config import train_options
+
+                recorded = {**train_options(student_recipe), **options}
+                runs[name] = distill_stage(
+                    run, runs["teacher (QAD)"], log, student_preset,
+                    stage_config(recorded, iters=b["student"], val_every=b["student"], **fields),
+                    stage_config(recorded, iters=b["distill_pretrain"], val_every=b["student"], **fields)
+                    if b["distill_pretrain"] > 0 else None, recorded, **where)
         for name, run in runs.items():
             ev = evaluate_run(run, data, "val_unseen", task.max_steps)
             metrics.setdefault(name, []).append(ev.summary)

@@ -35,8 +35,9 @@ def register(sub) -> None:
 
 def run(args, parser=None) -> int:
     from ..errors import ConfigError
-    from ..train.runs import distill_from_args
-    from .train import check_train_flags
+    from ..train.config import train_options
+    from ..train.runs import distill
+    from .train import check_train_flags, train_config_from_args
 
     if args.config is not None:
         raise ConfigError(f"qad distill names the student's model with --student-config: use --student-config "
@@ -46,7 +47,23 @@ def run(args, parser=None) -> int:
                           "(--pretrain-iters 0 skips that stage)")
     if parser is not None:
         check_train_flags(args, parser, single_run=False)
-    args.config = None   # stage_args sets each stage's model config from --student-config
+    args.config = None   # each stage's model config is --student-config
 
-    distill_from_args(args)
+    # the options given (a recipe and the distillation flags), recorded in distill_config.json
+    options = dict(train_options(args.train_config))
+    for flag, key in (("alpha", "distill_alpha"), ("weighting", "ntd_weighting"), ("branches", "ntd_branches"),
+                      ("method", "distill_method")):
+        if getattr(args, flag) is not None:
+            options[key] = getattr(args, flag)
+    if args.no_ntd:
+        options["use_ntd"] = False
+    if args.no_kl:
+        options["use_kl"] = False
+    pre_iters = args.iters if args.pretrain_iters is None else args.pretrain_iters
+    distill(args.out, args.teacher, args.student_config,
+            train_config_from_args(args, args.iters, options),
+            train_config_from_args(args, pre_iters, options) if pre_iters > 0 else None,
+            options=options, pretrain_teacher=args.pretrain_teacher, data_root=args.data_root, resume=args.resume,
+            view_features=args.view_features, object_features=args.object_features, text_encoder=args.text_encoder,
+            device=args.device, progress=not args.no_progress)
     return 0

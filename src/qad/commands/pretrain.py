@@ -18,12 +18,11 @@ def register(sub) -> None:
 
 
 def run(args, parser=None) -> int:
-    from ..train.runs import train_from_args
     from ..train.stages import pretrain_modules, pretrain_step_factory
-    from .train import check_train_flags
+    from .train import check_train_flags, run_stage
 
     if parser is not None:
         check_train_flags(args, parser)
 
-    train_from_args(args, stage="pretrain", step_factory=pretrain_step_factory(), modules_fn=pretrain_modules)
+    run_stage(args, "pretrain", step_factory=pretrain_step_factory(), modules_fn=pretrain_modules)
     return 0

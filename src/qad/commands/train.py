@@ -171,17 +171,62 @@ def init_config_differences(init: str, named) -> list[str]:
             and getattr(brought, f.name) != getattr(named, f.name)]
 
 
-def run_train(args, parser: argparse.ArgumentParser | None = None) -> int:
-    from ..train.runs import train_from_args
+def train_config_from_args(args, iters: int | None = None, options: dict | None = None):
+    """The TrainConfig the flags give: ``options`` (default: ``--train-config``'s), the flags over them, the
+    dataset's defaults for the rest. ``iters``: the stage's iterations (default ``--iters``; a recipe's own iters
+    stand where ``--iters`` was left at its default)."""
+    from ..train.config import make_train_config, parse_task_mix, train_options
 
+    base = train_options(args.train_config) if options is None else dict(options)
+    if base.get("dataset", args.dataset) != args.dataset:   # a recipe made for one dataset (the paper's)
+        raise ConfigError(f"--train-config {args.train_config} is the {base['dataset']} recipe: pass --dataset "
+                          f"{base['dataset']}")
+    iters = args.iters if iters is None else iters
+    if "iters" in base and not getattr(args, "iters_given", True):
+        iters = base["iters"]
+    fields = dict(dataset=args.dataset, iters=iters, seed=args.seed)
+    for flag, key in (("batch_size", "batch_size"), ("lr", "lr"), ("val_every", "val_every"),
+                      ("val_max_episodes", "val_max_episodes")):
+        if getattr(args, flag, None) is not None:
+            fields[key] = getattr(args, flag)
+    if getattr(args, "time_budget", None):
+        fields["time_budget_s"] = args.time_budget * 60
+    if getattr(args, "fit_schedule", False):
+        if not getattr(args, "time_budget", None):
+            raise ConfigError("--fit-schedule fits the schedule to --time-budget: give both")
+        fields["fit_schedule"] = True
+    if getattr(args, "alg", None):
+        fields["train_alg"] = args.alg
+    if args.blind:
+        fields["blind"] = True
+    if getattr(args, "tasks", None):
+        fields["pretrain_tasks"] = parse_task_mix(args.tasks)
+    if getattr(args, "train_splits", None):
+        from ..train.data import is_split_file
+
+        fields["train_splits"] = [str(Path(s).resolve()) if is_split_file(s) else s for s in args.train_splits]
+    return make_train_config(base, "command line", **fields)
+
+
+def run_stage(args, stage: str = "train", step_factory=None, modules_fn=None) -> dict:
+    """One training stage of the flags (``qad train``, ``qad pretrain``)."""
+    from ..train.runs import run
+
+    return run(args.out, None if args.resume else train_config_from_args(args), args.config, args.data_root,
+               init=args.init, resume=args.resume, view_features=args.view_features,
+               object_features=args.object_features, text_encoder=args.text_encoder, device=args.device,
+               progress=not args.no_progress, stage=stage, step_factory=step_factory, modules_fn=modules_fn)
+
+
+def run_train(args, parser: argparse.ArgumentParser | None = None) -> int:
     if parser is not None:
         check_train_flags(args, parser)
-    train_from_args(args, stage="train")
+    run_stage(args, "train")
     return 0
 
 
 def run_predict(args) -> int:
-    from ..train.runs import predict_from_args
+    from ..train.runs import predict
 
     model = None
     if args.onnx:
@@ -192,4 +237,11 @@ def run_predict(args) -> int:
 
         check_out_file(args.out)    # before the export is read: a bad --out fails first, in one line
         model = OnnxNavigator(args.onnx, threads=torch.get_num_threads())
-    return predict_from_args(args, model=model)
+    summary, preds = predict(args.run, args.split, args.out, data_root=args.data_root, checkpoint=args.checkpoint,
+                             device=args.device, view_features=args.view_features,
+                             object_features=args.object_features, sample=args.sample, seed=args.seed, model=model)
+    line = f"wrote {len(preds)} predictions to {args.out}"
+    if summary:
+        line += f" (SR {summary['sr']:.2f} SPL {summary['spl']:.2f})"
+    print(line)
+    return 0

@@ -1,2 +1,3 @@
-"""Evaluation: navigation metrics (``metrics``), the submission evaluator (``evaluator``) and
-model-free baseline agents (``baselines``). Import the submodules directly."""
+"""Evaluation: navigation metrics (``metrics``), the submission evaluator (``evaluator``), greedy rollouts of a
+split (``rollouts``), model-free baseline agents (``baselines``), efficiency (``efficiency``) and paired comparisons
+(``compare``). Import the submodules directly. Below ``qad.train``: training validates with ``rollouts``."""

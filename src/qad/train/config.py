@@ -11,7 +11,7 @@ from ..errors import ConfigError
 from ..schema import (Rule, above, at_least, between, check_dict, check_fields, each, every, keys_in, not_empty,
                       one_of, values)
 from ..eval.rollouts import VAL_SUBSETS
-from .tasks import TASKS
+from .tasks import TASKS, get_task
 
 
 TRAIN_ALGS = ("dagger", "imitation")
@@ -208,6 +208,18 @@ def train_options(spec: str | None) -> dict:
         raise ConfigError(f"{path}: a JSON object of training options expected")
     TrainConfig.from_dict(data, str(path))   # unknown names are reported here, with the file
     return data
+
+
+def make_train_config(recipe=None, source: str = "command line", **fields) -> TrainConfig:
+    """A run's TrainConfig: the ``recipe`` (a ``TRAIN_PRESETS`` name, a JSON file of fields, a dict of them, or
+    None), ``fields`` over it, then the dataset's defaults (``max_steps``, ``pretrain_tasks``) for what neither
+    sets. Errors name ``source``."""
+    base = dict(recipe) if isinstance(recipe, dict) else train_options(recipe)
+    base.update(fields)
+    task = get_task(base.get("dataset", TrainConfig.dataset))
+    base.setdefault("max_steps", task.max_steps)
+    base.setdefault("pretrain_tasks", {name: 1.0 for name in task.pretrain_tasks})
+    return TrainConfig.from_dict(base, source)
 
 
 def parse_task_mix(items) -> dict[str, float]:
