@@ -551,3 +551,16 @@ def test_a_batch_that_would_not_fit_is_refused_before_it_is_allocated(data, tmp_
     assert all(torch.equal(v, weights[k]) for k, v in trainer.model.state_dict().items())
     assert all(p.grad is None for p in trainer.model.parameters())
     assert torch.equal(torch.get_rng_state(), rng) and torch.equal(trainer.gen.get_state(), gen)
+
+
+def test_qad_train_refuses_a_batch_that_would_not_fit_in_one_line(tiny_root, tmp_path, capsys, monkeypatch):
+    from qad.train import memory
+
+    monkeypatch.setattr(memory, "PROBE_FROM", 4)
+    monkeypatch.setattr(memory, "available_bytes", lambda device: 1)
+    out = tmp_path / "run"
+    code = main(["train", "--data-root", str(tiny_root), "--config", "student-small", "--iters", "2",
+                 "--batch-size", "8", "--val-every", "0", "--no-progress", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "batch size 8 needs about" in err[0]
+    assert not (out / "last").exists() and not (out / "best").exists()

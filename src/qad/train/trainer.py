@@ -39,6 +39,7 @@ from .checkpoint import load_checkpoint, recover_checkpoints, save_checkpoint
 from .config import TrainConfig
 from .data import Data
 from .losses import NonFiniteStep, ProgressMonitor, finetune_rollouts, own_loss
+from .memory import check_batch_memory
 from .optim import WeightAverage, make_optimizer
 from .tasks import get_task
 
@@ -163,6 +164,8 @@ class Trainer:
 
     def _train(self) -> dict:
         cfg = self.cfg
+        if self.iter < self.total_iters:   # a step that would not fit in memory is refused before it is allocated
+            check_batch_memory(self, cfg.batch_size // self.world)
         bar = None
         if self.progress and self.rank == 0:
             from tqdm import tqdm
