@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 TORCH := $(shell grep -o 'torch==[0-9.]*' pyproject.toml)
 export PIP_NO_CACHE_DIR := 1
 
-.PHONY: setup demo test browser clean device-check
+.PHONY: setup demo test check browser clean device-check
 
 setup: $(VENV)/.installed
 
@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q '$(TORCH)'
-	$(BIN)/pip install -q -e '.[test,export]'
+	$(BIN)/pip install -q -e '.[test,export,dev]'
 	touch $@
 
 demo: setup
@@ -32,6 +32,12 @@ browser:
 # one worker per core, one thread each (threads on top of workers would oversubscribe the cores)
 test: setup $(if $(shell command -v apt-get),browser)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n auto --dist worksteal
+
+# lint, format and type checks of the package (configured in pyproject.toml; the same as .pre-commit-config.yaml)
+check: setup
+	$(BIN)/ruff check src
+	$(BIN)/ruff format --check src
+	$(BIN)/mypy src
 
 # The GPU path on one GPU in at most ~8 minutes (src/qad/commands/device_check.py): CUDA-marked tests, bench train and
 # efficiency on cuda, 4 minutes of paper-size teacher training on ../shared/data; results in $OUT (else

@@ -1,0 +1,24 @@
+# The checks of `make check`, through the tools in .venv (make setup installs them: the `dev` extra), so no hook
+# repository is downloaded. pre-commit install; pre-commit run --all-files
+repos:
+  - repo: local
+    hooks:
+      - id: ruff-check
+        name: ruff check
+        entry: .venv/bin/ruff check --force-exclude
+        language: system
+        types: [python]
+        files: ^src/
+      - id: ruff-format
+        name: ruff format --check
+        entry: .venv/bin/ruff format --check --force-exclude
+        language: system
+        types: [python]
+        files: ^src/
+      - id: mypy
+        name: mypy src
+        entry: .venv/bin/mypy src
+        language: system
+        types: [python]
+        files: ^src/
+        pass_filenames: false
