@@ -22,8 +22,9 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="qad", description="qad: train, distil, evaluate and deploy VLN agents "
-                     "(Query, Align, and Distill).")
+    parser = _Parser(
+        prog="qad", description="qad: train, distil, evaluate and deploy VLN agents (Query, Align, and Distill)."
+    )
     from . import __version__
 
     parser.add_argument("--version", action="version", version=f"qad {__version__}")

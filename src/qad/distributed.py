@@ -47,7 +47,7 @@ def average_gradients(model: torch.nn.Module) -> None:
         flat /= world
         offset = 0
         for g in grads:
-            g.copy_(flat[offset: offset + g.numel()].view_as(g))
+            g.copy_(flat[offset : offset + g.numel()].view_as(g))
             offset += g.numel()
 
 

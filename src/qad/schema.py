@@ -29,8 +29,8 @@ class Rule:
     def __init__(self, test: Callable[[Any], bool], expected: str, numeric: bool = False, choice: bool = False):
         self.test = test
         self.expected = expected
-        self.numeric = numeric   # a range: the message starts with the type's words ("an integer >= 1")
-        self.choice = choice     # a closed set of values: the message is the set alone
+        self.numeric = numeric  # a range: the message starts with the type's words ("an integer >= 1")
+        self.choice = choice  # a closed set of values: the message is the set alone
 
     def __call__(self, value) -> bool:
         return bool(self.test(value))
@@ -46,8 +46,10 @@ def above(lo) -> Rule:
 
 def between(lo, hi, hi_open: bool = False, lo_open: bool = False) -> Rule:
     """``lo <= v <= hi`` (``<`` at an open end)."""
+
     def test(v):
         return (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+
     return Rule(test, f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}", numeric=True)
 
 
@@ -121,8 +123,7 @@ def type_ok(value, tp) -> bool:
     if origin is list:
         return isinstance(value, (list, tuple)) and all(type_ok(x, args[0]) for x in value)
     if origin is dict:
-        return isinstance(value, dict) and all(type_ok(k, args[0]) and type_ok(v, args[1])
-                                               for k, v in value.items())
+        return isinstance(value, dict) and all(type_ok(k, args[0]) and type_ok(v, args[1]) for k, v in value.items())
     if isinstance(tp, type):
         return isinstance(value, tp)
     raise TypeError(f"qad.schema: unsupported annotation {tp!r}")

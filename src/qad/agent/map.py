@@ -61,8 +61,9 @@ class TopoMap:
             self.step_ids[node] = 0
             self.nodes.append(node)
 
-    def update(self, node: int, step: int, view_embed: torch.Tensor, cand_nodes: list[int],
-               cand_embeds: torch.Tensor) -> None:
+    def update(
+        self, node: int, step: int, view_embed: torch.Tensor, cand_nodes: list[int], cand_embeds: torch.Tensor
+    ) -> None:
         """Record a visit at ``step``: ``view_embed [d]`` (mean of views), ``cand_embeds [n_cand, d]``."""
         self._add(node)
         self.visited.add(node)
@@ -127,14 +128,18 @@ def pano_batch(obs: list[Observation], device="cpu", feat_dim: int | None = None
         used = set(cand_views)
         others = [v for v in range(NUM_VIEWS) if v not in used]
         views = o.view_feats[cand_views + others]
-        ang = np.concatenate([
-            angle_feature([c.rel_heading for c in o.candidates], [c.rel_elevation for c in o.candidates]).reshape(-1, 4),
-            angle_feature(view_h[others] - o.heading, view_e[others] - o.elevation).reshape(-1, 4),
-        ])
+        ang = np.concatenate(
+            [
+                angle_feature([c.rel_heading for c in o.candidates], [c.rel_elevation for c in o.candidates]).reshape(
+                    -1, 4
+                ),
+                angle_feature(view_h[others] - o.heading, view_e[others] - o.elevation).reshape(-1, 4),
+            ]
+        )
         obj_feats, obj_loc, obj_ids = _object_tokens(o, width)
         feats = np.zeros((len(views) + len(obj_ids), width), np.float32)
         feats[: len(views), : views.shape[1]] = views
-        feats[len(views):] = obj_feats
+        feats[len(views) :] = obj_feats
         loc = np.concatenate([ang, np.ones((len(ang), 3), np.float32)], axis=1)
         loc = np.concatenate([loc, obj_loc]) if obj_ids else loc
         types = np.array([1] * len(cand_views) + [0] * len(others) + [2] * len(obj_ids), dtype=np.int64)
@@ -149,25 +154,27 @@ def pano_batch(obs: list[Observation], device="cpu", feat_dim: int | None = None
         n = len(t)
         feats[b, :n], loc[b, :n], types[b, :n], mask[b, :n] = f, l, t, True
     to = lambda x: torch.from_numpy(x).to(device)
-    return PanoBatch(to(feats), to(loc), to(types), to(mask), [r[3] for r in rows], [r[4] for r in rows],
-                     [r[5] for r in rows])
+    return PanoBatch(
+        to(feats), to(loc), to(types), to(mask), [r[3] for r in rows], [r[4] for r in rows], [r[5] for r in rows]
+    )
 
 
 @dataclass
 class GlobalBatch:
     """Global-branch tensors; row 0 of every map is [STOP]. ``nodes[b]`` maps rows 1.. to graph nodes."""
 
-    embeds: torch.Tensor      # [B, N, d]
-    mask: torch.Tensor        # [B, N]
-    visited: torch.Tensor     # [B, N]
-    step_ids: torch.Tensor    # [B, N]
-    pos: torch.Tensor         # [B, N, 7]
-    dists: torch.Tensor       # [B, N, N]
+    embeds: torch.Tensor  # [B, N, d]
+    mask: torch.Tensor  # [B, N]
+    visited: torch.Tensor  # [B, N]
+    step_ids: torch.Tensor  # [B, N]
+    pos: torch.Tensor  # [B, N, 7]
+    dists: torch.Tensor  # [B, N, N]
     nodes: list[list[int]]
 
 
-def global_batch(maps: list[TopoMap], current: list[int], headings: list[float], d_model: int, device="cpu"
-                 ) -> GlobalBatch:
+def global_batch(
+    maps: list[TopoMap], current: list[int], headings: list[float], d_model: int, device="cpu"
+) -> GlobalBatch:
     B = len(maps)
     N = 1 + max(len(m.nodes) for m in maps)
     embeds = torch.zeros(B, N, d_model, device=device)
@@ -182,16 +189,19 @@ def global_batch(maps: list[TopoMap], current: list[int], headings: list[float],
         mask[b, : n + 1] = True
         if n:
             rows.append((b, torch.stack([m.embedding(x) for x in m.nodes])))
-            visited[b, 1: n + 1] = [x in m.visited for x in m.nodes]
-            step_ids[b, 1: n + 1] = [m.step_ids[x] for x in m.nodes]
-            pos[b, 1: n + 1] = relative_positions(m.graph, current[b], m.nodes, headings[b])
+            visited[b, 1 : n + 1] = [x in m.visited for x in m.nodes]
+            step_ids[b, 1 : n + 1] = [m.step_ids[x] for x in m.nodes]
+            pos[b, 1 : n + 1] = relative_positions(m.graph, current[b], m.nodes, headings[b])
             idx = np.asarray(m.nodes)
-            dists[b, 1: n + 1, 1: n + 1] = m.graph.dist[np.ix_(idx, idx)]
+            dists[b, 1 : n + 1, 1 : n + 1] = m.graph.dist[np.ix_(idx, idx)]
     if rows:
         embeds = embeds.index_put(
-            (torch.tensor([b for b, e in rows for _ in range(len(e))], device=device),
-             torch.tensor([i + 1 for _, e in rows for i in range(len(e))], device=device)),
-            torch.cat([e for _, e in rows]))
+            (
+                torch.tensor([b for b, e in rows for _ in range(len(e))], device=device),
+                torch.tensor([i + 1 for _, e in rows for i in range(len(e))], device=device),
+            ),
+            torch.cat([e for _, e in rows]),
+        )
     to = lambda x: torch.from_numpy(x).to(device)
     return GlobalBatch(embeds, to(mask), to(visited), to(step_ids), to(pos), to(dists), [list(m.nodes) for m in maps])
 

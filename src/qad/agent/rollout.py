@@ -31,9 +31,9 @@ class StepRecord:
     follower_outputs: list
     labels: torch.Tensor
     active: torch.Tensor
-    nodes: list[list[int]]     # per agent, the graph node of map rows 1..
-    current: list[int]         # per agent, the graph node it stood on
-    obj_labels: torch.Tensor | None = None   # [B] token index of the target object at a goal, else IGNORE
+    nodes: list[list[int]]  # per agent, the graph node of map rows 1..
+    current: list[int]  # per agent, the graph node it stood on
+    obj_labels: torch.Tensor | None = None  # [B] token index of the target object at a goal, else IGNORE
 
 
 @dataclass
@@ -41,7 +41,7 @@ class RolloutResult:
     trajectories: list[dict]
     steps: list[StepRecord] = field(default_factory=list)
     stop_nodes: list[str] = field(default_factory=list)
-    goal_dists: list = field(default_factory=list)   # per agent: [N] metres from each node to its nearest goal, or None
+    goal_dists: list = field(default_factory=list)  # per agent: [N] metres from each node to its nearest goal, or None
 
 
 def encode_instructions(episodes: list[Episode], tokenizer, device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -66,11 +66,19 @@ def nav_inputs(txt_embeds, txt_mask, view_embeds, pano, maps: list[TopoMap], obs
         if cands:
             cand_idx[b, : len(cands)] = torch.tensor([row[c] for c in cands])
     inputs = NavInputs(
-        txt_embeds=txt_embeds, txt_mask=txt_mask,
-        view_embeds=view_embeds, view_mask=pano.mask, nav_types=pano.nav_types,
-        local_pos=local_positions(maps, cur, heads, pano), cand_gmap_idx=cand_idx,
-        gmap_embeds=gb.embeds, gmap_mask=gb.mask, gmap_visited=gb.visited, gmap_step_ids=gb.step_ids,
-        gmap_pos=gb.pos, gmap_dists=gb.dists,
+        txt_embeds=txt_embeds,
+        txt_mask=txt_mask,
+        view_embeds=view_embeds,
+        view_mask=pano.mask,
+        nav_types=pano.nav_types,
+        local_pos=local_positions(maps, cur, heads, pano),
+        cand_gmap_idx=cand_idx,
+        gmap_embeds=gb.embeds,
+        gmap_mask=gb.mask,
+        gmap_visited=gb.visited,
+        gmap_step_ids=gb.step_ids,
+        gmap_pos=gb.pos,
+        gmap_dists=gb.dists,
     )
     return inputs, gb
 
@@ -91,17 +99,28 @@ class _Track:
         for b, o in enumerate(obs):
             if active[b]:
                 nv, nc = pano.n_views[b], len(pano.cand_nodes[b])
-                self.maps[b].update(o.index, o.step, view_embeds[b, :nv].mean(0), pano.cand_nodes[b],
-                                    view_embeds[b, :nc])
+                self.maps[b].update(
+                    o.index, o.step, view_embeds[b, :nv].mean(0), pano.cand_nodes[b], view_embeds[b, :nc]
+                )
         inputs, gb = nav_inputs(self.txt_embeds, self.txt_mask, view_embeds, pano, self.maps, obs)
         self.pano = pano
         return model.navigate(inputs, return_attentions=attentions), gb
 
 
-def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = "argmax",
-            expert: ExpertPolicy | None = None, followers=(), generator: torch.Generator | None = None,
-            txt_embeds: torch.Tensor | None = None, attentions: bool = False,
-            temperature: float = 1.0, expert_prob: float = 0.0) -> RolloutResult:
+def rollout(
+    model,
+    env: NavEnv,
+    episodes: list[Episode],
+    tokenizer,
+    mode: str = "argmax",
+    expert: ExpertPolicy | None = None,
+    followers=(),
+    generator: torch.Generator | None = None,
+    txt_embeds: torch.Tensor | None = None,
+    attentions: bool = False,
+    temperature: float = 1.0,
+    expert_prob: float = 0.0,
+) -> RolloutResult:
     """Run one batch of episodes to the end. Labels are expert actions as map-row indices (0 = STOP).
 
     ``temperature`` shapes the ``sample`` mode's action distribution (softmax of logits / T; 0 acts
@@ -130,8 +149,10 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
     result = RolloutResult(trajectories=[])
     B = len(episodes)
     grounding = env.objects is not None
-    result.goal_dists = [a.graph.dist[:, [a.graph.index[g] for g in a.episode.goals]].min(1) if a.episode.goals
-                         else None for a in env.agents]
+    result.goal_dists = [
+        a.graph.dist[:, [a.graph.index[g] for g in a.episode.goals]].min(1) if a.episode.goals else None
+        for a in env.agents
+    ]
     node_objects: list[dict[int, tuple[str, tuple[float, float]]]] = [{} for _ in range(B)]
     # the best object seen at each node: its id and absolute (heading, elevation)
     while not env.all_done:
@@ -149,8 +170,11 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
         else:
             choice = probs.argmax(-1).tolist()
         obj_labels = torch.full((B,), IGNORE, dtype=torch.long, device=device) if grounding else None
-        follow_expert = (torch.rand(B, generator=generator) < expert_prob).tolist() if mode == "sample" \
-            and expert_prob > 0 else [False] * B
+        follow_expert = (
+            (torch.rand(B, generator=generator) < expert_prob).tolist()
+            if mode == "sample" and expert_prob > 0
+            else [False] * B
+        )
         for b, a in enumerate(env.agents):
             if not active[b]:
                 continue
@@ -159,7 +183,7 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
                 ids = track.pano.obj_ids[b]
                 if ids:
                     first = track.pano.n_views[b]
-                    k = int(out.obj_logits[b, first: first + len(ids)].argmax())
+                    k = int(out.obj_logits[b, first : first + len(ids)].argmax())
                     node_objects[b][a.node] = (ids[k], tuple(float(x) for x in obs[b].objects.directions[k]))
                     ep = a.episode
                     if ep.obj_id is not None and a.graph.viewpoints[a.node] in ep.goals and ep.obj_id in ids:
@@ -176,8 +200,17 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
             else:
                 k = choice[b]
                 targets[b] = None if k == 0 else rows[k - 1]
-        result.steps.append(StepRecord(out, f_outs, labels, torch.tensor(active, device=device), gb.nodes,
-                                       [a.node for a in env.agents], obj_labels))
+        result.steps.append(
+            StepRecord(
+                out,
+                f_outs,
+                labels,
+                torch.tensor(active, device=device),
+                gb.nodes,
+                [a.node for a in env.agents],
+                obj_labels,
+            )
+        )
         obs = env.step(targets)
     for b, a in enumerate(env.agents):
         if mode == "argmax" and not a.stopped:
@@ -190,6 +223,6 @@ def rollout(model, env: NavEnv, episodes: list[Episode], tokenizer, mode: str = 
         for b, (traj, a) in enumerate(zip(result.trajectories, env.agents)):
             objid, direction = node_objects[b].get(a.node, (None, None))
             traj["pred_objid"] = objid
-            if a.episode.dataset == "soon" and direction is not None:   # SOON grounds by direction
+            if a.episode.dataset == "soon" and direction is not None:  # SOON grounds by direction
                 traj["obj_heading"], traj["obj_elevation"] = soon_angles(*direction)
     return result

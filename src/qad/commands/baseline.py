@@ -8,10 +8,13 @@ from .common import add_data_args, add_run_args, resolve_data_root
 def register(subparsers) -> None:
     from ..eval.baselines import AGENTS
 
-    p = subparsers.add_parser("baseline", help="write the predictions of a shortest/random/stop agent",
-                              description="Write a baseline agent's trajectories in the submission format "
-                              "(see `qad evaluate`). random: a seeded walk of 3-7 moves; reference: the annotated path; "
-                              "oracle-random-object: the shortest route plus a random object at the goal.")
+    p = subparsers.add_parser(
+        "baseline",
+        help="write the predictions of a shortest/random/stop agent",
+        description="Write a baseline agent's trajectories in the submission format "
+        "(see `qad evaluate`). random: a seeded walk of 3-7 moves; reference: the annotated path; "
+        "oracle-random-object: the shortest route plus a random object at the goal.",
+    )
     p.add_argument("--agent", required=True, choices=AGENTS, help="which baseline agent")
     add_data_args(p)
     p.add_argument("--out", required=True, metavar="FILE", help="predictions JSON to write")

@@ -19,8 +19,9 @@ DEFAULT_PRESETS = ("teacher", "student", "dense", "shared", "teacher-small", "st
 
 
 def register(subparsers) -> None:
-    parser = subparsers.add_parser("bench", help="benchmarks (efficiency, ...)",
-                                   description="Benchmarks; see `qad bench <name> --help`.")
+    parser = subparsers.add_parser(
+        "bench", help="benchmarks (efficiency, ...)", description="Benchmarks; see `qad bench <name> --help`."
+    )
     bench = parser.add_subparsers(dest="bench", metavar="BENCHMARK", parser_class=type(parser))
     _register_efficiency(bench)
     from .. import commands
@@ -33,30 +34,55 @@ def register(subparsers) -> None:
 
 
 def _register_efficiency(bench) -> None:
-    p = bench.add_parser("efficiency", help="Params, GFLOPs (thop and FlopCounterMode) and steps/s per preset",
-                         description="One decision step (panorama encoding + navigation) under the paper's "
-                         "protocol: GFLOPs at batch 8, instruction 44 tokens, 3 candidates, 6 visited nodes; "
-                         "latency at batch 1, FP32, median after warm-up. Random weights.")
-    p.add_argument("--presets", nargs="+", metavar="NAME", default=list(DEFAULT_PRESETS),
-                   help=f"presets to measure (default: {' '.join(DEFAULT_PRESETS)})")
+    p = bench.add_parser(
+        "efficiency",
+        help="Params, GFLOPs (thop and FlopCounterMode) and steps/s per preset",
+        description="One decision step (panorama encoding + navigation) under the paper's "
+        "protocol: GFLOPs at batch 8, instruction 44 tokens, 3 candidates, 6 visited nodes; "
+        "latency at batch 1, FP32, median after warm-up. Random weights.",
+    )
+    p.add_argument(
+        "--presets",
+        nargs="+",
+        metavar="NAME",
+        default=list(DEFAULT_PRESETS),
+        help=f"presets to measure (default: {' '.join(DEFAULT_PRESETS)})",
+    )
     p.add_argument("--out", metavar="JSON", default=None, help="also write the results as JSON")
     p.add_argument("--threads", type=positive_int, default=2, help="torch CPU threads (default 2)")
     p.add_argument("--repeats", type=positive_int, default=50, help="timed steps per preset (default 50)")
     p.add_argument("--warmup", type=nonnegative_int, default=10, help="untimed steps first (default 10)")
-    p.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch",
-                   help="torch: PyTorch eager only (default). onnxruntime: also export every preset to ONNX "
-                   "(qad.export.onnx) and time it in onnxruntime (CPU, same threads) in FP32 and after dynamic "
-                   "INT8 quantisation (always both), steps/s at batch 1 next to torch eager in the same "
-                   "interleaved rounds")
-    p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
-                   help="wall: elapsed time (default). cpu: CPU time of the timing thread, with --threads 1 "
-                   "only; robust to other processes holding the cores")
+    p.add_argument(
+        "--backend",
+        choices=("torch", "onnxruntime"),
+        default="torch",
+        help="torch: PyTorch eager only (default). onnxruntime: also export every preset to ONNX "
+        "(qad.export.onnx) and time it in onnxruntime (CPU, same threads) in FP32 and after dynamic "
+        "INT8 quantisation (always both), steps/s at batch 1 next to torch eager in the same "
+        "interleaved rounds",
+    )
+    p.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="wall: elapsed time (default). cpu: CPU time of the timing thread, with --threads 1 "
+        "only; robust to other processes holding the cores",
+    )
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu; cuda: torch backend, wall clock)")
-    p.add_argument("--map-sizes", nargs="+", type=positive_int, default=[6, 30, 90], metavar="N",
-                   help="visited-node counts of the map-size table (default 6 30 90)")
-    p.add_argument("--no-field", action="store_true",
-                   help="skip the field's reading (raw thop MACs per module, with and without the text encoder, "
-                   "and the map-size table)")
+    p.add_argument(
+        "--map-sizes",
+        nargs="+",
+        type=positive_int,
+        default=[6, 30, 90],
+        metavar="N",
+        help="visited-node counts of the map-size table (default 6 30 90)",
+    )
+    p.add_argument(
+        "--no-field",
+        action="store_true",
+        help="skip the field's reading (raw thop MACs per module, with and without the text encoder, "
+        "and the map-size table)",
+    )
     p.set_defaults(func=_run_efficiency)
 
 
@@ -69,17 +95,28 @@ def _run_efficiency(args) -> int:
     from ..eval.efficiency import backend_table, benchmark, markdown_table, ratio_lines
     from ..paths import atomic_write_text
 
-    result = benchmark(args.presets, threads=args.threads, repeats=args.repeats, warmup=args.warmup,
-                       backend=args.backend, clock=args.clock, device=args.device)
+    result = benchmark(
+        args.presets,
+        threads=args.threads,
+        repeats=args.repeats,
+        warmup=args.warmup,
+        backend=args.backend,
+        clock=args.clock,
+        device=args.device,
+    )
     proto = result["protocol"]
-    print(f"One decision step; GFLOPs at batch {proto['gflops_batch']}, latency at batch 1 FP32 ({proto['clock']} "
-          f"clock), {proto['threads']} threads, median of {proto['repeats']}, torch {proto['torch']}.\n")
+    print(
+        f"One decision step; GFLOPs at batch {proto['gflops_batch']}, latency at batch 1 FP32 ({proto['clock']} "
+        f"clock), {proto['threads']} threads, median of {proto['repeats']}, torch {proto['torch']}.\n"
+    )
     print(markdown_table(result))
     for line in ratio_lines(result):
         print(f"- {line}")
     if args.backend == "onnxruntime":
-        print(f"\nBackends at batch 1 (onnxruntime {proto['onnxruntime']}, CPUExecutionProvider; INT8: "
-              f"{proto['int8']}):\n")
+        print(
+            f"\nBackends at batch 1 (onnxruntime {proto['onnxruntime']}, CPUExecutionProvider; INT8: "
+            f"{proto['int8']}):\n"
+        )
         print(backend_table(result))
     if not args.no_field:
         from ..eval.efficiency import field_report, field_tables

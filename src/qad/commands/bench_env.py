@@ -6,9 +6,12 @@ from __future__ import annotations
 def register_bench(bench) -> None:
     from .common import add_data_args, add_feature_args, positive_int, seed_int
 
-    p = bench.add_parser("env", help="environment agent-steps/s with features in memory (no model)",
-                         description="Random-walk agents in batches over a split's episodes: reset, observe and "
-                         "step only, features held in memory. Reports agent-steps per second on one thread.")
+    p = bench.add_parser(
+        "env",
+        help="environment agent-steps/s with features in memory (no model)",
+        description="Random-walk agents in batches over a split's episodes: reset, observe and "
+        "step only, features held in memory. Reports agent-steps per second on one thread.",
+    )
     add_data_args(p)
     add_feature_args(p)
     p.add_argument("--batch-size", type=positive_int, default=64)
@@ -49,11 +52,19 @@ def run(args) -> int:
         obs = env.reset(batch)
         while not env.all_done:
             active = sum(not o.done for o in obs)
-            obs = env.step([rng.choice(o.candidates).viewpoint if o.candidates and rng.random() > 0.1 else None
-                            for o in obs])
+            obs = env.step(
+                [rng.choice(o.candidates).viewpoint if o.candidates and rng.random() > 0.1 else None for o in obs]
+            )
             steps += active
     seconds = time.perf_counter() - t0
-    result = {"agent_steps": steps, "seconds": round(seconds, 3), "agent_steps_per_s": round(steps / seconds, 1),
-              "batch_size": args.batch_size, "data_root": str(root), "split": args.split, "threads": 1}
+    result = {
+        "agent_steps": steps,
+        "seconds": round(seconds, 3),
+        "agent_steps_per_s": round(steps / seconds, 1),
+        "batch_size": args.batch_size,
+        "data_root": str(root),
+        "split": args.split,
+        "threads": 1,
+    }
     print(json.dumps(result))
     return 0

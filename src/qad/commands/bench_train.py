@@ -9,9 +9,12 @@ from .common import DATASET_CHOICES, nonnegative_int, positive_int, seed_int
 
 
 def register_bench(bench) -> None:
-    p = bench.add_parser("train", help="training iterations/s, samples/s and peak memory per preset",
-                         description="A few timed optimiser steps of the Trainer (after warm-up) per preset, on "
-                         "the built-in world or --data-root; random weights. JSON with --out.")
+    p = bench.add_parser(
+        "train",
+        help="training iterations/s, samples/s and peak memory per preset",
+        description="A few timed optimiser steps of the Trainer (after warm-up) per preset, on "
+        "the built-in world or --data-root; random weights. JSON with --out.",
+    )
     p.add_argument("--presets", nargs="+", metavar="NAME", default=["teacher-small", "student-small"])
     p.add_argument("--data-root", metavar="DIR", default=None, help="dataset root (default: the built-in world)")
     p.add_argument("--dataset", choices=DATASET_CHOICES, default="r2r")
@@ -19,9 +22,12 @@ def register_bench(bench) -> None:
     p.add_argument("--batch-size", type=positive_int, default=8)
     p.add_argument("--iters", type=positive_int, default=5, help="timed iterations (default 5)")
     p.add_argument("--warmup", type=nonnegative_int, default=2, help="untimed iterations first (default 2)")
-    p.add_argument("--train-config", metavar="PRESET|FILE", default=None,
-                   help="training options (a recipe of `qad models`, or a JSON file); batch and iterations from "
-                   "the flags")
+    p.add_argument(
+        "--train-config",
+        metavar="PRESET|FILE",
+        default=None,
+        help="training options (a recipe of `qad models`, or a JSON file); batch and iterations from the flags",
+    )
     p.add_argument("--max-steps", type=positive_int, default=None, help="episode length (default: the task's)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--seed", type=seed_int, default=0)
@@ -42,12 +48,24 @@ def run(args) -> int:
         raise ConfigError(f"unknown preset(s) {', '.join(unknown)}: choose from {', '.join(list_presets())}")
     if args.threads:
         torch.set_num_threads(args.threads)
-    result = bench_train(args.presets, args.data_root, args.dataset, args.device, args.batch_size, args.iters,
-                         args.warmup, args.train_config, args.seed, args.max_steps)
+    result = bench_train(
+        args.presets,
+        args.data_root,
+        args.dataset,
+        args.device,
+        args.batch_size,
+        args.iters,
+        args.warmup,
+        args.train_config,
+        args.seed,
+        args.max_steps,
+    )
     proto = result["protocol"]
-    print(f"Training steps ({proto['train_alg']}, batch {proto['batch_size']}, {proto['timed_iters']} timed after "
-          f"{proto['warmup_iters']} warm-up) on {proto['data_root']} ({proto['dataset']}), torch {proto['torch']}, "
-          f"{proto['threads']} threads.\n")
+    print(
+        f"Training steps ({proto['train_alg']}, batch {proto['batch_size']}, {proto['timed_iters']} timed after "
+        f"{proto['warmup_iters']} warm-up) on {proto['data_root']} ({proto['dataset']}), torch {proto['torch']}, "
+        f"{proto['threads']} threads.\n"
+    )
     print(markdown_table(result))
     if args.out:
         atomic_write_text(Path(args.out), json.dumps(result, indent=2) + "\n")

@@ -30,11 +30,13 @@ def _finite(text: str) -> float:
 
 def int_at_least(lo: int):
     """The ``type=`` of an integer flag >= ``lo``."""
+
     def parse(text: str) -> int:
         value = _int(text)
         if value < lo:
             raise argparse.ArgumentTypeError(f"{value}: expected an integer >= {lo}")
         return value
+
     return parse
 
 
@@ -81,8 +83,12 @@ def seed_int(text: str) -> int:
 
 
 def add_data_args(p: argparse.ArgumentParser, split: str | None = "val_unseen", dataset: bool = True) -> None:
-    p.add_argument("--data-root", metavar="DIR", default=None,
-                   help="dataset root (connectivity/, R2R/, REVERIE/, features/); default: the built-in world")
+    p.add_argument(
+        "--data-root",
+        metavar="DIR",
+        default=None,
+        help="dataset root (connectivity/, R2R/, REVERIE/, features/); default: the built-in world",
+    )
     if dataset:
         p.add_argument("--dataset", choices=DATASET_CHOICES, default="r2r", help="annotation set (default r2r)")
     if split is not None:
@@ -97,12 +103,25 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
 def add_feature_args(p: argparse.ArgumentParser, several: bool = False) -> None:
     """``--view-features`` / ``--object-features``: feature files of any name (docs/features.md); ``several``
     (training commands): ``--view-features`` takes one file or more (EnvEdit-style augmentation)."""
-    p.add_argument("--view-features", metavar="FILE", default=None, nargs="+" if several else None,
-                   help="view features [36, D] per <scan>_<viewpoint> (HDF5, any name, e.g. DUET's "
-                   "pth_vit_base_patch16_224_imagenet.hdf5); default: the root's features/views.h5, else built "
-                   "from its object boxes; a run's recorded file on --resume/predict"
-                   + ("; several files (e.g. EnvEdit's edited environments): each training episode reads one, "
-                      "drawn with --seed, validation the first; recorded in run.json" if several else ""))
-    p.add_argument("--object-features", metavar="FILE", default=None,
-                   help="object features (REVERIE layout, or SOON's with bboxes) per <scan>_<viewpoint>; default: "
-                   "the root's features/objects.h5, else built from its object boxes")
+    p.add_argument(
+        "--view-features",
+        metavar="FILE",
+        default=None,
+        nargs="+" if several else None,
+        help="view features [36, D] per <scan>_<viewpoint> (HDF5, any name, e.g. DUET's "
+        "pth_vit_base_patch16_224_imagenet.hdf5); default: the root's features/views.h5, else built "
+        "from its object boxes; a run's recorded file on --resume/predict"
+        + (
+            "; several files (e.g. EnvEdit's edited environments): each training episode reads one, "
+            "drawn with --seed, validation the first; recorded in run.json"
+            if several
+            else ""
+        ),
+    )
+    p.add_argument(
+        "--object-features",
+        metavar="FILE",
+        default=None,
+        help="object features (REVERIE layout, or SOON's with bboxes) per <scan>_<viewpoint>; default: "
+        "the root's features/objects.h5, else built from its object boxes",
+    )

@@ -32,7 +32,7 @@ FULL_PRESETS = ("teacher", "student", "dense")
 TINY_PRESETS = ("student-small",)
 
 
-TRAIN_TAIL_S = 75   # paper-teacher: start-up, data, the final validation and checkpoint after its time budget
+TRAIN_TAIL_S = 75  # paper-teacher: start-up, data, the final validation and checkpoint after its time budget
 
 
 def stages(args, remaining_s: float | None = None) -> list[tuple[str, list[str], float]]:
@@ -42,26 +42,95 @@ def stages(args, remaining_s: float | None = None) -> list[tuple[str, list[str],
     out, device, tiny = Path(args.out), args.device, args.budget == "tiny"
     presets = list(TINY_PRESETS if tiny else FULL_PRESETS)
     root = ["--data-root", str(args.data_root)]
-    tests = [sys.executable, "-m", "pytest", "-q", "-n", "0", "-m", "cuda", "-rs", "-p", "no:cacheprovider",
-             str(Path(args.tests_dir)), "--junitxml", str(out / "tests.xml")]
+    tests = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-q",
+        "-n",
+        "0",
+        "-m",
+        "cuda",
+        "-rs",
+        "-p",
+        "no:cacheprovider",
+        str(Path(args.tests_dir)),
+        "--junitxml",
+        str(out / "tests.xml"),
+    ]
     minutes = args.train_minutes
     if remaining_s is not None:
         minutes = max(0.5, min(minutes, (remaining_s - TRAIN_TAIL_S) / 60))
-    train_iters = ["--iters", "2", "--val-every", "0", "--val-max-episodes", "2"] if tiny else \
-        ["--iters", "100000", "--time-budget", f"{minutes:.2f}", "--val-every", "0", "--val-max-episodes", "100"]
+    train_iters = (
+        ["--iters", "2", "--val-every", "0", "--val-max-episodes", "2"]
+        if tiny
+        else ["--iters", "100000", "--time-budget", f"{minutes:.2f}", "--val-every", "0", "--val-max-episodes", "100"]
+    )
     return [
         ("tests", tests, 60 if tiny else 90),
         ("features", [*qad, "features", "build", *root], 60 if tiny else 100),
-        ("bench-train", [*qad, "bench", "train", "--presets", *presets, "--device", device, *root, "--batch-size",
-                         "2" if tiny else "12", "--iters", "1" if tiny else "5", "--warmup", "0" if tiny else "2",
-                         "--out", str(out / "bench_train.json")], 60 if tiny else 70),
-        ("bench-efficiency", [*qad, "bench", "efficiency", "--presets", *presets, "--device", device,
-                              "--repeats", "1" if tiny else "20", "--warmup", "0" if tiny else "5",
-                              "--map-sizes", *(("6",) if tiny else ("6", "30", "90")),
-                              "--out", str(out / "efficiency.json")], 60 if tiny else 70),
-        ("paper-teacher", [*qad, "train", *root, "--config", "teacher-paper-small" if tiny else "teacher-paper",
-                           "--train-config", "paper-r2r", "--device", device, *train_iters, "--no-progress",
-                           "--out", str(out / "paper-teacher")], 120 if tiny else 60 * minutes + TRAIN_TAIL_S),
+        (
+            "bench-train",
+            [
+                *qad,
+                "bench",
+                "train",
+                "--presets",
+                *presets,
+                "--device",
+                device,
+                *root,
+                "--batch-size",
+                "2" if tiny else "12",
+                "--iters",
+                "1" if tiny else "5",
+                "--warmup",
+                "0" if tiny else "2",
+                "--out",
+                str(out / "bench_train.json"),
+            ],
+            60 if tiny else 70,
+        ),
+        (
+            "bench-efficiency",
+            [
+                *qad,
+                "bench",
+                "efficiency",
+                "--presets",
+                *presets,
+                "--device",
+                device,
+                "--repeats",
+                "1" if tiny else "20",
+                "--warmup",
+                "0" if tiny else "5",
+                "--map-sizes",
+                *(("6",) if tiny else ("6", "30", "90")),
+                "--out",
+                str(out / "efficiency.json"),
+            ],
+            60 if tiny else 70,
+        ),
+        (
+            "paper-teacher",
+            [
+                *qad,
+                "train",
+                *root,
+                "--config",
+                "teacher-paper-small" if tiny else "teacher-paper",
+                "--train-config",
+                "paper-r2r",
+                "--device",
+                device,
+                *train_iters,
+                "--no-progress",
+                "--out",
+                str(out / "paper-teacher"),
+            ],
+            120 if tiny else 60 * minutes + TRAIN_TAIL_S,
+        ),
     ]
 
 
@@ -76,25 +145,48 @@ def run_stage(name: str, command: list[str], timeout: float, out: Path) -> dict:
         except subprocess.TimeoutExpired:
             rc = "timeout"
     tail = log.read_text(errors="replace").splitlines()[-5:]
-    return {"rc": rc, "seconds": round(time.perf_counter() - start, 1), "command": " ".join(command),
-            "log": str(log), "tail": tail}
+    return {
+        "rc": rc,
+        "seconds": round(time.perf_counter() - start, 1),
+        "command": " ".join(command),
+        "log": str(log),
+        "tail": tail,
+    }
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m qad.commands.device_check", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", default=os.environ.get("OUT") or "runs/device-check", metavar="DIR",
-                        help="output folder (default $OUT, else runs/device-check)")
+    parser.add_argument(
+        "--out",
+        default=os.environ.get("OUT") or "runs/device-check",
+        metavar="DIR",
+        help="output folder (default $OUT, else runs/device-check)",
+    )
     parser.add_argument("--device", default="cuda", help="cuda (default) or cpu (the dry run)")
-    parser.add_argument("--budget", choices=("full", "tiny"), default=None,
-                        help="full (the GPU check) or tiny (a few iterations); default full on cuda, tiny on cpu")
-    parser.add_argument("--data-root", default=str(Path(__file__).resolve().parents[3].parent / "shared" / "data"),
-                        help="real data root (default ../shared/data)")
+    parser.add_argument(
+        "--budget",
+        choices=("full", "tiny"),
+        default=None,
+        help="full (the GPU check) or tiny (a few iterations); default full on cuda, tiny on cpu",
+    )
+    parser.add_argument(
+        "--data-root",
+        default=str(Path(__file__).resolve().parents[3].parent / "shared" / "data"),
+        help="real data root (default ../shared/data)",
+    )
     parser.add_argument("--train-minutes", type=float, default=4.0, help="paper-teacher training budget (default 4)")
-    parser.add_argument("--total-minutes", type=float, default=8.0,
-                        help="the whole check's budget: every stage's limit is cut to what is left, the training "
-                        "budget too (default 8)")
-    parser.add_argument("--tests-dir", default=str(Path(__file__).resolve().parents[3] / "tests" / "test_paper.py"),
-                        help="where the CUDA-marked tests are (default tests/test_paper.py)")
+    parser.add_argument(
+        "--total-minutes",
+        type=float,
+        default=8.0,
+        help="the whole check's budget: every stage's limit is cut to what is left, the training "
+        "budget too (default 8)",
+    )
+    parser.add_argument(
+        "--tests-dir",
+        default=str(Path(__file__).resolve().parents[3] / "tests" / "test_paper.py"),
+        help="where the CUDA-marked tests are (default tests/test_paper.py)",
+    )
     parser.add_argument("--only", nargs="+", default=None, metavar="STAGE", help="run only these stages")
     args = parser.parse_args(argv)
     args.budget = args.budget or ("full" if args.device.startswith("cuda") else "tiny")
@@ -103,8 +195,14 @@ def main(argv=None) -> int:
 
     import torch
 
-    summary = {"device": args.device, "budget": args.budget, "data_root": args.data_root,
-               "started": time.strftime("%Y-%m-%d %H:%M:%S"), "torch": torch.__version__, "stages": {}}
+    summary = {
+        "device": args.device,
+        "budget": args.budget,
+        "data_root": args.data_root,
+        "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "torch": torch.__version__,
+        "stages": {},
+    }
     cuda_missing = args.device.startswith("cuda") and not torch.cuda.is_available()
     if args.device.startswith("cuda") and not cuda_missing:
         summary["gpu"] = torch.cuda.get_device_name(0)
@@ -118,8 +216,10 @@ def main(argv=None) -> int:
             summary["stages"][name] = {"skipped": f"the {args.total_minutes:g}-minute budget is spent"}
             continue
         if cuda_missing:
-            summary["stages"][name] = {"skipped": "no CUDA device is available (torch.cuda.is_available() is "
-                                                  "False): run `make device-check` on a GPU machine"}
+            summary["stages"][name] = {
+                "skipped": "no CUDA device is available (torch.cuda.is_available() is "
+                "False): run `make device-check` on a GPU machine"
+            }
             continue
         print(f"device-check: {name} ...", flush=True)
         summary["stages"][name] = result = run_stage(name, command, timeout, out)

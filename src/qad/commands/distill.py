@@ -7,29 +7,49 @@ from .train import add_train_args
 
 
 def register(sub) -> None:
-    p = sub.add_parser("distill", help="distil a trained teacher into a compact student (two stages)",
-                       description="Stage 1 (RUN_DIR/pretrain): the student's MLM + SAP losses plus NTD against "
-                       "the frozen teacher. Stage 2 (RUN_DIR/finetune): the student's imitation/DAgger loss plus "
-                       "alpha * NTD + (1 - alpha) * policy KL, the teacher scoring exactly the student's states. "
-                       "The final student lands in RUN_DIR/best/.")
+    p = sub.add_parser(
+        "distill",
+        help="distil a trained teacher into a compact student (two stages)",
+        description="Stage 1 (RUN_DIR/pretrain): the student's MLM + SAP losses plus NTD against "
+        "the frozen teacher. Stage 2 (RUN_DIR/finetune): the student's imitation/DAgger loss plus "
+        "alpha * NTD + (1 - alpha) * policy KL, the teacher scoring exactly the student's states. "
+        "The final student lands in RUN_DIR/best/.",
+    )
     add_train_args(p, default_iters=2000)
-    p.set_defaults(config=None)   # the student's model is --student-config; --config is refused
+    p.set_defaults(config=None)  # the student's model is --student-config; --config is refused
     p.add_argument("--teacher", required=True, metavar="RUN_DIR", help="trained teacher run (its best/ is used)")
-    p.add_argument("--pretrain-teacher", default=None, metavar="RUN_DIR",
-                   help="the teacher of stage 1: a pretrained teacher run (its best/, else last/), as the paper "
-                   "distils pretraining from the pretrained teacher (default: --teacher for both stages)")
+    p.add_argument(
+        "--pretrain-teacher",
+        default=None,
+        metavar="RUN_DIR",
+        help="the teacher of stage 1: a pretrained teacher run (its best/, else last/), as the paper "
+        "distils pretraining from the pretrained teacher (default: --teacher for both stages)",
+    )
     p.add_argument("--student-config", default="student-small", metavar="PRESET|FILE")
-    p.add_argument("--pretrain-iters", type=nonnegative_int, default=None,
-                   help="iterations of the pretraining-distillation stage (default: --iters; 0 skips it)")
+    p.add_argument(
+        "--pretrain-iters",
+        type=nonnegative_int,
+        default=None,
+        help="iterations of the pretraining-distillation stage (default: --iters; 0 skips it)",
+    )
     p.add_argument("--alpha", type=unit_float, default=None, help="NTD weight in L_D (default 0.5)")
     p.add_argument("--weighting", choices=("adaptive", "uniform"), default=None, help="NTD slot weights")
-    p.add_argument("--branches", nargs="+", choices=("local", "global"), default=None,
-                   help="which navigable queries NTD matches (default both)")
+    p.add_argument(
+        "--branches",
+        nargs="+",
+        choices=("local", "global"),
+        default=None,
+        help="which navigable queries NTD matches (default both)",
+    )
     p.add_argument("--no-ntd", action="store_true", help="fine-tuning stage without NTD")
     p.add_argument("--no-kl", action="store_true", help="fine-tuning stage without policy KL")
-    p.add_argument("--method", choices=("ntd", "magic"), default=None,
-                   help="ntd: the paper's NTD + policy KL (default); magic: a MAGIC-style attention + feature + "
-                   "logit baseline in the fine-tuning stage")
+    p.add_argument(
+        "--method",
+        choices=("ntd", "magic"),
+        default=None,
+        help="ntd: the paper's NTD + policy KL (default); magic: a MAGIC-style attention + feature + "
+        "logit baseline in the fine-tuning stage",
+    )
     p.set_defaults(func=lambda args: run(args, p))
 
 
@@ -40,19 +60,27 @@ def run(args, parser=None) -> int:
     from .train import check_train_flags, train_config_from_args
 
     if args.config is not None:
-        raise ConfigError(f"qad distill names the student's model with --student-config: use --student-config "
-                          f"{args.config}, not --config")
+        raise ConfigError(
+            f"qad distill names the student's model with --student-config: use --student-config "
+            f"{args.config}, not --config"
+        )
     if args.init is not None:
-        raise ConfigError("qad distill starts the student from its own pretraining stage: drop --init "
-                          "(--pretrain-iters 0 skips that stage)")
+        raise ConfigError(
+            "qad distill starts the student from its own pretraining stage: drop --init "
+            "(--pretrain-iters 0 skips that stage)"
+        )
     if parser is not None:
         check_train_flags(args, parser, single_run=False)
-    args.config = None   # each stage's model config is --student-config
+    args.config = None  # each stage's model config is --student-config
 
     # the options given (a recipe and the distillation flags), recorded in distill_config.json
     options = dict(train_options(args.train_config))
-    for flag, key in (("alpha", "distill_alpha"), ("weighting", "ntd_weighting"), ("branches", "ntd_branches"),
-                      ("method", "distill_method")):
+    for flag, key in (
+        ("alpha", "distill_alpha"),
+        ("weighting", "ntd_weighting"),
+        ("branches", "ntd_branches"),
+        ("method", "distill_method"),
+    ):
         if getattr(args, flag) is not None:
             options[key] = getattr(args, flag)
     if args.no_ntd:
@@ -60,10 +88,20 @@ def run(args, parser=None) -> int:
     if args.no_kl:
         options["use_kl"] = False
     pre_iters = args.iters if args.pretrain_iters is None else args.pretrain_iters
-    distill(args.out, args.teacher, args.student_config,
-            train_config_from_args(args, args.iters, options),
-            train_config_from_args(args, pre_iters, options) if pre_iters > 0 else None,
-            options=options, pretrain_teacher=args.pretrain_teacher, data_root=args.data_root, resume=args.resume,
-            view_features=args.view_features, object_features=args.object_features, text_encoder=args.text_encoder,
-            device=args.device, progress=not args.no_progress)
+    distill(
+        args.out,
+        args.teacher,
+        args.student_config,
+        train_config_from_args(args, args.iters, options),
+        train_config_from_args(args, pre_iters, options) if pre_iters > 0 else None,
+        options=options,
+        pretrain_teacher=args.pretrain_teacher,
+        data_root=args.data_root,
+        resume=args.resume,
+        view_features=args.view_features,
+        object_features=args.object_features,
+        text_encoder=args.text_encoder,
+        device=args.device,
+        progress=not args.no_progress,
+    )
     return 0

@@ -9,24 +9,40 @@ from .common import add_data_args, positive_int, resolve_data_root
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("evaluate", help="score a predictions file (submission format) on a split",
-                              description="Score [{instr_id, trajectory: [[vp, heading, elevation], ...]}] "
-                              "(also [vp] steps, DUET's viewpoint segments, REVERIE's predObjId / pred_objid and "
-                              "SOON's {path, obj_heading, obj_elevation}) against a split: TL NE SR OSR SPL nDTW "
-                              "sDTW CLS (+ RGS RGSPL on REVERIE/SOON). Definitions: docs/metrics.md.")
+    p = subparsers.add_parser(
+        "evaluate",
+        help="score a predictions file (submission format) on a split",
+        description="Score [{instr_id, trajectory: [[vp, heading, elevation], ...]}] "
+        "(also [vp] steps, DUET's viewpoint segments, REVERIE's predObjId / pred_objid and "
+        "SOON's {path, obj_heading, obj_elevation}) against a split: TL NE SR OSR SPL nDTW "
+        "sDTW CLS (+ RGS RGSPL on REVERIE/SOON). Definitions: docs/metrics.md.",
+    )
     add_data_args(p)
     p.add_argument("--preds", required=True, metavar="FILE", help="predictions JSON in the submission format")
     p.add_argument("--out", metavar="JSON", default=None, help="write the summary and per-episode scores here")
-    p.add_argument("--protocol", choices=("official", "duet"), default="official",
-                   help="official (default): each dataset's own evaluator (R2R eval.py, REVERIE eval_release.py, "
-                   "SOON's eval.py, dtw.py for nDTW/sDTW); duet: DUET's variant, SPL/RGSPL weighted by the reference "
-                   "path's length and sDTW = SR x nDTW (docs/metrics.md)")
-    p.add_argument("--only-present", action="store_true",
-                   help="score only the episodes that have a prediction (default: all are required)")
-    p.add_argument("--against", metavar="FILE", default=None,
-                   help="a second predictions file of the same episodes: print the paired difference of --preds "
-                   "minus it, with 95%% bootstrap intervals over reference paths and sign tests")
-    p.add_argument("--resamples", type=positive_int, default=2000, help="bootstrap resamples for --against (default 2000)")
+    p.add_argument(
+        "--protocol",
+        choices=("official", "duet"),
+        default="official",
+        help="official (default): each dataset's own evaluator (R2R eval.py, REVERIE eval_release.py, "
+        "SOON's eval.py, dtw.py for nDTW/sDTW); duet: DUET's variant, SPL/RGSPL weighted by the reference "
+        "path's length and sDTW = SR x nDTW (docs/metrics.md)",
+    )
+    p.add_argument(
+        "--only-present",
+        action="store_true",
+        help="score only the episodes that have a prediction (default: all are required)",
+    )
+    p.add_argument(
+        "--against",
+        metavar="FILE",
+        default=None,
+        help="a second predictions file of the same episodes: print the paired difference of --preds "
+        "minus it, with 95%% bootstrap intervals over reference paths and sign tests",
+    )
+    p.add_argument(
+        "--resamples", type=positive_int, default=2000, help="bootstrap resamples for --against (default 2000)"
+    )
     p.set_defaults(func=handler)
 
 
@@ -47,9 +63,11 @@ def format_outcomes(outcomes: dict) -> str:
     kinds = ", ".join(f"{kind} {outcomes[kind]:.1f}" for kind in OUTCOMES)
     steps = "  ".join(f"{t + 1}: {rate:.1f} ({n})" for t, (n, rate) in enumerate(outcomes["departures"]) if n)
     ways = ", ".join(f"{kind} {value:.1f}" for kind, value in outcomes["departure_kinds"].items())
-    return (f"outcomes (% of episodes): {kinds}\n"
-            f"departures from the reference at decision t (% of the episodes that reached it): {steps}\n"
-            f"first departure (% of episodes): {ways}")
+    return (
+        f"outcomes (% of episodes): {kinds}\n"
+        f"departures from the reference at decision t (% of the episodes that reached it): {steps}\n"
+        f"first departure (% of episodes): {ways}"
+    )
 
 
 def handler(args) -> int:
@@ -71,14 +89,20 @@ def handler(args) -> int:
     if args.against:
         from ..eval.compare import format_comparison, paired_comparison
 
-        other = evaluate(graphs, episodes, load_predictions(args.against), only_present=args.only_present,
-                         protocol=args.protocol)
+        other = evaluate(
+            graphs, episodes, load_predictions(args.against), only_present=args.only_present, protocol=args.protocol
+        )
         path_of = {ep.instr_id: f"{ep.scan}/{ep.path_id or ep.instr_id}" for ep in episodes}
-        result["against"] = {"preds": args.against, "summary": other["summary"],
-                             "comparison": paired_comparison(
-                                 result["per_episode"], other["per_episode"],
-                                 [path_of[e["instr_id"]] for e in result["per_episode"]],
-                                 resamples=args.resamples)}
+        result["against"] = {
+            "preds": args.against,
+            "summary": other["summary"],
+            "comparison": paired_comparison(
+                result["per_episode"],
+                other["per_episode"],
+                [path_of[e["instr_id"]] for e in result["per_episode"]],
+                resamples=args.resamples,
+            ),
+        }
         print(f"\n{args.preds} minus {args.against}:")
         print(format_comparison(result["against"]["comparison"], "preds", "against"))
     if args.out:

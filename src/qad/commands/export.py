@@ -9,25 +9,45 @@ from .common import int_at_least
 
 
 def register(subparsers) -> None:
-    parser = subparsers.add_parser("export", help="export a trained navigator for deployment (onnx)",
-                                   description="Export a navigator; see `qad export onnx --help`.")
+    parser = subparsers.add_parser(
+        "export",
+        help="export a trained navigator for deployment (onnx)",
+        description="Export a navigator; see `qad export onnx --help`.",
+    )
     sub = parser.add_subparsers(dest="format", metavar="FORMAT", parser_class=type(parser))
     p = sub.add_parser(
-        "onnx", help="a run's checkpoint as ONNX graphs for onnxruntime",
+        "onnx",
+        help="a run's checkpoint as ONNX graphs for onnxruntime",
         description="Write RUN's checkpoint (best/, else last/) as a folder OUT of three ONNX graphs with "
         "dynamic batch, word, view and node axes: text.onnx (encode_text, once per episode), panorama.onnx "
         "(encode_panorama) and navigate.onnx (navigate; the map update between the two runs on the agent "
         "side), and onnx_export.json (config, input/output names, opset). Load it with "
-        "qad.export.onnx.OnnxNavigator(OUT), which qad.agent.rollout drives like a Navigator.")
-    p.add_argument("--run", required=True, metavar="RUN_DIR",
-                   help="run folder (best/ or last/ with model.safetensors) or a checkpoint folder")
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="output folder (created; an existing one must be empty or a previous export)")
-    p.add_argument("--checkpoint", choices=("best", "last"), default=None,
-                   help="which checkpoint (default best/, else last/); a named one must exist")
+        "qad.export.onnx.OnnxNavigator(OUT), which qad.agent.rollout drives like a Navigator.",
+    )
+    p.add_argument(
+        "--run",
+        required=True,
+        metavar="RUN_DIR",
+        help="run folder (best/ or last/ with model.safetensors) or a checkpoint folder",
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="output folder (created; an existing one must be empty or a previous export)",
+    )
+    p.add_argument(
+        "--checkpoint",
+        choices=("best", "last"),
+        default=None,
+        help="which checkpoint (default best/, else last/); a named one must exist",
+    )
     p.add_argument("--opset", type=int_at_least(16), default=None, help="ONNX opset (default 17; at least 16)")
-    p.add_argument("--int8", action="store_true",
-                   help="also write a dynamically INT8-quantised copy to DIR_int8 (onnxruntime quantize_dynamic)")
+    p.add_argument(
+        "--int8",
+        action="store_true",
+        help="also write a dynamically INT8-quantised copy to DIR_int8 (onnxruntime quantize_dynamic)",
+    )
     p.set_defaults(func=handler)
     parser.set_defaults(func=lambda args: parser.print_help() or 2)
 

@@ -7,14 +7,29 @@ from pathlib import Path
 
 from ..errors import ConfigError
 from ..train.config import TRAIN_PRESETS
-from .common import (add_data_args, add_feature_args, add_run_args, nonnegative_int, positive_float, positive_int,
-                     seed_int)
+from .common import (
+    add_data_args,
+    add_feature_args,
+    add_run_args,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+    seed_int,
+)
 
 DEFAULT_MODEL = "teacher-small"
 # What --resume may change: where the run goes on and what it shows, not what it trains (the feature-file flags
 # may point a resumed run at its recorded files' new place).
-RESUME_MAY_CHANGE = {"out", "resume", "device", "no_progress", "teacher", "pretrain_teacher", "view_features",
-                     "object_features"}
+RESUME_MAY_CHANGE = {
+    "out",
+    "resume",
+    "device",
+    "no_progress",
+    "teacher",
+    "pretrain_teacher",
+    "view_features",
+    "object_features",
+}
 
 
 class _Given(argparse.Action):
@@ -28,69 +43,127 @@ class _Given(argparse.Action):
 def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
     add_data_args(p, split=None)
     add_feature_args(p, several=True)
-    p.add_argument("--train-splits", nargs="+", default=None, metavar="NAME|FILE",
-                   help="training episodes: splits of the dataset (R2R/R2R_<NAME>.json, ...) and/or annotation files "
-                   "in its release format, e.g. train prevalent_aug or train aug/my_paths.json (default: train)")
+    p.add_argument(
+        "--train-splits",
+        nargs="+",
+        default=None,
+        metavar="NAME|FILE",
+        help="training episodes: splits of the dataset (R2R/R2R_<NAME>.json, ...) and/or annotation files "
+        "in its release format, e.g. train prevalent_aug or train aug/my_paths.json (default: train)",
+    )
     add_run_args(p)
-    p.add_argument("--config", default=None, metavar="PRESET|FILE",
-                   help=f"model preset (listed by `qad models`) or a model config JSON (default {DEFAULT_MODEL}); "
-                   "with --init, only the config that run has")
-    p.add_argument("--text-encoder", default=None, metavar="DIR",
-                   help="a local BERT-family checkpoint folder (config.json, weights, vocab) for the instruction "
-                   "encoder and tokenizer of a fresh model, recorded in its config (default: the packaged MiniLM)")
-    p.add_argument("--iters", type=positive_int, default=default_iters, action=_Given,
-                   help=f"training iterations (default {default_iters}, or the --train-config recipe's own)")
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="PRESET|FILE",
+        help=f"model preset (listed by `qad models`) or a model config JSON (default {DEFAULT_MODEL}); "
+        "with --init, only the config that run has",
+    )
+    p.add_argument(
+        "--text-encoder",
+        default=None,
+        metavar="DIR",
+        help="a local BERT-family checkpoint folder (config.json, weights, vocab) for the instruction "
+        "encoder and tokenizer of a fresh model, recorded in its config (default: the packaged MiniLM)",
+    )
+    p.add_argument(
+        "--iters",
+        type=positive_int,
+        default=default_iters,
+        action=_Given,
+        help=f"training iterations (default {default_iters}, or the --train-config recipe's own)",
+    )
     p.set_defaults(iters_given=False)
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (config, logs, checkpoints)")
-    p.add_argument("--init", metavar="RUN_DIR",
-                   help="start from this run's best/ (or last/) weights and model config (a --config beside it must "
-                   "be the same)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue RUN_DIR exactly where it stopped, with its saved configuration: no other flag "
-                   "but --device and --no-progress")
+    p.add_argument(
+        "--init",
+        metavar="RUN_DIR",
+        help="start from this run's best/ (or last/) weights and model config (a --config beside it must be the same)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue RUN_DIR exactly where it stopped, with its saved configuration: no other flag "
+        "but --device and --no-progress",
+    )
     p.add_argument("--batch-size", type=positive_int, default=None)
     p.add_argument("--lr", type=positive_float, default=None)
     p.add_argument("--val-every", type=nonnegative_int, default=None, help="validate every N iterations (0: never)")
-    p.add_argument("--val-max-episodes", type=positive_int, default=None, help="validate on N episodes of a split, evenly spaced over it (with the "
-                        "option \"val_subset\": \"prefix\", its first N)")
-    p.add_argument("--train-config", metavar="PRESET|FILE",
-                   help=f"training options: a recipe ({', '.join(TRAIN_PRESETS)}; docs/results.md) or a JSON file "
-                        "of TrainConfig fields; the command-line flags override them")
+    p.add_argument(
+        "--val-max-episodes",
+        type=positive_int,
+        default=None,
+        help="validate on N episodes of a split, evenly spaced over it (with the "
+        'option "val_subset": "prefix", its first N)',
+    )
+    p.add_argument(
+        "--train-config",
+        metavar="PRESET|FILE",
+        help=f"training options: a recipe ({', '.join(TRAIN_PRESETS)}; docs/results.md) or a JSON file "
+        "of TrainConfig fields; the command-line flags override them",
+    )
     p.add_argument("--blind", action="store_true", help="blank every instruction (instruction-blind control)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--time-budget", type=positive_float, default=None, metavar="MINUTES",
-                   help="stop after this many minutes of training (then validate and checkpoint)")
-    p.add_argument("--fit-schedule", action="store_true",
-                   help="with --time-budget: at every validation, refit the learning-rate schedule to the "
-                        "iterations the rest of the budget buys at the recent pace, so it decays to 0 as time "
-                        "runs out (--iters is then the most)")
+    p.add_argument(
+        "--time-budget",
+        type=positive_float,
+        default=None,
+        metavar="MINUTES",
+        help="stop after this many minutes of training (then validate and checkpoint)",
+    )
+    p.add_argument(
+        "--fit-schedule",
+        action="store_true",
+        help="with --time-budget: at every validation, refit the learning-rate schedule to the "
+        "iterations the rest of the budget buys at the recent pace, so it decays to 0 as time "
+        "runs out (--iters is then the most)",
+    )
 
 
 def register(sub) -> None:
-    p = sub.add_parser("train", help="fine-tune a navigator with imitation learning and DAgger",
-                       description="Fine-tune a navigator (teacher forcing x ml_weight plus DAgger rollouts "
-                       "supervised by the expert) with validation, best-checkpoint selection and exact resume.")
+    p = sub.add_parser(
+        "train",
+        help="fine-tune a navigator with imitation learning and DAgger",
+        description="Fine-tune a navigator (teacher forcing x ml_weight plus DAgger rollouts "
+        "supervised by the expert) with validation, best-checkpoint selection and exact resume.",
+    )
     add_train_args(p, default_iters=2000)
     p.add_argument("--alg", choices=("dagger", "imitation"), default=None, help="training algorithm (default dagger)")
     p.set_defaults(func=lambda args: run_train(args, p))
 
-    q = sub.add_parser("predict", help="write submission-format predictions of a trained run",
-                       description="Greedy rollouts of RUN_DIR/best (or last) on a split, in the submission "
-                       "format that `qad evaluate` scores.")
+    q = sub.add_parser(
+        "predict",
+        help="write submission-format predictions of a trained run",
+        description="Greedy rollouts of RUN_DIR/best (or last) on a split, in the submission "
+        "format that `qad evaluate` scores.",
+    )
     q.add_argument("--run", required=True, metavar="RUN_DIR")
     add_data_args(q, split="val_unseen", dataset=False)
     add_feature_args(q)
     q.add_argument("--out", required=True, metavar="FILE")
-    q.add_argument("--checkpoint", choices=("best", "last"), default=None,
-                   help="checkpoint folder inside the run (default best/, else last/)")
+    q.add_argument(
+        "--checkpoint",
+        choices=("best", "last"),
+        default=None,
+        help="checkpoint folder inside the run (default best/, else last/)",
+    )
     q.add_argument("--device", default="cpu")
-    q.add_argument("--sample", type=positive_int, default=None, metavar="N",
-                   help="only N episodes of the split, drawn at random with --seed (score them with "
-                   "`qad evaluate --only-present`)")
+    q.add_argument(
+        "--sample",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="only N episodes of the split, drawn at random with --seed (score them with "
+        "`qad evaluate --only-present`)",
+    )
     q.add_argument("--seed", type=seed_int, default=0, help="seed of --sample (default 0)")
-    q.add_argument("--onnx", default=None, metavar="EXPORT_DIR",
-                   help="drive the agent with an ONNX export of the run (`qad export onnx`, FP32 or --int8) in "
-                   "onnxruntime instead of the PyTorch checkpoint")
+    q.add_argument(
+        "--onnx",
+        default=None,
+        metavar="EXPORT_DIR",
+        help="drive the agent with an ONNX export of the run (`qad export onnx`, FP32 or --int8) in "
+        "onnxruntime instead of the PyTorch checkpoint",
+    )
     q.set_defaults(func=run_predict)
 
 
@@ -106,35 +179,52 @@ def check_train_flags(args, parser: argparse.ArgumentParser, single_run: bool = 
         if single_run and not (out / "train_config.json").is_file():
             raise ConfigError(f"--resume {args.out}: no train_config.json there (not a run to continue)")
         saved = _saved_run(out) if single_run else None
-        changed = [action.option_strings[-1] for action in parser._actions
-                   if action.option_strings and action.dest not in RESUME_MAY_CHANGE | {"help"}
-                   and getattr(args, action.dest, action.default) != action.default
-                   and not (saved and _same_as_saved(args, action.dest, *saved))]
+        changed = [
+            action.option_strings[-1]
+            for action in parser._actions
+            if action.option_strings
+            and action.dest not in RESUME_MAY_CHANGE | {"help"}
+            and getattr(args, action.dest, action.default) != action.default
+            and not (saved and _same_as_saved(args, action.dest, *saved))
+        ]
         if changed:
-            raise ConfigError(f"--resume continues {args.out} with its saved configuration: drop "
-                              f"{', '.join(changed)} (only --device and --no-progress may change)")
+            raise ConfigError(
+                f"--resume continues {args.out} with its saved configuration: drop "
+                f"{', '.join(changed)} (only --device and --no-progress may change)"
+            )
     from ..train.config import train_options
     from ..train.runs import model_config
 
     if getattr(args, "init", None) and args.config is not None:
         differ = init_config_differences(args.init, model_config(args.config))
         if differ:
-            raise ConfigError(f"--init {args.init} brings that run's model config, and --config {args.config} "
-                              f"differs from it ({', '.join(differ)}): drop --config")
+            raise ConfigError(
+                f"--init {args.init} brings that run's model config, and --config {args.config} "
+                f"differs from it ({', '.join(differ)}): drop --config"
+            )
     if args.config is None and not args.resume and not getattr(args, "init", None):
         args.config = DEFAULT_MODEL
 
     for spec in (args.config, getattr(args, "student_config", None)):
         if spec is not None and not args.resume:
-            model_config(spec)            # a bad preset name or config file fails here, before data is read
+            model_config(spec)  # a bad preset name or config file fails here, before data is read
     if not args.resume:
         train_options(args.train_config)  # likewise the training options
 
 
 # Flags whose value a run saves in its train_config.json: on --resume, a flag equal to the saved value is no change.
-SAVED_AS = {"iters": "iters", "batch_size": "batch_size", "lr": "lr", "val_every": "val_every",
-            "val_max_episodes": "val_max_episodes", "seed": "seed", "dataset": "dataset", "alg": "train_alg",
-            "blind": "blind", "fit_schedule": "fit_schedule"}
+SAVED_AS = {
+    "iters": "iters",
+    "batch_size": "batch_size",
+    "lr": "lr",
+    "val_every": "val_every",
+    "val_max_episodes": "val_max_episodes",
+    "seed": "seed",
+    "dataset": "dataset",
+    "alg": "train_alg",
+    "blind": "blind",
+    "fit_schedule": "fit_schedule",
+}
 
 
 def _saved_run(out: Path) -> tuple[dict, dict]:
@@ -167,8 +257,12 @@ def init_config_differences(init: str, named) -> list[str]:
     from ..train.runs import checkpoint_dir
 
     brought = NavigatorConfig.from_json_file(checkpoint_dir(init) / "config.json")
-    return [f.name for f in dataclasses.fields(brought) if f.name not in ("img_feat_dim", "obj_feat_dim", "text_init")
-            and getattr(brought, f.name) != getattr(named, f.name)]
+    return [
+        f.name
+        for f in dataclasses.fields(brought)
+        if f.name not in ("img_feat_dim", "obj_feat_dim", "text_init")
+        and getattr(brought, f.name) != getattr(named, f.name)
+    ]
 
 
 def train_config_from_args(args, iters: int | None = None, options: dict | None = None):
@@ -178,15 +272,20 @@ def train_config_from_args(args, iters: int | None = None, options: dict | None 
     from ..train.config import make_train_config, parse_task_mix, train_options
 
     base = train_options(args.train_config) if options is None else dict(options)
-    if base.get("dataset", args.dataset) != args.dataset:   # a recipe made for one dataset (the paper's)
-        raise ConfigError(f"--train-config {args.train_config} is the {base['dataset']} recipe: pass --dataset "
-                          f"{base['dataset']}")
+    if base.get("dataset", args.dataset) != args.dataset:  # a recipe made for one dataset (the paper's)
+        raise ConfigError(
+            f"--train-config {args.train_config} is the {base['dataset']} recipe: pass --dataset {base['dataset']}"
+        )
     iters = args.iters if iters is None else iters
     if "iters" in base and not getattr(args, "iters_given", True):
         iters = base["iters"]
     fields = dict(dataset=args.dataset, iters=iters, seed=args.seed)
-    for flag, key in (("batch_size", "batch_size"), ("lr", "lr"), ("val_every", "val_every"),
-                      ("val_max_episodes", "val_max_episodes")):
+    for flag, key in (
+        ("batch_size", "batch_size"),
+        ("lr", "lr"),
+        ("val_every", "val_every"),
+        ("val_max_episodes", "val_max_episodes"),
+    ):
         if getattr(args, flag, None) is not None:
             fields[key] = getattr(args, flag)
     if getattr(args, "time_budget", None):
@@ -212,10 +311,22 @@ def run_stage(args, stage: str = "train", step_factory=None, modules_fn=None) ->
     """One training stage of the flags (``qad train``, ``qad pretrain``)."""
     from ..train.runs import run
 
-    return run(args.out, None if args.resume else train_config_from_args(args), args.config, args.data_root,
-               init=args.init, resume=args.resume, view_features=args.view_features,
-               object_features=args.object_features, text_encoder=args.text_encoder, device=args.device,
-               progress=not args.no_progress, stage=stage, step_factory=step_factory, modules_fn=modules_fn)
+    return run(
+        args.out,
+        None if args.resume else train_config_from_args(args),
+        args.config,
+        args.data_root,
+        init=args.init,
+        resume=args.resume,
+        view_features=args.view_features,
+        object_features=args.object_features,
+        text_encoder=args.text_encoder,
+        device=args.device,
+        progress=not args.no_progress,
+        stage=stage,
+        step_factory=step_factory,
+        modules_fn=modules_fn,
+    )
 
 
 def run_train(args, parser: argparse.ArgumentParser | None = None) -> int:
@@ -235,11 +346,21 @@ def run_predict(args) -> int:
         from ..export.onnx import OnnxNavigator
         from ..train.rundir import check_out_file
 
-        check_out_file(args.out)    # before the export is read: a bad --out fails first, in one line
+        check_out_file(args.out)  # before the export is read: a bad --out fails first, in one line
         model = OnnxNavigator(args.onnx, threads=torch.get_num_threads())
-    summary, preds = predict(args.run, args.split, args.out, data_root=args.data_root, checkpoint=args.checkpoint,
-                             device=args.device, view_features=args.view_features,
-                             object_features=args.object_features, sample=args.sample, seed=args.seed, model=model)
+    summary, preds = predict(
+        args.run,
+        args.split,
+        args.out,
+        data_root=args.data_root,
+        checkpoint=args.checkpoint,
+        device=args.device,
+        view_features=args.view_features,
+        object_features=args.object_features,
+        sample=args.sample,
+        seed=args.seed,
+        model=model,
+    )
     line = f"wrote {len(preds)} predictions to {args.out}"
     if summary:
         line += f" (SR {summary['sr']:.2f} SPL {summary['spl']:.2f})"

@@ -9,27 +9,43 @@ from .common import add_data_args, resolve_data_root
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("viz", help="draw trajectories, training curves or the trade-off chart",
-                              description="Pictures (PNG, or SVG/PDF by the --out suffix).")
+    p = subparsers.add_parser(
+        "viz",
+        help="draw trajectories, training curves or the trade-off chart",
+        description="Pictures (PNG, or SVG/PDF by the --out suffix).",
+    )
     sub = p.add_subparsers(dest="viz_command", metavar="PICTURE", parser_class=type(p))
     sub.required = True
 
     t = sub.add_parser("trajectory", help="top-down view of predicted and ground-truth routes of one episode")
     add_data_args(t)
-    t.add_argument("--preds", action="append", required=True, metavar="FILE",
-                   help="predictions in the submission format; repeat to compare several")
-    t.add_argument("--label", action="append", default=None, metavar="NAME",
-                   help="a name per --preds, in order (default: the file stems)")
+    t.add_argument(
+        "--preds",
+        action="append",
+        required=True,
+        metavar="FILE",
+        help="predictions in the submission format; repeat to compare several",
+    )
+    t.add_argument(
+        "--label",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="a name per --preds, in order (default: the file stems)",
+    )
     t.add_argument("--instr-id", required=True, metavar="ID", help="the episode to draw, e.g. 4332_0")
     t.add_argument("--all-floors", action="store_true", help="draw every floor, not only those the routes visit")
     t.add_argument("--out", required=True, metavar="FILE", help="picture to write")
     t.set_defaults(func=trajectory_handler)
 
-    e = sub.add_parser("episode", help="an HTML page stepping through one episode's decisions",
-                       description="Run a model greedily on one episode and write a self-contained HTML viewer: "
-                                   "a step slider over its decisions with the map, the candidates' fused/local/"
-                                   "global scores, the instruction's attention and (with --student) the "
-                                   "teacher/student query-slot similarity.")
+    e = sub.add_parser(
+        "episode",
+        help="an HTML page stepping through one episode's decisions",
+        description="Run a model greedily on one episode and write a self-contained HTML viewer: "
+        "a step slider over its decisions with the map, the candidates' fused/local/"
+        "global scores, the instruction's attention and (with --student) the "
+        "teacher/student query-slot similarity.",
+    )
     add_data_args(e)
     e.add_argument("--run", required=True, metavar="RUN", help="run (or checkpoint) folder of the model that drives")
     e.add_argument("--student", default=None, metavar="RUN2", help="a second model scored on the same states")
@@ -43,9 +59,12 @@ def register(subparsers) -> None:
     c.add_argument("--out", required=True, metavar="FILE", help="picture to write")
     c.set_defaults(func=curves_handler)
 
-    r = sub.add_parser("tradeoff", help="SR vs GFLOPs bubble chart from merged efficiency + evaluation JSON",
-                       description='Reads {"models": {NAME: {"gflops", "params"}}, "results": {NAME: {"sr", ...}}} '
-                                   "(see qad.viz.charts.load_rows).")
+    r = sub.add_parser(
+        "tradeoff",
+        help="SR vs GFLOPs bubble chart from merged efficiency + evaluation JSON",
+        description='Reads {"models": {NAME: {"gflops", "params"}}, "results": {NAME: {"sr", ...}}} '
+        "(see qad.viz.charts.load_rows).",
+    )
     r.add_argument("--results", required=True, metavar="FILE", help="the merged JSON")
     r.add_argument("--title", default=None, help="chart title")
     r.add_argument("--out", required=True, metavar="FILE", help="picture to write")
@@ -71,8 +90,9 @@ def trajectory_handler(args) -> int:
     episodes = {ep.instr_id: ep for ep in load_episodes(root, args.dataset, args.split, graphs)}
     episode = episodes.get(args.instr_id)
     if episode is None:
-        raise DataError(annotation_file(root, args.dataset, args.split), "no such episode in this split",
-                        record=args.instr_id)
+        raise DataError(
+            annotation_file(root, args.dataset, args.split), "no such episode in this split", record=args.instr_id
+        )
     graph = graphs[episode.scan]
     paths = {}
     for label, pred_file in zip(labels, args.preds):
@@ -82,10 +102,17 @@ def trajectory_handler(args) -> int:
         check_trajectory(graph, episode, pred)
         paths[label] = pred.viewpoints
     title = f"{args.dataset} {args.split} {episode.instr_id} (scan {episode.scan})"
-    out = plot_trajectory(graph, paths, args.out, reference=episode.path if episode.has_goal else None,
-                          instruction=episode.instruction, goals=episode.goals, title=title,
-                          all_floors=args.all_floors,
-                          success_radius=None if episode.dataset in GOAL_SET_DATASETS else SUCCESS_DISTANCE)
+    out = plot_trajectory(
+        graph,
+        paths,
+        args.out,
+        reference=episode.path if episode.has_goal else None,
+        instruction=episode.instruction,
+        goals=episode.goals,
+        title=title,
+        all_floors=args.all_floors,
+        success_radius=None if episode.dataset in GOAL_SET_DATASETS else SUCCESS_DISTANCE,
+    )
     print(f"wrote {out}")
     return 0
 
@@ -98,8 +125,9 @@ def episode_handler(args) -> int:
         raise ConfigError(f"--out {args.out}: the episode viewer is an HTML page; name a .html file")
     check_out_file(args.out)
     root = resolve_data_root(args.data_root)
-    record = episode_record_from_runs(args.run, root, args.split, args.instr_id, student_run=args.student,
-                                      dataset=args.dataset)
+    record = episode_record_from_runs(
+        args.run, root, args.split, args.instr_id, student_run=args.student, dataset=args.dataset
+    )
     out = write_episode_html(record, args.out)
     print(f"wrote {out} ({len(record['steps'])} decisions)")
     return 0

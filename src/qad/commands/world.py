@@ -10,16 +10,27 @@ from .common import add_data_args, resolve_data_root, seed_int
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("world", help="build the built-in world (a synthetic data root) or describe a root",
-                              description="The built-in world: synthetic houses written in the real data formats.")
+    p = subparsers.add_parser(
+        "world",
+        help="build the built-in world (a synthetic data root) or describe a root",
+        description="The built-in world: synthetic houses written in the real data formats.",
+    )
     sub = p.add_subparsers(dest="world_command", metavar="ACTION")
     b = sub.add_parser("build", help="generate a world into a folder")
-    b.add_argument("--out", required=True, metavar="DIR",
-                   help="folder to write: new, empty, or a previous world build (its WORLD.json), which is replaced "
-                   "with everything in it; any other existing folder is refused and left as it is")
+    b.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="folder to write: new, empty, or a previous world build (its WORLD.json), which is replaced "
+        "with everything in it; any other existing folder is refused and left as it is",
+    )
     b.add_argument("--seed", type=seed_int, default=0, help="random seed (default 0)")
-    b.add_argument("--size", choices=("small", "full"), default="small",
-                   help="small: 10 houses in seconds; full: 56 houses, R2R-sized (default small)")
+    b.add_argument(
+        "--size",
+        choices=("small", "full"),
+        default="small",
+        help="small: 10 houses in seconds; full: 56 houses, R2R-sized (default small)",
+    )
     b.add_argument("--no-features", action="store_true", help="skip building the observation features")
     b.set_defaults(func=_build)
     s = sub.add_parser("stats", help="statistics and blind-agent success rates of a data root")
@@ -36,8 +47,10 @@ def _build(args: argparse.Namespace) -> int:
     root = build_world(args.out, seed=args.seed, size=args.size, features=not args.no_features)
     manifest = read_manifest(root)
     houses = {split: len(scans) for split, scans in manifest["houses"].items()}
-    print(f"wrote {root}: {sum(houses.values())} houses ({', '.join(f'{k} {v}' for k, v in houses.items())}), "
-          f"{manifest['viewpoints']} viewpoints")
+    print(
+        f"wrote {root}: {sum(houses.values())} houses ({', '.join(f'{k} {v}' for k, v in houses.items())}), "
+        f"{manifest['viewpoints']} viewpoints"
+    )
     for dataset, per_split in manifest["paths"].items():
         print(f"  {dataset:8s} paths: " + ", ".join(f"{split} {n}" for split, n in per_split.items()))
     print(f"  features: {'skipped' if args.no_features else 'built'}; {time.time() - start:.1f} s")
@@ -59,15 +72,21 @@ def _stats(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(stats))
         return 0
-    print(f"{root}: {stats['houses']} houses; viewpoints per house {stats['viewpoints_per_house']}; "
-          f"degree {stats['degree']}; edge metres {stats['edge_m']}")
+    print(
+        f"{root}: {stats['houses']} houses; viewpoints per house {stats['viewpoints_per_house']}; "
+        f"degree {stats['degree']}; edge metres {stats['edge_m']}"
+    )
     for key, row in stats["episodes"].items():
-        print(f"  {key:20s} paths {row['paths']:5d}  nodes {row['nodes'].get('mean')}  "
-              f"metres {row['metres'].get('mean')}  words {row['words'].get('mean')}")
+        print(
+            f"  {key:20s} paths {row['paths']:5d}  nodes {row['nodes'].get('mean')}  "
+            f"metres {row['metres'].get('mean')}  words {row['words'].get('mean')}"
+        )
     for key, row in stats["blind"].items():
         print(f"  blind SR % {key:20s} " + ", ".join(f"{k} {v}" for k, v in row.items()))
     for key, value in stats.get("blind_bound", {}).items():
         if value is not None:
-            print(f"  blind bound % {key:17s} {value} (the best stop for an agent that knows the house and how "
-                  "goals are drawn, not the instruction)")
+            print(
+                f"  blind bound % {key:17s} {value} (the best stop for an agent that knows the house and how "
+                "goals are drawn, not the instruction)"
+            )
     return 0

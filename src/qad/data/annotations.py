@@ -120,26 +120,43 @@ def parse_r2r(records: list, path: Path, dataset: str = "r2r") -> list[Episode]:
     for n, rec in enumerate(records):
         name = f"path_id {rec.get('path_id', '?')}" if isinstance(rec, dict) else f"#{n}"
         _need(rec, ("scan", "path_id", "path", "heading", "instructions"), path, name)
-        vps, path_id, distance = _viewpoints(rec, path, name), _text(rec, "path_id", path, name), _distance(rec, path, name)
+        vps, path_id, distance = (
+            _viewpoints(rec, path, name),
+            _text(rec, "path_id", path, name),
+            _distance(rec, path, name),
+        )
         scan, heading = _text(rec, "scan", path, name), _angle(rec, "heading", path, name)
         for k, text in enumerate(_texts(rec, path, name)):
-            episodes.append(Episode(
-                instr_id=f"{path_id}_{k}", dataset=dataset, scan=scan, path=vps, heading=heading,
-                instruction=_instruction(text, k, path, name), path_id=path_id,
-                goals=[vps[-1]] if len(vps) > 1 or distance is not None else [], distance=distance,
-            ))
+            episodes.append(
+                Episode(
+                    instr_id=f"{path_id}_{k}",
+                    dataset=dataset,
+                    scan=scan,
+                    path=vps,
+                    heading=heading,
+                    instruction=_instruction(text, k, path, name),
+                    path_id=path_id,
+                    goals=[vps[-1]] if len(vps) > 1 or distance is not None else [],
+                    distance=distance,
+                )
+            )
     return episodes
 
 
-def parse_reverie(records: list, path: Path, object_viewpoints: Callable[[str, str], list[str]] | None = None
-                  ) -> list[Episode]:
+def parse_reverie(
+    records: list, path: Path, object_viewpoints: Callable[[str, str], list[str]] | None = None
+) -> list[Episode]:
     """REVERIE episodes; ``object_viewpoints(scan, obj_id)`` gives the goal set: the viewpoints from which the object
     is boxed (the release's success rule; the path's end is not added when it does not see the object)."""
     episodes = []
     for n, rec in enumerate(records):
         name = f"id {rec.get('id', rec.get('path_id', '?'))}" if isinstance(rec, dict) else f"#{n}"
         _need(rec, ("scan", "path", "heading", "instructions"), path, name)
-        vps, scan, heading = _viewpoints(rec, path, name), _text(rec, "scan", path, name), _angle(rec, "heading", path, name)
+        vps, scan, heading = (
+            _viewpoints(rec, path, name),
+            _text(rec, "scan", path, name),
+            _angle(rec, "heading", path, name),
+        )
         obj = _text(rec, "objId", path, name) if rec.get("objId") is not None else None
         path_id = _text(rec, "path_id", path, name) if "path_id" in rec else str(rec.get("id", n)).split("_")[0]
         base = str(rec["id"]) if "id" in rec and obj is None else f"{path_id}_{obj}" if obj is not None else path_id
@@ -149,14 +166,24 @@ def parse_reverie(records: list, path: Path, object_viewpoints: Callable[[str, s
                 raise DataError(path, "REVERIE goal sets need the object boxes", record=name)
             goals = list(object_viewpoints(scan, obj))
             if not goals:
-                raise DataError(path, f"object {obj} is boxed from no viewpoint of scan {scan}: no goal to score",
-                                record=name)
+                raise DataError(
+                    path, f"object {obj} is boxed from no viewpoint of scan {scan}: no goal to score", record=name
+                )
         for k, text in enumerate(_texts(rec, path, name)):
-            episodes.append(Episode(
-                instr_id=f"{base}_{k}", dataset="reverie", scan=scan, path=vps, heading=heading,
-                instruction=_instruction(text, k, path, name), path_id=path_id, goals=goals,
-                distance=_distance(rec, path, name), obj_id=obj,
-            ))
+            episodes.append(
+                Episode(
+                    instr_id=f"{base}_{k}",
+                    dataset="reverie",
+                    scan=scan,
+                    path=vps,
+                    heading=heading,
+                    instruction=_instruction(text, k, path, name),
+                    path_id=path_id,
+                    goals=goals,
+                    distance=_distance(rec, path, name),
+                    obj_id=obj,
+                )
+            )
     return episodes
 
 
@@ -169,12 +196,19 @@ def parse_rxr(records: list, path: Path, languages=("en-US", "en-IN")) -> list[E
         if not language.startswith("en") or (languages and language not in languages):
             continue
         vps = _viewpoints(rec, path, name)
-        episodes.append(Episode(
-            instr_id=_text(rec, "instruction_id", path, name), dataset="rxr", scan=_text(rec, "scan", path, name),
-            path=vps, heading=_angle(rec, "heading", path, name),
-            instruction=_instruction(rec["instruction"], 0, path, name),
-            path_id=str(rec.get("path_id", "")), goals=[vps[-1]], extras={"language": language},
-        ))
+        episodes.append(
+            Episode(
+                instr_id=_text(rec, "instruction_id", path, name),
+                dataset="rxr",
+                scan=_text(rec, "scan", path, name),
+                path=vps,
+                heading=_angle(rec, "heading", path, name),
+                instruction=_instruction(rec["instruction"], 0, path, name),
+                path_id=str(rec.get("path_id", "")),
+                goals=[vps[-1]],
+                extras={"language": language},
+            )
+        )
     return episodes
 
 
@@ -214,23 +248,31 @@ def parse_soon(records: list, path: Path, instr_type: str = "full") -> list[Epis
         goals, boxes, objs = [], {}, {}
         for k, box in enumerate(rec["bboxes"]):
             vp, polygon, obj = _soon_box(box, k, path, name)
-            if vp not in boxes:   # the release scores the first box of a viewpoint
+            if vp not in boxes:  # the release scores the first box of a viewpoint
                 goals.append(vp)
                 boxes[vp] = polygon
             if obj is not None:
                 objs.setdefault(vp, obj)
         if any(polygon is None for polygon in boxes.values()):
-            boxes = {}   # no corners in this record: grounding cannot be scored (the evaluator says so)
+            boxes = {}  # no corners in this record: grounding cannot be scored (the evaluator says so)
         for k, instr in enumerate(_texts(rec, path, name)):
             text = instr.get(instr_type) if isinstance(instr, dict) else instr
             if not isinstance(text, str):
                 raise DataError(path, f"instruction {k} has no '{instr_type}' text", record=name)
-            episodes.append(Episode(
-                instr_id=f"{path_id}_{k}", dataset="soon", scan=_text(rec, "scan", path, name), path=vps,
-                heading=_angle(rec, "heading", path, name, default=1.52), instruction=text, path_id=path_id,
-                goals=goals, obj_id=next(iter(objs.values()), None),
-                extras={"goal_objects": objs, "goal_boxes": boxes},
-            ))
+            episodes.append(
+                Episode(
+                    instr_id=f"{path_id}_{k}",
+                    dataset="soon",
+                    scan=_text(rec, "scan", path, name),
+                    path=vps,
+                    heading=_angle(rec, "heading", path, name, default=1.52),
+                    instruction=text,
+                    path_id=path_id,
+                    goals=goals,
+                    obj_id=next(iter(objs.values()), None),
+                    extras={"goal_objects": objs, "goal_boxes": boxes},
+                )
+            )
     return episodes
 
 
@@ -246,13 +288,18 @@ def annotation_file(data_root: str | os.PathLike, dataset: str, split: str) -> P
         "soon": ("SOON", f"{split}.jsonl"),
     }[dataset]
     stem, dot, ext = name.rpartition(".")
-    candidates = [root / folder / name, root / folder / f"{stem}_enc.{ext}",
-                  root / folder / "annotations" / name, root / folder / "annotations" / f"{stem}_enc.{ext}"]
+    candidates = [
+        root / folder / name,
+        root / folder / f"{stem}_enc.{ext}",
+        root / folder / "annotations" / name,
+        root / folder / "annotations" / f"{stem}_enc.{ext}",
+    ]
     return next((p for p in candidates if p.is_file()), candidates[0])
 
 
-def validate_episodes(episodes: list[Episode], graphs: GraphStore, path: Path, strict: bool = True
-                      ) -> tuple[list[Episode], int]:
+def validate_episodes(
+    episodes: list[Episode], graphs: GraphStore, path: Path, strict: bool = True
+) -> tuple[list[Episode], int]:
     """Check scans, viewpoints and reachability; raise (strict) or drop and count bad episodes."""
     good, skipped = [], 0
     for ep in episodes:
@@ -277,8 +324,14 @@ def validate_episodes(episodes: list[Episode], graphs: GraphStore, path: Path, s
     return good, skipped
 
 
-def load_episodes(data_root: str | os.PathLike, dataset: str, split: str, graphs: GraphStore | None = None,
-                  strict: bool = True, report: Callable[[str], None] | None = None) -> list[Episode]:
+def load_episodes(
+    data_root: str | os.PathLike,
+    dataset: str,
+    split: str,
+    graphs: GraphStore | None = None,
+    strict: bool = True,
+    report: Callable[[str], None] | None = None,
+) -> list[Episode]:
     """Episodes of one split (``annotation_file``), validated against the root's graphs.
 
     ``strict=False`` drops invalid records and reports their count through ``report``.
@@ -288,9 +341,14 @@ def load_episodes(data_root: str | os.PathLike, dataset: str, split: str, graphs
     return load_episode_file(annotation_file(data_root, dataset, split), dataset, data_root, graphs, strict, report)
 
 
-def load_episode_file(path: str | os.PathLike, dataset: str, data_root: str | os.PathLike,
-                      graphs: GraphStore | None = None, strict: bool = True,
-                      report: Callable[[str], None] | None = None) -> list[Episode]:
+def load_episode_file(
+    path: str | os.PathLike,
+    dataset: str,
+    data_root: str | os.PathLike,
+    graphs: GraphStore | None = None,
+    strict: bool = True,
+    report: Callable[[str], None] | None = None,
+) -> list[Episode]:
     """Episodes of one annotation file in ``dataset``'s release format (any name: augmentation files too),
     validated against ``data_root``'s graphs (and, for REVERIE, its object boxes). Two records with one instr_id
     are refused: they would be trained on, or scored, twice."""
@@ -303,8 +361,11 @@ def load_episode_file(path: str | os.PathLike, dataset: str, data_root: str | os
 
         boxes = BBoxIndex(data_root)
         if not boxes.scans():
-            raise DataError(Path(data_root) / "REVERIE", "REVERIE needs the object boxes for its goal sets and "
-                            "object ids: no BBox/<scan>_<viewpoint>.json files (nor a merged BBoxes.json) here")
+            raise DataError(
+                Path(data_root) / "REVERIE",
+                "REVERIE needs the object boxes for its goal sets and "
+                "object ids: no BBox/<scan>_<viewpoint>.json files (nor a merged BBoxes.json) here",
+            )
         records, parse = read_json(path), lambda recs: parse_reverie(recs, path, boxes.object_viewpoints)
     elif dataset == "rxr":
         records, parse = read_jsonl(path), lambda recs: parse_rxr(recs, path)
@@ -342,5 +403,5 @@ def available_splits(data_root: str | os.PathLike, dataset: str) -> list[str]:
     names = set()
     for folder in (template.parent, template.parent / "annotations"):
         for end in (suffix, suffix.replace(".", "_enc.", 1)):
-            names |= {p.name[len(prefix): len(p.name) - len(end)] for p in folder.glob(f"{prefix}*{end}")}
+            names |= {p.name[len(prefix) : len(p.name) - len(end)] for p in folder.glob(f"{prefix}*{end}")}
     return sorted(n for n in names if not n.endswith("_enc"))

@@ -22,19 +22,21 @@ class FeatureMix:
             raise ConfigError("feature augmentation needs at least two view-feature files")
         dims = {store.dim for store in stores}
         if len(dims) != 1:
-            raise ConfigError("the view-feature files of an augmentation differ in width: "
-                              + ", ".join(f"{store.path} ({store.dim})" for store in stores))
+            raise ConfigError(
+                "the view-feature files of an augmentation differ in width: "
+                + ", ".join(f"{store.path} ({store.dim})" for store in stores)
+            )
         self.stores = stores
         self.seed = seed
         self.train_ids = set(train_ids)
         self._rng = np.random.default_rng(seed)
-        self.draws = [0] * len(stores)   # how often each store was drawn (run statistics, tests)
+        self.draws = [0] * len(stores)  # how often each store was drawn (run statistics, tests)
 
     @property
     def paths(self) -> list[str]:
         return [str(store.path) for store in self.stores]
 
-    def __getattr__(self, name):          # path, dim, width, keys, close ...: the first store's
+    def __getattr__(self, name):  # path, dim, width, keys, close ...: the first store's
         if name == "stores":
             raise AttributeError(name)
         return getattr(self.stores[0], name)

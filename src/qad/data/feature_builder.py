@@ -142,7 +142,7 @@ def _fingerprint(root: Path, graphs: GraphStore, index: BBoxIndex, scans: list[s
     bbox_scans = index.scans() if options["scans"] is None else scans
     files += [p for s in bbox_scans for p in index._index_files().get(s, [])]
     if index.merged_file.is_file():
-        files.append(index.merged_file)   # once, whichever scans it names
+        files.append(index.merged_file)  # once, whichever scans it names
     for p in files:
         data = p.read_bytes() if p.exists() else b""
         digest.update(f"{p.relative_to(root)}\0{len(data)}\0".encode())
@@ -159,8 +159,9 @@ def _recorded(path: Path) -> dict:
         return {}
 
 
-def _read_scans(graphs: GraphStore, index: BBoxIndex, scans: list[str], check_orphans: bool, strict: bool,
-                progress: bool) -> tuple[dict[str, ScanGraph], dict[str, dict[str, list[ObjectBox]]], int]:
+def _read_scans(
+    graphs: GraphStore, index: BBoxIndex, scans: list[str], check_orphans: bool, strict: bool, progress: bool
+) -> tuple[dict[str, ScanGraph], dict[str, dict[str, list[ObjectBox]]], int]:
     """Graphs and validated objects of the scans, and the number of bad records skipped."""
     skipped = 0
     if check_orphans:
@@ -169,8 +170,7 @@ def _read_scans(graphs: GraphStore, index: BBoxIndex, scans: list[str], check_or
             if scan not in known:
                 files = _bbox_files(index, scan)
                 if strict:
-                    raise DataError(files[0], f"BBox file for scan {scan}, which has no connectivity file",
-                                    record=scan)
+                    raise DataError(files[0], f"BBox file for scan {scan}, which has no connectivity file", record=scan)
                 skipped += len(files)
     loaded, objects = {}, {}
     for scan in tqdm(scans, desc="reading scans", unit="scan", disable=not progress):
@@ -179,8 +179,9 @@ def _read_scans(graphs: GraphStore, index: BBoxIndex, scans: list[str], check_or
         for vp, objs in index.scan_objects(scan).items():
             if vp not in graph:
                 if strict:
-                    raise DataError(index.source(scan, vp),
-                                    f"names viewpoint {vp}, which scan {scan} does not include", record=vp)
+                    raise DataError(
+                        index.source(scan, vp), f"names viewpoint {vp}, which scan {scan} does not include", record=vp
+                    )
                 skipped += 1
                 continue
             objects[scan][vp] = [o for o in objs if o.boxes]
@@ -193,8 +194,9 @@ def _weighted_mean(weights: csr_matrix, values: np.ndarray) -> np.ndarray:
     return (weights @ values) / np.maximum(total, 1.0)
 
 
-def scan_view_features(graph: ScanGraph, objects: dict[str, list[ObjectBox]], name_row: dict[str, int],
-                       table: np.ndarray) -> np.ndarray:
+def scan_view_features(
+    graph: ScanGraph, objects: dict[str, list[ObjectBox]], name_row: dict[str, int], table: np.ndarray
+) -> np.ndarray:
     """Parts 1 and 2 of every view of every viewpoint: ``[N, 36, 2E]`` (float64), table ``[names, E]``."""
     n, n_names = len(graph), len(table)
     view_rows, view_cols, view_w, pool_rows, pool_cols = [], [], [], [], []
@@ -222,14 +224,14 @@ def scan_view_features(graph: ScanGraph, objects: dict[str, list[ObjectBox]], na
     near = dist <= SIGHT_RADIUS_M
     src, dst, delta, dist = src[near], dst[near], delta[near], dist[near]
     views = np.asarray(view_index(*heading_elevation(delta)), dtype=np.int64).reshape(-1)
-    toward = csr_matrix((np.exp(-dist / DISTANCE_DECAY_M), (src * NUM_VIEWS + views, dst)),
-                        shape=(n * NUM_VIEWS, n))
+    toward = csr_matrix((np.exp(-dist / DISTANCE_DECAY_M), (src * NUM_VIEWS + views, dst)), shape=(n * NUM_VIEWS, n))
     part2 = _weighted_mean(toward, pooled)
     return np.concatenate([part1, part2], axis=1).reshape(n, NUM_VIEWS, -1)
 
 
-def scan_object_features(scan: str, objects: dict[str, list[ObjectBox]], name_row: dict[str, int],
-                         table: np.ndarray) -> dict[str, ObjectFeatures]:
+def scan_object_features(
+    scan: str, objects: dict[str, list[ObjectBox]], name_row: dict[str, int], table: np.ndarray
+) -> dict[str, ObjectFeatures]:
     """REVERIE layout per viewpoint: rows ordered by largest box area (then obj_id), unit name embeddings."""
     out = {}
     for vp, objs in objects.items():
@@ -243,7 +245,8 @@ def scan_object_features(scan: str, objects: dict[str, list[ObjectBox]], name_ro
             feats=table[[name_row[objs[k].words] for k in order]],
             directions=np.stack([heading, elevation], axis=1),
             sizes=boxes[:, 3:5],
-            obj_ids=[objs[k].obj_id for k in order])
+            obj_ids=[objs[k].obj_id for k in order],
+        )
     return out
 
 
@@ -256,9 +259,16 @@ def load_encoder_width(encoder=None) -> int:
         raise ConfigError(f"{path}: cannot read hidden_size ({exc})") from None
 
 
-def build_features(data_root: str | os.PathLike, out_dir: str | os.PathLike | None = None, encoder=None,
-                   dim: int | None = None, force: bool = False, progress: bool = True, strict: bool = True,
-                   scans: list[str] | None = None) -> FeaturePaths:
+def build_features(
+    data_root: str | os.PathLike,
+    out_dir: str | os.PathLike | None = None,
+    encoder=None,
+    dim: int | None = None,
+    force: bool = False,
+    progress: bool = True,
+    strict: bool = True,
+    scans: list[str] | None = None,
+) -> FeaturePaths:
     """Write ``views.h5`` (``[36, D]`` per viewpoint) and ``objects.h5`` for a data root; a no-op when the
     inputs and options are unchanged. ``scans`` limits the build to some scans (default all);
     ``strict=False`` skips bad BBox records (counted in ``skipped``) instead of raising DataError."""
@@ -274,8 +284,13 @@ def build_features(data_root: str | os.PathLike, out_dir: str | os.PathLike | No
             raise DataError(graphs.conn_dir / f"{scan}_connectivity.json", f"scan {scan} has no connectivity file")
     width = 2 * load_encoder_width(encoder)
     dim = None if dim is None or int(dim) == width else int(dim)
-    options = {"version": BUILDER_VERSION, "encoder_id": _encoder_id(encoder), "dim": dim, "strict": strict,
-               "scans": None if scans is None else selected}
+    options = {
+        "version": BUILDER_VERSION,
+        "encoder_id": _encoder_id(encoder),
+        "dim": dim,
+        "strict": strict,
+        "scans": None if scans is None else selected,
+    }
     fingerprint = _fingerprint(root, graphs, index, selected, options)
     options["encoder"] = None if encoder is None else str(encoder)
     recorded = [_recorded(p) for p in (paths.views, paths.objects)]
@@ -297,8 +312,12 @@ def build_features(data_root: str | os.PathLike, out_dir: str | os.PathLike | No
         for i, vp in enumerate(loaded[scan].viewpoints):
             views[feature_key(scan, vp)] = feats[i]
         objs_out.update(scan_object_features(scan, objects[scan], name_row, table32))
-    attrs = {"fingerprint": fingerprint, "options": json.dumps(options, sort_keys=True), "skipped": skipped,
-             "layout": "object-observation features from REVERIE boxes (not image features); docs/features.md"}
+    attrs = {
+        "fingerprint": fingerprint,
+        "options": json.dumps(options, sort_keys=True),
+        "skipped": skipped,
+        "layout": "object-observation features from REVERIE boxes (not image features); docs/features.md",
+    }
     write_view_features(paths.views, views, attrs)
     write_object_features(paths.objects, objs_out, attrs)
     return FeaturePaths(paths.views, paths.objects, skipped, built=True)
@@ -307,19 +326,34 @@ def build_features(data_root: str | os.PathLike, out_dir: str | os.PathLike | No
 def _no_features_message(root: Path) -> str:
     """Why a root has no view features, and what to provide (one line)."""
     user = root / "features"
-    others = sorted(p.name for p in user.glob("*") if p.suffix.lower() in (".h5", ".hdf5", ".hdf")
-                    and p.name not in (VIEWS_FILE, OBJECTS_FILE)) if user.is_dir() else []
+    others = (
+        sorted(
+            p.name
+            for p in user.glob("*")
+            if p.suffix.lower() in (".h5", ".hdf5", ".hdf") and p.name not in (VIEWS_FILE, OBJECTS_FILE)
+        )
+        if user.is_dir()
+        else []
+    )
     if others:
         names = ", ".join(others)
-        return (f"no features/{VIEWS_FILE}, but features/ holds {names}: pass --view-features "
-                f"{user / others[0]} (and --object-features for object features)")
-    return (f"no view features and no object boxes: provide a feature file (--view-features FILE, or "
-            f"features/{VIEWS_FILE} in the root) or object boxes (REVERIE/BBox/<scan>_<viewpoint>.json or "
-            f"REVERIE/{MERGED_FILE}) to build them from")
+        return (
+            f"no features/{VIEWS_FILE}, but features/ holds {names}: pass --view-features "
+            f"{user / others[0]} (and --object-features for object features)"
+        )
+    return (
+        f"no view features and no object boxes: provide a feature file (--view-features FILE, or "
+        f"features/{VIEWS_FILE} in the root) or object boxes (REVERIE/BBox/<scan>_<viewpoint>.json or "
+        f"REVERIE/{MERGED_FILE}) to build them from"
+    )
 
 
-def resolve_features(data_root: str | os.PathLike, views: str | os.PathLike | None = None,
-                     objects: str | os.PathLike | None = None, progress: bool = True) -> FeaturePaths:
+def resolve_features(
+    data_root: str | os.PathLike,
+    views: str | os.PathLike | None = None,
+    objects: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> FeaturePaths:
     """The feature files a command reads: ``views``/``objects`` where given (any name), else the root's
     ``features/views.h5`` / ``objects.h5``, else the builder's (built from the root's boxes if missing or
     stale). ``objects`` is None when there are no object features at all (no file and no boxes). A root
@@ -330,8 +364,10 @@ def resolve_features(data_root: str | os.PathLike, views: str | os.PathLike | No
     for p in given:
         if p is not None and not p.is_file():
             raise DataError(p, "feature file not found" if not p.exists() else "is not a file")
-    user = [given[k] or (root / "features" / name if (root / "features" / name).is_file() else None)
-            for k, name in enumerate((VIEWS_FILE, OBJECTS_FILE))]
+    user = [
+        given[k] or (root / "features" / name if (root / "features" / name).is_file() else None)
+        for k, name in enumerate((VIEWS_FILE, OBJECTS_FILE))
+    ]
     if all(user):
         return FeaturePaths(user[0], user[1])
     if not BBoxIndex(root).has_boxes():
@@ -343,8 +379,9 @@ def resolve_features(data_root: str | os.PathLike, views: str | os.PathLike | No
         last = json.loads(_recorded(out / VIEWS_FILE).get("options", "{}"))
     except (TypeError, ValueError):
         last = {}
-    built = build_features(root, encoder=last.get("encoder"), dim=last.get("dim"),
-                           strict=bool(last.get("strict", True)), progress=progress)
+    built = build_features(
+        root, encoder=last.get("encoder"), dim=last.get("dim"), strict=bool(last.get("strict", True)), progress=progress
+    )
     return FeaturePaths(user[0] or built.views, user[1] or built.objects, built.skipped, built.built)
 
 

@@ -35,8 +35,8 @@ def feature_key(scan: str, viewpoint: str) -> str:
     return f"{scan}_{viewpoint}"
 
 
-SOON_IMAGE = 600.0        # SOON's boxes are in a 600x600 image
-LOGITS = 1000             # DUET's ViT files append the 1000 ImageNet logits to the features
+SOON_IMAGE = 600.0  # SOON's boxes are in a 600x600 image
+LOGITS = 1000  # DUET's ViT files append the 1000 ImageNet logits to the features
 
 
 def note(message: str) -> None:
@@ -55,8 +55,12 @@ def first_width(path: str | os.PathLike, objects: bool = False) -> int | None:
             for key in h5.keys():
                 ds = h5[key]
                 if not isinstance(ds, h5py.Dataset) or ds.ndim != 2:
-                    raise DataError(path, f"record has shape {list(getattr(ds, 'shape', []))}, expected a "
-                                    f"[{'n' if objects else '36'}, D] array", record=key)
+                    raise DataError(
+                        path,
+                        f"record has shape {list(getattr(ds, 'shape', []))}, expected a "
+                        f"[{'n' if objects else '36'}, D] array",
+                        record=key,
+                    )
                 if ds.shape[0] or not objects:
                     return int(ds.shape[1])
     except OSError as exc:
@@ -112,8 +116,9 @@ class FeatureStore:
         self.keys = set(keys)
         self._mem: dict[str, np.ndarray] | None = None
         if in_memory:
-            self._mem = {k: _check_views(self.path, k, self._h5[k][()][:, : self.dim].astype(np.float32), self.dim)
-                         for k in keys}
+            self._mem = {
+                k: _check_views(self.path, k, self._h5[k][()][:, : self.dim].astype(np.float32), self.dim) for k in keys
+            }
             self._h5.close()
             self._h5 = None
 
@@ -181,8 +186,9 @@ class ObjectFeatureStore:
                 ds = h5[key]
                 feats = ds[()].astype(np.float32)
                 if feats.ndim != 2 or (len(feats) and feats.shape[1] < keep):
-                    raise DataError(self.path, f"objects have shape {list(feats.shape)}, expected [n, {keep}]",
-                                    record=key)
+                    raise DataError(
+                        self.path, f"objects have shape {list(feats.shape)}, expected [n, {keep}]", record=key
+                    )
                 feats = feats[:, :keep] if len(feats) else np.zeros((0, keep), np.float32)
                 try:
                     dirs = np.asarray(ds.attrs["directions"], dtype=np.float32).reshape(-1, 2)
@@ -196,16 +202,18 @@ class ObjectFeatureStore:
                 except KeyError as exc:
                     raise DataError(self.path, f"missing attribute {exc}", record=key) from None
                 if not (len(feats) == len(dirs) == len(sizes) == len(ids)) or not np.isfinite(feats).all():
-                    raise DataError(self.path, "objects, directions, sizes and obj_ids disagree or hold NaN",
-                                    record=key)
+                    raise DataError(
+                        self.path, "objects, directions, sizes and obj_ids disagree or hold NaN", record=key
+                    )
                 self._mem[key] = ObjectFeatures(feats, dirs, sizes, ids)
         self.dim = keep
 
     def get(self, scan: str, viewpoint: str) -> ObjectFeatures:
         obj = self._mem.get(feature_key(scan, viewpoint))
         if obj is None:
-            return ObjectFeatures(np.zeros((0, self.dim), np.float32), np.zeros((0, 2), np.float32),
-                                  np.zeros((0, 2), np.float32), [])
+            return ObjectFeatures(
+                np.zeros((0, self.dim), np.float32), np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), []
+            )
         k = self.max_objects
         return ObjectFeatures(obj.feats[:k], obj.directions[:k], obj.sizes[:k], obj.obj_ids[:k])
 
@@ -236,7 +244,9 @@ def write_view_features(path: str | os.PathLike, features: dict[str, np.ndarray]
             h5.create_dataset(key, data=arr)
 
 
-def write_object_features(path: str | os.PathLike, objects: dict[str, ObjectFeatures], attrs: dict | None = None) -> None:
+def write_object_features(
+    path: str | os.PathLike, objects: dict[str, ObjectFeatures], attrs: dict | None = None
+) -> None:
     """Write the object-feature layout ``{key: ObjectFeatures}`` atomically."""
     with _atomic_h5(Path(path), attrs) as h5:
         for key in sorted(objects):

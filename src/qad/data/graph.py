@@ -136,8 +136,13 @@ class ScanGraph:
             heading, elevation = heading_elevation(delta)
             views = view_index(heading, elevation) if nbrs else np.zeros(0, dtype=np.int64)
             cached = [
-                Candidate(self.viewpoints[j], float(heading[k]), float(elevation[k]),
-                          float(np.linalg.norm(delta[k])), int(np.atleast_1d(views)[k]))
+                Candidate(
+                    self.viewpoints[j],
+                    float(heading[k]),
+                    float(elevation[k]),
+                    float(np.linalg.norm(delta[k])),
+                    int(np.atleast_1d(views)[k]),
+                )
                 for k, j in enumerate(nbrs)
             ]
             self._candidates[i] = cached

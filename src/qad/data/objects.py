@@ -100,7 +100,7 @@ class BBoxIndex:
         self.skipped = 0
         self._scans: dict[str, dict[str, list[ObjectBox]]] = {}
         self._files: dict[str, list[Path]] | None = None
-        self._merged: dict[str, dict[str, object]] | None = None   # scan -> vp -> raw objects
+        self._merged: dict[str, dict[str, object]] | None = None  # scan -> vp -> raw objects
 
     def _index_files(self) -> dict[str, list[Path]]:
         """Per-viewpoint files by scan."""
@@ -168,7 +168,7 @@ class BBoxIndex:
                     if self.strict:
                         raise
                     self.skipped += 1
-                    cached.pop(vp, None)   # a bad per-viewpoint file is skipped, not replaced by BBoxes.json
+                    cached.pop(vp, None)  # a bad per-viewpoint file is skipped, not replaced by BBoxes.json
             self._scans[scan] = cached
         return cached
 
@@ -178,5 +178,6 @@ class BBoxIndex:
 
     def object_viewpoints(self, scan: str, obj_id: str) -> list[str]:
         """Viewpoints from which object ``obj_id`` is boxed in at least one view."""
-        return sorted(vp for vp, objs in self.scan_objects(scan).items()
-                      if any(o.obj_id == str(obj_id) and o.boxes for o in objs))
+        return sorted(
+            vp for vp, objs in self.scan_objects(scan).items() if any(o.obj_id == str(obj_id) and o.boxes for o in objs)
+        )

@@ -21,6 +21,8 @@ def _wrap(angle: float) -> float:
     """A scalar angle in (-pi, pi] (the env's hot path; geometry.wrap_angle is the array version)."""
     out = (angle + math.pi) % _TWO_PI - math.pi
     return math.pi if out == -math.pi else out
+
+
 from ..data.augment import store_for
 from ..data.graph import GraphStore, ScanGraph
 
@@ -52,7 +54,7 @@ class Observation:
     candidates: list[CandidateObs]
     step: int
     done: bool
-    objects: object = None     # ObjectFeatures around the viewpoint (goal-oriented tasks), else None
+    objects: object = None  # ObjectFeatures around the viewpoint (goal-oriented tasks), else None
 
 
 @dataclass
@@ -67,7 +69,7 @@ class AgentState:
     stopped: bool = False
     trajectory: list[list] = field(default_factory=list)
     visited: list[int] = field(default_factory=list)
-    features: object = None          # the view features this agent reads (one of an augmentation's files)
+    features: object = None  # the view features this agent reads (one of an augmentation's files)
 
 
 class NavEnv:
@@ -92,8 +94,13 @@ class NavEnv:
         for ep in episodes:
             graph = self.graphs[ep.scan]
             node = graph.idx(ep.start)
-            agent = AgentState(ep, graph, node, float(ep.heading) % (2 * math.pi),
-                               features=store_for(self.features, ep) if self.features is not None else None)
+            agent = AgentState(
+                ep,
+                graph,
+                node,
+                float(ep.heading) % (2 * math.pi),
+                features=store_for(self.features, ep) if self.features is not None else None,
+            )
             agent.trajectory.append([ep.start, agent.heading, 0.0])
             agent.visited.append(node)
             self.agents.append(agent)
@@ -105,15 +112,33 @@ class NavEnv:
     def _observe(self, a: AgentState) -> Observation:
         g = a.graph
         cands = [
-            CandidateObs(c.viewpoint, g.index[c.viewpoint], c.view_index, _wrap(c.heading - a.heading),
-                         c.elevation - a.elevation, c.distance)
+            CandidateObs(
+                c.viewpoint,
+                g.index[c.viewpoint],
+                c.view_index,
+                _wrap(c.heading - a.heading),
+                c.elevation - a.elevation,
+                c.distance,
+            )
             for c in g.candidates_idx(a.node)
         ]
         vp = g.viewpoints[a.node]
         feats = a.features.get(a.episode.scan, vp) if a.features is not None else None
         objs = self.objects.get(a.episode.scan, vp) if self.objects is not None else None
-        return Observation(a.episode.instr_id, a.episode.scan, vp, a.node, a.heading, a.elevation,
-                           g.positions[a.node], feats, cands, a.step, a.done, objs)
+        return Observation(
+            a.episode.instr_id,
+            a.episode.scan,
+            vp,
+            a.node,
+            a.heading,
+            a.elevation,
+            g.positions[a.node],
+            feats,
+            cands,
+            a.step,
+            a.done,
+            objs,
+        )
 
     def step(self, targets: list[str | int | None]) -> list[Observation]:
         """Apply one action per agent (ignored for finished agents); return new observations.

@@ -61,8 +61,9 @@ def teacher_path_action(graph: ScanGraph, episode: Episode, node: int, step: int
     return graph.next_hop(node, path[-1])
 
 
-def ndtw_expert_action(graph: ScanGraph, episode: Episode, node: int, frontier: Iterable[int],
-                       history: list[int]) -> int | None:
+def ndtw_expert_action(
+    graph: ScanGraph, episode: Episode, node: int, frontier: Iterable[int], history: list[int]
+) -> int | None:
     """The frontier node maximising nDTW(history + path to it + path on to the end, reference); None at the end."""
     end = graph.index[episode.path[-1]]
     if node == end:
@@ -71,8 +72,10 @@ def ndtw_expert_action(graph: ScanGraph, episode: Episode, node: int, frontier: 
     if not frontier:
         return graph.next_hop(node, end)
     reference = [graph.index[vp] for vp in episode.path]
-    scores = [graph.ndtw(list(history) + graph.path_idx(node, c)[1:] + graph.path_idx(c, end)[1:], reference)
-              for c in frontier]
+    scores = [
+        graph.ndtw(list(history) + graph.path_idx(node, c)[1:] + graph.path_idx(c, end)[1:], reference)
+        for c in frontier
+    ]
     return frontier[int(np.argmax(scores))]
 
 
@@ -87,8 +90,15 @@ class ExpertPolicy:
             raise ValueError(f"unknown expert {kind!r} ({', '.join(EXPERTS)})")
         self.kind = kind
 
-    def __call__(self, graph: ScanGraph, episode: Episode, node: int, step: int, frontier: Iterable[int],
-                 history: list[int] | None = None):
+    def __call__(
+        self,
+        graph: ScanGraph,
+        episode: Episode,
+        node: int,
+        step: int,
+        frontier: Iterable[int],
+        history: list[int] | None = None,
+    ):
         """``history``: the graph nodes of the walk so far (the ndtw rule needs it)."""
         if self.kind == "path":
             return teacher_path_action(graph, episode, node, step)

@@ -39,8 +39,7 @@ RANDOM_MOVES = (3, 7)
 def shortest_route(graph: ScanGraph, episode: Episode) -> list[str]:
     """Shortest path start -> nearest goal (ties: the first goal listed), both ends included."""
     if not episode.goals:
-        raise ConfigError(f"episode {episode.instr_id} has no goal: the shortest agent needs goals "
-                          "(a test split?)")
+        raise ConfigError(f"episode {episode.instr_id} has no goal: the shortest agent needs goals (a test split?)")
     goal = min(episode.goals, key=lambda g: graph.distance(episode.start, g))
     return graph.path(episode.start, goal)
 
@@ -67,8 +66,13 @@ def route_trajectory(graph: ScanGraph, route: list[str], start_heading: float) -
     return steps
 
 
-def baseline_prediction(agent: str, graph: ScanGraph, episode: Episode, seed: int = 0,
-                        objects_at: Callable[[str, str], list[str]] | None = None) -> dict:
+def baseline_prediction(
+    agent: str,
+    graph: ScanGraph,
+    episode: Episode,
+    seed: int = 0,
+    objects_at: Callable[[str, str], list[str]] | None = None,
+) -> dict:
     """One submission record of ``agent`` on ``episode``; ``objects_at(scan, viewpoint)`` lists the
     object ids around a viewpoint (goal-oriented data)."""
     if agent in ("shortest", "oracle-random-object"):
@@ -93,8 +97,13 @@ def baseline_prediction(agent: str, graph: ScanGraph, episode: Episode, seed: in
     return record
 
 
-def run_baseline(agent: str, graphs: Mapping[str, ScanGraph], episodes: list[Episode], seed: int = 0,
-                 objects_at: Callable[[str, str], list[str]] | None = None) -> list[dict]:
+def run_baseline(
+    agent: str,
+    graphs: Mapping[str, ScanGraph],
+    episodes: list[Episode],
+    seed: int = 0,
+    objects_at: Callable[[str, str], list[str]] | None = None,
+) -> list[dict]:
     """Submission records of ``agent`` for every episode, in episode order."""
     if agent == "oracle-random-object" and objects_at is None:
         raise ConfigError("the oracle-random-object agent needs object boxes (a REVERIE/SOON dataset)")

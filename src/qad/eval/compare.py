@@ -23,8 +23,14 @@ from .metrics import GROUNDING_KEYS, LABELS, NAV_KEYS, RATE_KEYS
 BINARY_KEYS = ("sr", "osr", "rgs")
 
 
-def paired_comparison(a: Sequence[dict], b: Sequence[dict], groups: Sequence[str] | None = None,
-                      resamples: int = 2000, seed: int = 0, level: float = 0.95) -> dict:
+def paired_comparison(
+    a: Sequence[dict],
+    b: Sequence[dict],
+    groups: Sequence[str] | None = None,
+    resamples: int = 2000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict:
     """Compare per-episode scores ``a`` and ``b`` (``evaluate(...)["per_episode"]`` of the same episodes,
     same order). ``groups[i]`` names episode i's resampling unit (default: each episode its own).
 
@@ -56,12 +62,20 @@ def paired_comparison(a: Sequence[dict], b: Sequence[dict], groups: Sequence[str
         sums = np.bincount(group_of, weights=va - vb, minlength=len(names))
         boot = sums[draws].sum(1) / draw_counts
         lo, hi = np.quantile(boot, [tail, 1.0 - tail])
-        row = {"a": scale * va.mean(), "b": scale * vb.mean(), "diff": scale * (va - vb).mean(),
-               "lo": scale * lo, "hi": scale * hi}
+        row = {
+            "a": scale * va.mean(),
+            "b": scale * vb.mean(),
+            "diff": scale * (va - vb).mean(),
+            "lo": scale * lo,
+            "hi": scale * hi,
+        }
         if key in BINARY_KEYS:
             a_only, b_only = int(((va > 0) & (vb == 0)).sum()), int(((vb > 0) & (va == 0)).sum())
-            row.update(a_only=a_only, b_only=b_only,
-                       p=1.0 if a_only + b_only == 0 else float(binomtest(a_only, a_only + b_only).pvalue))
+            row.update(
+                a_only=a_only,
+                b_only=b_only,
+                p=1.0 if a_only + b_only == 0 else float(binomtest(a_only, a_only + b_only).pvalue),
+            )
         result[key] = row
     return result
 
@@ -74,8 +88,11 @@ def format_comparison(result: dict, name_a: str = "A", name_b: str = "B") -> str
             continue
         r = result[key]
         test = f"{r['a_only']} vs {r['b_only']} episodes, p={r['p']:.3g}" if "p" in r else ""
-        lines.append(f"{LABELS[key]:>7} {r['a']:10.2f} {r['b']:10.2f} {r['diff']:+7.2f}  "
-                     f"[{r['lo']:+6.2f}, {r['hi']:+6.2f}]  {test}")
-    lines.append(f"{result['num_episodes']} paired episodes, {result['num_groups']} paths resampled "
-                 f"{result['resamples']} times")
+        lines.append(
+            f"{LABELS[key]:>7} {r['a']:10.2f} {r['b']:10.2f} {r['diff']:+7.2f}  "
+            f"[{r['lo']:+6.2f}, {r['hi']:+6.2f}]  {test}"
+        )
+    lines.append(
+        f"{result['num_episodes']} paired episodes, {result['num_groups']} paths resampled {result['resamples']} times"
+    )
     return "\n".join(lines)

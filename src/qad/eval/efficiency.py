@@ -27,6 +27,7 @@ from ..errors import ConfigError
 from ..models.protocol import PANO_VIEWS, ProtocolInputs, make_protocol_inputs
 from ..models.navigator import Navigator
 
+
 class DecisionStep(torch.nn.Module):
     """Panorama encoding + ``navigate`` as one module over the protocol tensors (for thop/timing)."""
 
@@ -46,8 +47,13 @@ def parameter_counts(model: Navigator) -> dict:
     total = sum(p.numel() for p in model.parameters())
     text = sum(p.numel() for p in model.text.parameters())
     pano = sum(p.numel() for p in model.pano.parameters())
-    return {"params": total, "params_no_embed": total - model.text.word_embeddings.weight.numel(),
-            "params_text": text, "params_pano": pano, "params_nav": total - text - pano}
+    return {
+        "params": total,
+        "params_no_embed": total - model.text.word_embeddings.weight.numel(),
+        "params_text": text,
+        "params_pano": pano,
+        "params_nav": total - text - pano,
+    }
 
 
 def _step_module(model: Navigator, batch: int) -> tuple[DecisionStep, tuple]:
@@ -82,8 +88,7 @@ def flopcounter_gflops(model: Navigator, batch: int = 8) -> float:
 CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
 
 
-def step_latencies_ms(models: dict, repeats: int = 50, warmup: int = 10, chunk: int = 5, clock: str = "wall"
-                      ) -> dict:
+def step_latencies_ms(models: dict, repeats: int = 50, warmup: int = 10, chunk: int = 5, clock: str = "wall") -> dict:
     """``{key: (median, min)}`` time (ms) of one step at batch 1 for ``{key: Navigator or OnnxNavigator}``.
 
     After ``warmup`` untimed steps each, the models take turns in rounds of one untimed and ``chunk``
@@ -95,10 +100,11 @@ def step_latencies_ms(models: dict, repeats: int = 50, warmup: int = 10, chunk: 
     steps = {name: _step_module(model, 1) for name, model in models.items()}
     cuda = any(args[1].is_cuda for _, args in steps.values() if torch.is_tensor(args[1]))
 
-    def now():   # CUDA runs asynchronously: a step's time ends when the device is done
+    def now():  # CUDA runs asynchronously: a step's time ends when the device is done
         if cuda:
             torch.cuda.synchronize()
         return clock_fn()
+
     times: dict[str, list[float]] = {name: [] for name in models}
     with torch.no_grad():
         for step, args in steps.values():
@@ -129,8 +135,16 @@ def _onnx_navigators(models: dict, directory, threads: int) -> dict:
     return navigators
 
 
-def benchmark(presets: list[str], threads: int = 2, repeats: int = 50, warmup: int = 10, configs=None,
-              backend: str = "torch", clock: str = "wall", device: str = "cpu") -> dict:
+def benchmark(
+    presets: list[str],
+    threads: int = 2,
+    repeats: int = 50,
+    warmup: int = 10,
+    configs=None,
+    backend: str = "torch",
+    clock: str = "wall",
+    device: str = "cpu",
+) -> dict:
     """Measure each preset (or ``configs[name]``, a NavigatorConfig) with random weights.
 
     Returns ``{"protocol": {...}, "models": {name: {params, params_no_embed, gflops, gflops_flopcounter,
@@ -152,29 +166,52 @@ def benchmark(presets: list[str], threads: int = 2, repeats: int = 50, warmup: i
     if device != "cpu" and (backend != "torch" or clock != "wall"):
         raise ConfigError(f"--device {device}: the torch backend and the wall clock only")
     torch.set_num_threads(threads)
-    result = {"protocol": {
-        "step": "panorama encoding + navigate (instruction encoded once per episode, excluded)",
-        "gflops_batch": 8, "txt_len": 44, "n_candidates": 3, "n_visited": 6, "panorama_tokens": PANO_VIEWS,
-        "map_nodes": 1 + 6 + 3, "gflops_rule": "thop: 2 x MACs of hooked modules (no matmul); "
-        "flopcounter: FlopCounterMode total (every matmul, 2 x MACs)",
-        "latency_batch": 1, "dtype": "float32", "threads": threads, "repeats": repeats, "warmup": warmup,
-        "latency_order": "presets take turns (rounds of 1 untimed + 5 timed steps)", "clock": clock,
-        "torch": torch.__version__, "weights": "random (text_init=False)", "backend": backend, "device": device,
-        **({"gpu": torch.cuda.get_device_name(device)} if device.startswith("cuda") else {})}, "models": {}}
+    result = {
+        "protocol": {
+            "step": "panorama encoding + navigate (instruction encoded once per episode, excluded)",
+            "gflops_batch": 8,
+            "txt_len": 44,
+            "n_candidates": 3,
+            "n_visited": 6,
+            "panorama_tokens": PANO_VIEWS,
+            "map_nodes": 1 + 6 + 3,
+            "gflops_rule": "thop: 2 x MACs of hooked modules (no matmul); "
+            "flopcounter: FlopCounterMode total (every matmul, 2 x MACs)",
+            "latency_batch": 1,
+            "dtype": "float32",
+            "threads": threads,
+            "repeats": repeats,
+            "warmup": warmup,
+            "latency_order": "presets take turns (rounds of 1 untimed + 5 timed steps)",
+            "clock": clock,
+            "torch": torch.__version__,
+            "weights": "random (text_init=False)",
+            "backend": backend,
+            "device": device,
+            **({"gpu": torch.cuda.get_device_name(device)} if device.startswith("cuda") else {}),
+        },
+        "models": {},
+    }
     models = {}
     for name in presets:
         config = (configs or {}).get(name) or get_config(name)
         torch.manual_seed(0)
         models[name] = model = Navigator(config.replace(text_init=False)).to(device).eval()
-        result["models"][name] = {"interaction": config.interaction, **parameter_counts(model),
-                                  "gflops": thop_gflops(model), "gflops_flopcounter": flopcounter_gflops(model)}
+        result["models"][name] = {
+            "interaction": config.interaction,
+            **parameter_counts(model),
+            "gflops": thop_gflops(model),
+            "gflops_flopcounter": flopcounter_gflops(model),
+        }
     timed = {(name, "torch"): model for name, model in models.items()}
     with tempfile.TemporaryDirectory(prefix="qad-bench-onnx-") as directory:
         if backend == "onnxruntime":
             import onnxruntime
 
-            result["protocol"].update(onnxruntime=onnxruntime.__version__, int8="onnxruntime.quantization."
-                                      "quantize_dynamic, QInt8 weights per tensor, every graph")
+            result["protocol"].update(
+                onnxruntime=onnxruntime.__version__,
+                int8="onnxruntime.quantization.quantize_dynamic, QInt8 weights per tensor, every graph",
+            )
             timed.update(_onnx_navigators(models, directory, threads))
         latencies = step_latencies_ms(timed, repeats=repeats, warmup=warmup, clock=clock)
     for (name, variant), (median, fastest) in latencies.items():
@@ -189,24 +226,32 @@ def benchmark(presets: list[str], threads: int = 2, repeats: int = 50, warmup: i
 
 
 def markdown_table(result: dict) -> str:
-    rows = ["| preset | interaction | Params (M) | Params w/o word emb. (M) | GFLOPs thop (2xMACs) "
-            "| GFLOPs FlopCounter | latency b=1 median (min) ms | steps/s |",
-            "|---|---|---:|---:|---:|---:|---:|---:|"]
+    rows = [
+        "| preset | interaction | Params (M) | Params w/o word emb. (M) | GFLOPs thop (2xMACs) "
+        "| GFLOPs FlopCounter | latency b=1 median (min) ms | steps/s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for name, r in result["models"].items():
-        rows.append(f"| {name} | {r['interaction']} | {r['params'] / 1e6:.2f} | {r['params_no_embed'] / 1e6:.2f} "
-                    f"| {r['gflops']:.2f} | {r['gflops_flopcounter']:.2f} "
-                    f"| {r['latency_ms']:.1f} ({r['latency_min_ms']:.1f}) | {r['steps_per_s']:.1f} |")
+        rows.append(
+            f"| {name} | {r['interaction']} | {r['params'] / 1e6:.2f} | {r['params_no_embed'] / 1e6:.2f} "
+            f"| {r['gflops']:.2f} | {r['gflops_flopcounter']:.2f} "
+            f"| {r['latency_ms']:.1f} ({r['latency_min_ms']:.1f}) | {r['steps_per_s']:.1f} |"
+        )
     return "\n".join(rows)
 
 
 def backend_table(result: dict) -> str:
     """Torch eager, onnxruntime FP32 and INT8 side by side (results of ``backend="onnxruntime"``)."""
-    rows = ["| preset | backend | latency b=1 median (min) ms | steps/s | x torch eager: median (min) |",
-            "|---|---|---:|---:|---:|"]
+    rows = [
+        "| preset | backend | latency b=1 median (min) ms | steps/s | x torch eager: median (min) |",
+        "|---|---|---:|---:|---:|",
+    ]
     for name, variants in result.get("backends", {}).items():
         for variant, r in variants.items():
-            rows.append(f"| {name} | {variant} | {r['latency_ms']:.1f} ({r['latency_min_ms']:.1f}) "
-                        f"| {r['steps_per_s']:.1f} | {r['speedup']:.2f} ({r['speedup_min']:.2f}) |")
+            rows.append(
+                f"| {name} | {variant} | {r['latency_ms']:.1f} ({r['latency_min_ms']:.1f}) "
+                f"| {r['steps_per_s']:.1f} | {r['speedup']:.2f} ({r['speedup_min']:.2f}) |"
+            )
     return "\n".join(rows)
 
 
@@ -220,9 +265,18 @@ MODULE_GROUPS = {
     "tokens": ("local_pos", "local_norm", "step_embed", "global_pos", "global_norm"),
     "nqg": ("nqg_local", "nqg_global", "nqg_local_norm", "nqg_global_norm", "nqg_shared", "nqg_shared_norm"),
     "iqa": ("iqa_self", "iqa_text", "iqa_norm"),
-    "cross": ("local_layers", "global_layers", "local_out_norm", "global_out_norm", "graph_bias"),   # dense
-    "heads": ("head_local_attn", "head_global_attn", "state_local", "state_global", "local_head", "global_head",
-              "gate", "obj_head", "obj_text"),
+    "cross": ("local_layers", "global_layers", "local_out_norm", "global_out_norm", "graph_bias"),  # dense
+    "heads": (
+        "head_local_attn",
+        "head_global_attn",
+        "state_local",
+        "state_global",
+        "local_head",
+        "global_head",
+        "gate",
+        "obj_head",
+        "obj_text",
+    ),
 }
 MAP_SIZES = (6, 30, 90)
 
@@ -246,8 +300,9 @@ class EpisodeStep(torch.nn.Module):
 def _inputs_to(inputs: ProtocolInputs, device) -> ProtocolInputs:
     import dataclasses
 
-    return dataclasses.replace(inputs, **{f.name: getattr(inputs, f.name).to(device)
-                                          for f in dataclasses.fields(inputs)})
+    return dataclasses.replace(
+        inputs, **{f.name: getattr(inputs, f.name).to(device) for f in dataclasses.fields(inputs)}
+    )
 
 
 def module_macs(model: Navigator, batch: int = 8, n_visited: int = 6, device: str = "cpu") -> dict:
@@ -260,32 +315,40 @@ def module_macs(model: Navigator, batch: int = 8, n_visited: int = 6, device: st
         net = copy.deepcopy(model).to(device).eval()
         inputs = _inputs_to(make_protocol_inputs(net.config, batch, n_visited=n_visited), device)
         with torch.no_grad():
-            total, _, layers = thop.profile(EpisodeStep(net, inputs), inputs=(inputs.txt_ids, inputs.view_feats),
-                                            verbose=False, ret_layer_info=True)
+            total, _, layers = thop.profile(
+                EpisodeStep(net, inputs), inputs=(inputs.txt_ids, inputs.view_feats), verbose=False, ret_layer_info=True
+            )
     children = layers["model"][2]
-    out = {group: float(sum(children[name][0] for name in names if name in children))
-           for group, names in MODULE_GROUPS.items()}
+    out = {
+        group: float(sum(children[name][0] for name in names if name in children))
+        for group, names in MODULE_GROUPS.items()
+    }
     out["other"] = float(total) - sum(out.values())
     out.update(total=float(total), total_no_text=float(total) - out["text"])
     return out
 
 
-def field_report(presets: list[str], configs=None, batch: int = 8, map_sizes=MAP_SIZES, device: str = "cpu"
-                 ) -> dict:
+def field_report(presets: list[str], configs=None, batch: int = 8, map_sizes=MAP_SIZES, device: str = "cpu") -> dict:
     """``{"modules": {name: module_macs at 6 visited nodes}, "scaling": {name: {n_visited: total_no_text}},
     "params": {name: parameter_counts}}``: raw thop MACs at ``batch`` (divide by it for one episode's step)."""
     from ..models.config import get_config
 
-    report = {"batch": batch, "rule": "thop MACs, not doubled (the figure VLN papers print as GFLOPs)",
-              "modules": {}, "scaling": {}, "params": {}}
+    report = {
+        "batch": batch,
+        "rule": "thop MACs, not doubled (the figure VLN papers print as GFLOPs)",
+        "modules": {},
+        "scaling": {},
+        "params": {},
+    }
     for name in presets:
         config = (configs or {}).get(name) or get_config(name)
         torch.manual_seed(0)
         model = Navigator(config.replace(text_init=False)).eval()
         report["params"][name] = parameter_counts(model)
         report["modules"][name] = module_macs(model, batch, device=device)
-        report["scaling"][name] = {n: module_macs(model, batch, n_visited=n, device=device)["total_no_text"]
-                                   for n in map_sizes}
+        report["scaling"][name] = {
+            n: module_macs(model, batch, n_visited=n, device=device)["total_no_text"] for n in map_sizes
+        }
     return report
 
 
@@ -293,16 +356,26 @@ def field_tables(report: dict) -> str:
     """The per-module and the map-size tables of ``field_report`` (GMACs)."""
     b, groups = report["batch"], [g for g in MODULE_GROUPS if g != "text"]
     head = " | ".join(groups)
-    rows = [f"Raw thop GMACs of one step at batch {b} ({report['rule']}); per episode: divide by {b}.", "",
-            f"| preset | Params (M) | with text | without text | text | {head} |",
-            "|---|---:|---:|---:|---:|" + "---:|" * len(groups)]
+    rows = [
+        f"Raw thop GMACs of one step at batch {b} ({report['rule']}); per episode: divide by {b}.",
+        "",
+        f"| preset | Params (M) | with text | without text | text | {head} |",
+        "|---|---:|---:|---:|---:|" + "---:|" * len(groups),
+    ]
     for name, m in report["modules"].items():
         cells = " | ".join(f"{m[g] / 1e9:.2f}" for g in groups)
-        rows.append(f"| {name} | {report['params'][name]['params'] / 1e6:.2f} | {m['total'] / 1e9:.2f} "
-                    f"| {m['total_no_text'] / 1e9:.2f} | {m['text'] / 1e9:.2f} | {cells} |")
+        rows.append(
+            f"| {name} | {report['params'][name]['params'] / 1e6:.2f} | {m['total'] / 1e9:.2f} "
+            f"| {m['total_no_text'] / 1e9:.2f} | {m['text'] / 1e9:.2f} | {cells} |"
+        )
     sizes = list(next(iter(report["scaling"].values())))
-    rows += ["", f"Map size (visited nodes; + 1 [STOP] + 3 frontier): GMACs without text at batch {b}", "",
-             "| preset | " + " | ".join(str(n) for n in sizes) + " |", "|---|" + "---:|" * len(sizes)]
+    rows += [
+        "",
+        f"Map size (visited nodes; + 1 [STOP] + 3 frontier): GMACs without text at batch {b}",
+        "",
+        "| preset | " + " | ".join(str(n) for n in sizes) + " |",
+        "|---|" + "---:|" * len(sizes),
+    ]
     for name, by_size in report["scaling"].items():
         rows.append(f"| {name} | " + " | ".join(f"{by_size[n] / 1e9:.2f}" for n in sizes) + " |")
     return "\n".join(rows)
@@ -313,16 +386,20 @@ def ratio_lines(result: dict) -> list[str]:
     m = result["models"]
 
     def speedup(fast, slow):
-        return (f"steps/s x{m[fast]['steps_per_s'] / m[slow]['steps_per_s']:.2f} "
-                f"(min latency x{m[slow]['latency_min_ms'] / m[fast]['latency_min_ms']:.2f})")
+        return (
+            f"steps/s x{m[fast]['steps_per_s'] / m[slow]['steps_per_s']:.2f} "
+            f"(min latency x{m[slow]['latency_min_ms'] / m[fast]['latency_min_ms']:.2f})"
+        )
 
     lines = []
     for student, teacher in (("student", "teacher"), ("student-small", "teacher-small")):
         if student in m and teacher in m:
             s, t = m[student], m[teacher]
-            lines.append(f"{student}/{teacher}: params {s['params'] / t['params']:.1%}, "
-                         f"w/o word emb. {s['params_no_embed'] / t['params_no_embed']:.1%}; "
-                         f"{speedup(student, teacher)}")
+            lines.append(
+                f"{student}/{teacher}: params {s['params'] / t['params']:.1%}, "
+                f"w/o word emb. {s['params_no_embed'] / t['params_no_embed']:.1%}; "
+                f"{speedup(student, teacher)}"
+            )
     for name in ("student", "teacher"):
         if name in m and "dense" in m:
             lines.append(f"{name}/dense: {speedup(name, 'dense')}")

@@ -57,17 +57,27 @@ def _steps(traj, source: str, instr_id: str) -> tuple[tuple[str, float | None, f
     for k, step in enumerate(traj):
         if isinstance(step, str):
             steps.append((step, None, None))
-        elif isinstance(step, (list, tuple)) and len(step) == 3 and isinstance(step[0], str) \
-                and not isinstance(step[1], str):
+        elif (
+            isinstance(step, (list, tuple))
+            and len(step) == 3
+            and isinstance(step[0], str)
+            and not isinstance(step[1], str)
+        ):
             if not (_number(step[1]) and _number(step[2])):
-                raise DataError(source, f"trajectory step {k} is not [viewpoint, heading, elevation] with finite angles: {step!r}",
-                                record=instr_id)
+                raise DataError(
+                    source,
+                    f"trajectory step {k} is not [viewpoint, heading, elevation] with finite angles: {step!r}",
+                    record=instr_id,
+                )
             steps.append((step[0], float(step[1]), float(step[2])))
         elif isinstance(step, (list, tuple)) and step and all(isinstance(vp, str) for vp in step):
             steps.extend((vp, None, None) for vp in step)
         else:
-            raise DataError(source, f"trajectory step {k} is not [viewpoint, heading, elevation], nor [viewpoint, ...]: "
-                            f"{step!r}", record=instr_id)
+            raise DataError(
+                source,
+                f"trajectory step {k} is not [viewpoint, heading, elevation], nor [viewpoint, ...]: {step!r}",
+                record=instr_id,
+            )
     return tuple(steps)
 
 
@@ -80,12 +90,12 @@ def _object_id(rec: dict, source: str, instr_id: str) -> str | None:
         if value is None:
             continue
         if isinstance(value, bool) or not isinstance(value, (int, str)):
-            raise DataError(source, f"{key} must be an integer or a string object id, got {value!r}",
-                            record=instr_id)
+            raise DataError(source, f"{key} must be an integer or a string object id, got {value!r}", record=instr_id)
         found[key] = str(value)
     if len(set(found.values())) > 1:
-        raise DataError(source, f"predObjId {found['predObjId']} and pred_objid {found['pred_objid']} disagree",
-                        record=instr_id)
+        raise DataError(
+            source, f"predObjId {found['predObjId']} and pred_objid {found['pred_objid']} disagree", record=instr_id
+        )
     return next(iter(found.values()), None)
 
 
@@ -93,8 +103,9 @@ def _angle_value(value, key: str, source: str, instr_id: str) -> float:
     if isinstance(value, list) and len(value) == 1:
         value = value[0]
     if not _number(value):
-        raise DataError(source, f"{key} must be a finite number (or a one-element list of one), got {value!r}",
-                        record=instr_id)
+        raise DataError(
+            source, f"{key} must be a finite number (or a one-element list of one), got {value!r}", record=instr_id
+        )
     return float(value)
 
 
@@ -107,15 +118,17 @@ def _parse_entry(rec, n: int, source: str) -> Prediction:
     instr_id = str(instr_id)
     traj = rec.get("trajectory")
     direction_from = rec
-    if isinstance(traj, dict):   # SOON's release: {"path": steps, "obj_heading": [h], "obj_elevation": [e]}
+    if isinstance(traj, dict):  # SOON's release: {"path": steps, "obj_heading": [h], "obj_elevation": [e]}
         direction_from, traj = traj, traj.get("path")
     direction = None
     present = [k for k in ("obj_heading", "obj_elevation") if direction_from.get(k) not in (None, [])]
     if len(present) == 1:
         raise DataError(source, f"{present[0]} is given without its partner", record=instr_id)
     if present:
-        direction = (_angle_value(direction_from["obj_heading"], "obj_heading", source, instr_id),
-                     _angle_value(direction_from["obj_elevation"], "obj_elevation", source, instr_id))
+        direction = (
+            _angle_value(direction_from["obj_heading"], "obj_heading", source, instr_id),
+            _angle_value(direction_from["obj_elevation"], "obj_elevation", source, instr_id),
+        )
     return Prediction(instr_id, _steps(traj, source, instr_id), _object_id(rec, source, instr_id), source, direction)
 
 
@@ -128,8 +141,11 @@ def submission_record(record: dict, dataset: str) -> dict:
         out["predObjId"] = int(objid) if isinstance(objid, str) and objid.isdigit() else objid
     elif dataset == "soon" and isinstance(record.get("trajectory"), list):
         h, e = record.get("obj_heading"), record.get("obj_elevation")
-        out["trajectory"] = {"path": record["trajectory"], "obj_heading": [h] if h is not None else [],
-                             "obj_elevation": [e] if e is not None else []}
+        out["trajectory"] = {
+            "path": record["trajectory"],
+            "obj_heading": [h] if h is not None else [],
+            "obj_elevation": [e] if e is not None else [],
+        }
     return out
 
 
@@ -167,17 +183,23 @@ def check_trajectory(graph: ScanGraph, episode: Episode, pred: Prediction) -> No
         if vp not in graph:
             raise DataError(pred.source, f"viewpoint {vp} is not in scan {graph.scan}", record=pred.instr_id)
     if vps[0] != episode.start:
-        raise DataError(pred.source, f"trajectory starts at {vps[0]}, not at the episode start {episode.start}",
-                        record=pred.instr_id)
+        raise DataError(
+            pred.source,
+            f"trajectory starts at {vps[0]}, not at the episode start {episode.start}",
+            record=pred.instr_id,
+        )
     for a, b in zip(vps, vps[1:]):
         if a != b and not graph.is_edge(a, b):
-            raise DataError(pred.source, f"trajectory jumps between non-adjacent {a} and {b}",
-                            record=pred.instr_id)
+            raise DataError(pred.source, f"trajectory jumps between non-adjacent {a} and {b}", record=pred.instr_id)
 
 
-def evaluate(graphs: Mapping[str, ScanGraph], episodes: list[Episode],
-             predictions: Mapping[str, Prediction] | str | os.PathLike, only_present: bool = False,
-             protocol: str = DEFAULT_PROTOCOL) -> dict:
+def evaluate(
+    graphs: Mapping[str, ScanGraph],
+    episodes: list[Episode],
+    predictions: Mapping[str, Prediction] | str | os.PathLike,
+    only_present: bool = False,
+    protocol: str = DEFAULT_PROTOCOL,
+) -> dict:
     """Score predictions under ``protocol`` (``metrics.PROTOCOLS``): ``{"summary": {...}, "outcomes": {...},
     "per_episode": [{"instr_id", metrics..., "outcome", "followed", "departure"}], "warnings": [...]}``.
 
@@ -190,8 +212,10 @@ def evaluate(graphs: Mapping[str, ScanGraph], episodes: list[Episode],
     source = next(iter(predictions.values())).source if predictions else "<predictions>"
     goalless = [ep for ep in episodes if not ep.has_goal]
     if goalless:
-        raise ConfigError(f"{len(goalless)} episode(s), e.g. {goalless[0].instr_id}, have no goal: a test split, "
-                          "whose goals are unreleased, cannot be evaluated locally")
+        raise ConfigError(
+            f"{len(goalless)} episode(s), e.g. {goalless[0].instr_id}, have no goal: a test split, "
+            "whose goals are unreleased, cannot be evaluated locally"
+        )
     by_id = {ep.instr_id: ep for ep in episodes}
     unknown = [i for i in predictions if i not in by_id]
     if unknown:
@@ -201,28 +225,43 @@ def evaluate(graphs: Mapping[str, ScanGraph], episodes: list[Episode],
         raise DataError(source, "no predictions to evaluate")
     missing = [ep.instr_id for ep in scored if ep.instr_id not in predictions]
     if missing:
-        raise DataError(source, f"no prediction for {len(missing)} episode(s) of the split (pass --only-present "
-                        "to score a subset)", record=missing[0])
+        raise DataError(
+            source,
+            f"no prediction for {len(missing)} episode(s) of the split (pass --only-present to score a subset)",
+            record=missing[0],
+        )
     unboxed = [ep for ep in scored if ep.dataset == "soon" and not ep.extras.get("goal_boxes")]
     if unboxed:
-        raise DataError(source, f"{len(unboxed)} SOON episode(s) have no target box corners (bboxes[].target."
-                        "left_top ...) in their annotation: grounding cannot be scored", record=unboxed[0].instr_id)
+        raise DataError(
+            source,
+            f"{len(unboxed)} SOON episode(s) have no target box corners (bboxes[].target."
+            "left_top ...) in their annotation: grounding cannot be scored",
+            record=unboxed[0].instr_id,
+        )
     per_episode, no_object = [], []
     for ep in scored:
         pred = predictions[ep.instr_id]
         graph = graphs[ep.scan]
         check_trajectory(graph, ep, pred)
-        if (ep.dataset == "reverie" and pred.pred_objid is None) or (ep.dataset == "soon" and pred.obj_direction is None):
+        if (ep.dataset == "reverie" and pred.pred_objid is None) or (
+            ep.dataset == "soon" and pred.obj_direction is None
+        ):
             no_object.append(ep.instr_id)
         scores = score_episode(graph, ep, pred.viewpoints, pred.pred_objid, pred.obj_direction, protocol)
         per_episode.append({"instr_id": ep.instr_id, **scores, **outcome(graph, ep, pred.viewpoints, scores)})
     warnings = []
     if no_object:
         what = "predObjId / pred_objid" if scored[0].dataset == "reverie" else "obj_heading / obj_elevation"
-        warnings.append(f"{source}: {len(no_object)} of {len(scored)} records (e.g. {no_object[0]}) have no object "
-                        f"prediction ({what}): their RGS and RGSPL count as misses")
+        warnings.append(
+            f"{source}: {len(no_object)} of {len(scored)} records (e.g. {no_object[0]}) have no object "
+            f"prediction ({what}): their RGS and RGSPL count as misses"
+        )
     summary = summarize(per_episode, protocol)
     if scored[0].dataset in ("reverie", "soon"):
         summary["no_object_prediction"] = len(no_object)
-    return {"summary": summary, "outcomes": summarize_outcomes(per_episode, [len(ep.path) for ep in scored]),
-            "per_episode": per_episode, "warnings": warnings}
+    return {
+        "summary": summary,
+        "outcomes": summarize_outcomes(per_episode, [len(ep.path) for ep in scored]),
+        "per_episode": per_episode,
+        "warnings": warnings,
+    }

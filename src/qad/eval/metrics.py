@@ -39,8 +39,18 @@ DEFAULT_PROTOCOL = "official"
 GOAL_SET_DATASETS = ("reverie", "soon")
 NAV_KEYS = ("tl", "ne", "sr", "osr", "spl", "ndtw", "sdtw", "cls")
 GROUNDING_KEYS = ("rgs", "rgspl")
-LABELS = {"tl": "TL", "ne": "NE", "sr": "SR", "osr": "OSR", "spl": "SPL", "ndtw": "nDTW", "sdtw": "sDTW",
-          "cls": "CLS", "rgs": "RGS", "rgspl": "RGSPL"}
+LABELS = {
+    "tl": "TL",
+    "ne": "NE",
+    "sr": "SR",
+    "osr": "OSR",
+    "spl": "SPL",
+    "ndtw": "nDTW",
+    "sdtw": "sDTW",
+    "cls": "CLS",
+    "rgs": "RGS",
+    "rgspl": "RGSPL",
+}
 RATE_KEYS = frozenset(("sr", "osr", "spl", "ndtw", "sdtw", "cls", "rgs", "rgspl"))
 
 
@@ -105,15 +115,20 @@ def _inside(point: tuple[float, float], polygon: Sequence[tuple[float, float]]) 
         (x1, y1), (x2, y2) = polygon[k], polygon[(k + 1) % n]
         cross = (x2 - x1) * (y - y1) - (y2 - y1) * (x - x1)
         if cross == 0 and min(x1, x2) <= x <= max(x1, x2) and min(y1, y2) <= y <= max(y1, y2):
-            return False   # on an edge
+            return False  # on an edge
         if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
             inside = not inside
     return inside
 
 
-def score_episode(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Sequence[str],
-                  pred_objid=None, obj_direction: tuple[float, float] | None = None,
-                  protocol: str = DEFAULT_PROTOCOL) -> dict:
+def score_episode(
+    graph: ScanGraph,
+    episode: Episode,
+    trajectory_viewpoints: Sequence[str],
+    pred_objid=None,
+    obj_direction: tuple[float, float] | None = None,
+    protocol: str = DEFAULT_PROTOCOL,
+) -> dict:
     """Metrics of one trajectory (rates as fractions) under ``protocol`` (see the module docstring); RGS/RGSPL for
     REVERIE (``pred_objid``) and SOON (``obj_direction``: the predicted object's heading and elevation, in the units
     of the annotation's box corners). The trajectory is trusted (the evaluator checks submissions)."""
@@ -131,13 +146,17 @@ def score_episode(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Seq
         goal_set = set(_indices(graph, episode.goals).tolist())
         success, oracle = float(final in goal_set), float(any(int(i) in goal_set for i in traj))
         out["ne"] = float(graph.dist[final, end])
-        weight = length_weight(float(graph.dist[start, end]), tl) if protocol == "official" \
+        weight = (
+            length_weight(float(graph.dist[start, end]), tl)
+            if protocol == "official"
             else floored_weight(reference_length, tl)
-        grounded = float(pred_objid is not None and episode.obj_id is not None
-                         and str(pred_objid) == str(episode.obj_id))
+        )
+        grounded = float(
+            pred_objid is not None and episode.obj_id is not None and str(pred_objid) == str(episode.obj_id)
+        )
         out.update(rgs=grounded, rgspl=grounded * weight)
     elif episode.dataset == "soon":
-        nearest = int(traj[int(np.argmin(graph.dist[traj, end]))])   # the first of the nearest to the path's end
+        nearest = int(traj[int(np.argmin(graph.dist[traj, end]))])  # the first of the nearest to the path's end
         boxes = episode.extras.get("goal_boxes", {})
         final_vp = graph.viewpoints[final]
         goal = final if final_vp in boxes else end
@@ -145,20 +164,28 @@ def score_episode(graph: ScanGraph, episode: Episode, trajectory_viewpoints: Seq
         success = float(out["ne"] < SUCCESS_DISTANCE)
         oracle = float(graph.dist[nearest, goal] < SUCCESS_DISTANCE)
         weight = floored_weight(float(graph.dist[start, goal]), tl)
-        grounded = float(obj_direction is not None and final_vp in boxes
-                         and _inside(tuple(obj_direction), boxes[final_vp]))
+        grounded = float(
+            obj_direction is not None and final_vp in boxes and _inside(tuple(obj_direction), boxes[final_vp])
+        )
         out.update(rgs=grounded, rgspl=grounded * success * weight)
     else:
         to_end = graph.dist[:, end]
         out["ne"] = float(to_end[final])
         success = float(to_end[final] < SUCCESS_DISTANCE)
         oracle = float(to_end[traj].min() < SUCCESS_DISTANCE)
-        weight = length_weight(float(to_end[start]), tl) if protocol == "official" \
-            else floored_weight(reference_length, tl)
+        weight = (
+            length_weight(float(to_end[start]), tl) if protocol == "official" else floored_weight(reference_length, tl)
+        )
     dtw_score = ndtw(graph, trajectory_viewpoints, episode.path)
     dtw_success = float(graph.dist[final, end] <= SUCCESS_DISTANCE) if protocol == "official" else success
-    out.update(sr=success, osr=oracle, spl=success * weight, ndtw=dtw_score, sdtw=dtw_success * dtw_score,
-               cls=cls(graph, trajectory_viewpoints, episode.path))
+    out.update(
+        sr=success,
+        osr=oracle,
+        spl=success * weight,
+        ndtw=dtw_score,
+        sdtw=dtw_success * dtw_score,
+        cls=cls(graph, trajectory_viewpoints, episode.path),
+    )
     return {k: out[k] for k in (*NAV_KEYS, *GROUNDING_KEYS) if k in out}
 
 
@@ -203,6 +230,7 @@ def summarize_outcomes(outcomes: Sequence[dict], lengths: Sequence[int]) -> dict
     reference, ``[episodes that reached it, percent of them that departed there]`` (``lengths``: the reference
     paths' viewpoint counts, which are also their decision counts); ``departure_kinds``: percent of episodes
     per way of departing (``DEPARTURES``)."""
+
     def percent(key: str, kind) -> float:
         return 100.0 * sum(o[key] == kind for o in outcomes) / max(1, len(outcomes))
 

@@ -25,8 +25,17 @@ def validation_episodes(episodes: list, n: int | None, how: str = "spread") -> l
     return [episodes[i * len(episodes) // n] for i in range(n)]
 
 
-def evaluate_split(model, data, split: str, batch_size: int = 16, max_steps: int = 15,
-                   max_episodes: int | None = None, rank: int = 0, world: int = 1, subset: str = "spread"):
+def evaluate_split(
+    model,
+    data,
+    split: str,
+    batch_size: int = 16,
+    max_steps: int = 15,
+    max_episodes: int | None = None,
+    rank: int = 0,
+    world: int = 1,
+    subset: str = "spread",
+):
     """Greedy rollouts on a split (or ``max_episodes`` of it, see ``validation_episodes``); returns
     (summary, per_episode, predictions) gathered over ranks. ``data``: a ``qad.train.data.Data`` (graphs,
     features, objects, tokenizer, splits)."""
@@ -45,14 +54,19 @@ def evaluate_split(model, data, split: str, batch_size: int = 16, max_steps: int
     preds, scores = [], []
     with torch.no_grad():
         for start in range(0, len(mine), batch_size):
-            batch = mine[start: start + batch_size]
+            batch = mine[start : start + batch_size]
             res = rollout(model, env, batch, data.tokenizer, mode="argmax")
             for ep, traj in zip(batch, res.trajectories):
                 preds.append(traj)
                 if ep.has_goal:
                     direction = (traj["obj_heading"], traj["obj_elevation"]) if "obj_heading" in traj else None
-                    s = score_episode(data.graphs[ep.scan], ep, [t[0] for t in traj["trajectory"]],
-                                      pred_objid=traj.get("pred_objid"), obj_direction=direction)
+                    s = score_episode(
+                        data.graphs[ep.scan],
+                        ep,
+                        [t[0] for t in traj["trajectory"]],
+                        pred_objid=traj.get("pred_objid"),
+                        obj_direction=direction,
+                    )
                     scores.append(dict(s, instr_id=ep.instr_id))
     model.train(was_training)
     preds, scores = gather_lists(preds), gather_lists(scores)

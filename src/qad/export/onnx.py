@@ -49,19 +49,48 @@ GRAPHS = ("text", "panorama", "navigate")
 TEXT_INPUTS = ("txt_ids", "txt_mask")
 PANORAMA_INPUTS = ("view_feats", "view_loc", "nav_types", "view_mask")
 NAV_INPUTS = tuple(f.name for f in fields(NavInputs))
-NAV_OUTPUTS = ("global_logits", "local_logits", "fused_logits", "fused_mask", "local_mask", "obj_logits",
-               "obj_mask", "q_local", "q_global", "state")
+NAV_OUTPUTS = (
+    "global_logits",
+    "local_logits",
+    "fused_logits",
+    "fused_mask",
+    "local_mask",
+    "obj_logits",
+    "obj_mask",
+    "q_local",
+    "q_global",
+    "state",
+)
 CHECK_TOLERANCE = 1e-4
 
 # tensor name -> {axis: name}; every other axis (feature widths, query slots) is fixed by the config
 AXES = {
-    "txt_ids": "BL", "txt_mask": "BL", "txt_embeds": "BL",
-    "view_feats": "BV", "view_loc": "BV", "nav_types": "BV", "view_mask": "BV", "view_embeds": "BV",
-    "local_pos": "BV", "cand_gmap_idx": "BV",
-    "gmap_embeds": "BN", "gmap_mask": "BN", "gmap_visited": "BN", "gmap_step_ids": "BN", "gmap_pos": "BN",
+    "txt_ids": "BL",
+    "txt_mask": "BL",
+    "txt_embeds": "BL",
+    "view_feats": "BV",
+    "view_loc": "BV",
+    "nav_types": "BV",
+    "view_mask": "BV",
+    "view_embeds": "BV",
+    "local_pos": "BV",
+    "cand_gmap_idx": "BV",
+    "gmap_embeds": "BN",
+    "gmap_mask": "BN",
+    "gmap_visited": "BN",
+    "gmap_step_ids": "BN",
+    "gmap_pos": "BN",
     "gmap_dists": "BNN",
-    "global_logits": "BN", "fused_logits": "BN", "fused_mask": "BN", "local_logits": "BW", "local_mask": "BW",
-    "obj_logits": "BV", "obj_mask": "BV", "q_local": "B", "q_global": "B", "state": "B",
+    "global_logits": "BN",
+    "fused_logits": "BN",
+    "fused_mask": "BN",
+    "local_logits": "BW",
+    "local_mask": "BW",
+    "obj_logits": "BV",
+    "obj_mask": "BV",
+    "q_local": "B",
+    "q_global": "B",
+    "state": "B",
 }
 AXIS_NAMES = {"B": "batch", "L": "words", "V": "views", "N": "nodes", "W": "stop_plus_views"}
 
@@ -101,7 +130,7 @@ class _Navigate(_Method):
 def _example_inputs(config: NavigatorConfig, batch: int, txt_len: int, n_cand: int, n_visited: int, seed: int):
     """Protocol-style text and panorama inputs with a padded instruction in row 0 (the mask path is traced)."""
     x = make_protocol_inputs(config, batch, txt_len=txt_len, n_cand=n_cand, n_visited=n_visited, seed=seed)
-    x.txt_mask[0, txt_len // 2:] = False
+    x.txt_mask[0, txt_len // 2 :] = False
     return x
 
 
@@ -110,16 +139,29 @@ def _all_inputs(model: Navigator, x) -> dict[str, torch.Tensor]:
         txt_embeds = model.encode_text(x.txt_ids, x.txt_mask)
         view_embeds = model.encode_panorama(x.view_feats, x.view_loc, x.nav_types, x.view_mask)
     nav = x.nav_inputs(txt_embeds, view_embeds)
-    return {"txt_ids": x.txt_ids, "txt_mask": x.txt_mask, "view_feats": x.view_feats, "view_loc": x.view_loc,
-            **{name: getattr(nav, name) for name in NAV_INPUTS}}
+    return {
+        "txt_ids": x.txt_ids,
+        "txt_mask": x.txt_mask,
+        "view_feats": x.view_feats,
+        "view_loc": x.view_loc,
+        **{name: getattr(nav, name) for name in NAV_INPUTS},
+    }
 
 
 def _write_graph(module: nn.Module, args: tuple, path: Path, inputs, outputs, opset: int) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # TracerWarnings on shape checks, the TorchScript deprecation notice
-        torch.onnx.export(module.eval(), args, str(path), dynamo=False, input_names=list(inputs),
-                          output_names=list(outputs), dynamic_axes=_dynamic_axes([*inputs, *outputs]),
-                          opset_version=opset, do_constant_folding=True)
+        torch.onnx.export(
+            module.eval(),
+            args,
+            str(path),
+            dynamo=False,
+            input_names=list(inputs),
+            output_names=list(outputs),
+            dynamic_axes=_dynamic_axes([*inputs, *outputs]),
+            opset_version=opset,
+            do_constant_folding=True,
+        )
 
 
 def _graph_inputs(path: Path) -> list[str]:
@@ -145,8 +187,11 @@ def _check_export(model: Navigator, directory: Path, threads: int | None) -> flo
 
     with torch.no_grad():
         compare("txt_embeds", feeds["txt_embeds"], onnx_nav.encode_text(x.txt_ids, x.txt_mask))
-        compare("view_embeds", feeds["view_embeds"],
-                onnx_nav.encode_panorama(x.view_feats, x.view_loc, x.nav_types, x.view_mask))
+        compare(
+            "view_embeds",
+            feeds["view_embeds"],
+            onnx_nav.encode_panorama(x.view_feats, x.view_loc, x.nav_types, x.view_mask),
+        )
         nav = NavInputs(**{name: feeds[name] for name in NAV_INPUTS})
         ref, got = model.navigate(nav), onnx_nav.navigate(nav)
         for name in onnx_nav.nav_outputs:
@@ -184,8 +229,13 @@ def _tmp_dir(out: Path) -> Path:
     return tmp
 
 
-def export_onnx(model: Navigator, out_dir: str | os.PathLike, opset: int = OPSET, source: str | None = None,
-                threads: int | None = None) -> Path:
+def export_onnx(
+    model: Navigator,
+    out_dir: str | os.PathLike,
+    opset: int = OPSET,
+    source: str | None = None,
+    threads: int | None = None,
+) -> Path:
     """Write ``model``'s three graphs and the sidecar to the folder ``out_dir`` (atomically) and return it.
 
     The graphs are checked against PyTorch on inputs of other shapes (DataError beyond 1e-4).
@@ -210,14 +260,24 @@ def export_onnx(model: Navigator, out_dir: str | os.PathLike, opset: int = OPSET
             "panorama": (_Panorama(cpu_model), PANORAMA_INPUTS, ("view_embeds",)),
             "navigate": (_Navigate(cpu_model, nav_outputs), NAV_INPUTS, nav_outputs),
         }
-        meta = {"format": FORMAT, "precision": "fp32", "opset": opset,
-                "exporter": f"torch.onnx.export(dynamo=False) (TorchScript), torch {torch.__version__}",
-                "source": source, "config": cpu_model.config.to_dict(), "graphs": {}}
+        meta = {
+            "format": FORMAT,
+            "precision": "fp32",
+            "opset": opset,
+            "exporter": f"torch.onnx.export(dynamo=False) (TorchScript), torch {torch.__version__}",
+            "source": source,
+            "config": cpu_model.config.to_dict(),
+            "graphs": {},
+        }
         for name, (module, inputs, outputs) in specs.items():
             _write_graph(module, tuple(feeds[n] for n in inputs), tmp / f"{name}.onnx", inputs, outputs, opset)
             used = _graph_inputs(tmp / f"{name}.onnx")  # the exporter drops inputs a variant never reads
-            meta["graphs"][name] = {"file": f"{name}.onnx", "inputs": used, "outputs": list(outputs),
-                                    "dynamic_axes": _dynamic_axes([*used, *outputs])}
+            meta["graphs"][name] = {
+                "file": f"{name}.onnx",
+                "inputs": used,
+                "outputs": list(outputs),
+                "dynamic_axes": _dynamic_axes([*used, *outputs]),
+            }
         atomic_write_text(tmp / SIDECAR, json.dumps(meta, indent=1) + "\n")
         meta["max_abs_diff"] = _check_export(cpu_model, tmp, threads)
         atomic_write_text(tmp / SIDECAR, json.dumps(meta, indent=1) + "\n")
@@ -312,8 +372,9 @@ class OnnxNavigator:
 
     def encode_panorama(self, view_feats, view_loc, nav_types, view_mask):
         """``[B,V,D], [B,V,7], [B,V] long, [B,V] bool -> [B,V,d]``."""
-        return self._run("panorama", {"view_feats": view_feats, "view_loc": view_loc, "nav_types": nav_types,
-                                      "view_mask": view_mask})[0]
+        return self._run(
+            "panorama", {"view_feats": view_feats, "view_loc": view_loc, "nav_types": nav_types, "view_mask": view_mask}
+        )[0]
 
     def navigate(self, x: NavInputs, return_attentions: bool = False) -> NavOutputs:
         if return_attentions:
@@ -359,8 +420,12 @@ def quantize_int8(onnx_dir: str | os.PathLike, out_dir: str | os.PathLike | None
             for graph in GRAPHS:
                 name = meta["graphs"][graph]["file"]
                 quantize_dynamic(str(src / name), str(tmp / name), weight_type=QuantType.QInt8)
-        meta = dict(meta, precision="int8", source_fp32=str(src.resolve()),
-                    quantization="onnxruntime.quantization.quantize_dynamic(weight_type=QInt8), per tensor")
+        meta = dict(
+            meta,
+            precision="int8",
+            source_fp32=str(src.resolve()),
+            quantization="onnxruntime.quantization.quantize_dynamic(weight_type=QInt8), per tensor",
+        )
         meta.pop("max_abs_diff", None)
         atomic_write_text(tmp / SIDECAR, json.dumps(meta, indent=1) + "\n")
     except BaseException:

@@ -38,8 +38,19 @@ STATE_POOLINGS = ("mean", "slots")
 CONFIG_RULES = {
     "interaction": one_of(*INTERACTIONS),
     "state_pooling": one_of(*STATE_POOLINGS),
-    **{name: at_least(1) for name in ("hidden_size", "num_heads", "ffn_mult", "text_layers", "img_feat_dim",
-                                      "max_steps", "num_local_queries", "num_global_queries")},
+    **{
+        name: at_least(1)
+        for name in (
+            "hidden_size",
+            "num_heads",
+            "ffn_mult",
+            "text_layers",
+            "img_feat_dim",
+            "max_steps",
+            "num_local_queries",
+            "num_global_queries",
+        )
+    },
     **{name: at_least(0) for name in ("pano_layers", "nqg_layers", "iqa_layers", "cross_layers", "obj_feat_dim")},
     "dropout": between(0, 1, hi_open=True),
     "feat_dropout": between(0, 1, hi_open=True),
@@ -50,35 +61,35 @@ CONFIG_RULES = {
 class NavigatorConfig:
     """Everything that fixes a navigator's architecture (and its two dropout rates)."""
 
-    interaction: str = "qad"          # qad (NQG + IQA), dense (DUET-style), shared (one query bank)
+    interaction: str = "qad"  # qad (NQG + IQA), dense (DUET-style), shared (one query bank)
     hidden_size: int = 768
     num_heads: int = 12
-    ffn_mult: int = 4                 # FFN inner width = ffn_mult * hidden_size
-    text_encoder: str | None = None   # None: packaged MiniLM-L6; else a local Hugging Face BERT folder
-    text_init: bool = True            # load the text encoder's pretrained weights (False: random init)
+    ffn_mult: int = 4  # FFN inner width = ffn_mult * hidden_size
+    text_encoder: str | None = None  # None: packaged MiniLM-L6; else a local Hugging Face BERT folder
+    text_init: bool = True  # load the text encoder's pretrained weights (False: random init)
     text_layers: int = 6
     pano_layers: int = 2
-    nqg_layers: int = 4               # qad/shared: query-generator blocks (per branch for qad)
-    iqa_layers: int = 3               # qad/shared: aligner layers
-    cross_layers: int = 4             # dense: cross-modal layers per branch
-    num_local_queries: int = 32       # K_L
-    num_global_queries: int = 32      # K_G
-    use_nqg: bool = True              # False: the aligner runs on the branch tokens themselves
-    use_iqa: bool = True              # False: no aligner; the policy head reads [queries; instruction]
-    state_scoring: bool = True        # qad/shared: policy head adds bilinear token-vs-pooled-F* scores
-    state_pooling: str = "mean"       # state scores against the mean of F* ("mean") or each slot ("slots")
+    nqg_layers: int = 4  # qad/shared: query-generator blocks (per branch for qad)
+    iqa_layers: int = 3  # qad/shared: aligner layers
+    cross_layers: int = 4  # dense: cross-modal layers per branch
+    num_local_queries: int = 32  # K_L
+    num_global_queries: int = 32  # K_G
+    use_nqg: bool = True  # False: the aligner runs on the branch tokens themselves
+    use_iqa: bool = True  # False: no aligner; the policy head reads [queries; instruction]
+    state_scoring: bool = True  # qad/shared: policy head adds bilinear token-vs-pooled-F* scores
+    state_pooling: str = "mean"  # state scores against the mean of F* ("mean") or each slot ("slots")
     # Additions to the paper, each on by default and off by name (``PAPER_SWITCHES`` turns them all off):
-    slot_dist_bias: bool = True       # NQG: per-slot graph-distance bias a_k * dist(current, j) on global keys
-    nqg_attn_residual: bool = True    # NQG: Q + CoAttn(Q, v, v); False: eq. 1 as written, Q~ = CoAttn(Q, v, v)
-    iqa_self_residual: bool = True    # IQA: Q + MHSA(Q); False: eq. 3 as written, Q^ = MHSA(Q)
-    query_norm: bool = True           # a final LayerNorm on the NQG's queries (the distilled ones); False: as emitted
-    state_norm: bool = True           # a final LayerNorm on the IQA's F*; False: F* as eq. 5 writes it
-    obj_text_match: bool = True       # goal tasks: object tokens also scored by a bilinear instruction match
+    slot_dist_bias: bool = True  # NQG: per-slot graph-distance bias a_k * dist(current, j) on global keys
+    nqg_attn_residual: bool = True  # NQG: Q + CoAttn(Q, v, v); False: eq. 1 as written, Q~ = CoAttn(Q, v, v)
+    iqa_self_residual: bool = True  # IQA: Q + MHSA(Q); False: eq. 3 as written, Q^ = MHSA(Q)
+    query_norm: bool = True  # a final LayerNorm on the NQG's queries (the distilled ones); False: as emitted
+    state_norm: bool = True  # a final LayerNorm on the IQA's F*; False: F* as eq. 5 writes it
+    obj_text_match: bool = True  # goal tasks: object tokens also scored by a bilinear instruction match
     img_feat_dim: int = 768
-    obj_feat_dim: int = 0             # 0: object tokens share the view projection (same width)
-    max_steps: int = 100              # size of the step-id embedding table
+    obj_feat_dim: int = 0  # 0: object tokens share the view projection (same width)
+    max_steps: int = 100  # size of the step-id embedding table
     dropout: float = 0.1
-    feat_dropout: float = 0.4         # on raw view/object features, training only
+    feat_dropout: float = 0.4  # on raw view/object features, training only
 
     def __post_init__(self):
         self.validate()
@@ -114,7 +125,7 @@ class NavigatorConfig:
         check_dict(cls, data, CONFIG_RULES, source)
         try:
             return cls(**data)
-        except ConfigError as exc:    # a rule between fields
+        except ConfigError as exc:  # a rule between fields
             raise ConfigError(f"{source}: {exc}") from None
 
     def to_json(self) -> str:
@@ -129,11 +140,26 @@ class NavigatorConfig:
 
 
 # The paper's formulas as written and none of the additions (docs/design.md "Paper mode").
-PAPER_SWITCHES = dict(state_scoring=False, slot_dist_bias=False, nqg_attn_residual=False, iqa_self_residual=False,
-                      query_norm=False, state_norm=False, obj_text_match=False)
+PAPER_SWITCHES = dict(
+    state_scoring=False,
+    slot_dist_bias=False,
+    nqg_attn_residual=False,
+    iqa_self_residual=False,
+    query_norm=False,
+    state_norm=False,
+    obj_text_match=False,
+)
 
-_TEACHER = dict(hidden_size=768, num_heads=12, text_layers=6, pano_layers=2, nqg_layers=4, iqa_layers=3,
-                num_local_queries=32, num_global_queries=32)
+_TEACHER = dict(
+    hidden_size=768,
+    num_heads=12,
+    text_layers=6,
+    pano_layers=2,
+    nqg_layers=4,
+    iqa_layers=3,
+    num_local_queries=32,
+    num_global_queries=32,
+)
 _STUDENT = dict(_TEACHER, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1)
 _SMALL = dict(hidden_size=384, num_heads=6, num_local_queries=16, num_global_queries=16)
 
@@ -145,8 +171,9 @@ PRESETS: dict[str, dict] = {
     "teacher-small": dict(_TEACHER, **_SMALL, nqg_layers=2, iqa_layers=2),
     "student-small": {**_STUDENT, **_SMALL, "hidden_size": 128, "num_heads": 4},
     "student-narrow": dict(_STUDENT, hidden_size=384, num_heads=6),
-    "dense-small": dict(interaction="dense", hidden_size=384, num_heads=6, text_layers=6, pano_layers=2,
-                        cross_layers=2),
+    "dense-small": dict(
+        interaction="dense", hidden_size=384, num_heads=6, text_layers=6, pano_layers=2, cross_layers=2
+    ),
     "shared-small": dict(_TEACHER, **_SMALL, interaction="shared", nqg_layers=2, iqa_layers=2),
     # paper mode: the formulas as written (PAPER_SWITCHES); teacher-paper at the paper's stated sizes,
     # student-paper the paper's depths at the width nearest its 9.56 M / 1.92 GFLOPs (docs/results-efficiency.md)

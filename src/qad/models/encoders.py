@@ -73,14 +73,18 @@ class PanoramaEncoder(nn.Module):
         self.nav_type = nn.Embedding(NAV_TYPES, d)
         self.norm = nn.LayerNorm(d)
         self.dropout = Dropout(config.dropout)
-        self.layers = nn.ModuleList(Block(d, config.num_heads, config.dropout, self_attn=True,
-                                          ffn_mult=config.ffn_mult) for _ in range(config.pano_layers))
+        self.layers = nn.ModuleList(
+            Block(d, config.num_heads, config.dropout, self_attn=True, ffn_mult=config.ffn_mult)
+            for _ in range(config.pano_layers)
+        )
         self.final_norm = nn.LayerNorm(d)
 
     def forward(self, view_feats, view_loc, nav_types, view_mask):
         if view_feats.shape[-1] != self.feat_dim or view_loc.shape[-1] != LOC_DIM:
-            raise ConfigError(f"panorama inputs have widths {view_feats.shape[-1]} and {view_loc.shape[-1]}, "
-                              f"the config expects {self.feat_dim} (view_feats) and {LOC_DIM} (view_loc)")
+            raise ConfigError(
+                f"panorama inputs have widths {view_feats.shape[-1]} and {view_loc.shape[-1]}, "
+                f"the config expects {self.feat_dim} (view_feats) and {LOC_DIM} (view_loc)"
+            )
         feats = self.feat_dropout(view_feats)
         x = self.img_proj(feats[..., : self.img_dim])
         if self.obj_proj is not None:

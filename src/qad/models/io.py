@@ -46,11 +46,16 @@ def load_pretrained(cls, directory: str | os.PathLike, map_location="cpu"):
     expected = model.state_dict()
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))
-    misshaped = sorted(f"{k} {list(tensors[k].shape)} != {list(v.shape)}"
-                       for k, v in expected.items() if k in tensors and tensors[k].shape != v.shape)
-    problems = [f"missing tensors: {', '.join(missing)}"] * bool(missing) \
-        + [f"unexpected tensors: {', '.join(unexpected)}"] * bool(unexpected) \
+    misshaped = sorted(
+        f"{k} {list(tensors[k].shape)} != {list(v.shape)}"
+        for k, v in expected.items()
+        if k in tensors and tensors[k].shape != v.shape
+    )
+    problems = (
+        [f"missing tensors: {', '.join(missing)}"] * bool(missing)
+        + [f"unexpected tensors: {', '.join(unexpected)}"] * bool(unexpected)
         + [f"mis-shaped tensors: {', '.join(misshaped)}"] * bool(misshaped)
+    )
     if problems:
         raise DataError(weights, "does not match config.json: " + "; ".join(problems))
     nonfinite = [k for k, t in tensors.items() if t.is_floating_point() and not bool(t.isfinite().all())]

@@ -40,7 +40,7 @@ class Dropout(nn.Module):
         if not self.training or self.threshold == 0:
             return x
         n = x.numel()
-        words = torch.empty((n + 7) // 8, dtype=torch.int64, device=x.device).random_(-2 ** 63, None)
+        words = torch.empty((n + 7) // 8, dtype=torch.int64, device=x.device).random_(-(2**63), None)
         keep = words.view(torch.uint8)[:n].view(x.shape) >= self.threshold
         return x * keep.to(x.dtype) * (256.0 / (256 - self.threshold))
 
@@ -96,8 +96,17 @@ class Block(nn.Module):
     (``x = Attn(LN(x))``, the paper's eq. 1 and eq. 3); the FFN keeps its residual.
     """
 
-    def __init__(self, d: int, heads: int, dropout: float, cross: bool = False, self_attn: bool = False,
-                 ffn: bool = True, ffn_mult: int = 4, attn_residual: bool = True):
+    def __init__(
+        self,
+        d: int,
+        heads: int,
+        dropout: float,
+        cross: bool = False,
+        self_attn: bool = False,
+        ffn: bool = True,
+        ffn_mult: int = 4,
+        attn_residual: bool = True,
+    ):
         super().__init__()
         self.attn_residual = attn_residual
         self.cross = MultiHeadAttention(d, heads, dropout) if cross else None

@@ -28,8 +28,8 @@ from .encoders import PanoramaEncoder, TextEncoder
 from .io import load_pretrained, save_pretrained
 from .layers import MASK_VALUE, Block, ClsHead, key_bias
 
-LOCAL_POS_DIM = 14   # start node relative to current (7) + candidate node relative to current (7)
-GLOBAL_POS_DIM = 7   # [sin h, cos h, sin e, cos e, euclid/30, graphdist/30, hops/10]
+LOCAL_POS_DIM = 14  # start node relative to current (7) + candidate node relative to current (7)
+GLOBAL_POS_DIM = 7  # [sin h, cos h, sin e, cos e, euclid/30, graphdist/30, hops/10]
 
 
 @dataclass
@@ -105,7 +105,7 @@ class Navigator(nn.Module):
         def block(**kind):
             return Block(d, cfg.num_heads, cfg.dropout, ffn_mult=cfg.ffn_mult, **kind)
 
-        norm = (lambda: nn.LayerNorm(d)) if cfg.query_norm else nn.Identity   # the distilled queries' last LN
+        norm = (lambda: nn.LayerNorm(d)) if cfg.query_norm else nn.Identity  # the distilled queries' last LN
 
         self.text = TextEncoder(cfg)
         self.pano = PanoramaEncoder(cfg)
@@ -129,24 +129,28 @@ class Navigator(nn.Module):
             if cfg.use_nqg and cfg.interaction == "qad":
                 self.local_queries = nn.Parameter(torch.zeros(k_l, d))
                 self.global_queries = nn.Parameter(torch.zeros(k_g, d))
-                self.nqg_local = nn.ModuleList(block(cross=True, attn_residual=cfg.nqg_attn_residual)
-                                               for _ in range(cfg.nqg_layers))
-                self.nqg_global = nn.ModuleList(block(cross=True, attn_residual=cfg.nqg_attn_residual)
-                                                for _ in range(cfg.nqg_layers))
+                self.nqg_local = nn.ModuleList(
+                    block(cross=True, attn_residual=cfg.nqg_attn_residual) for _ in range(cfg.nqg_layers)
+                )
+                self.nqg_global = nn.ModuleList(
+                    block(cross=True, attn_residual=cfg.nqg_attn_residual) for _ in range(cfg.nqg_layers)
+                )
                 self.nqg_local_norm = norm()
                 self.nqg_global_norm = norm()
                 if cfg.slot_dist_bias:
                     self.slot_dist_scale = nn.Parameter(torch.zeros(k_g))  # per-slot a_k in a_k * dist(cur, j)
             elif cfg.use_nqg:
                 self.queries = nn.Parameter(torch.zeros(k_l + k_g, d))
-                self.nqg_shared = nn.ModuleList(block(cross=True, attn_residual=cfg.nqg_attn_residual)
-                                                for _ in range(cfg.nqg_layers))
+                self.nqg_shared = nn.ModuleList(
+                    block(cross=True, attn_residual=cfg.nqg_attn_residual) for _ in range(cfg.nqg_layers)
+                )
                 self.nqg_shared_norm = norm()
                 if cfg.slot_dist_bias:
                     self.slot_dist_scale = nn.Parameter(torch.zeros(k_l + k_g))
             if cfg.use_iqa:
-                self.iqa_self = nn.ModuleList(block(self_attn=True, attn_residual=cfg.iqa_self_residual)
-                                              for _ in range(cfg.iqa_layers))
+                self.iqa_self = nn.ModuleList(
+                    block(self_attn=True, attn_residual=cfg.iqa_self_residual) for _ in range(cfg.iqa_layers)
+                )
                 self.iqa_text = nn.ModuleList(block(cross=True) for _ in range(cfg.iqa_layers))
                 self.iqa_norm = nn.LayerNorm(d) if cfg.state_norm else nn.Identity()
             self.head_local_attn = block(cross=True, ffn=False)
@@ -244,7 +248,7 @@ class Navigator(nn.Module):
     def _dense(self, x, local, local_mask, glob, global_mask, attn):
         txt_bias = key_bias(x.txt_mask)
         local_bias = key_bias(local_mask)
-        dists = _finite(x.gmap_dists).unsqueeze(-1)                                  # [B,N,N,1]
+        dists = _finite(x.gmap_dists).unsqueeze(-1)  # [B,N,N,1]
         global_bias = key_bias(global_mask) + self.graph_bias(dists).squeeze(-1).unsqueeze(1)
         for layer in self.local_layers:
             local, probs = layer(local, txt_bias, x.txt_embeds, local_bias)
@@ -260,7 +264,7 @@ class Navigator(nn.Module):
         if not cfg.use_nqg:
             return None, None
         batch = local.shape[0]
-        cur_dist = _current_distances(x.gmap_dists, x.gmap_step_ids)[:, None, None, :]   # [B,1,1,N]
+        cur_dist = _current_distances(x.gmap_dists, x.gmap_step_ids)[:, None, None, :]  # [B,1,1,N]
         if cfg.interaction == "qad":
             q_local = self.local_queries.expand(batch, -1, -1)
             local_bias = key_bias(local_mask)
@@ -285,7 +289,7 @@ class Navigator(nn.Module):
             queries, probs = layer(queries, bias, tokens)
             self._record(attn, "nqg_shared", probs)
         queries = self.nqg_shared_norm(queries)
-        return queries[:, : cfg.num_local_queries], queries[:, cfg.num_local_queries:]
+        return queries[:, : cfg.num_local_queries], queries[:, cfg.num_local_queries :]
 
     def _align(self, slots, slot_mask, x, attn):
         """IQA: (self-attention + FFN, then instruction cross-attention + FFN) x N -> F* ``[B,K,d]``; the
@@ -306,17 +310,19 @@ class Navigator(nn.Module):
         per-slot scores, which is at least the mean's score and lets one slot's match decide."""
         scale = memory.shape[-1] ** -0.5
         if self.config.state_pooling == "slots":
-            count = memory_mask.sum(1).clamp(min=1).log()[:, None]                        # [B,1]
+            count = memory_mask.sum(1).clamp(min=1).log()[:, None]  # [B,1]
 
-            def score(tokens):                                                           # [B,T,d] -> [B,T]
+            def score(tokens):  # [B,T,d] -> [B,T]
                 sims = torch.einsum("btd,bkd->btk", tokens, memory).float() * scale
                 return (sims.masked_fill(~memory_mask[:, None, :], MASK_VALUE).logsumexp(-1) - count).to(tokens.dtype)
 
             return score(self.state_local(local)), score(self.state_global(glob))
         weights = memory_mask.to(memory.dtype).unsqueeze(-1)
         pooled = (memory * weights).sum(1) / weights.sum(1).clamp(min=1)
-        return ((self.state_local(local) * pooled[:, None]).sum(-1) * scale,
-                (self.state_global(glob) * pooled[:, None]).sum(-1) * scale)
+        return (
+            (self.state_local(local) * pooled[:, None]).sum(-1) * scale,
+            (self.state_global(glob) * pooled[:, None]).sum(-1) * scale,
+        )
 
     def _text_match(self, tokens, txt_embeds, txt_mask):
         """``[B,V]``: each token's best bilinear match with an instruction token (padding excluded), so
@@ -327,14 +333,14 @@ class Navigator(nn.Module):
     def _decide(self, x, local, local_mask, glob, global_mask, bonus=None) -> NavOutputs:
         """Heads (plus the state scores ``bonus``, on candidates and object tokens alike), DUET's dynamic
         gate and the fusion of local scores onto map nodes."""
-        sigma = torch.sigmoid(self.gate(torch.cat([glob[:, 0], local[:, 0]], dim=-1)))[:, None]   # [B,1]
+        sigma = torch.sigmoid(self.gate(torch.cat([glob[:, 0], local[:, 0]], dim=-1)))[:, None]  # [B,1]
         local_scores, global_scores = self.local_head(local), self.global_head(glob)
         if bonus is not None:
             local_scores, global_scores = local_scores + bonus[0], global_scores + bonus[1]
-        global_scores = global_scores * sigma                           # [B,N]
-        local_scores = local_scores * (1 - sigma)                       # [B,1+V]
+        global_scores = global_scores * sigma  # [B,N]
+        local_scores = local_scores * (1 - sigma)  # [B,1+V]
 
-        cand = x.view_mask & (x.nav_types == 1)                         # [B,V]
+        cand = x.view_mask & (x.nav_types == 1)  # [B,V]
         local_valid = torch.cat([cand.new_ones(cand.shape[0], 1), cand], dim=1)
         fused_mask = global_mask & ~x.gmap_visited
         fused_mask = torch.cat([fused_mask.new_ones(fused_mask.shape[0], 1), fused_mask[:, 1:]], dim=1)
@@ -343,7 +349,7 @@ class Navigator(nn.Module):
         idx = torch.where(cand, x.cand_gmap_idx, torch.zeros_like(x.cand_gmap_idx))
         cand_visited = x.gmap_visited.gather(1, idx) & cand
         fresh = cand & ~cand_visited
-        backtrack = (cand_scores * cand_visited).sum(dim=1, keepdim=True)             # [B,1]
+        backtrack = (cand_scores * cand_visited).sum(dim=1, keepdim=True)  # [B,1]
         from_cand = torch.zeros_like(global_scores).scatter_add(1, idx, cand_scores * fresh)
         is_cand_node = torch.zeros_like(global_scores).scatter_add(1, idx, fresh.to(global_scores.dtype)) > 0
         fused = global_scores + torch.where(is_cand_node, from_cand, backtrack)
@@ -351,7 +357,7 @@ class Navigator(nn.Module):
 
         obj_mask = x.view_mask & (x.nav_types == 2)
         obj_scores = self.obj_head(local[:, 1:])
-        if bonus is not None:   # the object tokens' own state scores: grounding reads the instruction too
+        if bonus is not None:  # the object tokens' own state scores: grounding reads the instruction too
             obj_scores = obj_scores + bonus[0][:, 1:]
         if self.obj_text is not None:
             obj_scores = obj_scores + self._text_match(local[:, 1:], x.txt_embeds, x.txt_mask)
@@ -363,7 +369,9 @@ class Navigator(nn.Module):
             local_mask=local_valid,
             obj_logits=obj_scores.masked_fill(~obj_mask, MASK_VALUE),
             obj_mask=obj_mask,
-            q_local=None, q_global=None, state=None,
+            q_local=None,
+            q_global=None,
+            state=None,
         )
 
     # ---- persistence ----------------------------------------------------------------------------

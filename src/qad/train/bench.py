@@ -25,9 +25,18 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def bench_train(presets, data_root=None, dataset: str = "r2r", device: str = "cpu", batch_size: int = 8,
-                iters: int = 5, warmup: int = 2, train_config: str | None = None, seed: int = 0,
-                max_steps: int | None = None) -> dict:
+def bench_train(
+    presets,
+    data_root=None,
+    dataset: str = "r2r",
+    device: str = "cpu",
+    batch_size: int = 8,
+    iters: int = 5,
+    warmup: int = 2,
+    train_config: str | None = None,
+    seed: int = 0,
+    max_steps: int | None = None,
+) -> dict:
     """``{"protocol": {...}, "runs": [{preset, device, iters_per_s, samples_per_s, peak_memory_mb, ...}]}``."""
     from ..data.root import resolve_data_root
     from ..models import Navigator, get_config
@@ -40,20 +49,38 @@ def bench_train(presets, data_root=None, dataset: str = "r2r", device: str = "cp
         raise ConfigError(f"--device {device}: no CUDA device is available")
     root = resolve_data_root(data_root)
     task = get_task(dataset)
-    options = {**train_options(train_config), "dataset": dataset, "batch_size": batch_size, "seed": seed,
-               "iters": warmup + iters, "val_every": 0, "log_every": 10 ** 6,
-               "max_steps": max_steps or task.max_steps}
+    options = {
+        **train_options(train_config),
+        "dataset": dataset,
+        "batch_size": batch_size,
+        "seed": seed,
+        "iters": warmup + iters,
+        "val_every": 0,
+        "log_every": 10**6,
+        "max_steps": max_steps or task.max_steps,
+    }
     options.pop("time_budget_s", None)
     cfg = TrainConfig.from_dict(options, "bench train")
     data = load_data(root, dataset, list(cfg.train_splits), progress=False)
-    result = {"protocol": {
-        "data_root": str(root), "dataset": dataset, "train_splits": list(cfg.train_splits),
-        "train_alg": cfg.train_alg, "batch_size": batch_size, "warmup_iters": warmup, "timed_iters": iters,
-        "train_config": train_config, "amp": cfg.amp if device.startswith("cuda") else cfg.amp_cpu,
-        "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.processor() or
-        platform.machine(), "weights": "random (text_init=False)",
-        "peak_memory": "cuda: max_memory_allocated over the timed steps; cpu: process max RSS (ru_maxrss)"},
-        "runs": []}
+    result = {
+        "protocol": {
+            "data_root": str(root),
+            "dataset": dataset,
+            "train_splits": list(cfg.train_splits),
+            "train_alg": cfg.train_alg,
+            "batch_size": batch_size,
+            "warmup_iters": warmup,
+            "timed_iters": iters,
+            "train_config": train_config,
+            "amp": cfg.amp if device.startswith("cuda") else cfg.amp_cpu,
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+            "machine": platform.processor() or platform.machine(),
+            "weights": "random (text_init=False)",
+            "peak_memory": "cuda: max_memory_allocated over the timed steps; cpu: process max RSS (ru_maxrss)",
+        },
+        "runs": [],
+    }
     if device.startswith("cuda"):
         result["protocol"]["gpu"] = torch.cuda.get_device_name(device)
     for name in presets:
@@ -78,14 +105,23 @@ def bench_train(presets, data_root=None, dataset: str = "r2r", device: str = "cp
             _sync(device)
             seconds = time.perf_counter() - start
         if device.startswith("cuda"):
-            peak = torch.cuda.max_memory_allocated(device) / 2 ** 20
+            peak = torch.cuda.max_memory_allocated(device) / 2**20
         else:
             peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        result["runs"].append({
-            "preset": name, "device": device, "params": sum(p.numel() for p in model.parameters()),
-            "batch_size": trainer.cfg.batch_size, "timed_iters": iters, "seconds": seconds,
-            "iters_per_s": iters / seconds, "samples_per_s": iters * trainer.cfg.batch_size / seconds,
-            "peak_memory_mb": peak, "skipped_steps": skipped})
+        result["runs"].append(
+            {
+                "preset": name,
+                "device": device,
+                "params": sum(p.numel() for p in model.parameters()),
+                "batch_size": trainer.cfg.batch_size,
+                "timed_iters": iters,
+                "seconds": seconds,
+                "iters_per_s": iters / seconds,
+                "samples_per_s": iters * trainer.cfg.batch_size / seconds,
+                "peak_memory_mb": peak,
+                "skipped_steps": skipped,
+            }
+        )
         del trainer, model
         if device.startswith("cuda"):
             torch.cuda.empty_cache()
@@ -93,9 +129,13 @@ def bench_train(presets, data_root=None, dataset: str = "r2r", device: str = "cp
 
 
 def markdown_table(result: dict) -> str:
-    rows = ["| preset | device | Params (M) | batch | iters/s | samples/s | peak memory (MB) |",
-            "|---|---|---:|---:|---:|---:|---:|"]
+    rows = [
+        "| preset | device | Params (M) | batch | iters/s | samples/s | peak memory (MB) |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
     for r in result["runs"]:
-        rows.append(f"| {r['preset']} | {r['device']} | {r['params'] / 1e6:.2f} | {r['batch_size']} "
-                    f"| {r['iters_per_s']:.2f} | {r['samples_per_s']:.1f} | {r['peak_memory_mb']:.0f} |")
+        rows.append(
+            f"| {r['preset']} | {r['device']} | {r['params'] / 1e6:.2f} | {r['batch_size']} "
+            f"| {r['iters_per_s']:.2f} | {r['samples_per_s']:.1f} | {r['peak_memory_mb']:.0f} |"
+        )
     return "\n".join(rows)

@@ -66,8 +66,10 @@ def rng_state() -> tuple[dict[str, torch.Tensor], dict]:
             tensors[f"rng.cuda.{i}"] = s
     py = random.getstate()
     np_state = np.random.get_state()
-    meta = {"python": [py[0], list(py[1]), py[2]],
-            "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])]}
+    meta = {
+        "python": [py[0], list(py[1]), py[2]],
+        "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+    }
     return tensors, meta
 
 
@@ -84,8 +86,11 @@ def set_rng_state(tensors: dict, meta: dict) -> None:
 
 def nonfinite_tensors(tensors: dict, prefix: str = "") -> list[str]:
     """Names of the floating-point tensors of ``tensors`` holding a NaN or an infinity."""
-    return [prefix + k for k, v in tensors.items()
-            if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    return [
+        prefix + k
+        for k, v in tensors.items()
+        if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())
+    ]
 
 
 def _write(path: Path, data: bytes) -> None:
@@ -149,7 +154,7 @@ def _adopt(path: Path) -> None:
     store = path.parent / STORE
     store.mkdir(exist_ok=True)
     version = store / f"{path.name}.{_next_number(store)}"
-    os.rename(path, version)        # a kill here leaves the version, which recovery links
+    os.rename(path, version)  # a kill here leaves the version, which recovery links
     _point(path, version)
 
 
@@ -192,11 +197,11 @@ def recover_checkpoints(run: str | os.PathLike) -> list[str]:
     notes: list[str] = []
     if not run.is_dir():
         return notes
-    for name in ("last", "best"):                 # the pre-symlink scheme: .<name>.tmp<pid> / .<name>.old<pid>
+    for name in ("last", "best"):  # the pre-symlink scheme: .<name>.tmp<pid> / .<name>.old<pid>
         path = run / name
         leftovers = sorted(run.glob(f".{name}.tmp*")) + sorted(run.glob(f".{name}.old*"))
         if not path.exists() and not path.is_symlink():
-            for cand in leftovers:              # the new copy (complete once trainer_state.json is in), else the old
+            for cand in leftovers:  # the new copy (complete once trainer_state.json is in), else the old
                 if cand.is_dir() and _complete(cand) and (cand / "trainer_state.json").is_file():
                     os.rename(cand, path)
                     notes.append(f"{path}: recovered from {cand.name}")
@@ -226,7 +231,7 @@ def recover_checkpoints(run: str | os.PathLike) -> list[str]:
         target = _target(path)
         if target is None or not target.is_dir():
             if path.exists() and not path.is_symlink():
-                continue                         # not ours
+                continue  # not ours
             target = max(found)[1]
             _point(path, target)
             notes.append(f"{path}: recovered, now {STORE}/{target.name}")
@@ -238,15 +243,24 @@ def recover_checkpoints(run: str | os.PathLike) -> list[str]:
     return notes
 
 
-def save_checkpoint(path: str | os.PathLike, model, optimizer, trainer_state: dict,
-                    extra_tensors: dict[str, torch.Tensor] | None = None, same_weights_as: Path | None = None) -> Path:
+def save_checkpoint(
+    path: str | os.PathLike,
+    model,
+    optimizer,
+    trainer_state: dict,
+    extra_tensors: dict[str, torch.Tensor] | None = None,
+    same_weights_as: Path | None = None,
+) -> Path:
     """Write a checkpoint atomically (see the module's docstring); ``trainer_state`` must be JSON-serialisable.
     ``optimizer`` None leaves the moments out; ``same_weights_as`` names a checkpoint holding this model's weights.
     RunFault, with nothing written, when a tensor to save is not finite."""
     path = Path(path)
     tensors, meta = ({}, None) if optimizer is None else _flatten_optimizer(optimizer.state_dict())
-    bad = nonfinite_tensors(model.state_dict()) + nonfinite_tensors(tensors, "optimizer ") \
+    bad = (
+        nonfinite_tensors(model.state_dict())
+        + nonfinite_tensors(tensors, "optimizer ")
         + nonfinite_tensors(extra_tensors or {})
+    )
     if bad:
         more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
         raise RunFault(f"{path}: not written: non-finite values (NaN/inf) in {', '.join(bad[:3])}{more}")
@@ -264,7 +278,7 @@ def save_checkpoint(path: str | os.PathLike, model, optimizer, trainer_state: di
         else:
             model.save_pretrained(folder)
         _write(folder / "optimizer.safetensors", tensor_bytes)
-        _write(folder / "trainer_state.json", state_bytes)   # last: a folder with it is complete
+        _write(folder / "trainer_state.json", state_bytes)  # last: a folder with it is complete
 
     return publish(path, build)
 

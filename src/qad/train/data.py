@@ -53,9 +53,18 @@ def _episodes_of_file(path: Path, root: Path, dataset: str, graphs: GraphStore) 
     return annotations.validate_episodes(episodes, graphs, path)[0]
 
 
-def load_data(root, dataset: str, splits, blind: bool = False, tokenizer_path=None,
-              view_features: str | Path | None = None, object_features: str | Path | None = None,
-              img_feat_dim: int | None = None, obj_feat_dim: int | None = None, progress: bool = True) -> Data:
+def load_data(
+    root,
+    dataset: str,
+    splits,
+    blind: bool = False,
+    tokenizer_path=None,
+    view_features: str | Path | None = None,
+    object_features: str | Path | None = None,
+    img_feat_dim: int | None = None,
+    obj_feat_dim: int | None = None,
+    progress: bool = True,
+) -> Data:
     """Graphs, features, tokenizer and the episodes of ``splits`` (split names of the dataset, or paths of
     annotation files in its release format, keyed as given). Features: ``view_features``/``object_features``
     where given, else the root's (``qad.data.feature_builder.resolve_features``); ``img_feat_dim`` /
@@ -86,7 +95,10 @@ def load_data(root, dataset: str, splits, blind: bool = False, tokenizer_path=No
     objects = None
     if get_task(dataset).grounding:
         if paths.objects is None or not Path(paths.objects).exists():
-            raise DataError(root, f"{dataset} needs object features: pass --object-features FILE, or put "
-                            "features/objects.h5 or object boxes (REVERIE/BBox/ or REVERIE/BBoxes.json) in the root")
+            raise DataError(
+                root,
+                f"{dataset} needs object features: pass --object-features FILE, or put "
+                "features/objects.h5 or object boxes (REVERIE/BBox/ or REVERIE/BBoxes.json) in the root",
+            )
         objects = ObjectFeatureStore(paths.objects, dim=obj_feat_dim)
     return Data(root, graphs, features, tokenizer, loaded, objects)

@@ -21,8 +21,9 @@ from ..errors import ConfigError
 MASK_VALUE = -1e6
 
 
-def ntd_weights(q_teacher: torch.Tensor, q_student: torch.Tensor, eps: float = 1e-6,
-                weighting: str = "adaptive") -> torch.Tensor:
+def ntd_weights(
+    q_teacher: torch.Tensor, q_student: torch.Tensor, eps: float = 1e-6, weighting: str = "adaptive"
+) -> torch.Tensor:
     """Slot weights ``[B, K]`` summing to ~1 per row: poorly aligned slots weigh more (no gradient)."""
     with torch.no_grad():
         if weighting == "uniform":
@@ -30,31 +31,39 @@ def ntd_weights(q_teacher: torch.Tensor, q_student: torch.Tensor, eps: float = 1
             return torch.full(q_teacher.shape[:-1], 1.0 / k, device=q_teacher.device, dtype=q_teacher.dtype)
         if weighting != "adaptive":
             raise ConfigError(f"unknown NTD weighting {weighting!r} (adaptive or uniform)")
-        m = (F.normalize(q_teacher, dim=-1) * F.normalize(q_student, dim=-1)).sum(-1)   # diag(S)
+        m = (F.normalize(q_teacher, dim=-1) * F.normalize(q_student, dim=-1)).sum(-1)  # diag(S)
         s = 1.0 - torch.sigmoid(m)
         return s / (s.sum(-1, keepdim=True) + eps)
 
 
-def ntd_loss(q_teacher: torch.Tensor, q_student: torch.Tensor, weighting: str = "adaptive",
-             active: torch.Tensor | None = None) -> torch.Tensor:
+def ntd_loss(
+    q_teacher: torch.Tensor, q_student: torch.Tensor, weighting: str = "adaptive", active: torch.Tensor | None = None
+) -> torch.Tensor:
     """Weighted squared L2 between same-index slots, summed over slots: ``[B]`` (0 where not active)."""
     if q_teacher.shape != q_student.shape:
-        raise ConfigError(f"teacher queries {tuple(q_teacher.shape)} and student queries "
-                          f"{tuple(q_student.shape)} differ: use a QueryProjection or equal K and width")
+        raise ConfigError(
+            f"teacher queries {tuple(q_teacher.shape)} and student queries "
+            f"{tuple(q_student.shape)} differ: use a QueryProjection or equal K and width"
+        )
     q_teacher = q_teacher.detach()
     w = ntd_weights(q_teacher, q_student, weighting=weighting)
     per = (w * (q_student - q_teacher).pow(2).sum(-1)).sum(-1)
     return per if active is None else per * active.to(per.dtype)
 
 
-def policy_kl(teacher_logits: torch.Tensor, student_logits: torch.Tensor, valid: torch.Tensor,
-              active: torch.Tensor | None = None, temperature: float = 1.0) -> torch.Tensor:
+def policy_kl(
+    teacher_logits: torch.Tensor,
+    student_logits: torch.Tensor,
+    valid: torch.Tensor,
+    active: torch.Tensor | None = None,
+    temperature: float = 1.0,
+) -> torch.Tensor:
     """``KL(pi_T || pi_S)`` over the valid actions ``[B, A]``: ``[B]``, finite under any masking."""
     t = teacher_logits.detach().float().masked_fill(~valid, MASK_VALUE) / temperature
     s = student_logits.float().masked_fill(~valid, MASK_VALUE) / temperature
     p_t = torch.softmax(t, -1)
     kl = (p_t * (torch.log_softmax(t, -1) - torch.log_softmax(s, -1))).masked_fill(~valid, 0.0).sum(-1)
-    kl = kl * temperature ** 2
+    kl = kl * temperature**2
     return kl if active is None else kl * active.to(kl.dtype)
 
 
@@ -69,8 +78,14 @@ class QueryProjection(nn.Module):
         return self.proj(q)
 
 
-def distillation_terms(student_steps, teacher_steps, weighting: str = "adaptive",
-                       branches=("local", "global"), projection: nn.Module | None = None, obj_kl: bool = True):
+def distillation_terms(
+    student_steps,
+    teacher_steps,
+    weighting: str = "adaptive",
+    branches=("local", "global"),
+    projection: nn.Module | None = None,
+    obj_kl: bool = True,
+):
     """Summed NTD and policy KL over the steps of a rollout, per episode ``[B]`` each.
 
     For goal-oriented tasks (``obj_kl``, an addition to the paper) the KL term also holds KL(teacher || student)
@@ -84,14 +99,16 @@ def distillation_terms(student_steps, teacher_steps, weighting: str = "adaptive"
         for branch in branches:
             q_s, q_t = getattr(s_out, f"q_{branch}"), getattr(t_out, f"q_{branch}")
             if q_s is None or q_t is None:
-                raise ConfigError(f"NTD needs {branch} navigable queries from both teacher and student "
-                                  "(the dense variant and use_nqg=False have none)")
+                raise ConfigError(
+                    f"NTD needs {branch} navigable queries from both teacher and student "
+                    "(the dense variant and use_nqg=False have none)"
+                )
             if projection is not None:
                 q_s = projection(q_s)
             step_ntd = step_ntd + ntd_loss(q_t, q_s, weighting, active)
         valid = s_out.fused_mask & t_out.fused_mask
         step_kl = policy_kl(t_out.fused_logits, s_out.fused_logits, valid, active)
-        if obj_kl and bool(s_out.obj_mask.any()):   # grounding: the same KL over the object scores
+        if obj_kl and bool(s_out.obj_mask.any()):  # grounding: the same KL over the object scores
             step_kl = step_kl + policy_kl(t_out.obj_logits, s_out.obj_logits, s_out.obj_mask & t_out.obj_mask, active)
         ntd = step_ntd if ntd is None else ntd + step_ntd
         kl = step_kl if kl is None else kl + step_kl
@@ -107,8 +124,11 @@ def load_query_projection(checkpoint_dir) -> QueryProjection | None:
     path = Path(checkpoint_dir) / "optimizer.safetensors"
     if not path.exists():
         return None
-    tensors = {k[len("module.query_projection."):]: v for k, v in load_file(str(path)).items()
-               if k.startswith("module.query_projection.")}
+    tensors = {
+        k[len("module.query_projection.") :]: v
+        for k, v in load_file(str(path)).items()
+        if k.startswith("module.query_projection.")
+    }
     if not tensors:
         return None
     d_teacher, d_student = tensors["proj.weight"].shape

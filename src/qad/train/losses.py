@@ -39,8 +39,10 @@ def progress_labels(result: RolloutResult, step: StepRecord) -> torch.Tensor:
     """``[B]`` progress of each agent at ``step``: ``1 - d(here, goal) / d(start, goal)`` clipped to [0, 1]
     (1 at a start that is a goal); NaN for an agent without a goal."""
     start = result.steps[0].current
-    out = [float("nan") if d is None else 1.0 if d[s] == 0 else min(1.0, max(0.0, 1.0 - d[c] / d[s]))
-           for d, s, c in zip(result.goal_dists, start, step.current)]
+    out = [
+        float("nan") if d is None else 1.0 if d[s] == 0 else min(1.0, max(0.0, 1.0 - d[c] / d[s]))
+        for d, s, c in zip(result.goal_dists, start, step.current)
+    ]
     return torch.tensor(out, device=step.active.device)
 
 
@@ -99,17 +101,28 @@ class _FiniteLogits:
         return out
 
 
-def finetune_rollouts(trainer, batch: list[Episode], it: int, txt_embeds, followers=(),
-                      attentions: bool = False):
+def finetune_rollouts(trainer, batch: list[Episode], it: int, txt_embeds, followers=(), attentions: bool = False):
     """Yield (mode, weight, RolloutResult) for each rollout of one fine-tuning iteration."""
     for mode, weight in finetune_modes(trainer.cfg, it):
         sample = mode == "sample"
-        yield mode, weight, rollout(_FiniteLogits(trainer.model) if sample else trainer.model, trainer.env, batch, trainer.data.tokenizer, mode=mode,
-                                    followers=followers, generator=trainer.gen if sample else None,
-                                    txt_embeds=txt_embeds, attentions=attentions,
-                                    temperature=trainer.cfg.sample_temperature,
-                                    expert_prob=trainer.cfg.dagger_expert_prob if sample else 0.0,
-                                    expert=ExpertPolicy(trainer.task.expert if sample else "path"))
+        yield (
+            mode,
+            weight,
+            rollout(
+                _FiniteLogits(trainer.model) if sample else trainer.model,
+                trainer.env,
+                batch,
+                trainer.data.tokenizer,
+                mode=mode,
+                followers=followers,
+                generator=trainer.gen if sample else None,
+                txt_embeds=txt_embeds,
+                attentions=attentions,
+                temperature=trainer.cfg.sample_temperature,
+                expert_prob=trainer.cfg.dagger_expert_prob if sample else 0.0,
+                expert=ExpertPolicy(trainer.task.expert if sample else "path"),
+            ),
+        )
 
 
 def own_loss(trainer, res, local_batch: int, mode: str, logs: dict) -> torch.Tensor:

@@ -20,8 +20,8 @@ import torch
 from ..errors import ConfigError
 
 PROBE_SIZES = (2, 4)
-PROBE_FROM = 32          # batches below this are not probed
-HEADROOM = 0.9           # the share of the available memory a run may plan to use
+PROBE_FROM = 32  # batches below this are not probed
+HEADROOM = 0.9  # the share of the available memory a run may plan to use
 
 
 def _peak_bytes(device: str) -> int | None:
@@ -41,7 +41,7 @@ def _reset_peak(device: str) -> bool:
         torch.cuda.reset_peak_memory_stats(device)
         return True
     try:
-        Path("/proc/self/clear_refs").write_text("5")   # resets VmHWM to the current resident size
+        Path("/proc/self/clear_refs").write_text("5")  # resets VmHWM to the current resident size
         return True
     except OSError:
         return False
@@ -101,7 +101,9 @@ def check_batch_memory(trainer, batch_size: int) -> int | None:
     free = available_bytes(trainer.device)
     if free is not None and need > HEADROOM * free:
         fits = int(max(1, (HEADROOM * free - peaks[1]) // max(per_episode, 1) + PROBE_SIZES[1]))
-        raise ConfigError(f"batch size {batch_size} needs about {need / 2**30:.1f} GiB for one step "
-                          f"({per_episode / 2**20:.0f} MiB an episode, measured), {free / 2**30:.1f} GiB are available "
-                          f"on {trainer.device}: use --batch-size {min(fits, batch_size - 1)} or less")
+        raise ConfigError(
+            f"batch size {batch_size} needs about {need / 2**30:.1f} GiB for one step "
+            f"({per_episode / 2**20:.0f} MiB an episode, measured), {free / 2**30:.1f} GiB are available "
+            f"on {trainer.device}: use --batch-size {min(fits, batch_size - 1)} or less"
+        )
     return need

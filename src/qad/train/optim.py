@@ -21,7 +21,7 @@ class WeightAverage:
             raise ConfigError(f"ema_decay must lie in (0, 1), got {decay}")
         self.decay = decay
         self.shadow = {k: v.detach().float().clone() for k, v in model.state_dict().items() if v.is_floating_point()}
-        live = model.state_dict(keep_vars=True)   # the model's own tensors: updated in place, also by load_state_dict
+        live = model.state_dict(keep_vars=True)  # the model's own tensors: updated in place, also by load_state_dict
         self._live = [live[k] for k in self.shadow]
 
     def update(self, step: int) -> None:
@@ -46,9 +46,14 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
         if p.requires_grad:
             no_decay = p.ndim < 2 or "norm" in name.lower() or name.endswith(".bias")
             groups.setdefault((".text.bert." in f".{name}", no_decay), []).append(p)
-    groups = [{"params": params, "weight_decay": 0.0 if no_decay else cfg.weight_decay,
-               "lr": cfg.lr * (cfg.text_lr_mult if text else 1.0)}
-              for (text, no_decay), params in sorted(groups.items())]
+    groups = [
+        {
+            "params": params,
+            "weight_decay": 0.0 if no_decay else cfg.weight_decay,
+            "lr": cfg.lr * (cfg.text_lr_mult if text else 1.0),
+        }
+        for (text, no_decay), params in sorted(groups.items())
+    ]
     if cfg.optimizer == "adamw":
         # one fused kernel over all parameters: ~4x faster updates on CPU than the per-tensor loop
         opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.98), fused=True)

@@ -31,8 +31,9 @@ class MLMHead(nn.Module):
         super().__init__()
         self.attn = nn.MultiheadAttention(d_model, num_heads, batch_first=True)
         self.norm1 = nn.LayerNorm(d_model)
-        self.transform = nn.Sequential(nn.Linear(d_model, word_embeddings.embedding_dim), nn.GELU(),
-                                       nn.LayerNorm(word_embeddings.embedding_dim))
+        self.transform = nn.Sequential(
+            nn.Linear(d_model, word_embeddings.embedding_dim), nn.GELU(), nn.LayerNorm(word_embeddings.embedding_dim)
+        )
         object.__setattr__(self, "tied_embeddings", word_embeddings)  # tied, owned by the navigator
         self.bias = nn.Parameter(torch.zeros(word_embeddings.num_embeddings))
 
@@ -95,7 +96,7 @@ class PrefixStates:
         last_obs = [seq[-1] for seq in prefix_obs]
         last_pano = pano_batch(last_obs, device=txt_mask.device, feat_dim=model.config.feat_dim)
         sel = torch.tensor(last_rows, device=embeds.device)
-        view_embeds = embeds[sel, : last_pano.mask.shape[1]]   # the same tokens, encoded in the big batch
+        view_embeds = embeds[sel, : last_pano.mask.shape[1]]  # the same tokens, encoded in the big batch
         inputs, gb = nav_inputs(txt_embeds, txt_mask, view_embeds, last_pano, maps, last_obs)
         out = model.navigate(inputs)
         # SAP labels: global row of the next reference node (0 = STOP); local = candidate token + 1
@@ -125,8 +126,16 @@ class PrefixStates:
 class Pretrainer:
     """The pretraining step: ``step(batch, it) -> (loss, logs)`` for the shared Trainer loop."""
 
-    def __init__(self, model, heads: nn.ModuleDict, env: NavEnv, tokenizer, tasks: dict[str, float],
-                 mask_prob: float = 0.15, seed: int = 0):
+    def __init__(
+        self,
+        model,
+        heads: nn.ModuleDict,
+        env: NavEnv,
+        tokenizer,
+        tasks: dict[str, float],
+        mask_prob: float = 0.15,
+        seed: int = 0,
+    ):
         self.model, self.heads, self.tokenizer = model, heads, tokenizer
         self.tasks = {k: float(v) for k, v in tasks.items() if v > 0}
         self.mask_prob = mask_prob
@@ -142,8 +151,11 @@ class Pretrainer:
         out, inputs, g_lab, l_lab = self.states(model, batch, cut, txt, mask)
         logs, loss = {}, 0.0
         if "sap" in self.tasks:
-            sap = (F.cross_entropy(out.fused_logits, g_lab) + F.cross_entropy(out.global_logits, g_lab)
-                   + F.cross_entropy(out.local_logits, l_lab))
+            sap = (
+                F.cross_entropy(out.fused_logits, g_lab)
+                + F.cross_entropy(out.global_logits, g_lab)
+                + F.cross_entropy(out.local_logits, l_lab)
+            )
             loss = loss + self.tasks["sap"] * sap
             logs["loss_sap"] = float(sap.detach())
             logs["acc_sap"] = float((out.fused_logits.argmax(-1) == g_lab).float().mean())

@@ -108,16 +108,18 @@ class RunLock:
             if self._create():
                 return self
             info = self._read()
-            if info == {}:                    # removed meanwhile: try again
+            if info == {}:  # removed meanwhile: try again
                 continue
-            if info is None:                  # being written just now, or garbage: a live writer needs a moment
+            if info is None:  # being written just now, or garbage: a live writer needs a moment
                 time.sleep(0.2)
                 info = self._read()
                 if info is None:
                     age = time.time() - self.path.stat().st_mtime
                     if age < 60:
-                        raise RunFault(f"{self.path.parent} is in use (unreadable lock file {self.path}, "
-                                       f"{age:.0f} s old; remove it if no run uses the directory)")
+                        raise RunFault(
+                            f"{self.path.parent} is in use (unreadable lock file {self.path}, "
+                            f"{age:.0f} s old; remove it if no run uses the directory)"
+                        )
                     info = {"pid": None, "host": socket.gethostname()}
                 elif info == {}:
                     continue
@@ -126,8 +128,10 @@ class RunLock:
             if here and isinstance(pid, int) and pid == os.getpid():
                 raise RunFault(f"{self.path.parent} is already in use by this process (pid {pid})")
             if not here or (isinstance(pid, int) and _alive(pid)):
-                raise RunFault(f"{self.path.parent} is in use by pid {pid} on host {host} "
-                               f"(since {info.get('started', '?')}; lock {self.path})")
+                raise RunFault(
+                    f"{self.path.parent} is in use by pid {pid} on host {host} "
+                    f"(since {info.get('started', '?')}; lock {self.path})"
+                )
             # stale: this host, the process is gone. Move it aside, check it is the one judged, take over.
             aside = self.path.with_name(f"{LOCK_NAME}.stale{os.getpid()}")
             try:
@@ -139,12 +143,15 @@ class RunLock:
                 moved = json.loads(aside.read_text())
             if isinstance(moved, dict) and moved.get("pid") not in (pid, None) and _alive(moved["pid"]):
                 with contextlib.suppress(OSError):
-                    os.link(aside, self.path)    # a live owner's fresh lock: put it back
+                    os.link(aside, self.path)  # a live owner's fresh lock: put it back
                 aside.unlink(missing_ok=True)
                 continue
             aside.unlink(missing_ok=True)
-            print(f"qad: note: {self.path}: took over a stale lock of pid {pid} on {host} (no longer running)",
-                  file=sys.stderr, flush=True)
+            print(
+                f"qad: note: {self.path}: took over a stale lock of pid {pid} on {host} (no longer running)",
+                file=sys.stderr,
+                flush=True,
+            )
         if self._create():
             return self
         raise RunFault(f"{self.path.parent} is in use (could not take its lock {self.path})")
@@ -196,5 +203,5 @@ def run_directory(out: str | os.PathLike, flag: str = "--out"):
     (exit 1 when busy; taken by rank 0 of a ``torchrun`` launch for all its processes), and SIGTERM turned into
     an interrupt."""
     path = check_out_dir(out, flag)
-    with sigterm_as_interrupt(), (RunLock(path) if launch_rank() == 0 else contextlib.nullcontext()):
+    with sigterm_as_interrupt(), RunLock(path) if launch_rank() == 0 else contextlib.nullcontext():
         yield path

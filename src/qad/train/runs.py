@@ -41,9 +41,15 @@ def checkpoint_dir(run: str | Path, prefer: str | None = None) -> Path:
             raise ConfigError(f"checkpoint {prefer!r}: expected best or last")
         if prefer in names:
             return run / prefer
-        has = f"it has {names[0]}/" if names else (
-            "it is a checkpoint folder itself: name no checkpoint" if (run / "model.safetensors").exists()
-            else "it has no checkpoint")
+        has = (
+            f"it has {names[0]}/"
+            if names
+            else (
+                "it is a checkpoint folder itself: name no checkpoint"
+                if (run / "model.safetensors").exists()
+                else "it has no checkpoint"
+            )
+        )
         raise ConfigError(f"{run}: no {prefer}/ checkpoint ({prefer}/model.safetensors); {has}")
     if names:
         return run / names[0]
@@ -52,15 +58,16 @@ def checkpoint_dir(run: str | Path, prefer: str | None = None) -> Path:
     raise ConfigError(f"{run}: no checkpoint (best/ or last/ with model.safetensors)")
 
 
-def run_feature_files(view_features=None, object_features=None, info: dict | None = None
-                      ) -> tuple[Path | None, Path | None]:
+def run_feature_files(
+    view_features=None, object_features=None, info: dict | None = None
+) -> tuple[Path | None, Path | None]:
     """The feature files given (a file, or an augmentation's list of them), else those a run recorded in its
     run.json (``info``), else None (the data root's own)."""
     info = info or {}
     out = []
     for value, key in ((view_features, "view_features"), (object_features, "object_features")):
         value = value or info.get(key)
-        if isinstance(value, (list, tuple)):   # an augmentation's files: validation and prediction read the first
+        if isinstance(value, (list, tuple)):  # an augmentation's files: validation and prediction read the first
             value = value[0]
         out.append(Path(value) if value else None)
     return out[0], out[1]
@@ -101,8 +108,9 @@ def _config_states(spec, name: str) -> bool:
         return False
 
 
-def feature_widths(spec, out: Path, paths, grounding: bool, model=None, init=None, resume: bool = False
-                   ) -> tuple[int, int | None, dict]:
+def feature_widths(
+    spec, out: Path, paths, grounding: bool, model=None, init=None, resume: bool = False
+) -> tuple[int, int | None, dict]:
     """The widths the run's model reads: (img_feat_dim, obj_feat_dim or None for the file's width, the
     changes a fresh model's config (``spec``) takes). A trained model (``resume``, ``init``, ``model``) keeps its
     widths; a fresh one takes the view file's width unless its config file states img_feat_dim, except
@@ -111,15 +119,20 @@ def feature_widths(spec, out: Path, paths, grounding: bool, model=None, init=Non
     from ..models import NavigatorConfig
 
     if model is not None or resume or init:
-        cfg = model.config if model is not None else NavigatorConfig.from_json_file(
-            (out / "last" if resume else checkpoint_dir(init)) / "config.json")
+        cfg = (
+            model.config
+            if model is not None
+            else NavigatorConfig.from_json_file((out / "last" if resume else checkpoint_dir(init)) / "config.json")
+        )
         return cfg.img_feat_dim, cfg.obj_feat_dim or cfg.img_feat_dim, {}
     cfg, changes = model_config(spec), {}
     img = cfg.img_feat_dim
     width = first_width(paths.views)
     if not _config_states(spec, "img_feat_dim") and width not in (None, img, img + LOGITS):
-        note(f"{paths.views}: view features {width} wide: the new model reads all {width} columns "
-             f"(img_feat_dim {width}; {_spec_name(spec)} has {img})")
+        note(
+            f"{paths.views}: view features {width} wide: the new model reads all {width} columns "
+            f"(img_feat_dim {width}; {_spec_name(spec)} has {img})"
+        )
         img = changes["img_feat_dim"] = width
     obj = cfg.obj_feat_dim or None
     if obj is None and grounding and paths.objects is not None and first_width(paths.objects, True) == img + LOGITS:
@@ -132,8 +145,9 @@ def _spec_name(spec) -> str | None:
     return str(spec) if isinstance(spec, (str, Path)) else None
 
 
-def run_text_encoder(text_encoder, spec, out: Path, model=None, changes: dict | None = None, init=None,
-                     resume: bool = False) -> str | None:
+def run_text_encoder(
+    text_encoder, spec, out: Path, model=None, changes: dict | None = None, init=None, resume: bool = False
+) -> str | None:
     """The text encoder (and tokenizer) folder of a run: ``text_encoder`` (a folder) for a fresh model (recorded, as
     an absolute path, in ``changes`` and so in its config.json, where ``from_pretrained`` finds it), else the
     model's own config's (None: the packaged MiniLM)."""
@@ -143,8 +157,10 @@ def run_text_encoder(text_encoder, spec, out: Path, model=None, changes: dict | 
     given = text_encoder
     if given:
         if model is not None or resume or init:
-            raise ConfigError("--text-encoder builds a fresh model's text encoder: a run continued or started "
-                              "from another (--resume, --init) keeps its own")
+            raise ConfigError(
+                "--text-encoder builds a fresh model's text encoder: a run continued or started "
+                "from another (--resume, --init) keeps its own"
+            )
         path = str(resolve_encoder_dir(given).resolve())
         if changes is not None:
             changes["text_encoder"] = path
@@ -157,8 +173,9 @@ def run_text_encoder(text_encoder, spec, out: Path, model=None, changes: dict | 
     return model_config(spec).text_encoder
 
 
-def build_model(spec, out: Path, device: str, obj_feat_dim: int = 0, changes: dict | None = None, init=None,
-                resume: bool = False):
+def build_model(
+    spec, out: Path, device: str, obj_feat_dim: int = 0, changes: dict | None = None, init=None, resume: bool = False
+):
     """The model a run starts from: ``out/last`` (``resume``), ``init``'s weights, or a fresh one of ``spec``
     (with ``changes``, and an object projection of width ``obj_feat_dim`` for goal-oriented data)."""
     from ..models import Navigator
@@ -182,32 +199,65 @@ def used_feature_files(data) -> dict:
     from ..data.feature_builder import default_out_dir
 
     built = default_out_dir(data.root).resolve()
-    read = {"views": str(Path(data.features.path).resolve()),
-            "objects": str(Path(data.objects.path).resolve()) if data.objects is not None else None}
-    return {"view_features": None if Path(read["views"]).parent == built else read["views"],
-            "object_features": None if read["objects"] is None or Path(read["objects"]).parent == built
-            else read["objects"],
-            "features_read": read}
+    read = {
+        "views": str(Path(data.features.path).resolve()),
+        "objects": str(Path(data.objects.path).resolve()) if data.objects is not None else None,
+    }
+    return {
+        "view_features": None if Path(read["views"]).parent == built else read["views"],
+        "object_features": None
+        if read["objects"] is None or Path(read["objects"]).parent == built
+        else read["objects"],
+        "features_read": read,
+    }
 
 
 def write_run_info(out: Path, stage: str, data_root: Path, dataset: str, config=None, init=None, data=None) -> None:
     mix = getattr(data, "features", None) if data is not None else None
-    mix = {"view_feature_mix": [str(Path(p).resolve()) for p in mix.paths], "feature_mix_seed": mix.seed,
-           "feature_mix_rule": "one file per training episode, drawn uniformly; validation the first"
-           } if hasattr(mix, "for_episode") else {}
-    info = {"stage": stage, "data_root": str(data_root.resolve()), "dataset": dataset,
-            "config": _spec_name(config), "init": None if init is None else str(init),
-            **(used_feature_files(data) if data is not None else {}), **mix,
-            "command": " ".join(sys.argv), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    mix = (
+        {
+            "view_feature_mix": [str(Path(p).resolve()) for p in mix.paths],
+            "feature_mix_seed": mix.seed,
+            "feature_mix_rule": "one file per training episode, drawn uniformly; validation the first",
+        }
+        if hasattr(mix, "for_episode")
+        else {}
+    )
+    info = {
+        "stage": stage,
+        "data_root": str(data_root.resolve()),
+        "dataset": dataset,
+        "config": _spec_name(config),
+        "init": None if init is None else str(init),
+        **(used_feature_files(data) if data is not None else {}),
+        **mix,
+        "command": " ".join(sys.argv),
+        "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
     atomic_write_text(out / "run.json", json.dumps(info, indent=1))
 
 
 DEFAULT_MODEL = "teacher-small"
 
 
-def run(out, train_cfg: TrainConfig | None = None, model_cfg=None, data_root=None, *, init=None, resume: bool = False,
-        view_features=None, object_features=None, text_encoder=None, device: str = "cpu", progress: bool = True,
-        stage: str = "train", step_factory=None, modules_fn=None, model=None) -> dict:
+def run(
+    out,
+    train_cfg: TrainConfig | None = None,
+    model_cfg=None,
+    data_root=None,
+    *,
+    init=None,
+    resume: bool = False,
+    view_features=None,
+    object_features=None,
+    text_encoder=None,
+    device: str = "cpu",
+    progress: bool = True,
+    stage: str = "train",
+    step_factory=None,
+    modules_fn=None,
+    model=None,
+) -> dict:
     """Run one training stage into ``out`` and return the trainer's summary.
 
     ``train_cfg``: the stage's ``TrainConfig`` (``qad.train.config.make_train_config`` builds one from a recipe; on
@@ -227,19 +277,49 @@ def run(out, train_cfg: TrainConfig | None = None, model_cfg=None, data_root=Non
     if model_cfg is None and init is None and not resume and model is None:
         model_cfg = DEFAULT_MODEL
     with run_directory(out):
-        return _run(Path(out), train_cfg, model_cfg, data_root, init, resume, view_features, object_features,
-                    text_encoder, device, progress, stage, step_factory, modules_fn, model)
+        return _run(
+            Path(out),
+            train_cfg,
+            model_cfg,
+            data_root,
+            init,
+            resume,
+            view_features,
+            object_features,
+            text_encoder,
+            device,
+            progress,
+            stage,
+            step_factory,
+            modules_fn,
+            model,
+        )
 
 
-def _run(out: Path, cfg, spec, data_root, init, resume, view_features, object_features, text_encoder, device,
-         progress, stage, step_factory, modules_fn, model) -> dict:
+def _run(
+    out: Path,
+    cfg,
+    spec,
+    data_root,
+    init,
+    resume,
+    view_features,
+    object_features,
+    text_encoder,
+    device,
+    progress,
+    stage,
+    step_factory,
+    modules_fn,
+    model,
+) -> dict:
     from ..data.root import resolve_data_root
     from .checkpoint import recover_checkpoints
     from .data import load_data
     from .rundir import launch_rank
     from .trainer import Trainer, seed_everything
 
-    for note in recover_checkpoints(out) if launch_rank() == 0 else ():   # what a killed save left behind
+    for note in recover_checkpoints(out) if launch_rank() == 0 else ():  # what a killed save left behind
         print(f"qad: note: {note}", file=sys.stderr, flush=True)
     if resume:
         if not (out / "train_config.json").exists():
@@ -266,9 +346,17 @@ def _run(out: Path, cfg, spec, data_root, init, resume, view_features, object_fe
     paths = resolve_features(data_root, views, objects, progress=progress)
     img_dim, obj_dim, changes = feature_widths(spec, out, paths, get_task(cfg.dataset).grounding, model, init, resume)
     encoder = run_text_encoder(text_encoder, spec, out, model, changes, init, resume)
-    data = load_data(data_root, cfg.dataset, [*cfg.train_splits, *cfg.val_splits], blind=cfg.blind,
-                     view_features=paths.views, object_features=paths.objects, img_feat_dim=img_dim,
-                     obj_feat_dim=obj_dim, tokenizer_path=encoder)
+    data = load_data(
+        data_root,
+        cfg.dataset,
+        [*cfg.train_splits, *cfg.val_splits],
+        blind=cfg.blind,
+        view_features=paths.views,
+        object_features=paths.objects,
+        img_feat_dim=img_dim,
+        obj_feat_dim=obj_dim,
+        tokenizer_path=encoder,
+    )
     mix = feature_mix_files(view_features, info)
     if mix:
         mix_features(data, mix, cfg, img_dim)
@@ -277,10 +365,24 @@ def _run(out: Path, cfg, spec, data_root, init, resume, view_features, object_fe
 
         model = Navigator.from_pretrained(out / "last").to(device)
     elif model is None:
-        model = build_model(spec, out, device, obj_feat_dim=data.objects.dim if data.objects is not None else 0,
-                            changes=changes, init=init)
-    trainer = Trainer(model, cfg, data, out, device=device, resume=resume, progress=progress,
-                      extra_modules=modules_fn(model) if modules_fn else None)
+        model = build_model(
+            spec,
+            out,
+            device,
+            obj_feat_dim=data.objects.dim if data.objects is not None else 0,
+            changes=changes,
+            init=init,
+        )
+    trainer = Trainer(
+        model,
+        cfg,
+        data,
+        out,
+        device=device,
+        resume=resume,
+        progress=progress,
+        extra_modules=modules_fn(model) if modules_fn else None,
+    )
     if step_factory is not None:
         trainer.step_fn = step_factory(trainer)
     if trainer.rank == 0 and not resume:
@@ -304,9 +406,20 @@ def load_run_model(run: str | Path, prefer: str | None = None, device: str = "cp
     return Navigator.from_pretrained(checkpoint_dir(run, prefer)).to(device).eval()
 
 
-def predict(run, split: str = "val_unseen", out=None, *, data_root=None, checkpoint: str | None = None,
-            device: str = "cpu", view_features=None, object_features=None, sample: int | None = None, seed: int = 0,
-            model=None) -> tuple[dict, list]:
+def predict(
+    run,
+    split: str = "val_unseen",
+    out=None,
+    *,
+    data_root=None,
+    checkpoint: str | None = None,
+    device: str = "cpu",
+    view_features=None,
+    object_features=None,
+    sample: int | None = None,
+    seed: int = 0,
+    model=None,
+) -> tuple[dict, list]:
     """Greedy rollouts of a run's checkpoint (``checkpoint``: best or last; default best/, else last/) on ``split``,
     written to ``out`` in the dataset's submission form; returns (summary, predictions). ``data_root`` and the
     feature files default to those the run recorded; ``sample``: only that many episodes, drawn with ``seed``;
@@ -317,21 +430,30 @@ def predict(run, split: str = "val_unseen", out=None, *, data_root=None, checkpo
     from .data import load_data
     from .rundir import check_out_file
 
-    check_out_file(out)        # before any rollout: a bad --out fails first, in one line
+    check_out_file(out)  # before any rollout: a bad --out fails first, in one line
     run = Path(run)
     info_file = run / "run.json"
     info = read_json(info_file) if info_file.exists() else {}
     info = info if isinstance(info, dict) else {}
-    data_root = resolve_data_root(str(data_root)) if data_root else Path(info.get("data_root") or resolve_data_root(None))
+    data_root = (
+        resolve_data_root(str(data_root)) if data_root else Path(info.get("data_root") or resolve_data_root(None))
+    )
     cfg = TrainConfig.load(run / "train_config.json") if (run / "train_config.json").exists() else TrainConfig()
     if model is None:
         model = load_run_model(run, checkpoint, device)
     views, objects = run_feature_files(view_features, object_features, info)
     mcfg = model.config
-    data = load_data(data_root, cfg.dataset, [split], blind=cfg.blind, view_features=views,
-                     object_features=objects, img_feat_dim=mcfg.img_feat_dim,
-                     obj_feat_dim=mcfg.obj_feat_dim or mcfg.img_feat_dim,
-                     tokenizer_path=getattr(mcfg, "text_encoder", None))
+    data = load_data(
+        data_root,
+        cfg.dataset,
+        [split],
+        blind=cfg.blind,
+        view_features=views,
+        object_features=objects,
+        img_feat_dim=mcfg.img_feat_dim,
+        obj_feat_dim=mcfg.obj_feat_dim or mcfg.img_feat_dim,
+        tokenizer_path=getattr(mcfg, "text_encoder", None),
+    )
     if sample is not None:
         episodes = data.splits[split]
         if not 0 < sample <= len(episodes):
@@ -357,10 +479,23 @@ def stage_done(run: Path) -> bool:
         raise DataError(state, f"not a trainer state ({exc!r} missing)") from None
 
 
-def distill(out, teacher_run, student_cfg="student-small", train_cfg: TrainConfig | None = None,
-            pretrain_cfg: TrainConfig | None = None, *, options: dict | None = None, pretrain_teacher=None,
-            data_root=None, resume: bool = False, view_features=None, object_features=None, text_encoder=None,
-            device: str = "cpu", progress: bool = True) -> dict:
+def distill(
+    out,
+    teacher_run,
+    student_cfg="student-small",
+    train_cfg: TrainConfig | None = None,
+    pretrain_cfg: TrainConfig | None = None,
+    *,
+    options: dict | None = None,
+    pretrain_teacher=None,
+    data_root=None,
+    resume: bool = False,
+    view_features=None,
+    object_features=None,
+    text_encoder=None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict:
     """Both distillation stages into ``out/pretrain`` (``pretrain_cfg``; None skips it) and ``out/finetune``
     (``train_cfg``: its ``distill_*``/``ntd_*``/``use_ntd``/``use_kl`` fields choose the losses), the student a fresh
     ``student_cfg`` model; ``best/`` at the top. ``teacher_run``'s best/ teaches fine-tuning, ``pretrain_teacher``
@@ -371,8 +506,22 @@ def distill(out, teacher_run, student_cfg="student-small", train_cfg: TrainConfi
     from .rundir import run_directory
 
     with run_directory(out):
-        return _distill(Path(out), teacher_run, student_cfg, train_cfg, pretrain_cfg, options or {}, pretrain_teacher,
-                        data_root, resume, view_features, object_features, text_encoder, device, progress)
+        return _distill(
+            Path(out),
+            teacher_run,
+            student_cfg,
+            train_cfg,
+            pretrain_cfg,
+            options or {},
+            pretrain_teacher,
+            data_root,
+            resume,
+            view_features,
+            object_features,
+            text_encoder,
+            device,
+            progress,
+        )
 
 
 def _check_same_tokenizer(text_encoder, student_cfg, teachers) -> None:
@@ -384,12 +533,28 @@ def _check_same_tokenizer(text_encoder, student_cfg, teachers) -> None:
     for teacher in teachers:
         theirs = resolve_encoder_dir(teacher.config.text_encoder).resolve()
         if theirs != mine:
-            raise ConfigError(f"the teacher's text encoder ({theirs}) and the student's ({mine}) differ: they must "
-                              f"read the same token ids (give the student --text-encoder {theirs})")
+            raise ConfigError(
+                f"the teacher's text encoder ({theirs}) and the student's ({mine}) differ: they must "
+                f"read the same token ids (give the student --text-encoder {theirs})"
+            )
 
 
-def _distill(out: Path, teacher_run, student_cfg, train_cfg, pretrain_cfg, options, pre_spec, data_root, resume,
-             view_features, object_features, text_encoder, device, progress) -> dict:
+def _distill(
+    out: Path,
+    teacher_run,
+    student_cfg,
+    train_cfg,
+    pretrain_cfg,
+    options,
+    pre_spec,
+    data_root,
+    resume,
+    view_features,
+    object_features,
+    text_encoder,
+    device,
+    progress,
+) -> dict:
     import shutil
 
     from .checkpoint import publish, recover_checkpoints
@@ -405,32 +570,60 @@ def _distill(out: Path, teacher_run, student_cfg, train_cfg, pretrain_cfg, optio
     TrainConfig.from_dict(options, "distill options")
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
-        atomic_write_text(out / "distill_config.json", json.dumps(options, indent=1))   # the options given
-        atomic_write_text(out / "teachers.json", json.dumps(
-            {"pretrain": str(checkpoint_dir(pre_spec or teacher_run, None if pre_spec else "best").absolute()),
-             "finetune": str(checkpoint_dir(teacher_run, "best").absolute())}, indent=1))
+        atomic_write_text(out / "distill_config.json", json.dumps(options, indent=1))  # the options given
+        atomic_write_text(
+            out / "teachers.json",
+            json.dumps(
+                {
+                    "pretrain": str(checkpoint_dir(pre_spec or teacher_run, None if pre_spec else "best").absolute()),
+                    "finetune": str(checkpoint_dir(teacher_run, "best").absolute()),
+                },
+                indent=1,
+            ),
+        )
 
     def stage(name: str, cfg, init, **kw):
-        return run(out / name, cfg, student_cfg, data_root, init=init, resume=(out / name / "last").exists(),
-                   view_features=view_features, object_features=object_features, text_encoder=text_encoder,
-                   device=device, progress=progress, **kw)
+        return run(
+            out / name,
+            cfg,
+            student_cfg,
+            data_root,
+            init=init,
+            resume=(out / name / "last").exists(),
+            view_features=view_features,
+            object_features=object_features,
+            text_encoder=text_encoder,
+            device=device,
+            progress=progress,
+            **kw,
+        )
 
     summaries = {}
     init = None
     if pretrain_cfg is not None:
         pre = out / "pretrain"
         if not stage_done(pre):
-            summaries["pretrain"] = stage("pretrain", pretrain_cfg, None, stage="distill-pretrain",
-                                          step_factory=pretrain_step_factory(pre_teacher),
-                                          modules_fn=lambda m: pretrain_modules(m, pre_teacher))
+            summaries["pretrain"] = stage(
+                "pretrain",
+                pretrain_cfg,
+                None,
+                stage="distill-pretrain",
+                step_factory=pretrain_step_factory(pre_teacher),
+                modules_fn=lambda m: pretrain_modules(m, pre_teacher),
+            )
         init = str(pre)
     fin = out / "finetune"
     if not stage_done(fin):
-        summaries["finetune"] = stage("finetune", train_cfg, init, stage="distill",
-                                      step_factory=distill_step_factory(teacher),
-                                      modules_fn=lambda m: projection_for(m, teacher))
+        summaries["finetune"] = stage(
+            "finetune",
+            train_cfg,
+            init,
+            stage="distill",
+            step_factory=distill_step_factory(teacher),
+            modules_fn=lambda m: projection_for(m, teacher),
+        )
     src = checkpoint_dir(fin)
-    stale = out / ".best.tmp"                 # the copy of the pre-symlink scheme
+    stale = out / ".best.tmp"  # the copy of the pre-symlink scheme
     if stale.exists():
         shutil.rmtree(stale)
     publish(out / "best", lambda folder: shutil.copytree(src, folder, copy_function=link_or_copy, dirs_exist_ok=True))

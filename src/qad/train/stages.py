@@ -34,12 +34,20 @@ def projection_for(student, teacher) -> dict:
 def pretrain_step_factory(teacher=None):
     def factory(trainer):
         heads = trainer.extra_modules["heads"]
-        pre = Pretrainer(trainer.model, heads, trainer.env, trainer.data.tokenizer, trainer.cfg.pretrain_tasks,
-                         trainer.cfg.mask_prob, trainer.cfg.seed)
+        pre = Pretrainer(
+            trainer.model,
+            heads,
+            trainer.env,
+            trainer.data.tokenizer,
+            trainer.cfg.pretrain_tasks,
+            trainer.cfg.mask_prob,
+            trainer.cfg.seed,
+        )
         extra = None
         if teacher is not None:
-            states = PrefixStates(NavEnv(trainer.data.graphs, trainer.data.features, trainer.cfg.max_steps,
-                                         objects=trainer.data.objects))
+            states = PrefixStates(
+                NavEnv(trainer.data.graphs, trainer.data.features, trainer.cfg.max_steps, objects=trainer.data.objects)
+            )
             proj = trainer.extra_modules["query_projection"] if "query_projection" in trainer.extra_modules else None
             branches = trainer.cfg.ntd_branches
 
@@ -47,11 +55,14 @@ def pretrain_step_factory(teacher=None):
                 with torch.no_grad():
                     t_out = states(teacher, batch, cut, teacher.encode_text(ids, mask), mask)[0]
                 active = torch.ones(len(batch), dtype=torch.bool, device=ids.device)
-                ntd, _ = distillation_terms([(out, active)], [(t_out, active)], trainer.cfg.ntd_weighting,
-                                            branches, proj)
+                ntd, _ = distillation_terms(
+                    [(out, active)], [(t_out, active)], trainer.cfg.ntd_weighting, branches, proj
+                )
                 ntd = ntd.mean() / (out.q_local.shape[-1] if trainer.cfg.ntd_per_dim else 1)
                 return ntd, {"loss_ntd": float(ntd.detach())}
+
         return lambda batch, it: pre.step(batch, it, extra)
+
     return factory
 
 
@@ -84,20 +95,29 @@ def distill_step_factory(teacher):
             for mode, weight, res in finetune_rollouts(trainer, batch, it, txt, followers=[teacher], attentions=magic):
                 own = own_loss(trainer, res, len(batch), mode, logs)
                 if magic:
-                    attn, feat, logit = magic_terms([(s.outputs, s.active) for s in res.steps],
-                                                    [(s.follower_outputs[0], s.active) for s in res.steps], proj)
+                    attn, feat, logit = magic_terms(
+                        [(s.outputs, s.active) for s in res.steps],
+                        [(s.follower_outputs[0], s.active) for s in res.steps],
+                        proj,
+                    )
                     ld = (attn.sum() + feat.sum() + logit.sum()) / n * trainer.world
                     loss = loss + weight * (own + cfg.distill_weight * ld)
                     logs[f"magic_{mode}"] = float(ld.detach())
                     continue
-                ntd, kl = distillation_terms([(s.outputs, s.active) for s in res.steps],
-                                             [(s.follower_outputs[0], s.active) for s in res.steps],
-                                             cfg.ntd_weighting, cfg.ntd_branches if cfg.use_ntd else (), proj,
-                                             obj_kl=cfg.distill_obj_kl)
+                ntd, kl = distillation_terms(
+                    [(s.outputs, s.active) for s in res.steps],
+                    [(s.follower_outputs[0], s.active) for s in res.steps],
+                    cfg.ntd_weighting,
+                    cfg.ntd_branches if cfg.use_ntd else (),
+                    proj,
+                    obj_kl=cfg.distill_obj_kl,
+                )
                 width = res.steps[0].follower_outputs[0].q_local.shape[-1] if cfg.ntd_per_dim and cfg.use_ntd else 1
                 ld, ntd, kl = distill_objective(cfg, ntd, kl, n / trainer.world, width)
                 loss = loss + weight * (own + cfg.distill_weight * ld)
                 logs.update({f"ntd_{mode}": float(ntd.detach()), f"kl_{mode}": float(kl.detach())})
             return loss, logs
+
         return step
+
     return factory

@@ -70,7 +70,7 @@ class EpisodeSampler:
                 self.epoch, self.pos = self.epoch + 1, 0
                 self._perm = self._permutation()
             take = min(self.batch_size - len(out), self.n - self.pos)
-            out.extend(self._perm[self.pos: self.pos + take].tolist())
+            out.extend(self._perm[self.pos : self.pos + take].tolist())
             self.pos += take
         return out
 
@@ -98,17 +98,27 @@ class Trainer:
     """Runs ``cfg.iters`` iterations of ``step_fn`` (fewer with ``fit_schedule``) with validation, logging and
     exact resume."""
 
-    def __init__(self, model, cfg: TrainConfig, data: Data, out_dir, device: str = "cpu",
-                 step_fn: StepFn | None = None, resume: bool = False, progress: bool = True,
-                 extra_modules: dict[str, torch.nn.Module] | None = None):
-        if cfg.amp_cpu == "auto":   # decided once, here, and saved with the run so that a resume computes alike
+    def __init__(
+        self,
+        model,
+        cfg: TrainConfig,
+        data: Data,
+        out_dir,
+        device: str = "cpu",
+        step_fn: StepFn | None = None,
+        resume: bool = False,
+        progress: bool = True,
+        extra_modules: dict[str, torch.nn.Module] | None = None,
+    ):
+        if cfg.amp_cpu == "auto":  # decided once, here, and saved with the run so that a resume computes alike
             cfg = dataclasses.replace(cfg, amp_cpu=device == "cpu" and cpu_has_bf16())
         self.model, self.cfg, self.data, self.device = model, cfg, data, device
         self.extra_modules = torch.nn.ModuleDict(extra_modules or {})
         if cfg.progress_weight and "progress" not in self.extra_modules:
             if model.config.interaction == "dense":
-                raise ConfigError("progress_weight: the progress monitor reads the aligned state, which the dense "
-                                  "variant has not")
+                raise ConfigError(
+                    "progress_weight: the progress monitor reads the aligned state, which the dense variant has not"
+                )
             self.extra_modules["progress"] = ProgressMonitor(model.config.hidden_size).to(device)
         self.out = Path(out_dir)
         self.rank, self.world = init_from_env(device)
@@ -117,11 +127,14 @@ class Trainer:
         self.progress = progress
         self.env = NavEnv(data.graphs, data.features, max_steps=cfg.max_steps, objects=data.objects)
         self.train_eps = [ep for split in cfg.train_splits for ep in data.splits[split]]
-        if cfg.batch_size > len(self.train_eps) >= self.world:   # larger batches only repeat episodes
+        if cfg.batch_size > len(self.train_eps) >= self.world:  # larger batches only repeat episodes
             capped = len(self.train_eps) - len(self.train_eps) % self.world
             if self.rank == 0:
-                print(f"qad: note: batch size {cfg.batch_size} capped at {capped}, the number of training "
-                      "episodes", file=sys.stderr, flush=True)
+                print(
+                    f"qad: note: batch size {cfg.batch_size} capped at {capped}, the number of training episodes",
+                    file=sys.stderr,
+                    flush=True,
+                )
             cfg = self.cfg = dataclasses.replace(cfg, batch_size=capped)
         if cfg.batch_size % self.world:
             raise ConfigError(f"batch size {cfg.batch_size} does not split over {self.world} processes")
@@ -130,7 +143,7 @@ class Trainer:
         self.optimizer, self.scheduler = make_optimizer(self.trained, cfg)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)
         self.iter, self.best = 0, None
-        self.nonfinite, self.nonfinite_run = 0, 0       # skipped steps: in all, and in a row now
+        self.nonfinite, self.nonfinite_run = 0, 0  # skipped steps: in all, and in a row now
         self.ema = WeightAverage(model, cfg.ema_decay) if cfg.ema_decay else None
         self._tb, self._purge_step = None, None
         if self.rank == 0:
@@ -164,16 +177,17 @@ class Trainer:
 
     def _train(self) -> dict:
         cfg = self.cfg
-        if self.iter < self.total_iters:   # a step that would not fit in memory is refused before it is allocated
+        if self.iter < self.total_iters:  # a step that would not fit in memory is refused before it is allocated
             check_batch_memory(self, cfg.batch_size // self.world)
         bar = None
         if self.progress and self.rank == 0:
             from tqdm import tqdm
 
-            bar = tqdm(total=self.total_iters, initial=self.iter, desc=f"train {self.out.name}", unit="it",
-                       dynamic_ncols=True)
+            bar = tqdm(
+                total=self.total_iters, initial=self.iter, desc=f"train {self.out.name}", unit="it", dynamic_ncols=True
+            )
         t0, start_iter = time.time(), self.iter
-        fit_mark = (t0, start_iter)                    # the pace window of --fit-schedule
+        fit_mark = (t0, start_iter)  # the pace window of --fit-schedule
         while self.iter < self.total_iters:
             if cfg.time_budget_s is not None and time.time() - t0 > cfg.time_budget_s:
                 self.log({"iter": self.iter, "stopped": "time budget", "elapsed": round(time.time() - t0, 2)})
@@ -199,16 +213,21 @@ class Trainer:
             if self.nonfinite_run:
                 self.log(dict(logs, iter=self.iter, elapsed=round(time.time() - t0, 2)))
                 if self.nonfinite_run >= max(1, cfg.max_nonfinite_steps):
-                    self._diverged(f"{self.nonfinite_run} non-finite steps in a row (max_nonfinite_steps "
-                                   f"{cfg.max_nonfinite_steps}; last: {skipped})")
+                    self._diverged(
+                        f"{self.nonfinite_run} non-finite steps in a row (max_nonfinite_steps "
+                        f"{cfg.max_nonfinite_steps}; last: {skipped})"
+                    )
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss="skipped" if logs["loss"] is None else f"{logs['loss']:.3f}")
             if (self.iter % cfg.log_every == 0 or self.iter == self.total_iters) and not self.nonfinite_run:
                 self.log(dict(logs, iter=self.iter, elapsed=round(time.time() - t0, 2)))
-            due = (cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == self.total_iters)) \
-                or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0) or self.iter == self.total_iters
-            if due and self.nonfinite_run:     # weights that just gave a NaN: neither validated nor saved
+            due = (
+                (cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == self.total_iters))
+                or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0)
+                or self.iter == self.total_iters
+            )
+            if due and self.nonfinite_run:  # weights that just gave a NaN: neither validated nor saved
                 if self.iter >= self.total_iters:
                     self._diverged(f"its last {self.nonfinite_run} step(s) were non-finite")
                 self.log({"iter": self.iter, "not_validated_or_saved": "the step before was non-finite"})
@@ -217,13 +236,19 @@ class Trainer:
             if cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == self.total_iters):
                 self.validate()
                 validated = True
-            if cfg.fit_schedule and self.iter < self.total_iters \
-                    and (validated if cfg.val_every else (self.iter - start_iter) % 20 == 0):
+            if (
+                cfg.fit_schedule
+                and self.iter < self.total_iters
+                and (validated if cfg.val_every else (self.iter - start_iter) % 20 == 0)
+            ):
                 now = time.time()
                 self._fit_schedule(now - t0, now - fit_mark[0], self.iter - fit_mark[1], bar)
                 fit_mark = (now, self.iter)
-            if validated or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0) \
-                    or self.iter == self.total_iters:
+            if (
+                validated
+                or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0)
+                or self.iter == self.total_iters
+            ):
                 self.save("last", resumable=self.iter < self.total_iters)
         if bar is not None:
             bar.close()
@@ -237,7 +262,7 @@ class Trainer:
             with self._autocast():
                 loss, logs = self.step_fn(batch, self.iter)
         except NonFiniteStep as exc:
-            self._all_finite(math.nan)              # the other processes learn it at their loss check
+            self._all_finite(math.nan)  # the other processes learn it at their loss check
             return str(exc)
         value = float(loss.detach()) if torch.is_tensor(loss) else float(loss)
         if not self._all_finite(value):
@@ -270,8 +295,10 @@ class Trainer:
 
     def _diverged(self, why: str) -> None:
         kept = [name for name in ("best", "last") if (self.out / name).exists()]
-        raise RunFault(f"{self.out}: training diverged at iteration {self.iter}: {why}; "
-                       + (f"{' and '.join(n + '/' for n in kept)} kept as they were" if kept else "no checkpoint written"))
+        raise RunFault(
+            f"{self.out}: training diverged at iteration {self.iter}: {why}; "
+            + (f"{' and '.join(n + '/' for n in kept)} kept as they were" if kept else "no checkpoint written")
+        )
 
     @property
     def total_iters(self) -> int:
@@ -287,7 +314,7 @@ class Trainer:
         if self.cfg.time_budget_s is None or window_iters <= 0 or window_s <= 0 or self.iter < schedule.warmup:
             return
         affordable = self.iter + int((self.cfg.time_budget_s - elapsed) * window_iters / window_s)
-        schedule.fit(self.iter, max(self.iter + 1, min(schedule.planned, affordable)))   # one object, every group
+        schedule.fit(self.iter, max(self.iter + 1, min(schedule.planned, affordable)))  # one object, every group
         self.log({"iter": self.iter, "fitted_schedule_iters": schedule.total, "elapsed": round(elapsed, 2)})
         if bar is not None:
             bar.total = schedule.total
@@ -312,9 +339,16 @@ class Trainer:
         for split in cfg.val_splits:
             if split not in self.data.splits:
                 continue
-            summary, _, preds = evaluate_split(self.model, self.data, split, max_steps=cfg.max_steps,
-                                               max_episodes=cfg.val_max_episodes, rank=self.rank, world=self.world,
-                                               subset=cfg.val_subset)
+            summary, _, preds = evaluate_split(
+                self.model,
+                self.data,
+                split,
+                max_steps=cfg.max_steps,
+                max_episodes=cfg.val_max_episodes,
+                rank=self.rank,
+                world=self.world,
+                subset=cfg.val_subset,
+            )
             results[split] = summary
             if self.rank == 0:
                 from ..paths import atomic_write_text
@@ -351,16 +385,26 @@ class Trainer:
         optimizer's moments out, and shares best/'s model file when it holds the same weights."""
         barrier()
         if self.rank == 0:
-            state = {"iter": self.iter, "sampler": self.sampler.state(), "scheduler": self.scheduler.state_dict(),
-                     "best": self.best, "train_config": self.cfg.to_dict(), "nonfinite_steps": self.nonfinite}
+            state = {
+                "iter": self.iter,
+                "sampler": self.sampler.state(),
+                "scheduler": self.scheduler.state_dict(),
+                "best": self.best,
+                "train_config": self.cfg.to_dict(),
+                "nonfinite_steps": self.nonfinite,
+            }
             extra = {"generator.sample": self.gen.get_state()}
             extra.update({f"module.{k}": v.detach().cpu().clone() for k, v in self.extra_modules.state_dict().items()})
             if self.ema is not None and resumable:
                 extra.update({f"ema.{k}": v for k, v in self.ema.shadow.items()})
-            same = self.out / "best" if name != "best" and self.best and self.best["iter"] == self.iter \
-                and self.ema is None else None
-            save_checkpoint(self.out / name, self.model, self.optimizer if resumable else None, state, extra,
-                            same_weights_as=same)
+            same = (
+                self.out / "best"
+                if name != "best" and self.best and self.best["iter"] == self.iter and self.ema is None
+                else None
+            )
+            save_checkpoint(
+                self.out / name, self.model, self.optimizer if resumable else None, state, extra, same_weights_as=same
+            )
         barrier()
 
     def _resume(self) -> None:
@@ -376,7 +420,7 @@ class Trainer:
         self.nonfinite = int(state.get("nonfinite_steps", 0))
         if self.rank == 0:
             self._trim_log()
-        self._purge_step = self.iter + 1            # TensorBoard drops the steps >= this
+        self._purge_step = self.iter + 1  # TensorBoard drops the steps >= this
         if "generator.sample" in extra:
             self.gen.set_state(extra["generator.sample"])
         if self.ema is not None:
@@ -384,7 +428,7 @@ class Trainer:
             if missing:
                 raise ConfigError(f"{last}: no weight average to resume (ema_decay {self.cfg.ema_decay} needs it)")
             self.ema.shadow = {k: extra[f"ema.{k}"].float().clone() for k in self.ema.shadow}
-        modules = {k[len("module."):]: v for k, v in extra.items() if k.startswith("module.")}
+        modules = {k[len("module.") :]: v for k, v in extra.items() if k.startswith("module.")}
         if modules or len(self.extra_modules):
             self.extra_modules.load_state_dict(modules, strict=True)
 
@@ -399,8 +443,11 @@ class Trainer:
         for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
             try:
                 record = json.loads(line)
-                late = isinstance(record, dict) and isinstance(record.get("iter"), (int, float)) \
+                late = (
+                    isinstance(record, dict)
+                    and isinstance(record.get("iter"), (int, float))
                     and record["iter"] > self.iter
+                )
             except ValueError:
                 late = True
             if late:

@@ -30,8 +30,9 @@ def picture_format(out: str | os.PathLike) -> str:
     out = Path(out)
     fmt = FORMATS.get(out.suffix.lower())
     if fmt is None:
-        raise ConfigError(f"{out}: unsupported picture format {out.suffix or '(none)'!r}; "
-                          f"use one of {', '.join(FORMATS)}")
+        raise ConfigError(
+            f"{out}: unsupported picture format {out.suffix or '(none)'!r}; use one of {', '.join(FORMATS)}"
+        )
     return fmt
 
 
@@ -50,6 +51,18 @@ from .queries import plot_query_pca, plot_query_similarity  # noqa: E402
 from .report import Section, write_report  # noqa: E402
 from .trajectory import floor_assignment, plot_trajectory  # noqa: E402
 
-__all__ = ["FORMATS", "Section", "figure", "floor_assignment", "load_rows", "picture_format", "plot_curves",
-           "plot_query_pca", "plot_query_similarity", "plot_tradeoff", "plot_trajectory",
-           "save_figure", "write_report"]
+__all__ = [
+    "FORMATS",
+    "Section",
+    "figure",
+    "floor_assignment",
+    "load_rows",
+    "picture_format",
+    "plot_curves",
+    "plot_query_pca",
+    "plot_query_similarity",
+    "plot_tradeoff",
+    "plot_trajectory",
+    "save_figure",
+    "write_report",
+]

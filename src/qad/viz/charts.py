@@ -104,8 +104,14 @@ def plot_tradeoff(rows: list[dict], out: str | os.PathLike, title: str | None = 
         params = _format_params(row.get("params"))
         label = f"{names[k]}\n{gflops[k]:.3g} GFLOPs" + (f", {params}" if params else "")
         radius = math.sqrt(gflops[k] * scale / math.pi)  # points
-        ax.annotate(label, (gflops[k], sr[k]), xytext=(radius * 0.75 + 4, radius * 0.75 + 2),
-                    textcoords="offset points", fontsize=8, zorder=5)
+        ax.annotate(
+            label,
+            (gflops[k], sr[k]),
+            xytext=(radius * 0.75 + 4, radius * 0.75 + 2),
+            textcoords="offset points",
+            fontsize=8,
+            zorder=5,
+        )
     ax.set_xscale("log")
     lo, hi = gflops.min(), gflops.max()
     ax.set_xlim(lo / 2.5, hi * 4.0)
@@ -115,12 +121,20 @@ def plot_tradeoff(rows: list[dict], out: str | os.PathLike, title: str | None = 
     ax.set_ylabel("SR (%)")
     ax.grid(True, which="both", alpha=0.25)
     refs = sorted({float(f"{v:.1g}") for v in np.geomspace(lo, hi, 3)})
-    handles = [ax.scatter([], [], s=v * scale, facecolors="none", edgecolors="#555555", label=f"{v:g}G")
-               for v in refs]
+    handles = [ax.scatter([], [], s=v * scale, facecolors="none", edgecolors="#555555", label=f"{v:g}G") for v in refs]
     biggest = 2 * math.sqrt(max(refs) * scale / math.pi)  # diameter in points of the largest reference
-    ax.legend(handles=handles, title="bubble area\n= GFLOPs", loc="center left", bbox_to_anchor=(1.02, 0.5),
-              fontsize=8, title_fontsize=8, labelspacing=max(1.0, 0.9 * biggest / 8), borderpad=1.2,
-              handletextpad=max(0.8, 0.5 * biggest / 8), frameon=False)
+    ax.legend(
+        handles=handles,
+        title="bubble area\n= GFLOPs",
+        loc="center left",
+        bbox_to_anchor=(1.02, 0.5),
+        fontsize=8,
+        title_fontsize=8,
+        labelspacing=max(1.0, 0.9 * biggest / 8),
+        borderpad=1.2,
+        handletextpad=max(0.8, 0.5 * biggest / 8),
+        frameon=False,
+    )
     ax.set_title(title or "Accuracy–efficiency trade-off")
     return save_figure(fig, out)
 

@@ -62,7 +62,7 @@ def _text_attention(outputs, length: int) -> list[float] | None:
     layers = (outputs.attentions or {}).get("iqa_text")
     if not layers:
         return None
-    att = layers[-1][0].float().mean(dim=(0, 1))[:length]          # [B,H,K,L] -> [L]
+    att = layers[-1][0].float().mean(dim=(0, 1))[:length]  # [B,H,K,L] -> [L]
     return [_num(a) for a in att.tolist()]
 
 
@@ -86,8 +86,11 @@ def _similarity(teacher_out, student_out, projection) -> dict | None:
     if s.shape[-1] != t.shape[-1]:
         return None
     m = cosine_matrix(t.detach().numpy(), s.detach().numpy())
-    return {"matrix": [[_num(x) for x in row] for row in m.tolist()],
-            "teacher_local": int(teacher_out.q_local.shape[1]), "student_local": int(student_out.q_local.shape[1])}
+    return {
+        "matrix": [[_num(x) for x in row] for row in m.tolist()],
+        "teacher_local": int(teacher_out.q_local.shape[1]),
+        "student_local": int(student_out.q_local.shape[1]),
+    }
 
 
 def _scores(graph, outputs, nodes: list[int], current: int) -> list[dict]:
@@ -102,16 +105,22 @@ def _scores(graph, outputs, nodes: list[int], current: int) -> list[dict]:
     entries = {}
     for r in rows:
         node = None if r == 0 else nodes[r - 1]
-        entries[node] = {"node": node, "label": "STOP" if node is None else graph.viewpoints[node],
-                         "fused": _num(fused[r]), "global": _num(glob[r]), "local": None}
+        entries[node] = {
+            "node": node,
+            "label": "STOP" if node is None else graph.viewpoints[node],
+            "fused": _num(fused[r]),
+            "global": _num(glob[r]),
+            "local": None,
+        }
     entries.setdefault(None, {"node": None, "label": "STOP", "fused": None, "global": None, "local": None})
     if local_ok[0]:
         entries[None]["local"] = _num(local[0])
     for i, cand in enumerate(graph.candidates_idx(current)):
         if 1 + i < len(local) and local_ok[1 + i]:
             node = graph.index[cand.viewpoint]
-            entry = entries.setdefault(node, {"node": node, "label": cand.viewpoint, "fused": None,
-                                              "global": None, "local": None})
+            entry = entries.setdefault(
+                node, {"node": node, "label": cand.viewpoint, "fused": None, "global": None, "local": None}
+            )
             entry["local"] = _num(local[1 + i])
     out = list(entries.values())
     for key in ("fused", "global", "local"):
@@ -123,8 +132,16 @@ def _scores(graph, outputs, nodes: list[int], current: int) -> list[dict]:
     return out
 
 
-def episode_record(model, data, episode, student=None, projection=None, max_steps: int | None = None,
-                   names: tuple[str, str] = ("teacher", "student"), title: str | None = None) -> dict:
+def episode_record(
+    model,
+    data,
+    episode,
+    student=None,
+    projection=None,
+    max_steps: int | None = None,
+    names: tuple[str, str] = ("teacher", "student"),
+    title: str | None = None,
+) -> dict:
     """Run ``model`` greedily on ``episode`` (a ``qad.data.annotations.Episode`` of ``data``, a
     ``qad.train.trainer.Data``) and return the viewer's JSON-able record. ``student`` (optional) scores
     the same states; ``projection`` maps its queries to the teacher's width (a distilled student's
@@ -143,15 +160,25 @@ def episode_record(model, data, episode, student=None, projection=None, max_step
         m.eval()
     try:
         with torch.no_grad():
-            res = _rollout()(model, env, [episode], data.tokenizer, mode="argmax",
-                             followers=[student] if student is not None else [], attentions=True)
+            res = _rollout()(
+                model,
+                env,
+                [episode],
+                data.tokenizer,
+                mode="argmax",
+                followers=[student] if student is not None else [],
+                attentions=True,
+            )
     finally:
         for m, w in zip(models, was):
             m.train(w)
 
     token_ids = list(episode.token_ids or data.tokenizer.encode(episode.instruction))
-    tokens = data.tokenizer._tok.convert_ids_to_tokens(token_ids) if hasattr(data.tokenizer, "_tok") \
+    tokens = (
+        data.tokenizer._tok.convert_ids_to_tokens(token_ids)
+        if hasattr(data.tokenizer, "_tok")
         else [str(t) for t in token_ids]
+    )
     floor = floor_assignment(graph.positions[:, 2])
     edges = sorted({(min(i, j), max(i, j)) for i in range(len(graph.viewpoints)) for j in graph.adjacency[i]})
     steps = []
@@ -168,12 +195,18 @@ def episode_record(model, data, episode, student=None, projection=None, max_step
         frontier = [n for n, r in zip(nodes, out.fused_mask[0, 1:].tolist()) if r]
         if current != route[-1]:
             route += graph.path_idx(route[-1], current)[1:]
-        step = {"step": k, "position": current, "visited": visited, "frontier": frontier,
-                "route": list(route), "action": action,
-                "action_label": "STOP" if action is None else graph.viewpoints[action],
-                "stop_p": _num(torch.softmax(fused, -1)[0]),
-                "candidates": _scores(graph, out, nodes, current),
-                "text_attention": _text_attention(out, len(tokens))}
+        step = {
+            "step": k,
+            "position": current,
+            "visited": visited,
+            "frontier": frontier,
+            "route": list(route),
+            "action": action,
+            "action_label": "STOP" if action is None else graph.viewpoints[action],
+            "stop_p": _num(torch.softmax(fused, -1)[0]),
+            "candidates": _scores(graph, out, nodes, current),
+            "text_attention": _text_attention(out, len(tokens)),
+        }
         if student is not None:
             s_out = st.follower_outputs[0]
             s_fused = s_out.fused_logits[0].float()
@@ -188,12 +221,18 @@ def episode_record(model, data, episode, student=None, projection=None, max_step
     return {
         "version": RECORD_VERSION,
         "title": title or f"{episode.dataset} {episode.instr_id} (scan {episode.scan})",
-        "dataset": episode.dataset, "instr_id": episode.instr_id, "scan": episode.scan,
-        "instruction": episode.instruction, "tokens": tokens,
+        "dataset": episode.dataset,
+        "instr_id": episode.instr_id,
+        "scan": episode.scan,
+        "instruction": episode.instruction,
+        "tokens": tokens,
         "models": list(names[: len(models)]),
-        "graph": {"viewpoints": list(graph.viewpoints),
-                  "xy": [[_num(x), _num(y)] for x, y in graph.positions[:, :2].tolist()],
-                  "floor": floor.tolist(), "edges": [list(e) for e in edges]},
+        "graph": {
+            "viewpoints": list(graph.viewpoints),
+            "xy": [[_num(x), _num(y)] for x, y in graph.positions[:, :2].tolist()],
+            "floor": floor.tolist(),
+            "edges": [list(e) for e in edges],
+        },
         "start": graph.index[episode.path[0]],
         "reference": [graph.index[v] for v in episode.path] if episode.has_goal else [],
         "goals": [graph.index[g] for g in (episode.goals or [])],
@@ -203,8 +242,9 @@ def episode_record(model, data, episode, student=None, projection=None, max_step
     }
 
 
-def episode_record_from_runs(run, data_root, split: str, instr_id: str, student_run=None, dataset: str = "r2r",
-                             data=None) -> dict:
+def episode_record_from_runs(
+    run, data_root, split: str, instr_id: str, student_run=None, dataset: str = "r2r", data=None
+) -> dict:
     """:func:`episode_record` of run ``run`` (a run or checkpoint folder) and optionally ``student_run`` on
     episode ``instr_id`` of ``split``. ``data`` reuses loaded data."""
     from ..data.annotations import annotation_file
@@ -218,12 +258,17 @@ def episode_record_from_runs(run, data_root, split: str, instr_id: str, student_
     if data is None:
         try:
             from ..train.data import load_data
-        except ImportError:   # before train/trainer.py was split
+        except ImportError:  # before train/trainer.py was split
             from ..train.trainer import load_data
 
         cfg = model.config
-        data = load_data(data_root, dataset, [split], img_feat_dim=cfg.img_feat_dim,
-                         obj_feat_dim=cfg.obj_feat_dim or cfg.img_feat_dim)
+        data = load_data(
+            data_root,
+            dataset,
+            [split],
+            img_feat_dim=cfg.img_feat_dim,
+            obj_feat_dim=cfg.obj_feat_dim or cfg.img_feat_dim,
+        )
     episode = next((e for e in data.splits[split] if e.instr_id == instr_id), None)
     if episode is None:
         raise DataError(annotation_file(data.root, dataset, split), "no such episode in this split", record=instr_id)
@@ -233,8 +278,15 @@ def episode_record_from_runs(run, data_root, split: str, instr_id: str, student_
         names = (names[0], Path(student_run).parent.name if sname in ("best", "last") else sname)
         if names[0] == names[1]:
             names = ("teacher", "student")
-    return episode_record(model, data, episode, student=student, projection=projection, names=names,
-                          title=f"{dataset} {split} {instr_id} (scan {episode.scan})")
+    return episode_record(
+        model,
+        data,
+        episode,
+        student=student,
+        projection=projection,
+        names=names,
+        title=f"{dataset} {split} {instr_id} (scan {episode.scan})",
+    )
 
 
 CSS = """
@@ -506,9 +558,13 @@ def episode_html(record: dict) -> str:
     """The viewer page of ``record`` (see :func:`episode_record`) as one self-contained HTML string."""
     title = html.escape(record.get("title", "episode"))
     two = len(record.get("models", [])) > 1
-    student = ('<div class="panel"><svg id="student-scores" width="420" height="60"></svg></div>' if two else "")
-    sim = ('<div class="panel" id="sim-panel"><h2>query-slot similarity (cosine, teacher rows × student columns)'
-           '</h2><svg id="similarity" width="300" height="200"></svg></div>' if two else "")
+    student = '<div class="panel"><svg id="student-scores" width="420" height="60"></svg></div>' if two else ""
+    sim = (
+        '<div class="panel" id="sim-panel"><h2>query-slot similarity (cosine, teacher rows × student columns)'
+        '</h2><svg id="similarity" width="300" height="200"></svg></div>'
+        if two
+        else ""
+    )
     return f"""<!DOCTYPE html>
 <html lang="en">
 <head>
@@ -556,10 +612,14 @@ def episode_pages(out_dir, run, data, split: str, episodes, student_run=None, fo
 
     links = []
     for ep in episodes:
-        record = episode_record_from_runs(run, data.root, split, ep.instr_id, student_run=student_run,
-                                          dataset=ep.dataset, data=data)
+        record = episode_record_from_runs(
+            run, data.root, split, ep.instr_id, student_run=student_run, dataset=ep.dataset, data=data
+        )
         name = "".join(c if c.isalnum() or c in "-_." else "_" for c in ep.instr_id)
         write_episode_html(record, Path(out_dir) / folder / f"{name}.html")
         links.append(f"- [{ep.instr_id}]({folder}/{name}.html): {len(record['steps'])} decisions")
-    return Section("Episode viewer", "Each page steps through one episode's decisions (map, candidate scores, "
-                   "the instruction's attention, the teacher/student query similarity):\n\n" + "\n".join(links))
+    return Section(
+        "Episode viewer",
+        "Each page steps through one episode's decisions (map, candidate scores, "
+        "the instruction's attention, the teacher/student query similarity):\n\n" + "\n".join(links),
+    )

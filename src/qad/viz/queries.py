@@ -53,6 +53,7 @@ def _pair(stage: str, branch: str, teacher: dict, student: dict) -> tuple[np.nda
 
 def cosine_matrix(teacher: np.ndarray, student: np.ndarray) -> np.ndarray:
     """``S[i, j] = cos(teacher[i], student[j])`` for ``[K, d]`` inputs; returns ``[K, K]``."""
+
     def unit(x):
         return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
@@ -64,8 +65,13 @@ def _row_label(ax, stage: str):
         ax.set_ylabel(f"{stage}\n" + (ax.get_ylabel() or ""), fontsize=9)
 
 
-def plot_query_similarity(teacher: dict | None, student: dict | None, out: str | os.PathLike,
-                          stages: dict | None = None, title: str | None = None) -> Path:
+def plot_query_similarity(
+    teacher: dict | None,
+    student: dict | None,
+    out: str | os.PathLike,
+    stages: dict | None = None,
+    title: str | None = None,
+) -> Path:
     """Teacher-vs-student cosine similarity ``[K, K]`` per branch, side by side (rows = stages).
 
     All panels share one colour scale ([-1, 1]) and one colour bar; each panel's title gives the
@@ -101,8 +107,13 @@ def pca_2d(x: np.ndarray) -> np.ndarray:
     return basis
 
 
-def plot_query_pca(teacher: dict | None, student: dict | None, out: str | os.PathLike,
-                   stages: dict | None = None, title: str | None = None) -> Path:
+def plot_query_pca(
+    teacher: dict | None,
+    student: dict | None,
+    out: str | os.PathLike,
+    stages: dict | None = None,
+    title: str | None = None,
+) -> Path:
     """Teacher (circles) and student (crosses) query slots in 2-D PCA, same-index pairs linked.
 
     One column per branch, one row per stage. The PCA of a branch is fitted on the teacher and

@@ -17,8 +17,13 @@ from pathlib import Path
 from ..errors import DataError
 from ..paths import atomic_write_text
 
-IMAGE_TYPES = {".png": "image/png", ".svg": "image/svg+xml", ".jpg": "image/jpeg", ".jpeg": "image/jpeg",
-               ".gif": "image/gif"}
+IMAGE_TYPES = {
+    ".png": "image/png",
+    ".svg": "image/svg+xml",
+    ".jpg": "image/jpeg",
+    ".jpeg": "image/jpeg",
+    ".gif": "image/gif",
+}
 
 CSS = """
 body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; max-width: 980px;
@@ -153,8 +158,11 @@ def markdown_to_html(text: str) -> str:
 def _data_uri(image: Path, heading: str) -> str:
     mime = IMAGE_TYPES.get(image.suffix.lower())
     if mime is None:
-        raise DataError(image, f"cannot embed {image.suffix or 'a file without suffix'} in HTML; "
-                        f"use one of {', '.join(IMAGE_TYPES)}", record=heading)
+        raise DataError(
+            image,
+            f"cannot embed {image.suffix or 'a file without suffix'} in HTML; use one of {', '.join(IMAGE_TYPES)}",
+            record=heading,
+        )
     try:
         payload = image.read_bytes()
     except OSError as exc:
@@ -188,12 +196,17 @@ def write_report(run_dir: str | os.PathLike, title: str, sections: list[Section]
             uri = _data_uri(resolved, section.heading)
             rel = Path(os.path.relpath(resolved.resolve(), run_dir.resolve())).as_posix()
             md += [f"![{resolved.stem}]({rel})", ""]
-            body.append(f'<figure><img src="{uri}" alt="{html.escape(resolved.stem)}">'
-                        f"<figcaption>{html.escape(resolved.name)}</figcaption></figure>")
+            body.append(
+                f'<figure><img src="{uri}" alt="{html.escape(resolved.stem)}">'
+                f"<figcaption>{html.escape(resolved.name)}</figcaption></figure>"
+            )
         body.append("</section>")
-    page = (f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
-            f"<title>{html.escape(title)}</title>\n<style>{CSS}</style>\n</head>\n<body>\n"
-            + "\n".join(body) + "\n</body>\n</html>\n")
+    page = (
+        f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
+        f"<title>{html.escape(title)}</title>\n<style>{CSS}</style>\n</head>\n<body>\n"
+        + "\n".join(body)
+        + "\n</body>\n</html>\n"
+    )
     md_path, html_path = run_dir / "report.md", run_dir / "report.html"
     atomic_write_text(md_path, "\n".join(md).rstrip() + "\n")
     atomic_write_text(html_path, page)

@@ -13,9 +13,9 @@ from ..data.graph import ScanGraph
 from ..eval.metrics import SUCCESS_DISTANCE, path_length
 from . import figure, save_figure
 
-FLOOR_GAP = 1.8          # metres between z levels that starts a new floor
-LEVEL_STEP = 0.3         # consecutive sorted z closer than this form one level
-LEVEL_MIN_SHARE = 0.05   # a level holding fewer viewpoints than this share is a stair, not a floor
+FLOOR_GAP = 1.8  # metres between z levels that starts a new floor
+LEVEL_STEP = 0.3  # consecutive sorted z closer than this form one level
+LEVEL_MIN_SHARE = 0.05  # a level holding fewer viewpoints than this share is a stair, not a floor
 
 REFERENCE_COLOR = "#2ca02c"
 PATH_COLORS = ("#1f77b4", "#d62728", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
@@ -54,8 +54,19 @@ def _dedup(path: list[str]) -> list[str]:
     return [vp for k, vp in enumerate(path) if k == 0 or vp != path[k - 1]]
 
 
-def _draw_route(ax, xy: np.ndarray, floor_of: np.ndarray, idx: list[int], floor: int, color: str,
-                width: float, alpha: float, arrows: bool, z: int, labelled: set):
+def _draw_route(
+    ax,
+    xy: np.ndarray,
+    floor_of: np.ndarray,
+    idx: list[int],
+    floor: int,
+    color: str,
+    width: float,
+    alpha: float,
+    arrows: bool,
+    z: int,
+    labelled: set,
+):
     """Draw the part of one route on ``floor``: its segments there solid with arrow heads at their
     midpoints, segments to or from another floor dashed, their end on this floor labelled with the
     other floor once per panel (``labelled`` holds the (node, floor) labels already drawn)."""
@@ -65,38 +76,79 @@ def _draw_route(ax, xy: np.ndarray, floor_of: np.ndarray, idx: list[int], floor:
             continue
         p, q = xy[a], xy[b]
         crossing = fa != fb
-        ax.plot([p[0], q[0]], [p[1], q[1]], color=color, lw=width, alpha=alpha, zorder=z,
-                ls="--" if crossing else "-", solid_capstyle="round")
+        ax.plot(
+            [p[0], q[0]],
+            [p[1], q[1]],
+            color=color,
+            lw=width,
+            alpha=alpha,
+            zorder=z,
+            ls="--" if crossing else "-",
+            solid_capstyle="round",
+        )
         if crossing:
             other, node, here = (fb, a, p) if fa == floor else (fa, b, q)
             if (node, other) in labelled:
                 continue
             labelled.add((node, other))
-            ax.annotate(f"{'to' if fa == floor else 'from'} floor {other + 1}", here, xytext=(6, -10),
-                        textcoords="offset points", fontsize=7, color=color, zorder=z + 1)
+            ax.annotate(
+                f"{'to' if fa == floor else 'from'} floor {other + 1}",
+                here,
+                xytext=(6, -10),
+                textcoords="offset points",
+                fontsize=7,
+                color=color,
+                zorder=z + 1,
+            )
         elif arrows and np.linalg.norm(q - p) > 1e-6:
             mid, step = (p + q) / 2, (q - p) * 0.05
-            ax.annotate("", xy=mid + step, xytext=mid - step, zorder=z + 1,
-                        arrowprops=dict(arrowstyle="-|>", color=color, lw=width * 0.8, mutation_scale=13,
-                                        shrinkA=0, shrinkB=0))
+            ax.annotate(
+                "",
+                xy=mid + step,
+                xytext=mid - step,
+                zorder=z + 1,
+                arrowprops=dict(arrowstyle="-|>", color=color, lw=width * 0.8, mutation_scale=13, shrinkA=0, shrinkB=0),
+            )
 
 
-def plot_trajectory(graph: ScanGraph, paths: dict[str, list[str]], out: str | os.PathLike,
-                    reference: list[str] | None = None, instruction: str | None = None,
-                    goals: list[str] | None = None, title: str | None = None, all_floors: bool = False,
-                    success_radius: float | None = SUCCESS_DISTANCE) -> Path:
+def plot_trajectory(
+    graph: ScanGraph,
+    paths: dict[str, list[str]],
+    out: str | os.PathLike,
+    reference: list[str] | None = None,
+    instruction: str | None = None,
+    goals: list[str] | None = None,
+    title: str | None = None,
+    all_floors: bool = False,
+    success_radius: float | None = SUCCESS_DISTANCE,
+) -> Path:
     """Draw :func:`trajectory_figure` and write it to ``out`` (format from the suffix); returns the path."""
     from . import picture_format
 
     picture_format(out)
-    fig = trajectory_figure(graph, paths, reference=reference, instruction=instruction, goals=goals, title=title,
-                            all_floors=all_floors, success_radius=success_radius)
+    fig = trajectory_figure(
+        graph,
+        paths,
+        reference=reference,
+        instruction=instruction,
+        goals=goals,
+        title=title,
+        all_floors=all_floors,
+        success_radius=success_radius,
+    )
     return save_figure(fig, out)
 
 
-def trajectory_figure(graph: ScanGraph, paths: dict[str, list[str]], reference: list[str] | None = None,
-                      instruction: str | None = None, goals: list[str] | None = None, title: str | None = None,
-                      all_floors: bool = False, success_radius: float | None = SUCCESS_DISTANCE):
+def trajectory_figure(
+    graph: ScanGraph,
+    paths: dict[str, list[str]],
+    reference: list[str] | None = None,
+    instruction: str | None = None,
+    goals: list[str] | None = None,
+    title: str | None = None,
+    all_floors: bool = False,
+    success_radius: float | None = SUCCESS_DISTANCE,
+):
     """Top-down view of ``graph`` (x, y of ``graph.positions``) with routes drawn over it.
 
     ``paths`` maps a name to a viewpoint route (consecutive repeats are dropped), ``reference`` is the
@@ -167,15 +219,21 @@ def trajectory_figure(graph: ScanGraph, paths: dict[str, list[str]], reference: 
                 ax.scatter(*xy[g], marker="*", s=260, color="gold", edgecolors="black", linewidths=0.8, zorder=9)
         labelled: set[tuple[int, int]] = set()
         if reference:
-            _draw_route(ax, xy, floor_of, ref_idx, f, REFERENCE_COLOR, 6.0, 0.35, False, 3,
-                        labelled)
+            _draw_route(ax, xy, floor_of, ref_idx, f, REFERENCE_COLOR, 6.0, 0.35, False, 3, labelled)
         for k, name in enumerate(routes):
             color = PATH_COLORS[k % len(PATH_COLORS)]
             ridx = route_idx[name]
             _draw_route(ax, xy + offsets[name], floor_of, ridx, f, color, 1.8, 0.95, True, 5 + k, labelled)
             if floor_of[ridx[-1]] == f:
-                ax.scatter(*(xy[ridx[-1]] + offsets[name]), marker="s", s=55, color=color,
-                           edgecolors="black", linewidths=0.6, zorder=8)
+                ax.scatter(
+                    *(xy[ridx[-1]] + offsets[name]),
+                    marker="s",
+                    s=55,
+                    color=color,
+                    edgecolors="black",
+                    linewidths=0.6,
+                    zorder=8,
+                )
         for vp in starts:
             i = graph.idx(vp)
             if floor_of[i] == f:
@@ -202,12 +260,31 @@ def trajectory_figure(graph: ScanGraph, paths: dict[str, list[str]], reference: 
     if reference:
         handles.append(Line2D([], [], color=REFERENCE_COLOR, lw=6, alpha=0.35, label=label("ground truth", reference)))
     for k, (name, route) in enumerate(routes.items()):
-        handles.append(Line2D([], [], color=PATH_COLORS[k % len(PATH_COLORS)], lw=1.8, marker="s",
-                              markeredgecolor="black", label=label(name, route)))
+        handles.append(
+            Line2D(
+                [],
+                [],
+                color=PATH_COLORS[k % len(PATH_COLORS)],
+                lw=1.8,
+                marker="s",
+                markeredgecolor="black",
+                label=label(name, route),
+            )
+        )
     handles.append(Line2D([], [], ls="", marker="^", color="black", markersize=8, label="start"))
     if goal_idx:
-        handles.append(Line2D([], [], ls="", marker="*", color="gold", markeredgecolor="black", markersize=13,
-                              label=f"goal ({success_radius:g} m circle)" if success_radius else "goal"))
+        handles.append(
+            Line2D(
+                [],
+                [],
+                ls="",
+                marker="*",
+                color="gold",
+                markeredgecolor="black",
+                markersize=13,
+                label=f"goal ({success_radius:g} m circle)" if success_radius else "goal",
+            )
+        )
     fig.suptitle(title or f"scan {graph.scan}", fontsize=11)
     _fit_legend_and_caption(fig, grid, info, handles, instruction.strip() if instruction else "", panel_h)
     return fig
@@ -218,7 +295,7 @@ def _info_height(rows: int, caption: str) -> float:
     return 0.25 + 0.27 * rows + 0.19 * (caption.count("\n") + 1 if caption else 0)
 
 
-MARGIN = 0.15   # inches kept free on each side of the legend and the caption
+MARGIN = 0.15  # inches kept free on each side of the legend and the caption
 
 
 def _fit_legend_and_caption(fig, grid, info, handles, instruction: str, panel_h: float) -> None:
@@ -242,12 +319,15 @@ def _fit_legend_and_caption(fig, grid, info, handles, instruction: str, panel_h:
         if caption_artist is not None:
             caption_artist.remove()
         legend = info.legend(handles=handles, loc="upper center", ncol=ncol, fontsize=8, frameon=False)
-        caption_artist = info.text(0.5, 0.0, caption, transform=info.transAxes, ha="center", va="bottom",
-                                   fontsize=9, style="italic") if caption else None
+        caption_artist = (
+            info.text(0.5, 0.0, caption, transform=info.transAxes, ha="center", va="bottom", fontsize=9, style="italic")
+            if caption
+            else None
+        )
         info_h = _info_height(math.ceil(len(handles) / ncol), caption)
         fig.set_size_inches(width, panel_h + 0.5 + info_h)
         grid.set_height_ratios([panel_h, info_h])
-        avail = width - 2 * MARGIN   # sizes (not places) are measured: no layout pass with an oversized legend
+        avail = width - 2 * MARGIN  # sizes (not places) are measured: no layout pass with an oversized legend
         legend_w = legend.get_window_extent(renderer).width / fig.dpi
         caption_w = caption_artist.get_window_extent(renderer).width / fig.dpi if caption_artist else 0.0
         if legend_w > avail and ncol > 1:

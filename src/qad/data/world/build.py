@@ -24,7 +24,7 @@ from .episodes import R2R_HOPS, R2R_METRES, SOON_HOPS, SOON_METRES, Scene
 from .language import r2r_instructions, reverie_instructions, rxr_instruction, soon_instruction
 from .layout import connectivity_records, make_house, viewpoint_boxes, visibility
 
-WORLD_VERSION = 5   # 5: SOON boxes carry target corners (the other datasets as in 4)
+WORLD_VERSION = 5  # 5: SOON boxes carry target corners (the other datasets as in 4)
 MANIFEST = "WORLD.json"
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 DATASETS = ("r2r", "reverie", "soon", "rxr")
@@ -42,12 +42,15 @@ class WorldSize:
 
 
 SIZES = {
-    "tiny": WorldSize(2, 1, 1, {"r2r": (14, 3, 14, 14), "reverie": (8, 2, 8, 8), "soon": (4, 1, 4, 4),
-                                "rxr": (4, 1, 4, 4)}),
-    "small": WorldSize(6, 2, 2, {"r2r": (60, 8, 45, 45), "reverie": (40, 5, 30, 30), "soon": (15, 3, 12, 12),
-                                 "rxr": (15, 3, 12, 12)}),
-    "full": WorldSize(40, 8, 8, {"r2r": (100, 8, 88, 88), "reverie": (70, 6, 50, 50), "soon": (30, 4, 25, 25),
-                                 "rxr": (30, 4, 25, 25)}),
+    "tiny": WorldSize(
+        2, 1, 1, {"r2r": (14, 3, 14, 14), "reverie": (8, 2, 8, 8), "soon": (4, 1, 4, 4), "rxr": (4, 1, 4, 4)}
+    ),
+    "small": WorldSize(
+        6, 2, 2, {"r2r": (60, 8, 45, 45), "reverie": (40, 5, 30, 30), "soon": (15, 3, 12, 12), "rxr": (15, 3, 12, 12)}
+    ),
+    "full": WorldSize(
+        40, 8, 8, {"r2r": (100, 8, 88, 88), "reverie": (70, 6, 50, 50), "soon": (30, 4, 25, 25), "rxr": (30, 4, 25, 25)}
+    ),
 }
 
 
@@ -56,8 +59,7 @@ def _json(data) -> str:
 
 
 def _house_splits(size: WorldSize) -> list[str]:
-    return (["train"] * size.train_houses + ["val_unseen"] * size.val_unseen_houses
-            + ["test"] * size.test_houses)
+    return ["train"] * size.train_houses + ["val_unseen"] * size.val_unseen_houses + ["test"] * size.test_houses
 
 
 def soon_target(thing, viewer: np.ndarray) -> dict:
@@ -73,8 +75,13 @@ def soon_target(thing, viewer: np.ndarray) -> dict:
         u, v = soon_angles(heading, elevation)
         return {"heading": round(u, 5), "elevation": round(v, 5)}
 
-    return {"center": point(h, e), "left_top": point(h - dh, e + de), "right_top": point(h + dh, e + de),
-            "right_bottom": point(h + dh, e - de), "left_bottom": point(h - dh, e - de)}
+    return {
+        "center": point(h, e),
+        "left_top": point(h - dh, e + de),
+        "right_top": point(h + dh, e + de),
+        "right_bottom": point(h + dh, e - de),
+        "left_bottom": point(h - dh, e - de),
+    }
 
 
 def _rng(*key: int) -> np.random.Generator:
@@ -112,48 +119,87 @@ class _Episodes:
                 for path in scene.sample_r2r(rng, n, pool):
                     heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
                     texts = r2r_instructions(scene.route(path, heading), rng)
-                    out.append({"distance": round(scene.path_metres(path), 2), "scan": scan,
-                                "path_id": self.path_id(), "path": [vps[i] for i in path], "heading": heading,
-                                "instructions": texts})
+                    out.append(
+                        {
+                            "distance": round(scene.path_metres(path), 2),
+                            "scan": scan,
+                            "path_id": self.path_id(),
+                            "path": [vps[i] for i in path],
+                            "heading": heading,
+                            "instructions": texts,
+                        }
+                    )
             elif dataset == "reverie":
                 for path, oid in scene.sample_object_goals(rng, n, pool, R2R_HOPS, R2R_METRES):
                     heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
                     pid = self.path_id()
-                    out.append({"distance": round(scene.path_metres(path), 2), "scan": scan, "id": f"{pid}_{oid}",
-                                "path_id": pid, "objId": oid, "path": [vps[i] for i in path], "heading": heading,
-                                "instructions": reverie_instructions(scene.target(oid), rng)})
+                    out.append(
+                        {
+                            "distance": round(scene.path_metres(path), 2),
+                            "scan": scan,
+                            "id": f"{pid}_{oid}",
+                            "path_id": pid,
+                            "objId": oid,
+                            "path": [vps[i] for i in path],
+                            "heading": heading,
+                            "instructions": reverie_instructions(scene.target(oid), rng),
+                        }
+                    )
             elif dataset == "soon":
                 for path, oid in scene.sample_object_goals(rng, n, pool, SOON_HOPS, SOON_METRES):
                     heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
                     target = scene.target(oid)
                     thing = scene.house.things[oid]
                     boxes = []
-                    close = [i for i in scene.seen_from[oid] if i == path[-1] or np.linalg.norm(
-                        thing.pos[:2] - scene.house.pos[i, :2]) <= SOON_GOAL_RANGE]
+                    close = [
+                        i
+                        for i in scene.seen_from[oid]
+                        if i == path[-1] or np.linalg.norm(thing.pos[:2] - scene.house.pos[i, :2]) <= SOON_GOAL_RANGE
+                    ]
                     for j, i in enumerate(sorted(close, key=lambda i: vps[i])):
-                        boxes.append({"image_id": vps[i], "obj_name": thing.name.replace("#", " "),
-                                      "target": soon_target(thing, scene.house.pos[i]),
-                                      "pseudo_label": {"obj_id": str(oid), "idx": j}})
-                    out.append({"path_id": self.path_id(), "scan": scan, "path": [vps[i] for i in path],
-                                "heading": heading, "distance": round(scene.path_metres(path), 2),
-                                "instructions": [{"full": soon_instruction(target, rng)}], "bboxes": boxes})
+                        boxes.append(
+                            {
+                                "image_id": vps[i],
+                                "obj_name": thing.name.replace("#", " "),
+                                "target": soon_target(thing, scene.house.pos[i]),
+                                "pseudo_label": {"obj_id": str(oid), "idx": j},
+                            }
+                        )
+                    out.append(
+                        {
+                            "path_id": self.path_id(),
+                            "scan": scan,
+                            "path": [vps[i] for i in path],
+                            "heading": heading,
+                            "distance": round(scene.path_metres(path), 2),
+                            "instructions": [{"full": soon_instruction(target, rng)}],
+                            "bboxes": boxes,
+                        }
+                    )
             else:
                 for path in scene.sample_rxr(rng, n, pool):
                     heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
                     self.next_instruction_id += 1
-                    out.append({"instruction_id": self.next_instruction_id - 1, "path_id": self.path_id(),
-                                "scan": scan, "path": [vps[i] for i in path], "heading": heading,
-                                "instruction": rxr_instruction(scene.route(path, heading), rng),
-                                "language": "en-US"})
+                    out.append(
+                        {
+                            "instruction_id": self.next_instruction_id - 1,
+                            "path_id": self.path_id(),
+                            "scan": scan,
+                            "path": [vps[i] for i in path],
+                            "heading": heading,
+                            "instruction": rxr_instruction(scene.route(path, heading), rng),
+                            "language": "en-US",
+                        }
+                    )
 
     def write(self, root: Path) -> None:
         for split in SPLITS:
             (root / "R2R" / f"R2R_{split}.json").write_text(_json(self.records["r2r", split]))
             (root / "REVERIE" / f"REVERIE_{split}.json").write_text(_json(self.records["reverie", split]))
-            (root / "SOON" / f"{split}.jsonl").write_text(
-                "".join(_json(r) + "\n" for r in self.records["soon", split]))
+            (root / "SOON" / f"{split}.jsonl").write_text("".join(_json(r) + "\n" for r in self.records["soon", split]))
             (root / "RxR" / f"rxr_{split}_guide.jsonl").write_text(
-                "".join(_json(r) + "\n" for r in self.records["rxr", split]))
+                "".join(_json(r) + "\n" for r in self.records["rxr", split])
+            )
 
 
 def _write_world(tmp: Path, seed: int, size_name: str, size: WorldSize, report) -> dict:
@@ -173,7 +219,7 @@ def _write_world(tmp: Path, seed: int, size_name: str, size: WorldSize, report) 
             (tmp / "REVERIE" / "BBox" / f"{house.scan}_{vp}.json").write_text(_json({vp: objs}))
         scene = Scene(house, graph, boxes)
         used: dict = {}
-        for split in (("train", "val_seen") if group == "train" else (group,)):
+        for split in ("train", "val_seen") if group == "train" else (group,):
             episodes.add(scene, split, seed, house_no, size, used)
         splits.setdefault(group, []).append(house.scan)
         viewpoints += len(graph)
@@ -182,8 +228,15 @@ def _write_world(tmp: Path, seed: int, size_name: str, size: WorldSize, report) 
     episodes.write(tmp)
     (tmp / "connectivity" / "scans.txt").write_text("".join(s + "\n" for s in sorted(scans)))
     counts = {d: {s: len(episodes.records[d, s]) for s in SPLITS} for d in DATASETS}
-    manifest = {"format": "qad built-in world", "version": WORLD_VERSION, "seed": seed, "size": size_name,
-                "houses": {k: sorted(v) for k, v in splits.items()}, "viewpoints": viewpoints, "paths": counts}
+    manifest = {
+        "format": "qad built-in world",
+        "version": WORLD_VERSION,
+        "seed": seed,
+        "size": size_name,
+        "houses": {k: sorted(v) for k, v in splits.items()},
+        "viewpoints": viewpoints,
+        "paths": counts,
+    }
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return manifest
 
@@ -217,8 +270,9 @@ def build_features_for(root: Path, progress: bool = False) -> bool:
     return True
 
 
-def build_world(out_dir: str | os.PathLike, seed: int = 0, size: str = "small", features: bool = True,
-                report=None) -> Path:
+def build_world(
+    out_dir: str | os.PathLike, seed: int = 0, size: str = "small", features: bool = True, report=None
+) -> Path:
     """Generate the built-in world into ``out_dir`` (replacing a world built there before) and return it.
 
     ``size``: ``small`` (10 houses, seconds), ``full`` (56 houses, R2R-sized) or ``tiny`` (4 houses, for
@@ -260,8 +314,10 @@ def check_out_dir(out: Path) -> None:
     if not out.is_dir():
         raise ConfigError(f"{out}: exists and is not a folder; choose another --out")
     if any(out.iterdir()) and not is_world(out):
-        raise ConfigError(f"{out}: not a built world (a folder that is not empty, without the {MANIFEST} of a "
-                          "previous build); nothing was changed: choose another --out")
+        raise ConfigError(
+            f"{out}: not a built world (a folder that is not empty, without the {MANIFEST} of a "
+            "previous build); nothing was changed: choose another --out"
+        )
 
 
 def _move_into_place(tmp: Path, out: Path) -> None:

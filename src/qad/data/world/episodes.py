@@ -23,12 +23,12 @@ from . import vocab
 from .language import Leg, Route, Stop, Target, side_word, turn_word
 from .layout import STAIRS, House
 
-R2R_HOPS, R2R_METRES = (3, 6), (5.0, 20.0)        # edges (4-7 nodes) and path length of R2R/REVERIE
+R2R_HOPS, R2R_METRES = (3, 6), (5.0, 20.0)  # edges (4-7 nodes) and path length of R2R/REVERIE
 SOON_HOPS, SOON_METRES = (4, 8), (6.0, 25.0)
 RXR_NODES = (7, 14)
-LANDMARK_RANGE = 1.8     # metres from a path node to an object it passes
+LANDMARK_RANGE = 1.8  # metres from a path node to an object it passes
 STOP_RANGE = 2.0
-SUCCESS_M = 3.0           # the evaluators' success radius, along the graph
+SUCCESS_M = 3.0  # the evaluators' success radius, along the graph
 START_ROOM_WEIGHT = 0.25  # a goal in the start's own room is this much less likely
 GOAL_GAME_ROUNDS, GOAL_GAME_RATE = 300, 0.3  # multiplicative-weights rounds against the best blind stop
 NOT_TARGETS = frozenset({"doorway", "stair", "light"})
@@ -67,9 +67,14 @@ class Scene:
     # ------------------------------------------------------------------ route descriptions
     def _salient(self, node: int, within: float, skip=()) -> list[int]:
         things = self.house.things
-        return [o for o in self.near[node] if things[o].name not in vocab.PLAIN_NAMES
-                and things[o].name not in NOT_TARGETS and things[o].name not in skip
-                and np.linalg.norm(things[o].pos[:2] - self.house.pos[node, :2]) <= within]
+        return [
+            o
+            for o in self.near[node]
+            if things[o].name not in vocab.PLAIN_NAMES
+            and things[o].name not in NOT_TARGETS
+            and things[o].name not in skip
+            and np.linalg.norm(things[o].pos[:2] - self.house.pos[node, :2]) <= within
+        ]
 
     def route(self, path: list[int], heading: float) -> Route:
         """What a path does: start turn, legs per room with turns and landmarks, and the stop."""
@@ -134,10 +139,20 @@ class Scene:
         house = self.house
         thing = house.things[oid]
         room = house.rooms[thing.rooms[0]]
-        names = {r.rid: [t.name for t in house.things if t.rooms == (r.rid,) and t.name not in vocab.PLAIN_NAMES
-                         and t.name not in NOT_TARGETS] for r in house.rooms}
-        neighbours = {r.rid: sorted({house.rooms[d.b if d.a == r.rid else d.a].kind for d in house.doors
-                                     if r.rid in (d.a, d.b)} - {r.kind}) for r in house.rooms}
+        names = {
+            r.rid: [
+                t.name
+                for t in house.things
+                if t.rooms == (r.rid,) and t.name not in vocab.PLAIN_NAMES and t.name not in NOT_TARGETS
+            ]
+            for r in house.rooms
+        }
+        neighbours = {
+            r.rid: sorted(
+                {house.rooms[d.b if d.a == r.rid else d.a].kind for d in house.doors if r.rid in (d.a, d.b)} - {r.kind}
+            )
+            for r in house.rooms
+        }
         twins = [r for r in house.rooms if r.kind == room.kind and r.rid != room.rid]
         phrase = ""
         if twins and not (house.floors == 2 and all(r.floor != room.floor for r in twins)):
@@ -149,23 +164,36 @@ class Scene:
                 phrase = f" next to the {vocab.ROOM_WORDS.get(beside[0], (beside[0],))[0]}"
         near = None
         if thing.anchor is None:
-            others = [t for t in house.things if t.rooms == thing.rooms and t.name != thing.name
-                      and t.name not in vocab.PLAIN_NAMES and t.name not in NOT_TARGETS]
+            others = [
+                t
+                for t in house.things
+                if t.rooms == thing.rooms
+                and t.name != thing.name
+                and t.name not in vocab.PLAIN_NAMES
+                and t.name not in NOT_TARGETS
+            ]
             if others:
                 near = min(others, key=lambda t: (float(np.linalg.norm(t.pos - thing.pos)), t.oid)).name
         anchor = house.things[thing.anchor].name if thing.anchor is not None else None
-        return Target(thing.name, room.kind, phrase, room.floor if house.floors == 2 else None, thing.relation,
-                      anchor, list(dict.fromkeys(names[room.rid])), neighbours[room.rid], near)
+        return Target(
+            thing.name,
+            room.kind,
+            phrase,
+            room.floor if house.floors == 2 else None,
+            thing.relation,
+            anchor,
+            list(dict.fromkeys(names[room.rid])),
+            neighbours[room.rid],
+            near,
+        )
 
     # ------------------------------------------------------------------ sampling
     def eligible(self, hops, metres) -> np.ndarray:
         """``[N, N]`` bool: the shortest path from row to column has ``hops`` edges and ``metres`` length."""
         d = self.graph.dist
-        return (np.isfinite(d) & (d >= metres[0]) & (d <= metres[1]) & (self.hops >= hops[0])
-                & (self.hops <= hops[1]))
+        return np.isfinite(d) & (d >= metres[0]) & (d <= metres[1]) & (self.hops >= hops[0]) & (self.hops <= hops[1])
 
-    def goal_weights(self, start: int, ok: np.ndarray,
-                     rounds: int = GOAL_GAME_ROUNDS) -> tuple[np.ndarray, np.ndarray]:
+    def goal_weights(self, start: int, ok: np.ndarray, rounds: int = GOAL_GAME_ROUNDS) -> tuple[np.ndarray, np.ndarray]:
         """The eligible goals ``[G]`` from ``start`` (``ok``: ``eligible``'s matrix) and their probabilities
         ``[G]``. The prior weighs a goal one over the number of eligible goals within the success radius
         of it, times ``START_ROOM_WEIGHT`` in the start's own room; then each of ``rounds`` rounds finds the
@@ -179,7 +207,7 @@ class Scene:
         crowd = (self.graph.dist[np.ix_(goals, goals)] < SUCCESS_M).sum(axis=1)
         own_room = self.house.region[goals] == self.house.region[start]
         log_w = np.log(np.where(own_room, START_ROOM_WEIGHT, 1.0) / crowd)
-        covers = (self.graph.dist[:, goals] < SUCCESS_M).astype(np.float64)   # [N stops, G goals]
+        covers = (self.graph.dist[:, goals] < SUCCESS_M).astype(np.float64)  # [N stops, G goals]
         mean = np.zeros(len(goals))
         for _ in range(rounds):
             w = np.exp(log_w - log_w.max())
@@ -188,8 +216,7 @@ class Scene:
             log_w -= GOAL_GAME_RATE * covers[int(np.argmax(covers @ w))]
         return goals, mean / mean.sum()
 
-    def goal_distributions(self, ok: np.ndarray,
-                           rounds: int = GOAL_GAME_ROUNDS) -> list[tuple[np.ndarray, np.ndarray]]:
+    def goal_distributions(self, ok: np.ndarray, rounds: int = GOAL_GAME_ROUNDS) -> list[tuple[np.ndarray, np.ndarray]]:
         """``goal_weights`` of every start, in node order."""
         return [self.goal_weights(s, ok, rounds) for s in range(self.n)]
 
@@ -246,8 +273,9 @@ class Scene:
         thing = self.house.things[oid]
         return min(self.seen_from[oid], key=lambda i: (float(np.linalg.norm(self.house.pos[i] - thing.pos)), i))
 
-    def sample_object_goals(self, rng: np.random.Generator, n: int, used: set, hops, metres
-                            ) -> list[tuple[list[int], int]]:
+    def sample_object_goals(
+        self, rng: np.random.Generator, n: int, used: set, hops, metres
+    ) -> list[tuple[list[int], int]]:
         """``n`` (shortest path, target object) pairs: the path ends at the viewpoint nearest the object,
         and the object is not boxed from the start."""
         by_room = self.targets()

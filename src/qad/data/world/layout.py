@@ -22,10 +22,10 @@ from . import vocab
 
 FLOOR_HEIGHT = 3.0
 CAMERA_HEIGHT = 1.5
-GRID_STEP = 2.2          # viewpoint spacing inside rooms
-WALL_MARGIN = 0.7        # viewpoints keep this far from walls
+GRID_STEP = 2.2  # viewpoint spacing inside rooms
+WALL_MARGIN = 0.7  # viewpoints keep this far from walls
 MIN_ROOM_SIDE = 2.2
-BOX_RANGE = 2.6          # objects within this distance of a camera are boxed
+BOX_RANGE = 2.6  # objects within this distance of a camera are boxed
 FOCAL = (IMAGE_H / 2) / math.tan(math.radians(30.0))  # 60 degree vertical field of view
 STAIR_LENGTH, STAIR_WIDTH = 4.0, 1.6
 STAIRS = "staircase"
@@ -35,7 +35,7 @@ ID_CHARS = string.ascii_letters + string.digits
 @dataclass
 class Room:
     rid: int
-    floor: int            # -1: the staircase, which spans both floors
+    floor: int  # -1: the staircase, which spans both floors
     kind: str
     x0: float
     y0: float
@@ -137,7 +137,7 @@ def _partition(rng, rect, n: int) -> list[tuple]:
             x0, y0, x1, y1 = rects[k]
             axis = 0 if (x1 - x0) >= (y1 - y0) else 1
             if max(x1 - x0, y1 - y0) >= 2 * MIN_ROOM_SIDE + 0.2:
-                rects[k:k + 1] = list(_split(rects[k], rng.uniform(0.35, 0.65), axis))
+                rects[k : k + 1] = list(_split(rects[k], rng.uniform(0.35, 0.65), axis))
                 break
         else:
             break
@@ -170,8 +170,13 @@ def _floor_plan(rng, width: float, depth: float, n_rooms: int) -> tuple[list[tup
 
 
 def _room_kinds(rng, rects, hall: int | None, floor: int, floors: int) -> list[str]:
-    base, extra = ((vocab.SINGLE_FLOOR, vocab.SINGLE_EXTRA) if floors == 1 else
-                   (vocab.GROUND_FLOOR, vocab.GROUND_EXTRA) if floor == 0 else (vocab.UPPER_FLOOR, vocab.UPPER_EXTRA))
+    base, extra = (
+        (vocab.SINGLE_FLOOR, vocab.SINGLE_EXTRA)
+        if floors == 1
+        else (vocab.GROUND_FLOOR, vocab.GROUND_EXTRA)
+        if floor == 0
+        else (vocab.UPPER_FLOOR, vocab.UPPER_EXTRA)
+    )
     n = len(rects) - (hall is not None)
     kinds = list(base[:n]) + [str(k) for k in rng.choice(extra, size=max(0, n - len(base)))]
     rank = {k: i for i, k in enumerate(vocab.ROOM_SIZE_ORDER)}
@@ -187,8 +192,9 @@ def _room_kinds(rng, rects, hall: int | None, floor: int, floors: int) -> list[s
 
 def _shared_wall(r: Room, s: Room, eps: float = 1e-6):
     """(axis, c, lo, hi) of the wall ``r`` and ``s`` share, or None when they share less than 1.1 m."""
-    for axis, (a0, a1, b0, b1, lo0, hi0, lo1, hi1) in enumerate((
-            (r.x0, r.x1, s.x0, s.x1, r.y0, r.y1, s.y0, s.y1), (r.y0, r.y1, s.y0, s.y1, r.x0, r.x1, s.x0, s.x1))):
+    for axis, (a0, a1, b0, b1, lo0, hi0, lo1, hi1) in enumerate(
+        ((r.x0, r.x1, s.x0, s.x1, r.y0, r.y1, s.y0, s.y1), (r.y0, r.y1, s.y0, s.y1, r.x0, r.x1, s.x0, s.x1))
+    ):
         for c in (a1,) if abs(a1 - b0) < eps else (a0,) if abs(a0 - b1) < eps else ():
             lo, hi = max(lo0, lo1), min(hi0, hi1)
             if hi - lo >= 1.1:
@@ -218,7 +224,7 @@ def _doors(rng, rooms: list[Room], floor: int) -> list[Door]:
                 walls[i, j] = wall
     n = len(rooms)
     weights = np.zeros((n, n))
-    for (i, j) in walls:
+    for i, j in walls:
         kinds = {rooms[i].kind, rooms[j].kind}
         weights[i, j] = 1.0 + rng.random() + 3.0 * bool(kinds & vocab.LEAF_ROOMS) - 0.8 * ("hallway" in kinds)
     tree = minimum_spanning_tree(csr_matrix(weights)).toarray() > 0
@@ -247,8 +253,13 @@ def _staircase(rng, rooms: list[Room], width: float, depth: float, next_rid: int
         for floor, (lo, hi) in enumerate(ends):
             for r in rooms:
                 on_wall = abs((r.y1 if north else r.y0) - wall_y) < 1e-6
-                if (r.floor == floor and on_wall and r.kind not in vocab.LEAF_ROOMS
-                        and r.x0 + 0.05 <= lo and hi <= r.x1 - 0.05):
+                if (
+                    r.floor == floor
+                    and on_wall
+                    and r.kind not in vocab.LEAF_ROOMS
+                    and r.x0 + 0.05 <= lo
+                    and hi <= r.x1 - 0.05
+                ):
                     found.append(r)
                     break
         if len(found) == 2:
@@ -295,8 +306,9 @@ def line_of_sight(house: House, p, p_rooms, p_level, q, q_rooms, q_level) -> np.
         if abs(p_level - door.floor) > 0.5 or not ({door.a, door.b} & set(p_rooms)):
             continue
         far = door.b if door.a in p_rooms else door.a
-        cand = np.array([far in rooms and not out[k] and abs(q_level[k] - door.floor) <= 0.5
-                         for k, rooms in enumerate(q_rooms)])
+        cand = np.array(
+            [far in rooms and not out[k] and abs(q_level[k] - door.floor) <= 0.5 for k, rooms in enumerate(q_rooms)]
+        )
         if cand.any():
             idx = np.flatnonzero(cand)
             out[idx] |= crosses_door(np.repeat(np.asarray(p, dtype=np.float64)[None, :2], len(idx), 0), q[idx], door)
@@ -387,8 +399,11 @@ def _wall_spot(rng, room: Room, width: float, sides=(0, 1, 2, 3)):
 
 
 def _outer_sides(room: Room, width: float, depth: float) -> list[int]:
-    return [s for s, on in enumerate((room.x0 <= 1e-6, room.x1 >= width - 1e-6, room.y0 <= 1e-6,
-                                      room.y1 >= depth - 1e-6)) if on]
+    return [
+        s
+        for s, on in enumerate((room.x0 <= 1e-6, room.x1 >= width - 1e-6, room.y0 <= 1e-6, room.y1 >= depth - 1e-6))
+        if on
+    ]
 
 
 def _furnish(rng, house: House, room: Room, width: float, depth: float) -> None:
@@ -425,13 +440,25 @@ def _furnish(rng, house: House, room: Room, width: float, depth: float) -> None:
             elif spec.place == "wall" or spec.anchor:
                 xy, tangent = _wall_spot(rng, room, spec.size[0], outer if spec.name == "window" else (0, 1, 2, 3))
             elif spec.place == "corner":
-                xy = np.array([room.x0 + 0.4 if rng.random() < 0.5 else room.x1 - 0.4,
-                               room.y0 + 0.4 if rng.random() < 0.5 else room.y1 - 0.4])
+                xy = np.array(
+                    [
+                        room.x0 + 0.4 if rng.random() < 0.5 else room.x1 - 0.4,
+                        room.y0 + 0.4 if rng.random() < 0.5 else room.y1 - 0.4,
+                    ]
+                )
             else:  # center, ceiling
                 xy = room.centre + rng.uniform(-0.3, 0.3, 2)
             xy = np.clip(xy, lo, hi)
-            thing = Thing(len(house.things), spec.name, (room.rid,), lvl, np.array([xy[0], xy[1], z0 + spec.z]),
-                          spec.size, anchor[0] if anchor else None, relation)
+            thing = Thing(
+                len(house.things),
+                spec.name,
+                (room.rid,),
+                lvl,
+                np.array([xy[0], xy[1], z0 + spec.z]),
+                spec.size,
+                anchor[0] if anchor else None,
+                relation,
+            )
             house.things.append(thing)
             placed.setdefault(spec.name, (thing.oid, tangent))
 
@@ -440,14 +467,30 @@ def _furnish_doors_and_stairs(house: House) -> None:
     for door in house.doors:
         c = door.centre
         z = FLOOR_HEIGHT * door.floor + vocab.DOORWAY_SIZE[1] / 2
-        house.things.append(Thing(len(house.things), "doorway", (door.a, door.b), float(door.floor),
-                                  np.array([c[0], c[1], z]), vocab.DOORWAY_SIZE))
+        house.things.append(
+            Thing(
+                len(house.things),
+                "doorway",
+                (door.a, door.b),
+                float(door.floor),
+                np.array([c[0], c[1], z]),
+                vocab.DOORWAY_SIZE,
+            )
+        )
     for room in house.rooms:
         if room.kind == STAIRS:
             for frac, z in ((0.3, 0.75), (0.7, 2.25)):
                 x = room.x0 + frac * (room.x1 - room.x0)
-                house.things.append(Thing(len(house.things), "stair", (room.rid,), 0.5,
-                                          np.array([x, (room.y0 + room.y1) / 2, z]), vocab.STAIR_SIZE))
+                house.things.append(
+                    Thing(
+                        len(house.things),
+                        "stair",
+                        (room.rid,),
+                        0.5,
+                        np.array([x, (room.y0 + room.y1) / 2, z]),
+                        vocab.STAIR_SIZE,
+                    )
+                )
 
 
 # ---------------------------------------------------------------------------------------------- assembly
@@ -495,8 +538,15 @@ def visibility(house: House) -> np.ndarray:
     vis = np.zeros((n, n), dtype=bool)
     for i in range(n):
         if house.rooms_of[i]:
-            vis[i] = line_of_sight(house, house.pos[i, :2], house.rooms_of[i], house.level[i],
-                                   house.pos[:, :2], house.rooms_of, house.level)
+            vis[i] = line_of_sight(
+                house,
+                house.pos[i, :2],
+                house.rooms_of[i],
+                house.level[i],
+                house.pos[:, :2],
+                house.rooms_of,
+                house.level,
+            )
     for i, j in house.edges:
         vis[i, j] = vis[j, i] = True
     np.fill_diagonal(vis, False)
@@ -515,9 +565,16 @@ def connectivity_records(house: House, visible: np.ndarray) -> list[dict]:
         x, y, z = (round(float(v), 5) for v in house.pos[i])
         # columns: camera right (cos, -sin, 0), down (0, 0, -1), forward (sin, cos, 0), position
         pose = [round(c, 6), 0, round(s, 6), x, round(-s, 6), 0, round(c, 6), y, 0, -1, 0, z, 0, 0, 0, 1]
-        records.append({"image_id": house.vp_ids[i], "pose": pose, "included": bool(house.included[i]),
-                        "visible": visible[i].tolist(), "unobstructed": unobstructed[i].tolist(),
-                        "height": round(float(house.height[i]), 5)})
+        records.append(
+            {
+                "image_id": house.vp_ids[i],
+                "pose": pose,
+                "included": bool(house.included[i]),
+                "visible": visible[i].tolist(),
+                "unobstructed": unobstructed[i].tolist(),
+                "height": round(float(house.height[i]), 5),
+            }
+        )
     return records
 
 
@@ -527,8 +584,9 @@ _RIGHT = np.stack([np.cos(_VIEW_H), -np.sin(_VIEW_H), np.zeros(NUM_VIEWS)], 1)
 _UP = np.cross(_RIGHT, _FWD)
 
 
-def project_boxes(camera: np.ndarray, centres: np.ndarray, sizes: np.ndarray
-                  ) -> list[tuple[list[int], list[list[int]]]]:
+def project_boxes(
+    camera: np.ndarray, centres: np.ndarray, sizes: np.ndarray
+) -> list[tuple[list[int], list[list[int]]]]:
     """Boxes of upright objects (``centres [O, 3]``, ``sizes [O, 2]`` width, height) in the 36 views of a
     camera at ``camera [3]``: per object (views, [[x, y, w, h]]) in 640x480 pixels. The view facing the
     object's centre always has a box (clipped to the image edge if need be)."""
@@ -536,12 +594,15 @@ def project_boxes(camera: np.ndarray, centres: np.ndarray, sizes: np.ndarray
     heading, elevation = heading_elevation(rel)
     perp = np.stack([np.cos(heading), -np.sin(heading), np.zeros(len(rel))], 1)
     signs = np.array([[-1, -1], [-1, 1], [1, -1], [1, 1]], dtype=np.float64)
-    corners = (rel[:, None, :] + signs[None, :, 0, None] * perp[:, None, :] * sizes[:, None, 0, None] / 2
-               + signs[None, :, 1, None] * np.array([0, 0, 1.0]) * sizes[:, None, 1, None] / 2)   # [O, 4, 3]
-    depth = np.maximum(np.einsum("okd,vd->ovk", corners, _FWD), 0.05)                             # [O, 36, 4]
+    corners = (
+        rel[:, None, :]
+        + signs[None, :, 0, None] * perp[:, None, :] * sizes[:, None, 0, None] / 2
+        + signs[None, :, 1, None] * np.array([0, 0, 1.0]) * sizes[:, None, 1, None] / 2
+    )  # [O, 4, 3]
+    depth = np.maximum(np.einsum("okd,vd->ovk", corners, _FWD), 0.05)  # [O, 36, 4]
     px = IMAGE_W / 2 + FOCAL * np.einsum("okd,vd->ovk", corners, _RIGHT) / depth
     py = IMAGE_H / 2 - FOCAL * np.einsum("okd,vd->ovk", corners, _UP) / depth
-    centre_depth = rel @ _FWD.T                                                                   # [O, 36]
+    centre_depth = rel @ _FWD.T  # [O, 36]
     x0 = np.clip(px.min(-1), 0, IMAGE_W - 1)
     x1 = np.clip(px.max(-1), 1, IMAGE_W)
     y0 = np.clip(py.min(-1), 0, IMAGE_H - 1)
@@ -570,8 +631,15 @@ def viewpoint_boxes(house: House) -> dict[int, dict[str, dict]]:
     for i in np.flatnonzero(house.included):
         near = np.linalg.norm(centres - house.pos[i], axis=1) <= BOX_RANGE
         idx = np.flatnonzero(near)
-        sight = line_of_sight(house, house.pos[i, :2], house.rooms_of[i], house.level[i], centres[idx, :2],
-                              [t_rooms[k] for k in idx], t_level[idx])
+        sight = line_of_sight(
+            house,
+            house.pos[i, :2],
+            house.rooms_of[i],
+            house.level[i],
+            centres[idx, :2],
+            [t_rooms[k] for k in idx],
+            t_level[idx],
+        )
         idx = idx[sight]
         objs = {}
         for k, (views, boxes) in zip(idx, project_boxes(house.pos[i], centres[idx], sizes[idx])):

@@ -20,12 +20,19 @@ def _summary(values) -> dict:
     v = np.asarray(list(values), dtype=np.float64)
     if not len(v):
         return {"n": 0}
-    return {"n": int(len(v)), "mean": round(float(v.mean()), 2), "min": round(float(v.min()), 2),
-            "max": round(float(v.max()), 2)}
+    return {
+        "n": int(len(v)),
+        "mean": round(float(v.mean()), 2),
+        "min": round(float(v.min()), 2),
+        "max": round(float(v.max()), 2),
+    }
 
 
-def world_statistics(root: str | os.PathLike, datasets=("r2r", "reverie", "rxr", "soon"),
-                     splits=("train", "val_seen", "val_unseen", "test")) -> dict:
+def world_statistics(
+    root: str | os.PathLike,
+    datasets=("r2r", "reverie", "rxr", "soon"),
+    splits=("train", "val_seen", "val_unseen", "test"),
+) -> dict:
     """Viewpoints per house, node degree, edge length, and per dataset/split: paths, path nodes,
     path metres and words per instruction."""
     graphs = GraphStore(root)
@@ -35,10 +42,19 @@ def world_statistics(root: str | os.PathLike, datasets=("r2r", "reverie", "rxr",
         g = graphs[scan]
         sizes.append(len(g))
         degree += [len(a) for a in g.adjacency]
-        edge += [float(np.linalg.norm(g.positions[i] - g.positions[j])) for i, a in enumerate(g.adjacency)
-                 for j in a if i < j]
-    out = {"houses": len(scans), "viewpoints_per_house": _summary(sizes), "degree": _summary(degree),
-           "edge_m": _summary(edge), "episodes": {}}
+        edge += [
+            float(np.linalg.norm(g.positions[i] - g.positions[j]))
+            for i, a in enumerate(g.adjacency)
+            for j in a
+            if i < j
+        ]
+    out = {
+        "houses": len(scans),
+        "viewpoints_per_house": _summary(sizes),
+        "degree": _summary(degree),
+        "edge_m": _summary(edge),
+        "episodes": {},
+    }
     for dataset in datasets:
         for split in splits:
             try:
@@ -48,9 +64,12 @@ def world_statistics(root: str | os.PathLike, datasets=("r2r", "reverie", "rxr",
             paths = {e.path_id or e.instr_id: e for e in eps}
             metres = [sum(graphs[e.scan].distance(a, b) for a, b in zip(e.path, e.path[1:])) for e in paths.values()]
             out["episodes"][f"{dataset}/{split}"] = {
-                "paths": len(paths), "instructions": len(eps),
-                "nodes": _summary(len(e.path) for e in paths.values()), "metres": _summary(metres),
-                "words": _summary(len(e.instruction.split()) for e in eps)}
+                "paths": len(paths),
+                "instructions": len(eps),
+                "nodes": _summary(len(e.path) for e in paths.values()),
+                "metres": _summary(metres),
+                "words": _summary(len(e.instruction.split()) for e in eps),
+            }
     return out
 
 
@@ -72,8 +91,9 @@ def _success(graph, end: int, goals: list[int], dataset: str) -> bool:
     return bool(min(graph.dist[end, j] for j in goals) < SUCCESS_M)
 
 
-def blind_success(root: str | os.PathLike, dataset: str = "r2r", split: str = "val_unseen", seed: int = 0,
-                  repeats: int = 5) -> dict:
+def blind_success(
+    root: str | os.PathLike, dataset: str = "r2r", split: str = "val_unseen", seed: int = 0, repeats: int = 5
+) -> dict:
     """Success rates (%) of agents that ignore the instruction (success as the dataset's evaluator has it:
     REVERIE the end is a goal viewpoint, others the end is within 3 m of a goal along the graph):
 
@@ -97,8 +117,11 @@ def blind_success(root: str | os.PathLike, dataset: str = "r2r", split: str = "v
         ring = np.flatnonzero(np.abs(g.dist[s] - length) <= 1.0)
         for _ in range(repeats):
             trials += 1
-            ends = (("random_walk", _walk(g, s, steps, rng)), ("random_walk_long", _walk(g, s, 2 * steps, rng)),
-                    ("known_length", int(rng.choice(ring)) if len(ring) else s))
+            ends = (
+                ("random_walk", _walk(g, s, steps, rng)),
+                ("random_walk_long", _walk(g, s, 2 * steps, rng)),
+                ("known_length", int(rng.choice(ring)) if len(ring) else s),
+            )
             for name, end in ends:
                 hits[name] += _success(g, end, goals, dataset)
     return {k: round(100.0 * v / max(trials, 1), 1) for k, v in hits.items()} | {"episodes": len(eps)}

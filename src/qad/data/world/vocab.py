@@ -161,9 +161,7 @@ ROOM_OBJECTS: dict[str, tuple[ObjectSpec, ...]] = {
         _spec("bench", 0.6, "center", (1.2, 0.5), 0.25),
         _spec("tv", 0.4, "wall", (1.0, 0.6), 1.6),
     ),
-    "staircase": (
-        _spec("staircase#railing", 1.0, "center", (2.4, 0.9), 1.2),
-    ),
+    "staircase": (_spec("staircase#railing", 1.0, "center", (2.4, 0.9), 1.2),),
 }
 
 # Everywhere: windows on outside walls, lights overhead, the odd plant, lamp or picture.
@@ -179,12 +177,24 @@ DOORWAY_SIZE = (0.9, 2.0)
 STAIR_SIZE = (1.2, 1.5)
 
 # Names too common to tell one place from another: never a route's landmark.
-PLAIN_NAMES = frozenset({"light", "window", "curtain", "doorway", "rug", "trash#can", "toilet#paper", "book",
-                         "keyboard", "toiletry", "box"})
+PLAIN_NAMES = frozenset(
+    {"light", "window", "curtain", "doorway", "rug", "trash#can", "toilet#paper", "book", "keyboard", "toiletry", "box"}
+)
 
 # Rooms by typical size (largest first); the floor plans assign them biggest room first.
-ROOM_SIZE_ORDER = ("living room", "family room", "kitchen", "dining room", "gym", "bedroom", "office",
-                   "entryway", "bathroom", "laundry room", "closet")
+ROOM_SIZE_ORDER = (
+    "living room",
+    "family room",
+    "kitchen",
+    "dining room",
+    "gym",
+    "bedroom",
+    "office",
+    "entryway",
+    "bathroom",
+    "laundry room",
+    "closet",
+)
 GROUND_FLOOR = ("living room", "kitchen", "dining room", "bathroom")
 GROUND_EXTRA = ("office", "family room", "laundry room", "closet", "entryway", "bedroom", "gym", "bathroom")
 UPPER_FLOOR = ("bedroom", "bedroom", "bathroom")
