@@ -6,8 +6,8 @@ rules)`` a dict of some of its fields) against its type annotation — ``bool`` 
 not a bool, ``float`` a finite int or float, ``str`` a string, ``tuple[str, ...]`` a list or tuple of strings
 (a bare string is refused), ``dict[str, float]`` an object of string keys and number values, ``X | None``
 either — and then against ``rules[name]``, a ``Rule`` (``at_least(1)``, ``above(0)``, ``between(0, 1)``,
-``one_of(...)``, ``not_empty()``, ``each(rule)``, ``keys_in(...)``, ``values(rule)``, ``every(...)``). A rule is not applied to
-``None`` (the annotation says whether ``None`` is allowed). The first failure is a one-line ``ConfigError``:
+``one_of(...)``, ``not_empty()``, ``each(rule)``, ``keys_in(...)``, ``values(rule)``, ``every(...)``). A rule is not
+applied to ``None`` (the annotation says whether ``None`` is allowed). The first failure is a one-line ``ConfigError``:
 ``SOURCE: FIELD VALUE: expected WHAT``.
 """
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..data.geometry import angle_feature, heading_elevation, view_angles, NUM_VIEWS
+from ..data.geometry import NUM_VIEWS, angle_feature, heading_elevation, view_angles
 from ..data.graph import ScanGraph
 from ..env.env import Observation
 
@@ -105,6 +105,10 @@ class PanoBatch:
 IMAGE_W, IMAGE_H = 640.0, 480.0
 
 
+def _to(x: np.ndarray, device) -> torch.Tensor:
+    return torch.from_numpy(x).to(device)
+
+
 def _object_tokens(o: Observation, width: int):
     """Object tokens of one observation: feats ``[n, width]`` (zero-padded), loc ``[n, 7]``, ids."""
     objs = o.objects
@@ -150,12 +154,17 @@ def pano_batch(obs: list[Observation], device="cpu", feat_dim: int | None = None
     loc = np.zeros((B, V, LOC_DIM), np.float32)
     types = np.zeros((B, V), np.int64)
     mask = np.zeros((B, V), bool)
-    for b, (f, l, t, *_rest) in enumerate(rows):
+    for b, (f, lc, t, *_rest) in enumerate(rows):
         n = len(t)
-        feats[b, :n], loc[b, :n], types[b, :n], mask[b, :n] = f, l, t, True
-    to = lambda x: torch.from_numpy(x).to(device)
+        feats[b, :n], loc[b, :n], types[b, :n], mask[b, :n] = f, lc, t, True
     return PanoBatch(
-        to(feats), to(loc), to(types), to(mask), [r[3] for r in rows], [r[4] for r in rows], [r[5] for r in rows]
+        _to(feats, device),
+        _to(loc, device),
+        _to(types, device),
+        _to(mask, device),
+        [r[3] for r in rows],
+        [r[4] for r in rows],
+        [r[5] for r in rows],
     )
 
 
@@ -202,8 +211,15 @@ def global_batch(
             ),
             torch.cat([e for _, e in rows]),
         )
-    to = lambda x: torch.from_numpy(x).to(device)
-    return GlobalBatch(embeds, to(mask), to(visited), to(step_ids), to(pos), to(dists), [list(m.nodes) for m in maps])
+    return GlobalBatch(
+        embeds,
+        _to(mask, device),
+        _to(visited, device),
+        _to(step_ids, device),
+        _to(pos, device),
+        _to(dists, device),
+        [list(m.nodes) for m in maps],
+    )
 
 
 def local_positions(maps: list[TopoMap], current: list[int], headings: list[float], pano: PanoBatch) -> torch.Tensor:

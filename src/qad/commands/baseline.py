@@ -26,9 +26,9 @@ def handler(args) -> int:
     from ..data.annotations import load_episodes
     from ..data.graph import GraphStore
     from ..data.objects import BBoxIndex
-    from ..train.tasks import get_task
     from ..eval.baselines import run_baseline
     from ..eval.evaluator import write_predictions
+    from ..train.tasks import get_task
 
     root = resolve_data_root(args.data_root)
     graphs = GraphStore(root)

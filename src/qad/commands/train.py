@@ -171,9 +171,10 @@ def check_train_flags(args, parser: argparse.ArgumentParser, single_run: bool = 
     """Refuse flags that a run would ignore (before any data is read), then fill in the default model config.
 
     ``--resume`` continues with the run's saved configuration: any other flag given a value other than its
-    default and other than the run saved (except ``RESUME_MAY_CHANGE``) is refused, all named in one line. ``--init`` brings its model config:
-    ``--config`` beside it is refused. The model config and the training options are checked here too, and
-    (``single_run``: RUN_DIR is one run, not distillation's two stages) that ``--resume`` names a run."""
+    default and other than the run saved (except ``RESUME_MAY_CHANGE``) is refused, all named in one line.
+    ``--init`` brings its model config: ``--config`` beside it is refused. The model config and the training
+    options are checked here too, and (``single_run``: RUN_DIR is one run, not distillation's two stages) that
+    ``--resume`` names a run."""
     if args.resume:
         out = Path(args.out)
         if single_run and not (out / "train_config.json").is_file():

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..data.annotations import Episode
+from ..data.augment import store_for
+from ..data.graph import GraphStore, ScanGraph
 
 _TWO_PI = 2.0 * math.pi
 
@@ -21,10 +23,6 @@ def _wrap(angle: float) -> float:
     """A scalar angle in (-pi, pi] (the env's hot path; geometry.wrap_angle is the array version)."""
     out = (angle + math.pi) % _TWO_PI - math.pi
     return math.pi if out == -math.pi else out
-
-
-from ..data.augment import store_for
-from ..data.graph import GraphStore, ScanGraph
 
 
 @dataclass(frozen=True)

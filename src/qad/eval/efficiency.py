@@ -24,8 +24,8 @@ from pathlib import Path
 import torch
 
 from ..errors import ConfigError
-from ..models.protocol import PANO_VIEWS, ProtocolInputs, make_protocol_inputs
 from ..models.navigator import Navigator
+from ..models.protocol import PANO_VIEWS, ProtocolInputs, make_protocol_inputs
 
 
 class DecisionStep(torch.nn.Module):

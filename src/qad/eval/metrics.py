@@ -24,7 +24,6 @@ Protocols (``PROTOCOLS``; ``official`` is the default everywhere):
 
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import numpy as np

@@ -38,8 +38,8 @@ from torch import nn
 
 from ..errors import ConfigError, DataError
 from ..models.config import NavigatorConfig
-from ..models.protocol import make_protocol_inputs
 from ..models.navigator import Navigator, NavInputs, NavOutputs
+from ..models.protocol import make_protocol_inputs
 from ..paths import atomic_write_text
 
 SIDECAR = "onnx_export.json"

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..eval.rollouts import VAL_SUBSETS
 from ..schema import (
     Rule,
     above,
@@ -22,9 +23,7 @@ from ..schema import (
     one_of,
     values,
 )
-from ..eval.rollouts import VAL_SUBSETS
 from .tasks import TASKS, get_task
-
 
 TRAIN_ALGS = ("dagger", "imitation")
 OPTIMIZERS = ("adamw", "sgd")

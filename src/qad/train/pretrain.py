@@ -18,10 +18,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..data.annotations import Episode
-from ..env.env import NavEnv
 from ..agent.map import TopoMap, pano_batch
 from ..agent.rollout import IGNORE, encode_instructions, nav_inputs
+from ..data.annotations import Episode
+from ..env.env import NavEnv
 
 
 class MLMHead(nn.Module):

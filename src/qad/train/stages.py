@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import torch
 
+from ..agent.rollout import encode_instructions
 from ..env.env import NavEnv
 from .distill import QueryProjection, distillation_terms, magic_terms
-from .pretrain import PrefixStates, Pretrainer, build_heads
-from ..agent.rollout import encode_instructions
 from .losses import finetune_rollouts, own_loss
+from .pretrain import PrefixStates, Pretrainer, build_heads
 
 
 def freeze(model):

@@ -262,7 +262,7 @@ def world_scenes(root: str | os.PathLike):
 def build_features_for(root: Path, progress: bool = False) -> bool:
     """Build the root's observation features when the feature builder is installed; False if it is not."""
     if importlib.util.find_spec("qad.data.feature_builder") is None:
-        warnings.warn("qad.data.feature_builder is not available: the world was built without features")
+        warnings.warn("qad.data.feature_builder is not available: the world was built without features", stacklevel=1)
         return False
     from ..feature_builder import ensure_features
 
@@ -346,6 +346,6 @@ def default_world_root() -> Path:
         try:
             build_features_for(root)
         except ConfigError as exc:  # e.g. no text encoder installed: commands that need features say so
-            warnings.warn(f"built-in world has no features yet: {exc}")
+            warnings.warn(f"built-in world has no features yet: {exc}", stacklevel=1)
         print(f"qad: built-in world ready ({time.time() - start:.0f} s)", file=sys.stderr, flush=True)
     return root
