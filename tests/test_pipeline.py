@@ -110,7 +110,7 @@ def test_demo_runs_end_to_end_and_reuses_its_steps(tiny_root, tmp_path, capsys):
     capsys.readouterr()
     assert main(argv) == 0                              # the second run trains nothing again
     log = capsys.readouterr()
-    assert "reusing" in log.out + log.err and "training teacher" not in log.out + log.err
+    assert "teacher: reused (0 s)" in log.out and "training teacher" not in log.out + log.err
     assert {p: s for p, s in _files(out).items() if p.startswith(("teacher/", "student/"))} == before
 
 

@@ -5,13 +5,16 @@ finished run (``qad.pipeline``'s stages), so a second run reuses what the first 
 from __future__ import annotations
 
 import json
+import math
+import sys
 import time
 from pathlib import Path
 
 import torch
 
 from .paths import atomic_write_text
-from .pipeline import _log, distill_stage, evaluate_baseline, evaluate_run, stage_config, train_stage
+from .pipeline import (IterationClock, Stages, TimeBar, distill_stage, evaluate_baseline, evaluate_run, say_time,
+                       stage_config, stage_done, train_stage)
 from .train.config import train_options
 
 
@@ -41,43 +44,132 @@ def query_pairs(teacher_run: Path, student_run: Path, data, split: str, n_episod
     return out
 
 
-def run(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: int = 0, log=_log,
-             data_root: str | Path | None = None) -> Path:
+STAGES = ["world", "teacher", "student", "evaluation", "efficiency", "report"]
+
+
+def _say(msg: str) -> None:
+    """A stage line on stdout, clear of any progress bar on stderr."""
+    from tqdm import tqdm
+
+    tqdm.write(msg, file=sys.stdout)
+    sys.stdout.flush()
+
+
+def _bar(total: int, desc: str, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="ep", file=sys.stderr, dynamic_ncols=True, leave=False)
+
+
+def run(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: int = 0, log=_say,
+        data_root: str | Path | None = None, progress: bool | None = None) -> Path:
     """Build the world (or use ``data_root``), train a small teacher, distil a small student, evaluate,
-    measure, report."""
+    measure, report. ``log``: the stage lines and the closing summary; ``progress``: progress bars on stderr
+    (None: when stderr is a terminal)."""
     from .data.world import default_world_root
+    from .data.world.build import MANIFEST, WORLD_VERSION
     from .eval.efficiency import benchmark
     from .models import NavigatorConfig
+    from .paths import cache_dir
     from .train.data import load_data
     from .viz import Section, write_report
     from .viz.charts import plot_curves, plot_tradeoff
     from .viz.queries import plot_query_pca, plot_query_similarity
     from .viz.trajectory import plot_trajectory
 
+    if progress is None:
+        progress = sys.stderr.isatty()
+    quiet = lambda msg: None   # noqa: E731  (the stage lines say it)
+    stages = Stages(STAGES, log)
     out = Path(out).resolve()   # the report links its pictures relative to this folder
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    root = Path(data_root) if data_root else default_world_root()
-    log(f"[demo] {'data root' if data_root else 'built-in world'}: {root}")
+    if data_root:
+        root = Path(data_root)
+        stages.reused("world", f"data root {root}, given")
+    elif (cache_dir() / "world" / f"small-seed0-v{WORLD_VERSION}" / MANIFEST).exists():
+        root = default_world_root()
+        stages.reused("world", f"built-in world {root}, reused")
+    else:   # docs/results.md: the full world (about 10x the small one's houses) builds in 45 s with features
+        stages.start("world", "building the built-in world (size small, once)", 30, "from its size")
+        root = default_world_root()
+        stages.done()
     fields = dict(seed=seed, val_max_episodes=40, batch_size=16)
-    teacher = train_stage(out / "teacher", log, "teacher-small",
-                          stage_config("demo-teacher", iters=iters, val_every=max(1, iters // 2), **fields),
-                          data_root=str(root))
+    teacher_cfg = stage_config("demo-teacher", iters=iters, val_every=max(1, iters // 2), **fields)
+    teacher = out / "teacher"
+    if stage_done(teacher):
+        stages.reused("teacher")
+    else:
+        word = "resuming" if (teacher / "last").exists() else "training"
+        stages.start("teacher", f"{word} teacher-small for {iters} iterations")
+        clock = IterationClock([(teacher, iters)], stages.estimate, teacher_cfg.time_budget_s)
+        try:
+            train_stage(teacher, quiet, "teacher-small", teacher_cfg, data_root=str(root), progress=progress)
+        finally:
+            clock.stop()
+        stages.done()
     student_options = train_options("demo-student")   # recorded in distill_config.json
     student_fields = dict(val_every=max(1, distill_iters // 2), **fields)
-    student = distill_stage(out / "student", teacher, log, "student-small",
-                            stage_config(student_options, iters=distill_iters, **student_fields),
-                            stage_config(student_options, iters=max(1, distill_iters // 6), **student_fields),
-                            student_options, data_root=str(root))
-    log("[demo] evaluating on val_unseen")
+    student_cfg = stage_config(student_options, iters=distill_iters, **student_fields)
+    pretrain_cfg = stage_config(student_options, iters=max(1, distill_iters // 6), **student_fields)
+    student = out / "student"
+    if (student / "best").exists() and stage_done(student / "finetune"):
+        stages.reused("student")
+    else:
+        word = "resuming" if (student / "finetune").exists() else "distilling"
+        stages.start("student", f"{word} the teacher into student-small for {pretrain_cfg.iters} + "
+                     f"{distill_iters} iterations")
+        parts = [(student / "finetune", distill_iters)]
+        if not stage_done(student / "pretrain"):
+            parts.insert(0, (student / "pretrain", pretrain_cfg.iters))
+        clock = IterationClock(parts, stages.estimate)
+        try:
+            distill_stage(student, teacher, quiet, "student-small", student_cfg, pretrain_cfg, student_options,
+                          data_root=str(root), progress=progress)
+        finally:
+            clock.stop()
+        stages.done()
     data = load_data(root, "r2r", ["val_unseen"])
-    evals = [evaluate_run(teacher, data, "val_unseen", 15), evaluate_run(student / "best", data, "val_unseen", 15),
-             evaluate_baseline("random", data, "val_unseen", seed)]
+    n = len(data.splits["val_unseen"])
+    stages.start("evaluation", f"teacher, student and a random walk on val_unseen, {n} episodes each")
+    bar = _bar(2 * n, "evaluate", progress)
+    paces = {}
+
+    def evaluate(run: Path, name: str, left: int):
+        t = time.time()
+        ev = evaluate_run(run, data, "val_unseen", 15, bar=bar or _Counted(), batch_size=16)
+        took = time.time() - t
+        stages.estimate(stages.elapsed() + left * took / n, f"{took / n:.2f} s an episode for the {name}")
+        batch_steps = sum(max(len(p["trajectory"]) for p in ev.predictions[i: i + 16]) - 1
+                          for i in range(0, len(ev.predictions), 16))
+        paces[name] = took / max(1, batch_steps)      # seconds a step of a batch of 16
+        return ev
+
+    try:
+        evals = [evaluate(teacher, "teacher", n), evaluate(student / "best", "student", 0),
+                 evaluate_baseline("random", data, "val_unseen", seed)]
+    finally:
+        if bar is not None:
+            bar.close()
     evals[1].name = "student"
-    log("[demo] measuring efficiency")
+    stages.done()
     configs = {"teacher": NavigatorConfig.from_json_file(teacher / "best" / "config.json"),
                "student": NavigatorConfig.from_json_file(student / "best" / "config.json")}
-    eff = benchmark(list(configs), threads=torch.get_num_threads(), repeats=20, warmup=5, configs=configs)
+    repeats, warmup = 20, 5
+    steps = warmup + repeats + math.ceil(repeats / 5) + 2      # untimed, timed, a round's untimed, GFLOPs
+    guess = steps * sum(paces.values()) / 10       # a batch-16 step of the evaluation: some 10 of batch 1
+    stages.start("efficiency", f"Params, GFLOPs and steps/s of both ({warmup} + {repeats} steps each)", guess,
+                 "from the evaluation's pace")
+    timer = TimeBar(guess, "efficiency", progress)
+    try:
+        eff = benchmark(list(configs), threads=torch.get_num_threads(), repeats=repeats, warmup=warmup,
+                        configs=configs)
+    finally:
+        timer.close()
+    stages.done()
+    stages.start("report", "figures, episode pages, report.md and report.html", 10, "a few pictures")
     results = {"models": eff["models"], "results": {e.name: e.summary for e in evals}, "protocol": eff["protocol"]}
     atomic_write_text(out / "results.json", json.dumps(results, indent=1))
 
@@ -125,5 +217,33 @@ def run(out: str | Path, iters: int = 60, distill_iters: int = 60, seed: int = 0
     from .viz.episode import episode_pages   # the shown episode, step by step (episodes/<id>.html)
     sections.append(episode_pages(out, teacher, data, "val_unseen", [ep], student_run=student / "best"))
     md, html = write_report(out, "qad demo", sections)
-    log(f"[demo] done in {time.time() - t0:.0f} s: {md} and {html}")
+    stages.done()
+    summary(log, out, Path(md), Path(html), results, time.time() - t0)
     return out
+
+
+class _Counted:
+    """A bar that only counts (``evaluate_run`` then goes batch by batch, as with a bar)."""
+
+    def update(self, n: int) -> None:
+        pass
+
+
+def summary(log, out: Path, md: Path, html: Path, results: dict, seconds: float) -> None:
+    """What to open, and the headline numbers."""
+    sr = results["results"]
+    models = results["models"]
+    log(f"[demo] done in {say_time(seconds)}. Open:")
+    log(f"  report    {html}  (also {md.name})")
+    pages = sorted((out / "episodes").glob("*.html"))
+    if pages:
+        log(f"  episodes  {pages[0]}" + (f"  (+{len(pages) - 1} more)" if len(pages) > 1 else ""))
+    log(f"  results   {out / 'results.json'}")
+    log(f"  runs      {out / 'teacher'}  {out / 'student'}")
+    line = "  val_unseen SR: " + ", ".join(f"{k} {sr[k]['sr']:.1f}" for k in ("teacher", "student", "random")
+                                          if k in sr and "sr" in sr[k])
+    log(line)
+    if {"teacher", "student"} <= set(models):
+        t, s = models["teacher"], models["student"]
+        log(f"  student: {100 * s['params'] / t['params']:.0f}% of the teacher's parameters, "
+            f"{s['steps_per_s'] / t['steps_per_s']:.1f}x its steps/s (batch 1)")

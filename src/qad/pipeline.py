@@ -7,7 +7,11 @@ holds a finished result, so a second run reuses what the first built (and a kill
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -59,13 +63,25 @@ class Evaluation:
     predictions: list
 
 
-def evaluate_run(run: Path, data, split: str, max_steps: int) -> Evaluation:
+def evaluate_run(run: Path, data, split: str, max_steps: int, bar=None, batch_size: int = 16) -> Evaluation:
+    """Greedy rollouts of ``run``'s best weights on ``split``. ``bar`` (a tqdm-like ``update(n)``): fed batch by
+    batch; the batches, hence the numbers, are those of one ``evaluate_split`` call."""
     from .train.runs import load_run_model
+    from .eval.metrics import summarize
     from .eval.rollouts import evaluate_split
 
     model = load_run_model(run)
-    summary, _, preds = evaluate_split(model, data, split, max_steps=max_steps)
-    return Evaluation(run.name, summary, preds)
+    if bar is None:
+        summary, _, preds = evaluate_split(model, data, split, batch_size=batch_size, max_steps=max_steps)
+        return Evaluation(run.name, summary, preds)
+    episodes, scores, preds = data.splits[split], [], []
+    for start in range(0, len(episodes), batch_size):
+        part = replace(data, splits={**data.splits, split: episodes[start: start + batch_size]})
+        _, more_scores, more_preds = evaluate_split(model, part, split, batch_size=batch_size, max_steps=max_steps)
+        scores += more_scores
+        preds += more_preds
+        bar.update(len(part.splits[split]))
+    return Evaluation(run.name, summarize(scores) if scores else {}, preds)
 
 
 def evaluate_baseline(agent: str, data, split: str, seed: int = 0) -> Evaluation:
@@ -80,6 +96,177 @@ def evaluate_baseline(agent: str, data, split: str, seed: int = 0) -> Evaluation
 
 def _log(msg: str) -> None:
     print(msg, flush=True)
+
+
+def say_time(seconds: float) -> str:
+    """``41 s``, ``3 min 41 s``, ``1 h 5 min``."""
+    s = max(0, int(round(seconds)))
+    if s < 60:
+        return f"{s} s"
+    m, s = divmod(s, 60)
+    if m < 60:
+        return f"{m} min {s} s" if s else f"{m} min"
+    h, m = divmod(m, 60)
+    return f"{h} h {m} min"
+
+
+def say_estimate(seconds: float) -> str:
+    """An estimate, rounded as one: ``about 40 s``, ``about 4 min``, ``about 1 h 10 min``."""
+    if seconds < 10:
+        return f"about {max(1, round(seconds))} s"
+    if seconds < 60:
+        return f"about {5 * round(seconds / 5)} s"
+    if seconds < 3600:
+        return f"about {int(round(seconds / 60))} min"
+    return f"about {say_time(60 * round(seconds / 60))}"
+
+
+class Stages:
+    """The stage lines of a pipeline: ``[i/n] name: what (about X)`` as a stage starts, ``[i/n] name: done in
+    Y`` as it ends, ``[i/n] name: reused (0 s)`` for one already done. A stage whose estimate is measured once
+    it runs (``estimate`` from another thread) prints its start line then; ``done`` prints it first if the
+    estimate never came (with the estimate ``done`` is given, else none)."""
+
+    def __init__(self, names: list[str], log=_log):
+        self.names, self.log, self.lock = names, log, threading.Lock()
+        self.current: str | None = None
+        self.pending: str | None = None
+        self.t0 = 0.0
+        self.times: dict[str, float] = {}
+
+    def _head(self, name: str) -> str:
+        return f"[{self.names.index(name) + 1}/{len(self.names)}] {name}"
+
+    def start(self, name: str, what: str, estimate: float | None = None, how: str = "") -> None:
+        """Begin ``name``; ``estimate`` (seconds) None: it comes later, through ``estimate``."""
+        self.current, self.t0 = name, time.time()
+        self.pending = what
+        if estimate is not None:
+            self.estimate(estimate, how)
+
+    def estimate(self, seconds: float, how: str = "") -> None:
+        with self.lock:
+            if self.pending is None:
+                return
+            self.log(f"{self._head(self.current)}: {self.pending} ({say_estimate(seconds)}{', ' + how if how else ''})")
+            self.pending = None
+
+    def elapsed(self) -> float:
+        return time.time() - self.t0
+
+    def done(self, note: str = "") -> float:
+        took = self.elapsed()
+        with self.lock:
+            if self.pending is not None:
+                self.log(f"{self._head(self.current)}: {self.pending}")
+                self.pending = None
+            self.log(f"{self._head(self.current)}: done in {say_time(took)}{'; ' + note if note else ''}")
+        self.times[self.current] = took
+        return took
+
+    def reused(self, name: str, what: str = "reused") -> None:
+        self.current = name
+        self.log(f"{self._head(name)}: {what} (0 s)")
+        self.times[name] = 0.0
+
+
+def _start_iter(run: Path) -> int:
+    """The iteration a run's next training starts at: its ``last/`` checkpoint's, else 0."""
+    try:
+        return int(json.loads((run / "last" / "trainer_state.json").read_text())["iter"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
+class IterationClock:
+    """Estimates a training stage's time from its first logged iterations: watches the ``log.jsonl`` of each
+    ``(run, iterations)`` part in turn (the lines written from now on), and at the first iteration record calls
+    ``tell(seconds, how)`` with the time so far plus that pace times the iterations left (of that part and the
+    parts after it); ``time_budget_s`` caps it. ``stop`` reads the logs one last time."""
+
+    def __init__(self, parts: list[tuple[Path, int]], tell, time_budget_s: float | None = None, every: float = 0.5):
+        self.parts = [(run, total, _start_iter(run)) for run, total in parts]
+        self.sizes = {run: (run / "log.jsonl").stat().st_size if (run / "log.jsonl").exists() else 0
+                      for run, _, _ in self.parts}
+        self.tell, self.budget, self.every = tell, time_budget_s, every
+        self.t0, self.told = time.time(), False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
+
+    def _first_record(self, run: Path) -> dict | None:
+        try:
+            with open(run / "log.jsonl") as fh:
+                fh.seek(self.sizes[run])
+                text = fh.read()
+        except OSError:
+            return None
+        for line in text.splitlines():
+            try:
+                record = json.loads(line)
+            except ValueError:
+                return None                      # a line still being written
+            if isinstance(record, dict) and "lr" in record and "elapsed" in record and "iter" in record:
+                return record
+        return None
+
+    def poll(self) -> bool:
+        if self.told:
+            return True
+        for i, (run, total, start) in enumerate(self.parts):
+            record = self._first_record(run)
+            if record is None or record["iter"] <= start:
+                continue
+            ran = record["iter"] - start
+            pace = record["elapsed"] / ran
+            left = (total - record["iter"]) + sum(t - s for _, t, s in self.parts[i + 1:])
+            seconds = time.time() - self.t0 + pace * max(0, left)
+            if self.budget is not None:
+                seconds = min(seconds, self.budget + time.time() - self.t0)
+            self.told = True
+            self.tell(seconds, f"{pace:.1f} s an iteration over the first {ran}")
+            return True
+        return False
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.every):
+            if self.poll():
+                return
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.poll()
+
+
+class TimeBar:
+    """A progress bar of elapsed time against an estimate (seconds), for a step that reports no progress of
+    its own; ``None`` when off."""
+
+    def __init__(self, seconds: float, desc: str, enabled: bool):
+        self.bar = None
+        if not enabled:
+            return
+        from tqdm import tqdm
+
+        self.total = max(1, math.ceil(seconds))
+        self.bar = tqdm(total=self.total, desc=desc, unit="s", file=sys.stderr, dynamic_ncols=True,
+                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} s (estimated)")
+        self._stop = threading.Event()
+        self.t0 = time.time()
+        self._thread = threading.Thread(target=self._tick, daemon=True)
+        self._thread.start()
+
+    def _tick(self) -> None:
+        while not self._stop.wait(0.5):
+            self.bar.update(min(self.total - 1, int(time.time() - self.t0)) - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self._stop.set()
+            self._thread.join()
+            self.bar.update(self.total - self.bar.n)
+            self.bar.close()
 
 
 BUDGETS = {

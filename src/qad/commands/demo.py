@@ -17,11 +17,16 @@ def register(sub) -> None:
     p.add_argument("--data-root", default=None, metavar="DIR",
                    help="dataset root to run on (default: the built-in world, built once and cached)")
     p.add_argument("--seed", type=seed_int, default=0)
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bars (they are off anyway when stderr is not a terminal)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    import sys
+
     from ..demo import run as run_demo
 
-    run_demo(args.out, iters=args.iters, distill_iters=args.distill_iters, seed=args.seed, data_root=args.data_root)
+    run_demo(args.out, iters=args.iters, distill_iters=args.distill_iters, seed=args.seed, data_root=args.data_root,
+             progress=not args.no_progress and sys.stderr.isatty())
     return 0
