@@ -40,8 +40,9 @@ def average_gradients(model: torch.nn.Module) -> None:
     for p in reduced:
         if p.grad is None:
             p.grad = torch.zeros_like(p)
-    for dtype in dict.fromkeys(p.grad.dtype for p in reduced):
-        grads = [p.grad for p in reduced if p.grad.dtype == dtype]
+    grads_all = [p.grad for p in reduced if p.grad is not None]  # all of them: set above
+    for dtype in dict.fromkeys(g.dtype for g in grads_all):
+        grads = [g for g in grads_all if g.dtype == dtype]
         flat = torch.cat([g.reshape(-1) for g in grads])
         dist.all_reduce(flat, op=dist.ReduceOp.SUM)
         flat /= world
@@ -55,7 +56,7 @@ def gather_lists(items: list) -> list:
     """Concatenate a list from every rank (rank order)."""
     if not is_distributed():
         return items
-    out = [None] * dist.get_world_size()
+    out: list = [None] * dist.get_world_size()
     dist.all_gather_object(out, items)
     return [x for part in out for x in part]
 

@@ -109,6 +109,11 @@ def _to(x: np.ndarray, device) -> torch.Tensor:
     return torch.from_numpy(x).to(device)
 
 
+def _view_feats(o: Observation) -> np.ndarray:
+    assert o.view_feats is not None  # an env with features (the policy's) always gives them
+    return o.view_feats
+
+
 def _object_tokens(o: Observation, width: int):
     """Object tokens of one observation: feats ``[n, width]`` (zero-padded), loc ``[n, 7]``, ids."""
     objs = o.objects
@@ -125,13 +130,13 @@ def _object_tokens(o: Observation, width: int):
 def pano_batch(obs: list[Observation], device="cpu", feat_dim: int | None = None) -> PanoBatch:
     """Build the panorama tokens of a batch of observations; ``feat_dim`` pads feature rows to a width."""
     view_h, view_e = view_angles(np.arange(NUM_VIEWS))
-    width = feat_dim or obs[0].view_feats.shape[1]
+    width = feat_dim or _view_feats(obs[0]).shape[1]
     rows = []
     for o in obs:
         cand_views = [c.view_index for c in o.candidates]
         used = set(cand_views)
         others = [v for v in range(NUM_VIEWS) if v not in used]
-        views = o.view_feats[cand_views + others]
+        views = _view_feats(o)[cand_views + others]
         ang = np.concatenate(
             [
                 angle_feature([c.rel_heading for c in o.candidates], [c.rel_elevation for c in o.candidates]).reshape(

@@ -10,6 +10,7 @@ the states the driving model visits; their outputs are returned beside the drive
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -19,6 +20,9 @@ from ..env.env import NavEnv, Observation
 from ..env.expert import ExpertPolicy
 from .map import TopoMap, global_batch, local_positions, pano_batch
 
+if TYPE_CHECKING:
+    from ..models.navigator import NavOutputs
+
 IGNORE = -100
 
 
@@ -27,7 +31,7 @@ class StepRecord:
     """What one decision step produced: the driver's outputs, each follower's, the labels ``[B]`` and
     which agents were still acting ``active [B]``."""
 
-    outputs: object
+    outputs: NavOutputs
     follower_outputs: list
     labels: torch.Tensor
     active: torch.Tensor
@@ -184,9 +188,13 @@ def rollout(
                 if ids:
                     first = track.pano.n_views[b]
                     k = int(out.obj_logits[b, first : first + len(ids)].argmax())
-                    node_objects[b][a.node] = (ids[k], tuple(float(x) for x in obs[b].objects.directions[k]))
+                    objects = obs[b].objects
+                    assert objects is not None  # ids come from them
+                    heading, elevation = (float(x) for x in objects.directions[k])
+                    node_objects[b][a.node] = (ids[k], (heading, elevation))
                     ep = a.episode
                     if ep.obj_id is not None and a.graph.viewpoints[a.node] in ep.goals and ep.obj_id in ids:
+                        assert obj_labels is not None  # made when grounding
                         obj_labels[b] = first + ids.index(ep.obj_id)
             track.maps[b].stop_probs[a.node] = float(probs[b, 0])
             if expert is not None:
@@ -215,7 +223,7 @@ def rollout(
     for b, a in enumerate(env.agents):
         if mode == "argmax" and not a.stopped:
             sp = track.maps[b].stop_probs
-            best = max(sp, key=sp.get) if sp else a.node
+            best = max(sp, key=lambda node: sp[node]) if sp else a.node
             env.teleport_walk(b, best)
         result.stop_nodes.append(a.graph.viewpoints[a.node])
     result.trajectories = env.trajectories()

@@ -141,7 +141,7 @@ def run_stage(name: str, command: list[str], timeout: float, out: Path) -> dict:
         fh.write(" ".join(command) + "\n\n")
         fh.flush()
         try:
-            rc = subprocess.run(command, stdout=fh, stderr=subprocess.STDOUT, timeout=timeout).returncode
+            rc: int | str = subprocess.run(command, stdout=fh, stderr=subprocess.STDOUT, timeout=timeout).returncode
         except subprocess.TimeoutExpired:
             rc = "timeout"
     tail = log.read_text(errors="replace").splitlines()[-5:]

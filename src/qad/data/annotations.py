@@ -245,7 +245,9 @@ def parse_soon(records: list, path: Path, instr_type: str = "full") -> list[Epis
         vps, path_id = _viewpoints(rec, path, name), _text(rec, "path_id", path, name)
         if not isinstance(rec["bboxes"], list):
             raise DataError(path, "field bboxes must be a list", record=name)
-        goals, boxes, objs = [], {}, {}
+        goals: list = []
+        boxes: dict = {}
+        objs: dict = {}
         for k, box in enumerate(rec["bboxes"]):
             vp, polygon, obj = _soon_box(box, k, path, name)
             if vp not in boxes:  # the release scores the first box of a viewpoint

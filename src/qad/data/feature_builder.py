@@ -70,7 +70,7 @@ def feature_paths(data_root: str | os.PathLike) -> FeaturePaths:
     """``<root>/features/views.h5`` / ``objects.h5`` where present (user-supplied), else the builder's."""
     user, built = Path(data_root) / "features", default_out_dir(data_root)
     pick = [user / name if (user / name).exists() else built / name for name in (VIEWS_FILE, OBJECTS_FILE)]
-    return FeaturePaths(*pick)
+    return FeaturePaths(pick[0], pick[1])
 
 
 def box_direction(view, x, y, w, h) -> tuple[np.ndarray, np.ndarray]:
@@ -150,7 +150,7 @@ def _fingerprint(root: Path, graphs: GraphStore, index: BBoxIndex, scans: list[s
     return digest.hexdigest()
 
 
-def _recorded(path: Path) -> dict:
+def _recorded(path: Path | None) -> dict:
     """The builder attributes of an output file (empty if missing or unreadable)."""
     try:
         with h5py.File(path, "r") as h5:
@@ -172,7 +172,8 @@ def _read_scans(
                 if strict:
                     raise DataError(files[0], f"BBox file for scan {scan}, which has no connectivity file", record=scan)
                 skipped += len(files)
-    loaded, objects = {}, {}
+    loaded: dict = {}
+    objects: dict = {}
     for scan in tqdm(scans, desc="reading scans", unit="scan", disable=not progress):
         graph = loaded[scan] = graphs[scan]
         objects[scan] = {}
@@ -276,7 +277,8 @@ def build_features(
     if dim is not None and int(dim) <= 0:
         raise ConfigError(f"feature dim must be positive, got {dim}")
     out = Path(out_dir) if out_dir is not None else default_out_dir(root)
-    paths = FeaturePaths(out / VIEWS_FILE, out / OBJECTS_FILE)
+    views_file, objects_file = out / VIEWS_FILE, out / OBJECTS_FILE
+    paths = FeaturePaths(views_file, objects_file)
     graphs, index = GraphStore(root), BBoxIndex(root, strict=strict)
     selected = graphs.scans() if scans is None else sorted(set(scans))
     for scan in selected:
@@ -319,7 +321,7 @@ def build_features(
         "layout": "object-observation features from REVERIE boxes (not image features); docs/features.md",
     }
     write_view_features(paths.views, views, attrs)
-    write_object_features(paths.objects, objs_out, attrs)
+    write_object_features(objects_file, objs_out, attrs)
     return FeaturePaths(paths.views, paths.objects, skipped, built=True)
 
 
@@ -368,7 +370,7 @@ def resolve_features(
         given[k] or (root / "features" / name if (root / "features" / name).is_file() else None)
         for k, name in enumerate((VIEWS_FILE, OBJECTS_FILE))
     ]
-    if all(user):
+    if user[0] is not None and user[1] is not None:  # all(user): paths are never falsy
         return FeaturePaths(user[0], user[1])
     if not BBoxIndex(root).has_boxes():
         if user[0] is None:

@@ -193,7 +193,7 @@ def parse_connectivity(path: str | os.PathLike, scan: str | None = None):
 
 
 def _adjacency(n: int, edges) -> list[list[int]]:
-    adj = [set() for _ in range(n)]
+    adj: list[set[int]] = [set() for _ in range(n)]
     for i, j in edges:
         adj[i].add(j)
         adj[j].add(i)
@@ -234,6 +234,7 @@ def load_graph(conn_file: str | os.PathLike, cache: str | os.PathLike | None = N
             buf = io.BytesIO()
             np.savez(buf, dist=dist, pred=pred)
             atomic_write_bytes(cache_file, buf.getvalue())
+    assert pred is not None  # computed or loaded with dist
     return ScanGraph(scan, viewpoints, positions, adjacency, dist, pred, visible)
 
 

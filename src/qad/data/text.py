@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -56,7 +57,8 @@ class Tokenizer:
         return [list(ids) for ids in self._tok(list(texts), truncation=True, max_length=self.max_len)["input_ids"]]
 
     def decode(self, ids) -> str:
-        return self._tok.decode(list(ids), skip_special_tokens=True)
+        # transformers types decode() as str | list[str]: a list of ids gives one str
+        return self._tok.decode(list(ids), skip_special_tokens=True)  # type: ignore[return-value]
 
     def pad(self, batch: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
         """Right-pad token lists: ids ``[B, L]`` (int64) and mask ``[B, L]`` (bool)."""
@@ -90,7 +92,7 @@ def load_text_encoder(
         if not 1 <= num_layers <= config.num_hidden_layers:
             raise ConfigError(f"{path}: has {config.num_hidden_layers} layers, cannot keep {num_layers}")
         config.num_hidden_layers = num_layers
-    kwargs = {"attn_implementation": attn_implementation} if attn_implementation else {}
+    kwargs: dict[str, Any] = {"attn_implementation": attn_implementation} if attn_implementation else {}
     return AutoModel.from_pretrained(str(path), config=config, local_files_only=True, **kwargs)
 
 

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any, Sequence
 
 import numpy as np
 
 from ..data.annotations import Episode
 from ..data.augment import store_for
+from ..data.features import ObjectFeatures
 from ..data.graph import GraphStore, ScanGraph
 
 _TWO_PI = 2.0 * math.pi
@@ -52,7 +54,7 @@ class Observation:
     candidates: list[CandidateObs]
     step: int
     done: bool
-    objects: object = None  # ObjectFeatures around the viewpoint (goal-oriented tasks), else None
+    objects: ObjectFeatures | None = None  # ObjectFeatures around the viewpoint (goal-oriented tasks), else None
 
 
 @dataclass
@@ -67,7 +69,7 @@ class AgentState:
     stopped: bool = False
     trajectory: list[list] = field(default_factory=list)
     visited: list[int] = field(default_factory=list)
-    features: object = None  # the view features this agent reads (one of an augmentation's files)
+    features: Any = None  # the view features this agent reads (one of an augmentation's files)
 
 
 class NavEnv:
@@ -138,7 +140,7 @@ class NavEnv:
             objs,
         )
 
-    def step(self, targets: list[str | int | None]) -> list[Observation]:
+    def step(self, targets: Sequence[str | int | None]) -> list[Observation]:
         """Apply one action per agent (ignored for finished agents); return new observations.
 
         A target is None (STOP), a viewpoint id or a node index of the agent's scan.

@@ -30,7 +30,7 @@ from ..errors import ConfigError
 
 if TYPE_CHECKING:
     from ..data.annotations import Episode
-    from ..data.graph import ScanGraph
+    from ..data.graph import GraphStore, ScanGraph
 
 AGENTS = ("shortest", "random", "stop", "oracle-random-object", "reference")
 RANDOM_MOVES = (3, 7)
@@ -85,7 +85,7 @@ def baseline_prediction(
         route = list(episode.path)
     else:
         raise ConfigError(f"unknown baseline agent {agent!r}; choose from {', '.join(AGENTS)}")
-    record = {"instr_id": episode.instr_id, "trajectory": route_trajectory(graph, route, episode.heading)}
+    record: dict = {"instr_id": episode.instr_id, "trajectory": route_trajectory(graph, route, episode.heading)}
     if episode.obj_id is None:
         return record
     if agent in ("shortest", "reference"):
@@ -99,7 +99,7 @@ def baseline_prediction(
 
 def run_baseline(
     agent: str,
-    graphs: Mapping[str, ScanGraph],
+    graphs: Mapping[str, ScanGraph] | GraphStore,
     episodes: list[Episode],
     seed: int = 0,
     objects_at: Callable[[str, str], list[str]] | None = None,

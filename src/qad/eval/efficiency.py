@@ -20,6 +20,7 @@ import statistics
 import time
 import warnings
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -166,7 +167,7 @@ def benchmark(
     if device != "cpu" and (backend != "torch" or clock != "wall"):
         raise ConfigError(f"--device {device}: the torch backend and the wall clock only")
     torch.set_num_threads(threads)
-    result = {
+    result: dict[str, Any] = {
         "protocol": {
             "step": "panorama encoding + navigate (instruction encoded once per episode, excluded)",
             "gflops_batch": 8,
@@ -333,7 +334,7 @@ def field_report(presets: list[str], configs=None, batch: int = 8, map_sizes=MAP
     "params": {name: parameter_counts}}``: raw thop MACs at ``batch`` (divide by it for one episode's step)."""
     from ..models.config import get_config
 
-    report = {
+    report: dict[str, Any] = {
         "batch": batch,
         "rule": "thop MACs, not doubled (the figure VLN papers print as GFLOPs)",
         "modules": {},

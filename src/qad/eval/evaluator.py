@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Iterable, Mapping
 
 from ..data.annotations import Episode
-from ..data.graph import ScanGraph
+from ..data.graph import GraphStore, ScanGraph
 from ..errors import ConfigError, DataError
 from ..paths import atomic_write_text, read_json
 from .metrics import DEFAULT_PROTOCOL, outcome, score_episode, summarize, summarize_outcomes
@@ -53,7 +53,7 @@ def _steps(traj, source: str, instr_id: str) -> tuple[tuple[str, float | None, f
     """``[vp, h, e]`` steps, ``[vp]`` steps, DUET's ``[vp, vp, ...]`` segments or bare viewpoint ids, flattened."""
     if not isinstance(traj, list) or not traj:
         raise DataError(source, "trajectory must be a non-empty list", record=instr_id)
-    steps = []
+    steps: list[tuple[str, float | None, float | None]] = []
     for k, step in enumerate(traj):
         if isinstance(step, str):
             steps.append((step, None, None))
@@ -194,7 +194,7 @@ def check_trajectory(graph: ScanGraph, episode: Episode, pred: Prediction) -> No
 
 
 def evaluate(
-    graphs: Mapping[str, ScanGraph],
+    graphs: Mapping[str, ScanGraph] | GraphStore,
     episodes: list[Episode],
     predictions: Mapping[str, Prediction] | str | os.PathLike,
     only_present: bool = False,

@@ -164,7 +164,9 @@ def score_episode(
         oracle = float(graph.dist[nearest, goal] < SUCCESS_DISTANCE)
         weight = floored_weight(float(graph.dist[start, goal]), tl)
         grounded = float(
-            obj_direction is not None and final_vp in boxes and _inside(tuple(obj_direction), boxes[final_vp])
+            obj_direction is not None
+            and final_vp in boxes
+            and _inside((obj_direction[0], obj_direction[1]), boxes[final_vp])
         )
         out.update(rgs=grounded, rgspl=grounded * success * weight)
     else:

@@ -31,6 +31,7 @@ import shutil
 import warnings
 from dataclasses import fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -260,7 +261,7 @@ def export_onnx(
             "panorama": (_Panorama(cpu_model), PANORAMA_INPUTS, ("view_embeds",)),
             "navigate": (_Navigate(cpu_model, nav_outputs), NAV_INPUTS, nav_outputs),
         }
-        meta = {
+        meta: dict[str, Any] = {
             "format": FORMAT,
             "precision": "fp32",
             "opset": opset,
@@ -380,7 +381,8 @@ class OnnxNavigator:
         if return_attentions:
             raise ConfigError(f"{self.directory}: attention maps are not part of an ONNX export")
         outputs = dict(zip(self.nav_outputs, self._run("navigate", {n: getattr(x, n) for n in NAV_INPUTS})))
-        return NavOutputs(**{name: outputs.get(name) for name in NAV_OUTPUTS}, attentions=None)
+        values: dict[str, Any] = {name: outputs.get(name) for name in NAV_OUTPUTS}
+        return NavOutputs(**values, attentions=None)
 
 
 @contextlib.contextmanager

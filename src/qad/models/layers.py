@@ -120,14 +120,17 @@ class Block(nn.Module):
     def forward(self, x, ctx_bias=None, ctx=None, self_bias=None):
         probs = None
         if self.cross is not None:
+            assert self.cross_norm is not None  # built together
             update, probs = self.cross(self.cross_norm(x), ctx, ctx_bias)
             x = x + self.dropout(update) if self.attn_residual else self.dropout(update)
         if self.attn is not None:
+            assert self.attn_norm is not None  # built together
             h = self.attn_norm(x)
             update, self_probs = self.attn(h, h, self_bias)
             x = x + self.dropout(update) if self.attn_residual else self.dropout(update)
             probs = self_probs if probs is None else probs
         if self.ffn is not None:
+            assert self.ffn_norm is not None  # built together
             x = x + self.ffn(self.ffn_norm(x))
         return x, probs
 

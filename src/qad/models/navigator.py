@@ -327,6 +327,7 @@ class Navigator(nn.Module):
     def _text_match(self, tokens, txt_embeds, txt_mask):
         """``[B,V]``: each token's best bilinear match with an instruction token (padding excluded), so
         an object can be picked by what the instruction names rather than through the pooled state."""
+        assert self.obj_text is not None  # called only when built (cfg.obj_text_match)
         sims = torch.einsum("bvd,bld->bvl", self.obj_text(tokens), txt_embeds) * tokens.shape[-1] ** -0.5
         return sims.masked_fill(~txt_mask[:, None, :], MASK_VALUE).amax(-1)
 

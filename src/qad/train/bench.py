@@ -14,6 +14,7 @@ import platform
 import resource
 import tempfile
 import time
+from typing import Any
 
 import torch
 
@@ -62,7 +63,7 @@ def bench_train(
     options.pop("time_budget_s", None)
     cfg = TrainConfig.from_dict(options, "bench train")
     data = load_data(root, dataset, list(cfg.train_splits), progress=False)
-    result = {
+    result: dict[str, Any] = {
         "protocol": {
             "data_root": str(root),
             "dataset": dataset,

@@ -65,7 +65,8 @@ def rng_state() -> tuple[dict[str, torch.Tensor], dict]:
         for i, s in enumerate(torch.cuda.get_rng_state_all()):
             tensors[f"rng.cuda.{i}"] = s
     py = random.getstate()
-    np_state = np.random.get_state()
+    # numpy types get_state() as dict | tuple; legacy=True (the default) gives the tuple
+    np_state: tuple = np.random.get_state()  # type: ignore[assignment]
     meta = {
         "python": [py[0], list(py[1]), py[2]],
         "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
@@ -158,7 +159,7 @@ def _adopt(path: Path) -> None:
     _point(path, version)
 
 
-def publish(path: str | os.PathLike, build: Callable[[Path], None]) -> Path:
+def publish(path: str | os.PathLike, build: Callable[[Path], object]) -> Path:
     """Build a new version of the checkpoint ``path`` with ``build(folder)`` and make ``path`` name it atomically
     (see the module's docstring); the old version is removed once nothing names it."""
     path = Path(path)

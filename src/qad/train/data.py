@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from ..data.annotations import Episode, load_episodes
 from ..data.graph import GraphStore
@@ -16,10 +17,10 @@ class Data:
 
     root: Path
     graphs: GraphStore
-    features: object
-    tokenizer: object
+    features: Any  # a FeatureStore, or an augmentation's mixture of them
+    tokenizer: Any
     splits: dict[str, list[Episode]]
-    objects: object = None
+    objects: Any = None  # an ObjectFeatureStore, None for tasks without objects
 
 
 def is_split_file(name) -> bool:

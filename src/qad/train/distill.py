@@ -95,7 +95,7 @@ def distillation_terms(
     """
     ntd = kl = None
     for (s_out, active), (t_out, _) in zip(student_steps, teacher_steps):
-        step_ntd = 0.0
+        step_ntd: torch.Tensor | float = 0.0
         for branch in branches:
             q_s, q_t = getattr(s_out, f"q_{branch}"), getattr(t_out, f"q_{branch}")
             if q_s is None or q_t is None:

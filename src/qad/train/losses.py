@@ -19,6 +19,7 @@ def imitation_loss(result: RolloutResult, batch_size: int) -> torch.Tensor:
     for step in result.steps:
         loss = F.cross_entropy(step.outputs.fused_logits.float(), step.labels, ignore_index=IGNORE, reduction="sum")
         total = loss if total is None else total + loss
+    assert total is not None  # a rollout has at least one step
     return total / batch_size
 
 

@@ -46,7 +46,7 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
         if p.requires_grad:
             no_decay = p.ndim < 2 or "norm" in name.lower() or name.endswith(".bias")
             groups.setdefault((".text.bert." in f".{name}", no_decay), []).append(p)
-    groups = [
+    param_groups = [
         {
             "params": params,
             "weight_decay": 0.0 if no_decay else cfg.weight_decay,
@@ -54,11 +54,12 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
         }
         for (text, no_decay), params in sorted(groups.items())
     ]
+    opt: torch.optim.Optimizer
     if cfg.optimizer == "adamw":
         # one fused kernel over all parameters: ~4x faster updates on CPU than the per-tensor loop
-        opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.98), fused=True)
+        opt = torch.optim.AdamW(param_groups, lr=cfg.lr, betas=(0.9, 0.98), fused=True)
     elif cfg.optimizer == "sgd":
-        opt = torch.optim.SGD(groups, lr=cfg.lr, momentum=0.9)
+        opt = torch.optim.SGD(param_groups, lr=cfg.lr, momentum=0.9)
     else:
         raise ConfigError(f"unknown optimizer {cfg.optimizer!r} (adamw or sgd)")
 
@@ -72,14 +73,15 @@ class WarmupLinearDecay:
 
     def __init__(self, warmup: int, total: int):
         self.warmup, self.planned, self.total = warmup, total, total
-        self.fit_at, self.fit_factor = None, None
+        self.fit_at: int | None = None
+        self.fit_factor: float | None = None
 
     @property
     def fitted(self) -> bool:
         return self.fit_at is not None
 
     def __call__(self, it: int) -> float:
-        if self.fitted and it >= self.fit_at:
+        if self.fit_at is not None and self.fit_factor is not None and it >= self.fit_at:  # self.fitted (fit sets both)
             return max(0.0, self.fit_factor * (self.total - it) / max(1, self.total - self.fit_at))
         if it < self.warmup:
             return (it + 1) / max(1, self.warmup)

@@ -27,6 +27,8 @@ from ..env.env import NavEnv
 class MLMHead(nn.Module):
     """Masked-token prediction: text ``[B,L,d]`` cross-attends to a memory ``[B,M,d]``; tied output."""
 
+    tied_embeddings: nn.Embedding  # set with object.__setattr__: not registered as a submodule
+
     def __init__(self, d_model: int, num_heads: int, word_embeddings: nn.Embedding):
         super().__init__()
         self.attn = nn.MultiheadAttention(d_model, num_heads, batch_first=True)
@@ -118,8 +120,10 @@ class PrefixStates:
         pano, labels = self.last_pano, []
         for b, (ep, t) in enumerate(zip(episodes, cut)):
             ids = pano.obj_ids[b]
-            ok = ep.obj_id is not None and t == len(ep.path) - 1 and ep.obj_id in ids
-            labels.append(pano.n_views[b] + ids.index(ep.obj_id) if ok else IGNORE)
+            if ep.obj_id is not None and t == len(ep.path) - 1 and ep.obj_id in ids:
+                labels.append(pano.n_views[b] + ids.index(ep.obj_id))
+            else:
+                labels.append(IGNORE)
         return torch.tensor(labels, device=pano.mask.device)
 
 
@@ -149,7 +153,8 @@ class Pretrainer:
         ids, mask = encode_instructions(batch, self.tokenizer, next(model.parameters()).device)
         txt = model.encode_text(ids, mask)
         out, inputs, g_lab, l_lab = self.states(model, batch, cut, txt, mask)
-        logs, loss = {}, 0.0
+        logs: dict = {}
+        loss: torch.Tensor | float = 0.0
         if "sap" in self.tasks:
             sap = (
                 F.cross_entropy(out.fused_logits, g_lab)

@@ -8,6 +8,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -199,7 +200,7 @@ def used_feature_files(data) -> dict:
     from ..data.feature_builder import default_out_dir
 
     built = default_out_dir(data.root).resolve()
-    read = {
+    read: dict[str, Any] = {
         "views": str(Path(data.features.path).resolve()),
         "objects": str(Path(data.objects.path).resolve()) if data.objects is not None else None,
     }
@@ -213,7 +214,7 @@ def used_feature_files(data) -> dict:
 
 
 def write_run_info(out: Path, stage: str, data_root: Path, dataset: str, config=None, init=None, data=None) -> None:
-    mix = getattr(data, "features", None) if data is not None else None
+    mix: Any = getattr(data, "features", None) if data is not None else None
     mix = (
         {
             "view_feature_mix": [str(Path(p).resolve()) for p in mix.paths],

@@ -89,7 +89,8 @@ def distill_step_factory(teacher):
 
         def step(batch, it):
             n = len(batch) * trainer.world
-            loss, logs = 0.0, {}
+            loss: torch.Tensor | float = 0.0
+            logs: dict = {}
             txt = model.encode_text(*encode_instructions(batch, trainer.data.tokenizer, trainer.device))
             magic = cfg.distill_method == "magic"
             for mode, weight, res in finetune_rollouts(trainer, batch, it, txt, followers=[teacher], attentions=magic):

@@ -24,7 +24,7 @@ import random
 import sys
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -64,7 +64,7 @@ class EpisodeSampler:
         return np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
 
     def next(self) -> list[int]:
-        out = []
+        out: list[int] = []
         while len(out) < self.batch_size:
             if self.pos >= self.n:
                 self.epoch, self.pos = self.epoch + 1, 0
@@ -142,10 +142,12 @@ class Trainer:
         self.trained = torch.nn.ModuleList([model, self.extra_modules])
         self.optimizer, self.scheduler = make_optimizer(self.trained, cfg)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)
-        self.iter, self.best = 0, None
+        self.iter = 0
+        self.best: dict | None = None
         self.nonfinite, self.nonfinite_run = 0, 0  # skipped steps: in all, and in a row now
         self.ema = WeightAverage(model, cfg.ema_decay) if cfg.ema_decay else None
-        self._tb, self._purge_step = None, None
+        self._tb: Any = None  # a SummaryWriter once the first record is logged
+        self._purge_step: int | None = None
         if self.rank == 0:
             for note in recover_checkpoints(self.out):
                 print(f"qad: note: {note}", file=sys.stderr, flush=True)
@@ -157,9 +159,10 @@ class Trainer:
             cfg.save(self.out / "train_config.json")
 
     # ----------------------------------------------------------------- steps
-    def finetune_step(self, batch: list[Episode], it: int) -> tuple[torch.Tensor, dict]:
+    def finetune_step(self, batch: list[Episode], it: int) -> tuple[torch.Tensor | float, dict]:
         """Imitation (teacher forcing x ml_weight) plus, for DAgger, a sampled rollout supervised by the expert."""
-        loss, logs = 0.0, {}
+        loss: torch.Tensor | float = 0.0
+        logs: dict = {}
         txt = self.model.encode_text(*encode_instructions(batch, self.data.tokenizer, self.device))
         for mode, weight, res in finetune_rollouts(self, batch, it, txt):
             loss = loss + weight * own_loss(self, res, len(batch), mode, logs)

@@ -25,6 +25,7 @@ import json
 import math
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -37,10 +38,8 @@ RECORD_VERSION = 1
 
 def _rollout():
     """The agent loop, from wherever it lives now (``qad.agent`` after the move, else ``qad.train``)."""
-    try:
-        from ..agent.rollout import rollout
-    except ImportError:
-        from ..train.rollout import rollout
+    from ..agent.rollout import rollout
+
     return rollout
 
 
@@ -57,7 +56,7 @@ def _softmax(values: list[float]) -> list[float]:
     return (e / e.sum()).tolist()
 
 
-def _text_attention(outputs, length: int) -> list[float] | None:
+def _text_attention(outputs, length: int) -> list[float | None] | None:
     """IQA's attention over the instruction's tokens: last layer, mean over heads and slots, ``[L]``."""
     layers = (outputs.attentions or {}).get("iqa_text")
     if not layers:
@@ -102,7 +101,7 @@ def _scores(graph, outputs, nodes: list[int], current: int) -> list[dict]:
     fused_ok = outputs.fused_mask[0].tolist()
     local_ok = outputs.local_mask[0].tolist()
     rows = [r for r in range(len(fused)) if fused_ok[r]]
-    entries = {}
+    entries: dict[int | None, dict[str, Any]] = {}
     for r in rows:
         node = None if r == 0 else nodes[r - 1]
         entries[node] = {
@@ -203,7 +202,7 @@ def episode_record(
             "route": list(route),
             "action": action,
             "action_label": "STOP" if action is None else graph.viewpoints[action],
-            "stop_p": _num(torch.softmax(fused, -1)[0]),
+            "stop_p": _num(float(torch.softmax(fused, -1)[0])),
             "candidates": _scores(graph, out, nodes, current),
             "text_attention": _text_attention(out, len(tokens)),
         }
@@ -256,10 +255,7 @@ def episode_record_from_runs(
     student = load_run_model(student_run) if student_run is not None else None
     projection = load_query_projection(checkpoint_dir(student_run)) if student_run is not None else None
     if data is None:
-        try:
-            from ..train.data import load_data
-        except ImportError:  # before train/trainer.py was split
-            from ..train.trainer import load_data
+        from ..train.data import load_data
 
         cfg = model.config
         data = load_data(

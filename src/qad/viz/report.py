@@ -112,7 +112,10 @@ def _inline(text: str) -> str:
 
 def markdown_to_html(text: str) -> str:
     """The markdown subset described in the module docstring, as HTML blocks."""
-    blocks, para, items, code = [], [], [], None
+    blocks: list[str] = []
+    para: list[str] = []
+    items: list[str] = []
+    code: list[str] | None = None
 
     def flush():
         if para:

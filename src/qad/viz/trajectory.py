@@ -43,9 +43,9 @@ def floor_assignment(z: np.ndarray, gap: float = FLOOR_GAP) -> np.ndarray:
         far = run if not levels else run[np.min(np.abs(run[:, None] - np.asarray(levels)[None]), axis=1) > gap]
         if far.size:
             levels.append(float(np.median(far)))
-    levels = np.sort(np.asarray(levels))
-    level_floor = np.concatenate([[0], np.cumsum(np.diff(levels) > gap)])
-    nearest = np.argmin(np.abs(z[:, None] - levels[None]), axis=1)
+    level_z = np.sort(np.asarray(levels))
+    level_floor = np.concatenate([[0], np.cumsum(np.diff(level_z) > gap)])
+    nearest = np.argmin(np.abs(z[:, None] - level_z[None]), axis=1)
     return level_floor[nearest].astype(np.int64)
 
 
@@ -186,8 +186,8 @@ def trajectory_figure(
         pts += [xy[g] + np.array([[-1, -1], [1, 1]]) * (success_radius or 0.0) for g in goal_idx if floor_of[g] == f]
         for ridx in [ref_idx, *route_idx.values()]:
             pts += [xy[[a, b]] for a, b in zip(ridx, ridx[1:]) if f in (floor_of[a], floor_of[b])]
-        pts = np.concatenate(pts)
-        limits.append((pts.min(axis=0) - 1.0, pts.max(axis=0) + 1.0))
+        panel = np.concatenate(pts)
+        limits.append((panel.min(axis=0) - 1.0, panel.max(axis=0) + 1.0))
     ratios = [float(np.clip((hi[0] - lo[0]) / (hi[1] - lo[1]), 0.4, 2.5)) for lo, hi in limits]
     panel_h = 5.0
     n_handles = len(named) + 1 + bool(goal_idx)

@@ -98,7 +98,7 @@ class _Episodes:
     """Episode records of all datasets and splits, numbered in the order they are made."""
 
     def __init__(self):
-        self.records = {(d, s): [] for d in DATASETS for s in SPLITS}
+        self.records: dict[tuple[str, str], list] = {(d, s): [] for d in DATASETS for s in SPLITS}
         self.next_path_id = 1
         self.next_instruction_id = 0
 
@@ -205,7 +205,8 @@ class _Episodes:
 def _write_world(tmp: Path, seed: int, size_name: str, size: WorldSize, report) -> dict:
     for sub in ("connectivity", "R2R", "REVERIE/BBox", "SOON", "RxR"):
         (tmp / sub).mkdir(parents=True, exist_ok=True)
-    episodes, splits, viewpoints, scans = _Episodes(), {}, 0, set()
+    splits: dict = {}
+    episodes, viewpoints, scans = _Episodes(), 0, set()
     for house_no, (group, house) in enumerate(world_houses(seed, size_name)):
         if house.scan in scans:
             raise RuntimeError(f"scan id {house.scan} drawn twice")

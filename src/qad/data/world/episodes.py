@@ -80,10 +80,11 @@ class Scene:
         """What a path does: start turn, legs per room with turns and landmarks, and the stop."""
         house, pos = self.house, self.house.pos
         h = heading_elevation(pos[path[1:]] - pos[path[:-1]])[0]
-        turns = [None] + [float(wrap_angle(h[k] - h[k - 1])) for k in range(1, len(h))]  # at path[k]
+        turns: list = [None] + [float(wrap_angle(h[k] - h[k - 1])) for k in range(1, len(h))]  # at path[k]
         regions = [int(house.region[v]) for v in path]
         stop = self._stop(path[-1])
-        legs, k = [], 0
+        legs: list[Leg] = []
+        k = 0
         while k < len(path):
             end = k
             while end + 1 < len(path) and regions[end + 1] == regions[k]:
@@ -245,7 +246,8 @@ class Scene:
         ok = self.eligible(R2R_HOPS, R2R_METRES)
         dists = self.goal_distributions(ok)
         starts = self.r2r_starts(self.blind_bounds(ok, dists))
-        out, tries = [], 0
+        out: list = []
+        tries = 0
         while len(out) < n and tries < 60 * n and len(starts):
             tries += 1
             s = int(starts[int(rng.integers(len(starts)))])
@@ -281,7 +283,8 @@ class Scene:
         by_room = self.targets()
         rooms = sorted(by_room)
         ok = self.eligible(hops, metres)
-        out, tries = [], 0
+        out: list = []
+        tries = 0
         while len(out) < n and tries < 60 * n and rooms:
             tries += 1
             oid = int(rng.choice(by_room[rooms[int(rng.integers(len(rooms)))]]))
@@ -298,7 +301,8 @@ class Scene:
     def sample_rxr(self, rng: np.random.Generator, n: int, used: set) -> list[list[int]]:
         """``n`` paths start -> waypoint -> goal with no repeated node, 7-14 nodes, at least 25% longer
         than the shortest path to the goal."""
-        out, tries = [], 0
+        out: list = []
+        tries = 0
         while len(out) < n and tries < 200 * n:
             tries += 1
             s, w = int(rng.integers(self.n)), int(rng.integers(self.n))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import string
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 from scipy.sparse import csr_matrix
@@ -85,6 +86,10 @@ class Thing:
     relation: str | None = None
 
 
+# a House field that build_house fills in before any read (None until then)
+_UNSET = cast(np.ndarray, None)
+
+
 @dataclass
 class House:
     """One scan. Per viewpoint: ``pos [N, 3]``, ``region [N]`` (its room), ``rooms_of`` (the rooms it
@@ -96,13 +101,13 @@ class House:
     rooms: list[Room]
     doors: list[Door]
     vp_ids: list[str] = field(default_factory=list)
-    pos: np.ndarray = None
-    region: np.ndarray = None
+    pos: np.ndarray = _UNSET
+    region: np.ndarray = _UNSET
     rooms_of: list[tuple[int, ...]] = field(default_factory=list)
-    level: np.ndarray = None
-    included: np.ndarray = None
-    height: np.ndarray = None
-    yaw: np.ndarray = None
+    level: np.ndarray = _UNSET
+    included: np.ndarray = _UNSET
+    height: np.ndarray = _UNSET
+    yaw: np.ndarray = _UNSET
     edges: set = field(default_factory=set)
     things: list[Thing] = field(default_factory=list)
 

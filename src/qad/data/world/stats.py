@@ -7,6 +7,7 @@ what the rest of qad sees.
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import numpy as np
 
@@ -48,7 +49,7 @@ def world_statistics(
             for j in a
             if i < j
         ]
-    out = {
+    out: dict[str, Any] = {
         "houses": len(scans),
         "viewpoints_per_house": _summary(sizes),
         "degree": _summary(degree),
