@@ -19,6 +19,7 @@ import torch
 from .paths import atomic_write_text
 from .train.runs import stage_done
 
+
 def stage_config(recipe=None, dataset: str = "r2r", iters: int = 100, seed: int = 0, **fields):
     """A stage's TrainConfig: the ``recipe`` (a ``TRAIN_PRESETS`` name or a dict of options), the stage's
     ``fields`` over it (None: not given), the dataset's defaults for the rest."""
@@ -28,8 +29,9 @@ def stage_config(recipe=None, dataset: str = "r2r", iters: int = 100, seed: int 
     return make_train_config(recipe, "command line", dataset=dataset, iters=iters, seed=seed, **given)
 
 
-def train_stage(out: Path, log, model_cfg, train_cfg, data_root=None, init=None, progress: bool = True, **run_kw
-                ) -> Path:
+def train_stage(
+    out: Path, log, model_cfg, train_cfg, data_root=None, init=None, progress: bool = True, **run_kw
+) -> Path:
     """Train (or resume, or reuse) one run of ``model_cfg`` with ``train_cfg``; returns its directory."""
     from .train.runs import run
 
@@ -42,8 +44,17 @@ def train_stage(out: Path, log, model_cfg, train_cfg, data_root=None, init=None,
     return out
 
 
-def distill_stage(out: Path, teacher: Path, log, student_cfg, train_cfg, pretrain_cfg, options: dict,
-                  data_root=None, progress: bool = True) -> Path:
+def distill_stage(
+    out: Path,
+    teacher: Path,
+    log,
+    student_cfg,
+    train_cfg,
+    pretrain_cfg,
+    options: dict,
+    data_root=None,
+    progress: bool = True,
+) -> Path:
     """Distil (or resume, or reuse) ``teacher`` into a ``student_cfg`` student (``qad.train.runs.distill``)."""
     from .train.runs import distill
 
@@ -51,8 +62,17 @@ def distill_stage(out: Path, teacher: Path, log, student_cfg, train_cfg, pretrai
         log(f"reusing {out}")
         return out
     log(f"distilling {teacher.name} into {student_cfg} at {out}")
-    distill(out, teacher, student_cfg, train_cfg, pretrain_cfg, options=options, data_root=data_root,
-            resume=(out / "finetune").exists(), progress=progress)
+    distill(
+        out,
+        teacher,
+        student_cfg,
+        train_cfg,
+        pretrain_cfg,
+        options=options,
+        data_root=data_root,
+        resume=(out / "finetune").exists(),
+        progress=progress,
+    )
     return out
 
 
@@ -66,9 +86,9 @@ class Evaluation:
 def evaluate_run(run: Path, data, split: str, max_steps: int, bar=None, batch_size: int = 16) -> Evaluation:
     """Greedy rollouts of ``run``'s best weights on ``split``. ``bar`` (a tqdm-like ``update(n)``): fed batch by
     batch; the batches, hence the numbers, are those of one ``evaluate_split`` call."""
-    from .train.runs import load_run_model
     from .eval.metrics import summarize
     from .eval.rollouts import evaluate_split
+    from .train.runs import load_run_model
 
     model = load_run_model(run)
     if bar is None:
@@ -76,7 +96,7 @@ def evaluate_run(run: Path, data, split: str, max_steps: int, bar=None, batch_si
         return Evaluation(run.name, summary, preds)
     episodes, scores, preds = data.splits[split], [], []
     for start in range(0, len(episodes), batch_size):
-        part = replace(data, splits={**data.splits, split: episodes[start: start + batch_size]})
+        part = replace(data, splits={**data.splits, split: episodes[start : start + batch_size]})
         _, more_scores, more_preds = evaluate_split(model, part, split, batch_size=batch_size, max_steps=max_steps)
         scores += more_scores
         preds += more_preds
@@ -91,7 +111,9 @@ def evaluate_baseline(agent: str, data, split: str, seed: int = 0) -> Evaluation
     episodes = data.splits[split]
     graphs = {s: data.graphs[s] for s in {e.scan for e in episodes}}
     preds = run_baseline(agent, graphs, episodes, seed)
-    return Evaluation(agent, evaluate(graphs, episodes, parse_predictions(preds, f"{agent} baseline"))["summary"], preds)
+    return Evaluation(
+        agent, evaluate(graphs, episodes, parse_predictions(preds, f"{agent} baseline"))["summary"], preds
+    )
 
 
 def _log(msg: str) -> None:
@@ -186,8 +208,9 @@ class IterationClock:
 
     def __init__(self, parts: list[tuple[Path, int]], tell, time_budget_s: float | None = None, every: float = 0.5):
         self.parts = [(run, total, _start_iter(run)) for run, total in parts]
-        self.sizes = {run: (run / "log.jsonl").stat().st_size if (run / "log.jsonl").exists() else 0
-                      for run, _, _ in self.parts}
+        self.sizes = {
+            run: (run / "log.jsonl").stat().st_size if (run / "log.jsonl").exists() else 0 for run, _, _ in self.parts
+        }
         self.tell, self.budget, self.every = tell, time_budget_s, every
         self.t0, self.told = time.time(), False
         self._stop = threading.Event()
@@ -205,7 +228,7 @@ class IterationClock:
             try:
                 record = json.loads(line)
             except ValueError:
-                return None                      # a line still being written
+                return None  # a line still being written
             if isinstance(record, dict) and "lr" in record and "elapsed" in record and "iter" in record:
                 return record
         return None
@@ -219,7 +242,7 @@ class IterationClock:
                 continue
             ran = record["iter"] - start
             pace = record["elapsed"] / ran
-            left = (total - record["iter"]) + sum(t - s for _, t, s in self.parts[i + 1:])
+            left = (total - record["iter"]) + sum(t - s for _, t, s in self.parts[i + 1 :])
             seconds = time.time() - self.t0 + pace * max(0, left)
             if self.budget is not None:
                 seconds = min(seconds, self.budget + time.time() - self.t0)
@@ -250,8 +273,14 @@ class TimeBar:
         from tqdm import tqdm
 
         self.total = max(1, math.ceil(seconds))
-        self.bar = tqdm(total=self.total, desc=desc, unit="s", file=sys.stderr, dynamic_ncols=True,
-                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} s (estimated)")
+        self.bar = tqdm(
+            total=self.total,
+            desc=desc,
+            unit="s",
+            file=sys.stderr,
+            dynamic_ncols=True,
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} s (estimated)",
+        )
         self._stop = threading.Event()
         self.t0 = time.time()
         self._thread = threading.Thread(target=self._tick, daemon=True)
@@ -272,8 +301,9 @@ class TimeBar:
 BUDGETS = {
     "tiny": dict(pretrain=1, teacher=2, distill_pretrain=1, student=2, batch=2, val_max=3, speed_repeats=2),
     "small": dict(pretrain=0, teacher=100, distill_pretrain=20, student=60, batch=8, val_max=100, speed_repeats=20),
-    "full": dict(pretrain=1000, teacher=2000, distill_pretrain=500, student=1000, batch=8, val_max=None,
-                 speed_repeats=20),
+    "full": dict(
+        pretrain=1000, teacher=2000, distill_pretrain=500, student=1000, batch=8, val_max=None, speed_repeats=20
+    ),
 }
 TEACHERS = {  # name: (preset, overrides)
     "teacher (QAD)": ("teacher-small", {}),
@@ -294,9 +324,17 @@ STUDENTS = {  # name: distillation options, TrainConfig fields (None: trained wi
 }
 TABLES = {
     "interaction designs": ["dense (DUET-style)", "shared queries", "teacher (QAD)"],
-    "core ablations": ["teacher (QAD)", "teacher w/o NQG", "teacher w/o IQA", "student (NTD + KL)",
-                       "student w/o NTD", "student w/o policy KL", "student w/o distillation",
-                       "student, uniform NTD weights", "student, MAGIC-style"],
+    "core ablations": [
+        "teacher (QAD)",
+        "teacher w/o NQG",
+        "teacher w/o IQA",
+        "student (NTD + KL)",
+        "student w/o NTD",
+        "student w/o policy KL",
+        "student w/o distillation",
+        "student, uniform NTD weights",
+        "student, MAGIC-style",
+    ],
     "distillation targets": ["student, NTD global only", "student, NTD local only", "student (NTD + KL)"],
 }
 
@@ -311,15 +349,22 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return statistics.fmean(values), statistics.pstdev(values) if len(values) > 1 else 0.0
 
 
-def run_reproduce(data_root, out, budget: str = "small", seeds=(0,), dataset: str = "r2r",
-                  student_preset: str = "student-small", log=_log) -> dict:
+def run_reproduce(
+    data_root,
+    out,
+    budget: str = "small",
+    seeds=(0,),
+    dataset: str = "r2r",
+    student_preset: str = "student-small",
+    log=_log,
+) -> dict:
     """Teachers (QAD, dense, shared, ablations), students (distillation ablations and targets), evaluation
     and efficiency, over seeds; writes ``tables.md`` and ``tables.json`` into ``out``."""
     from .eval.efficiency import benchmark
     from .models import NavigatorConfig
+    from .train.data import load_data
     from .train.runs import model_config
     from .train.tasks import get_task
-    from .train.data import load_data
 
     if budget not in BUDGETS:
         from .errors import ConfigError
@@ -329,12 +374,15 @@ def run_reproduce(data_root, out, budget: str = "small", seeds=(0,), dataset: st
     out = Path(out)
     (out / "configs").mkdir(parents=True, exist_ok=True)
     task = get_task(dataset)
-    keys = ["sr", "spl", "osr", "ne"] + (["ndtw", "sdtw"] if dataset == "rxr" else []) + \
-        (["rgs", "rgspl"] if task.grounding else [])
+    keys = (
+        ["sr", "spl", "osr", "ne"]
+        + (["ndtw", "sdtw"] if dataset == "rxr" else [])
+        + (["rgs", "rgspl"] if task.grounding else [])
+    )
     data = load_data(data_root, dataset, ["val_unseen"])
     metrics: dict[str, list[dict]] = {}
     configs: dict[str, NavigatorConfig] = {}
-    teacher_recipe, student_recipe = "demo-teacher", "demo-student"   # TRAIN_PRESETS
+    teacher_recipe, student_recipe = "demo-teacher", "demo-student"  # TRAIN_PRESETS
     for seed in seeds:
         fields = dict(dataset=dataset, seed=seed, batch_size=b["batch"], val_max_episodes=b["val_max"])
         where = dict(data_root=str(data_root), progress=False)
@@ -350,53 +398,91 @@ def run_reproduce(data_root, out, budget: str = "small", seeds=(0,), dataset: st
 
                 pre = run.parent / f"{run.name}-pretrain"
                 if not stage_done(pre):
-                    run_stage(pre, stage_config(None, iters=b["pretrain"], val_every=b["pretrain"], **fields),
-                              str(cfg_file), resume=(pre / "last").exists(), stage="pretrain",
-                              step_factory=pretrain_step_factory(), modules_fn=pretrain_modules, **where)
+                    run_stage(
+                        pre,
+                        stage_config(None, iters=b["pretrain"], val_every=b["pretrain"], **fields),
+                        str(cfg_file),
+                        resume=(pre / "last").exists(),
+                        stage="pretrain",
+                        step_factory=pretrain_step_factory(),
+                        modules_fn=pretrain_modules,
+                        **where,
+                    )
                 init = str(pre)
-            runs[name] = train_stage(run, log, str(cfg_file),
-                                     stage_config(teacher_recipe, iters=b["teacher"], val_every=b["teacher"], **fields),
-                                     init=init, **where)
+            runs[name] = train_stage(
+                run,
+                log,
+                str(cfg_file),
+                stage_config(teacher_recipe, iters=b["teacher"], val_every=b["teacher"], **fields),
+                init=init,
+                **where,
+            )
         for name, options in STUDENTS.items():
             run = out / f"seed{seed}" / _slug(name)
             if options is None:
-                runs[name] = train_stage(run, log, student_preset, stage_config(
-                    student_recipe, iters=b["student"], val_every=b["student"], **fields), **where)
+                runs[name] = train_stage(
+                    run,
+                    log,
+                    student_preset,
+                    stage_config(student_recipe, iters=b["student"], val_every=b["student"], **fields),
+                    **where,
+                )
             else:
                 from .train.config import train_options
 
                 recorded = {**train_options(student_recipe), **options}
                 runs[name] = distill_stage(
-                    run, runs["teacher (QAD)"], log, student_preset,
+                    run,
+                    runs["teacher (QAD)"],
+                    log,
+                    student_preset,
                     stage_config(recorded, iters=b["student"], val_every=b["student"], **fields),
                     stage_config(recorded, iters=b["distill_pretrain"], val_every=b["student"], **fields)
-                    if b["distill_pretrain"] > 0 else None, recorded, **where)
+                    if b["distill_pretrain"] > 0
+                    else None,
+                    recorded,
+                    **where,
+                )
         for name, run in runs.items():
             ev = evaluate_run(run, data, "val_unseen", task.max_steps)
             metrics.setdefault(name, []).append(ev.summary)
             configs[name] = NavigatorConfig.from_json_file(run / "best" / "config.json")
         log(f"[reproduce] seed {seed} done")
-    eff = benchmark(list(configs), threads=torch.get_num_threads(), repeats=b["speed_repeats"],
-                    warmup=min(5, b["speed_repeats"]), configs=configs)["models"]
+    eff = benchmark(
+        list(configs),
+        threads=torch.get_num_threads(),
+        repeats=b["speed_repeats"],
+        warmup=min(5, b["speed_repeats"]),
+        configs=configs,
+    )["models"]
     rows: dict[str, dict] = {}
     for name, summaries in metrics.items():
         row = {"model": name, "seeds": len(summaries)}
         for k in keys:
             mean, std = _mean_std([s.get(k, float("nan")) for s in summaries])
             row[k], row[f"{k}_std"] = round(mean, 2), round(std, 2)
-        row.update(params_M=round(eff[name]["params_no_embed"] / 1e6, 2), gflops=round(eff[name]["gflops"], 2),
-                   steps_per_s=round(eff[name]["steps_per_s"], 1))
+        row.update(
+            params_M=round(eff[name]["params_no_embed"] / 1e6, 2),
+            gflops=round(eff[name]["gflops"], 2),
+            steps_per_s=round(eff[name]["steps_per_s"], 1),
+        )
         rows[name] = row
     tables = {title: [rows[n] for n in names] for title, names in TABLES.items()}
     from .viz.report import markdown_table
 
-    md = [f"# qad reproduce ({dataset}, budget {budget}, seeds {' '.join(map(str, seeds))})", "",
-          f"Data root: {data_root}. Metrics on val_unseen (mean and population std over seeds); Params without "
-          "the word-embedding table; GFLOPs (thop, batch 8) and steps/s (batch 1) under the paper's protocol.", ""]
+    md = [
+        f"# qad reproduce ({dataset}, budget {budget}, seeds {' '.join(map(str, seeds))})",
+        "",
+        f"Data root: {data_root}. Metrics on val_unseen (mean and population std over seeds); Params without "
+        "the word-embedding table; GFLOPs (thop, batch 8) and steps/s (batch 1) under the paper's protocol.",
+        "",
+    ]
     for title, table in tables.items():
         md += [f"## {title}", "", markdown_table(table), ""]
     atomic_write_text(out / "tables.md", "\n".join(md))
-    atomic_write_text(out / "tables.json", json.dumps({"budget": budget, "seeds": list(seeds), "dataset": dataset,
-                                                       "tables": tables}, indent=1))
+    atomic_write_text(
+        out / "tables.json",
+        json.dumps({"budget": budget, "seeds": list(seeds), "dataset": dataset, "tables": tables}, indent=1),
+    )
     log(f"[reproduce] wrote {out / 'tables.md'} and {out / 'tables.json'}")
     return tables
