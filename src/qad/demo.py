@@ -9,6 +9,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -113,7 +114,7 @@ def run(
         stages.start("world", "building the built-in world (size small, once)", 30, "from its size")
         root = default_world_root()
         stages.done()
-    fields = dict(seed=seed, val_max_episodes=40, batch_size=16)
+    fields: dict[str, Any] = dict(seed=seed, val_max_episodes=40, batch_size=16)
     teacher_cfg = stage_config("demo-teacher", iters=iters, val_every=max(1, iters // 2), **fields)
     teacher = out / "teacher"
     if stage_done(teacher):
@@ -128,7 +129,7 @@ def run(
             clock.stop()
         stages.done()
     student_options = train_options("demo-student")  # recorded in distill_config.json
-    student_fields = dict(val_every=max(1, distill_iters // 2), **fields)
+    student_fields: dict[str, Any] = dict(val_every=max(1, distill_iters // 2), **fields)
     student_cfg = stage_config(student_options, iters=distill_iters, **student_fields)
     pretrain_cfg = stage_config(student_options, iters=max(1, distill_iters // 6), **student_fields)
     student = out / "student"

@@ -13,6 +13,7 @@ import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -156,6 +157,10 @@ class Stages:
         self.t0 = 0.0
         self.times: dict[str, float] = {}
 
+    def _current(self) -> str:
+        assert self.current is not None  # start() or reused() came first
+        return self.current
+
     def _head(self, name: str) -> str:
         return f"[{self.names.index(name) + 1}/{len(self.names)}] {name}"
 
@@ -170,7 +175,9 @@ class Stages:
         with self.lock:
             if self.pending is None:
                 return
-            self.log(f"{self._head(self.current)}: {self.pending} ({say_estimate(seconds)}{', ' + how if how else ''})")
+            self.log(
+                f"{self._head(self._current())}: {self.pending} ({say_estimate(seconds)}{', ' + how if how else ''})"
+            )
             self.pending = None
 
     def elapsed(self) -> float:
@@ -180,10 +187,10 @@ class Stages:
         took = self.elapsed()
         with self.lock:
             if self.pending is not None:
-                self.log(f"{self._head(self.current)}: {self.pending}")
+                self.log(f"{self._head(self._current())}: {self.pending}")
                 self.pending = None
-            self.log(f"{self._head(self.current)}: done in {say_time(took)}{'; ' + note if note else ''}")
-        self.times[self.current] = took
+            self.log(f"{self._head(self._current())}: done in {say_time(took)}{'; ' + note if note else ''}")
+        self.times[self._current()] = took
         return took
 
     def reused(self, name: str, what: str = "reused") -> None:
@@ -267,7 +274,7 @@ class TimeBar:
     its own; ``None`` when off."""
 
     def __init__(self, seconds: float, desc: str, enabled: bool):
-        self.bar = None
+        self.bar: Any = None  # a tqdm bar when enabled
         if not enabled:
             return
         from tqdm import tqdm
@@ -298,7 +305,7 @@ class TimeBar:
             self.bar.close()
 
 
-BUDGETS = {
+BUDGETS: dict[str, dict[str, Any]] = {
     "tiny": dict(pretrain=1, teacher=2, distill_pretrain=1, student=2, batch=2, val_max=3, speed_repeats=2),
     "small": dict(pretrain=0, teacher=100, distill_pretrain=20, student=60, batch=8, val_max=100, speed_repeats=20),
     "full": dict(
@@ -384,8 +391,8 @@ def run_reproduce(
     configs: dict[str, NavigatorConfig] = {}
     teacher_recipe, student_recipe = "demo-teacher", "demo-student"  # TRAIN_PRESETS
     for seed in seeds:
-        fields = dict(dataset=dataset, seed=seed, batch_size=b["batch"], val_max_episodes=b["val_max"])
-        where = dict(data_root=str(data_root), progress=False)
+        fields: dict[str, Any] = dict(dataset=dataset, seed=seed, batch_size=b["batch"], val_max_episodes=b["val_max"])
+        where: dict[str, Any] = dict(data_root=str(data_root), progress=False)
         runs: dict[str, Path] = {}
         for name, (preset, overrides) in TEACHERS.items():
             cfg_file = out / "configs" / f"{_slug(name)}.json"
