@@ -14,7 +14,7 @@ NAV_TYPES = 3  # 0 non-candidate view, 1 candidate view, 2 object
 
 
 # Plain-matmul attention: on CPU under bfloat16 autocast the instruction encoder's forward and backward run
-# ~30% faster than with SDPA's flash kernel (scripts/profile_step.py, docs/results.md).
+# ~30% faster than with SDPA's flash kernel (research/profile_step.py, docs/journal/r2r.md).
 TEXT_ATTENTION = "eager"
 
 
