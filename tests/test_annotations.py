@@ -17,9 +17,12 @@ def _jsonl(path, records):
 
 RXR = {"instruction_id": 17, "path_id": 5, "scan": "scanA", "path": ["a0", "a1", "a4", "a3"], "heading": 0.5,
        "instruction": "walk forward, turn right at the corner and stop by the window", "language": "en-US"}
+CORNERS = {c: {"heading": h, "elevation": e} for c, (h, e) in
+           zip(("left_top", "right_top", "right_bottom", "left_bottom"), ((0.2, 0.6), (0.3, 0.6), (0.3, 0.4), (0.2, 0.4)))}
 SOON = {"path_id": 3, "scan": "scanB", "path": ["b0", "b1"], "heading": 1.0,
         "instructions": [{"full": "find the kitchen cabinet in the kitchen next to the fridge", "short": "cabinet"}],
-        "bboxes": [{"image_id": "b1", "pseudo_label": {"obj_id": "3"}}, {"image_id": "b2"}]}
+        "bboxes": [{"image_id": "b1", "pseudo_label": {"obj_id": "3"}, "target": CORNERS},
+                   {"image_id": "b2", "target": CORNERS}]}
 
 
 def test_rxr_and_soon_readers(tiny_root):
@@ -32,6 +35,15 @@ def test_rxr_and_soon_readers(tiny_root):
     soon = load_episodes(tiny_root, "soon", "val_unseen", graphs)
     assert soon[0].instr_id == "3_0" and soon[0].goals == ["b1", "b2"] and soon[0].obj_id == "3"
     assert "kitchen cabinet" in soon[0].instruction
+    assert soon[0].extras["goal_boxes"]["b1"] == ((0.2, 0.6), (0.3, 0.6), (0.3, 0.4), (0.2, 0.4))
+
+
+def test_soon_boxes_without_target_corners_are_refused(tiny_root):
+    """The release scores SOON grounding by the target's corners (its evaluator fails without them): refused."""
+    bare = dict(SOON, bboxes=[{"image_id": "b1", "pseudo_label": {"obj_id": "3"}}])
+    _jsonl(tiny_root / "SOON" / "val_unseen.jsonl", [bare])
+    with pytest.raises(DataError, match=r"\[path_id 3, bboxes\[0\]\]: bbox has no target corners"):
+        load_episodes(tiny_root, "soon", "val_unseen")
 
 
 @pytest.mark.parametrize("dataset,folder,name,bad,record", [

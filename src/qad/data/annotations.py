@@ -215,21 +215,25 @@ def parse_rxr(records: list, path: Path, languages=("en-US", "en-IN")) -> list[E
 SOON_CORNERS = ("left_top", "right_top", "right_bottom", "left_bottom")
 
 
-def _soon_box(box, k: int, path: Path, name: str) -> tuple[str, tuple[tuple[float, float], ...] | None, str | None]:
-    """One SOON bbox: its viewpoint, the target's corner polygon ``((heading, elevation) x 4)`` (None when the
-    record has no ``target`` corners: then grounding cannot be scored) and its pseudo-label object id."""
+def _soon_box(box, k: int, path: Path, name: str) -> tuple[str, tuple[tuple[float, float], ...], str | None]:
+    """One SOON bbox: its viewpoint, the target's corner polygon ``((heading, elevation) x 4)`` and its pseudo-label
+    object id. The corners are required: the release scores grounding by them (its evaluator fails without them)."""
     where = f"{name}, bboxes[{k}]"
     if not isinstance(box, dict) or not isinstance(box.get("image_id"), str):
         raise DataError(path, "bbox without a string image_id", record=where)
     target = box.get("target")
-    polygon = None
-    if isinstance(target, dict) and all(c in target for c in SOON_CORNERS):
-        try:
-            polygon = tuple((float(target[c]["heading"]), float(target[c]["elevation"])) for c in SOON_CORNERS)
-        except (KeyError, TypeError, ValueError):
-            raise DataError(path, "target corners must carry numeric heading and elevation", record=where) from None
-        if not all(math.isfinite(v) for corner in polygon for v in corner):
-            raise DataError(path, "target corners must be finite", record=where)
+    if not isinstance(target, dict) or not all(c in target for c in SOON_CORNERS):
+        raise DataError(
+            path,
+            f"bbox has no target corners ({', '.join(SOON_CORNERS)}): SOON grounding is scored by them",
+            record=where,
+        )
+    try:
+        polygon = tuple((float(target[c]["heading"]), float(target[c]["elevation"])) for c in SOON_CORNERS)
+    except (KeyError, TypeError, ValueError):
+        raise DataError(path, "target corners must carry numeric heading and elevation", record=where) from None
+    if not all(math.isfinite(v) for corner in polygon for v in corner):
+        raise DataError(path, "target corners must be finite", record=where)
     label = box.get("pseudo_label") or {}
     obj = str(label["obj_id"]) if isinstance(label, dict) and label.get("obj_id") is not None else None
     return box["image_id"], polygon, obj
@@ -255,8 +259,6 @@ def parse_soon(records: list, path: Path, instr_type: str = "full") -> list[Epis
                 boxes[vp] = polygon
             if obj is not None:
                 objs.setdefault(vp, obj)
-        if any(polygon is None for polygon in boxes.values()):
-            boxes = {}  # no corners in this record: grounding cannot be scored (the evaluator says so)
         for k, instr in enumerate(_texts(rec, path, name)):
             text = instr.get(instr_type) if isinstance(instr, dict) else instr
             if not isinstance(text, str):
