@@ -537,6 +537,7 @@ def test_a_batch_that_would_not_fit_is_refused_before_it_is_allocated(data, tmp_
     from qad.errors import ConfigError
     from qad.train import memory
 
+    monkeypatch.setattr(memory, "PROBE_SIZES", (2, 4))   # the tiny root has 9 training episodes
     trainer = _trainer(data, tmp_path / "run")
     weights = {k: v.clone() for k, v in trainer.model.state_dict().items()}
     rng, gen = torch.get_rng_state(), trainer.gen.get_state()
@@ -557,6 +558,7 @@ def test_qad_train_refuses_a_batch_that_would_not_fit_in_one_line(tiny_root, tmp
     from qad.train import memory
 
     monkeypatch.setattr(memory, "PROBE_FROM", 4)
+    monkeypatch.setattr(memory, "PROBE_SIZES", (2, 4))
     monkeypatch.setattr(memory, "available_bytes", lambda device: 1)
     out = tmp_path / "run"
     code = main(["train", "--data-root", str(tiny_root), "--config", "student-small", "--iters", "2",
