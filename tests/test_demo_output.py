@@ -10,7 +10,7 @@ from qad.demo import STAGES
 
 
 def _stage_lines(text: str) -> list[tuple[int, str, str]]:
-    return [(int(m[1]), m[2], m[3]) for m in re.finditer(r"^\[(\d)/6\] (\w+): (.*)$", text, re.M)]
+    return [(int(m[1]), m[2], m[3]) for m in re.finditer(r"^\[(\d)/7\] (\w+): (.*)$", text, re.M)]
 
 
 @pytest.mark.slow
@@ -24,35 +24,88 @@ def test_demo_prints_its_stages_estimates_times_and_what_to_open(tiny_root, tmp_
     first = capsys.readouterr()
     lines = _stage_lines(first.out)
     assert [name for _, name, _ in lines] == ["world"] + [s for s in STAGES[1:] for _ in (0, 1)]
-    assert [i for i, _, _ in lines] == [1] + [i for i in range(2, 7) for _ in (0, 1)]
+    assert [i for i, _, _ in lines] == [1] + [i for i in range(2, 8) for _ in (0, 1)]
     assert lines[0][2].endswith("given (0 s)")
     for (_, name, begun), (_, same, ended) in zip(lines[1::2], lines[2::2]):
         assert name == same
         assert re.search(r"\(about \d+ (s|min)\b", begun), begun            # an estimate as it starts
         assert re.fullmatch(r"done in \d+ (s|min \d+ s|min)", ended), ended   # its time as it ends
-    assert "training teacher-small for 2 iterations" in lines[1][2]
+    assert "training demo-teacher for 2 iterations" in lines[1][2]
     assert "1 + 2 iterations" in lines[3][2]
-    assert "9 episodes" in lines[5][2]
+    assert "without the teacher for 3 iterations" in lines[5][2]     # the distilled student's 1 + 2
+    assert "9 episodes" in lines[7][2]
     assert "\r" not in first.err                                   # --no-progress: no bar
     summary = first.out[first.out.index("[demo] done in"):]
     named = [Path(p) for p in re.findall(r"(?<!\S)(/\S+)", summary)]
-    assert {p.name for p in named} >= {"report.html", "results.json", "teacher", "student"}
+    assert {p.name for p in named} >= {"report.html", "results.json", "preds"}
     assert any(p.parent.name == "episodes" and p.suffix == ".html" for p in named)
     assert all(p.exists() for p in named), [p for p in named if not p.exists()]
     assert "report.md" in summary and (out / "report.md").exists()
-    sr = re.search(r"SR: teacher ([\d.]+), student ([\d.]+), random ([\d.]+)", summary)
+    sr = re.search(r"SR: teacher ([\d.]+), student ([\d.]+), student-alone ([\d.]+), random ([\d.]+)", summary)
     import json
 
     results = json.loads((out / "results.json").read_text())
     assert [float(x) for x in sr.groups()] == [round(results["results"][k]["sr"], 1)
-                                               for k in ("teacher", "student", "random")]
+                                               for k in ("teacher", "student", "student-alone", "random")]
+    targets = re.findall(r"^  (met|NOT met): (.*): (.*)$", summary, re.M)
+    assert len(targets) == 4 and [t[0] == "met" for t in targets] == [r["met"] for r in results["targets"]]
     models = results["models"]
-    share = re.search(r"student: (\d+)% of the teacher's parameters, ([\d.]+)x", summary)
-    assert int(share[1]) == round(100 * models["student"]["params"] / models["teacher"]["params"])
-    assert float(share[2]) == round(models["student"]["steps_per_s"] / models["teacher"]["steps_per_s"], 1)
+    share = re.search(r"without the word table\): ([\d.]+)%", summary)
+    assert float(share[1]) == round(100 * models["student"]["params_no_embed"] / models["teacher"]["params_no_embed"], 1)
+    one = results["models_1_thread"]
+    speed = re.search(r"one thread\): ([\d.]+)x at one thread", summary)
+    assert float(speed[1]) == round(one["student"]["steps_per_s"] / one["teacher"]["steps_per_s"], 1)
 
-    assert main(argv) == 0                                         # the second run reuses both runs
+    assert main(argv) == 0                                         # the second run reuses the three runs
     lines = _stage_lines(capsys.readouterr().out)
-    assert [(name, text) for _, name, text in lines[:3]] == [
-        ("world", lines[0][2]), ("teacher", "reused (0 s)"), ("student", "reused (0 s)")]
-    assert [name for _, name, _ in lines[3:]] == [s for s in STAGES[3:] for _ in (0, 1)]
+    assert [(name, text) for _, name, text in lines[:4]] == [
+        ("world", lines[0][2]), ("teacher", "reused (0 s)"), ("student", "reused (0 s)"),
+        ("undistilled", "reused (0 s)")]
+    assert [name for _, name, _ in lines[4:]] == [s for s in STAGES[4:] for _ in (0, 1)]
+
+
+def test_demo_refuses_training_flags_and_changed_weights_before_any_work(tmp_path, capsys):
+    import shutil
+
+    from qad import shipped
+    from qad.cli import main
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--iters", "5", "--out", str(out)]) == 2
+    assert "add --from-scratch" in capsys.readouterr().err
+    weights = tmp_path / "weights"
+    shutil.copytree(shipped.SHIPPED, weights)
+    config = weights / "student" / "config.json"
+    config.write_text(config.read_text().replace('"hidden_size": 64', '"hidden_size": 65'))
+    assert main(["demo", "--weights", str(weights), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "student/config.json: sha256" in err[0] and "--from-scratch" in err[0]
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_demo_from_the_shipped_weights_trains_nothing_and_reports_what_they_score(tmp_path, capsys):
+    import json
+
+    from qad.cli import main
+    from qad.data.world import default_world_root
+    from qad.eval.evaluator import evaluate
+    from qad.train.data import load_data
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    lines = _stage_lines(text)
+    for _, name, line in lines[1:4]:
+        assert re.fullmatch(r"shipped weights \(demo-(teacher|student), \d+ iterations, trained in .*\), "
+                            r"sha256 checked \(0 s\)", line), (name, line)
+    assert [name for _, name, _ in lines[1:4]] == ["teacher", "student", "undistilled"]
+    assert not any((out / name).exists() for name in ("teacher", "student", "student-alone"))   # nothing trained
+    results = json.loads((out / "results.json").read_text())
+    data = load_data(default_world_root(), "r2r", ["val_unseen"])
+    for name in ("teacher", "student", "student-alone", "random"):
+        scored = evaluate(data.graphs, data.splits["val_unseen"], out / "preds" / f"{name}.json")["summary"]
+        assert scored["sr"] == pytest.approx(results["results"][name]["sr"], abs=1e-9), name
+        assert scored["num_episodes"] == 270
+    assert [r["target"] for r in results["targets"]][0].startswith("teacher SR >= 3x")
+    assert "Targets" in (out / "report.md").read_text()

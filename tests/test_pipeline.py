@@ -90,28 +90,29 @@ def test_demo_runs_end_to_end_and_reuses_its_steps(tiny_root, tmp_path, capsys):
     assert main(argv) == 0
     md = (out / "report.md").read_text()
     html = (out / "report.html").read_text()
-    for section in ("Results (val_unseen)", "A trajectory", "Accuracy vs cost", "Training curves"):
+    for section in ("Results (val_unseen)", "Targets", "A trajectory", "Accuracy vs cost", "Training curves"):
         assert section in md and section in html
     pictures = sorted((out / "figures").glob("*.png"))
-    assert {p.stem for p in pictures} >= {"trajectory", "tradeoff", "curves_teacher", "curves_student"}
+    assert {p.stem for p in pictures} >= {"trajectory", "tradeoff", "curves_teacher", "curves_student",
+                                          "curves_student_alone"}
     for picture in pictures:
         assert picture.name in md
         pixels = Image.open(picture).convert("L")
         assert pixels.size[0] > 200 and pixels.getextrema()[0] < pixels.getextrema()[1]   # not blank
     results = json.loads((out / "results.json").read_text())["results"]
-    assert set(results) == {"teacher", "student", "random"}
-    for name, run in (("teacher", out / "teacher"), ("student", out / "student")):
+    assert set(results) == {"teacher", "student", "student-alone", "random"}
+    for name, run in (("teacher", out / "teacher"), ("student", out / "student"), ("student-alone", out / "student-alone")):
         mine = _greedy_scores(run, tiny_root, 15)       # the reported numbers, recomputed from the weights
         assert results[name]["sr"] == pytest.approx(mine["sr"], abs=1e-6), name
         assert results[name]["spl"] == pytest.approx(mine["spl"], abs=1e-6), name
     assert results["random"]["num_episodes"] == 9 and results["random"]["spl"] <= results["random"]["sr"]
-    before = {p: s for p, s in _files(out).items() if p.startswith(("teacher/", "student/"))}
+    before = {p: s for p, s in _files(out).items() if p.startswith(("teacher/", "student/", "student-alone/"))}
     assert any(p.endswith("log.jsonl") for p in before)
     capsys.readouterr()
     assert main(argv) == 0                              # the second run trains nothing again
     log = capsys.readouterr()
     assert "teacher: reused (0 s)" in log.out and "training teacher" not in log.out + log.err
-    assert {p: s for p, s in _files(out).items() if p.startswith(("teacher/", "student/"))} == before
+    assert {p: s for p, s in _files(out).items() if p.startswith(("teacher/", "student/", "student-alone/"))} == before
 
 
 @pytest.mark.slow

@@ -198,7 +198,7 @@ def run_additions(
     from .data.annotations import load_episodes
     from .data.graph import GraphStore
     from .data.root import resolve_data_root
-    from .eval.compare import paired_comparison
+    from .eval.compare import paired_comparison, path_groups
     from .eval.evaluator import evaluate, load_predictions
     from .eval.metrics import DEFAULT_PROTOCOL
     from .models.config import PAPER_SWITCHES
@@ -246,7 +246,6 @@ def run_additions(
         log(f"[{i}/{len(variants)}] {name}")
         runs[name] = train_stage(run, log, str(cfg_file), train_cfg, data_root=str(root), progress=progress)
 
-    path_of = {ep.instr_id: f"{ep.scan}/{ep.path_id or ep.instr_id}" for ep in episodes}
     scored: dict[str, dict] = {}
     preds: dict[str, Path] = {}
     for name, run in runs.items():
@@ -275,7 +274,7 @@ def run_additions(
         }
         if name != BASELINE:
             comparison = paired_comparison(
-                result["per_episode"], base, [path_of[e["instr_id"]] for e in base], resamples=resamples
+                result["per_episode"], base, path_groups(episodes, base), resamples=resamples
             )
             for k in ("sr", "spl"):
                 c = comparison[k]
@@ -303,7 +302,7 @@ def run_additions(
                 )
         cells.update({"iters": row["iters"], "train s": f"{row['train_seconds']:.1f}"})
         table.append(cells)
-    n_groups = len(set(path_of.values()))
+    n_groups = len(set(path_groups(episodes, base)))
     header = (
         f"Data root {root}, dataset {dataset}, split {eval_split} ({len(ids)} episodes"
         f"{'' if max_episodes is None else f', the first {max_episodes}'}, {n_groups} reference paths); "

@@ -8,11 +8,14 @@ import json
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from . import shipped
+from .errors import ConfigError
 from .paths import atomic_write_text
 from .pipeline import (
     IterationClock,
@@ -55,7 +58,13 @@ def query_pairs(teacher_run: Path, student_run: Path, data, split: str, n_episod
     return out
 
 
-STAGES = ["world", "teacher", "student", "evaluation", "efficiency", "report"]
+STAGES = ["world", "teacher", "student", "undistilled", "evaluation", "efficiency", "report"]
+
+# The from-scratch recipe: what the shipped weights were trained with (qad/demo_weights/MANIFEST.json; a test
+# keeps the two the same). Iterations at batch 16; the undistilled student gets the distilled one's iterations.
+TEACHER_ITERS, DISTILL_PRETRAIN_ITERS, DISTILL_ITERS = 600, 100, 500
+BATCH, VAL_EPISODES = 16, 60
+TARGETS = {"teacher_vs_random": 3.0, "student_sr_share": 0.9, "student_params_share": 0.1, "student_speedup": 5.0}
 
 
 def _say(msg: str) -> None:
@@ -74,36 +83,47 @@ def _bar(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit="ep", file=sys.stderr, dynamic_ncols=True, leave=False)
 
 
+@dataclass
+class Models:
+    """Where the demo's three models are: checkpoint (or run) folders, their training logs, and what made them."""
+
+    checkpoints: dict[str, Path]
+    logs: dict[str, Path]
+    made: str  # one sentence for the report
+
+
 def run(
     out: str | Path,
-    iters: int = 60,
-    distill_iters: int = 60,
+    iters: int | None = None,
+    distill_iters: int | None = None,
     seed: int = 0,
     log=_say,
     data_root: str | Path | None = None,
     progress: bool | None = None,
+    from_scratch: bool = False,
+    weights: str | Path | None = None,
 ) -> Path:
-    """Build the world (or use ``data_root``), train a small teacher, distil a small student, evaluate,
-    measure, report. ``log``: the stage lines and the closing summary; ``progress``: progress bars on stderr
-    (None: when stderr is a terminal)."""
+    """The built-in world (or ``data_root``), a teacher, the student distilled from it and the same student
+    trained without it: the shipped weights (``weights``, default ``qad/demo_weights``), or, with
+    ``from_scratch`` (implied by ``data_root``), trained here for ``iters`` (teacher) and ``distill_iters``
+    (student fine-tuning) iterations; all three evaluated live on val_unseen beside a random walk, measured,
+    reported. ``log``: the stage lines and the closing summary; ``progress``: bars on stderr (None: when stderr is a
+    terminal)."""
     from .data.world import default_world_root
     from .data.world.build import MANIFEST, WORLD_VERSION
-    from .eval.efficiency import benchmark
-    from .models import NavigatorConfig
     from .paths import cache_dir
-    from .train.data import load_data
-    from .viz import Section, write_report
-    from .viz.charts import plot_curves, plot_tradeoff
-    from .viz.queries import plot_query_pca, plot_query_similarity
-    from .viz.trajectory import plot_trajectory
 
     if progress is None:
         progress = sys.stderr.isatty()
-    quiet = lambda msg: None  # noqa: E731  (the stage lines say it)
+    if data_root is not None:
+        from_scratch = True  # the shipped weights are the built-in world's
+    if not from_scratch and (iters is not None or distill_iters is not None):
+        raise ConfigError("--iters and --distill-iters set the training of --from-scratch: add --from-scratch")
+    t0 = time.time()
+    manifest = None if from_scratch else shipped.check(Path(weights) if weights else shipped.SHIPPED)
     stages = Stages(STAGES, log)
     out = Path(out).resolve()  # the report links its pictures relative to this folder
     out.mkdir(parents=True, exist_ok=True)
-    t0 = time.time()
     if data_root:
         root = Path(data_root)
         stages.reused("world", f"data root {root}, given")
@@ -114,42 +134,71 @@ def run(
         stages.start("world", "building the built-in world (size small, once)", 30, "from its size")
         root = default_world_root()
         stages.done()
-    fields: dict[str, Any] = dict(seed=seed, val_max_episodes=40, batch_size=16)
-    teacher_cfg = stage_config("demo-teacher", iters=iters, val_every=max(1, iters // 2), **fields)
-    teacher = out / "teacher"
-    if stage_done(teacher):
-        stages.reused("teacher")
+    if manifest is not None:
+        models = _shipped(Path(weights) if weights else shipped.SHIPPED, manifest, stages)
     else:
-        word = "resuming" if (teacher / "last").exists() else "training"
-        stages.start("teacher", f"{word} teacher-small for {iters} iterations")
-        clock = IterationClock([(teacher, iters)], stages.estimate, teacher_cfg.time_budget_s)
+        models = _train(out, root, stages, iters or TEACHER_ITERS, distill_iters or DISTILL_ITERS, seed, progress)
+    _evaluate_and_report(out, root, models, stages, seed, progress, log, t0)
+    return out
+
+
+def _shipped(root: Path, manifest: dict, stages: Stages) -> Models:
+    names = {"teacher": "teacher", "student": "student", "undistilled": "student-alone"}
+    for stage, name in names.items():
+        m = manifest["models"][name]
+        stages.reused(
+            stage,
+            f"shipped weights ({m['preset'] or name}, {m['iterations']} iterations, trained in "
+            f"{say_time(m['train_seconds'])}), sha256 checked",
+        )
+    return Models(
+        checkpoints={name: root / name for name in names.values()},
+        logs={name: root / name / "log.jsonl" for name in names.values()},
+        made=f"shipped weights ({root}), trained by the commands in its MANIFEST.json on {manifest['machine']}",
+    )
+
+
+def _train(out: Path, root: Path, stages: Stages, iters: int, distill_iters: int, seed: int, progress) -> Models:
+    quiet = lambda msg: None  # noqa: E731  (the stage lines say it)
+    fields: dict[str, Any] = dict(seed=seed, val_max_episodes=VAL_EPISODES, batch_size=BATCH)
+    pretrain_iters = max(1, distill_iters // 5)
+    alone_iters = pretrain_iters + distill_iters
+    teacher, student, alone = out / "teacher", out / "student", out / "student-alone"
+
+    def train_one(stage: str, run: Path, preset: str, n: int, what: str) -> None:
+        if stage_done(run):
+            return stages.reused(stage)
+        cfg = stage_config(preset, iters=n, val_every=max(1, n // 6), **fields)
+        stages.start(stage, f"{'resuming' if (run / 'last').exists() else 'training'} {what} for {n} iterations")
+        clock = IterationClock([(run, n)], stages.estimate, cfg.time_budget_s)
         try:
-            train_stage(teacher, quiet, "teacher-small", teacher_cfg, data_root=str(root), progress=progress)
+            train_stage(run, quiet, preset, cfg, data_root=str(root), progress=progress)
         finally:
             clock.stop()
         stages.done()
+
+    train_one("teacher", teacher, "demo-teacher", iters, "demo-teacher")
     student_options = train_options("demo-student")  # recorded in distill_config.json
-    student_fields: dict[str, Any] = dict(val_every=max(1, distill_iters // 2), **fields)
+    student_fields: dict[str, Any] = dict(val_every=max(1, distill_iters // 5), **fields)
     student_cfg = stage_config(student_options, iters=distill_iters, **student_fields)
-    pretrain_cfg = stage_config(student_options, iters=max(1, distill_iters // 6), **student_fields)
-    student = out / "student"
+    pretrain_cfg = stage_config(student_options, iters=pretrain_iters, **student_fields)
     if (student / "best").exists() and stage_done(student / "finetune"):
         stages.reused("student")
     else:
         word = "resuming" if (student / "finetune").exists() else "distilling"
         stages.start(
-            "student", f"{word} the teacher into student-small for {pretrain_cfg.iters} + {distill_iters} iterations"
+            "student", f"{word} the teacher into demo-student for {pretrain_iters} + {distill_iters} iterations"
         )
         parts = [(student / "finetune", distill_iters)]
         if not stage_done(student / "pretrain"):
-            parts.insert(0, (student / "pretrain", pretrain_cfg.iters))
+            parts.insert(0, (student / "pretrain", pretrain_iters))
         clock = IterationClock(parts, stages.estimate)
         try:
             distill_stage(
                 student,
                 teacher,
                 quiet,
-                "student-small",
+                "demo-student",
                 student_cfg,
                 pretrain_cfg,
                 student_options,
@@ -159,59 +208,138 @@ def run(
         finally:
             clock.stop()
         stages.done()
+    train_one("undistilled", alone, "demo-student", alone_iters, "demo-student without the teacher")
+    return Models(
+        checkpoints={"teacher": teacher, "student": student / "best", "student-alone": alone},
+        logs={
+            "teacher": teacher / "log.jsonl",
+            "student": student / "finetune" / "log.jsonl",
+            "student-alone": alone / "log.jsonl",
+        },
+        made=f"trained here from scratch (teacher {iters} iterations, student {pretrain_iters} + {distill_iters}, "
+        f"undistilled student {alone_iters}, batch {BATCH})",
+    )
+
+
+def targets(results: dict) -> list[dict]:
+    """Issue 27's four targets against the measured numbers: ``[{target, measured, met}]``."""
+    sr = {k: v["sr"] for k, v in results["results"].items() if "sr" in v}
+    models = results["models"]
+    t, s = models["teacher"], models["student"]
+    one_t, one_s = results["models_1_thread"]["teacher"], results["models_1_thread"]["student"]
+    rows = []
+
+    def add(target: str, value: float, goal: float, text: str, at_most: bool = False) -> None:
+        rows.append({"target": target, "measured": text, "met": value <= goal if at_most else value >= goal})
+
+    ratio = sr["teacher"] / max(sr["random"], 1e-9)
+    add("teacher SR >= 3x the random walk's", ratio, TARGETS["teacher_vs_random"], f"{ratio:.1f}x")
+    share = sr["student"] / max(sr["teacher"], 1e-9)
+    add("student SR >= 90% of the teacher's", share, TARGETS["student_sr_share"], f"{100 * share:.0f}%")
+    params = s["params_no_embed"] / t["params_no_embed"]
+    add(
+        "student parameters <= 10% of the teacher's (without the word table)",
+        params,
+        TARGETS["student_params_share"],
+        f"{100 * params:.1f}% ({100 * s['params'] / t['params']:.0f}% with it)",
+        at_most=True,
+    )
+    one = one_s["steps_per_s"] / one_t["steps_per_s"]
+    many = s["steps_per_s"] / t["steps_per_s"]
+    add(
+        "student steps/s >= 5x the teacher's (batch 1, FP32, one thread)",
+        one,
+        TARGETS["student_speedup"],
+        f"{one:.1f}x at one thread; {many:.1f}x at {results['threads']}",
+    )
+    return rows
+
+
+def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, seed, progress, log, t0) -> None:
+    from .eval.compare import paired_comparison, path_groups
+    from .eval.efficiency import benchmark
+    from .eval.evaluator import evaluate, load_predictions, write_predictions
+    from .train.data import load_data
+    from .viz import Section, write_report
+    from .viz.charts import plot_curves, plot_tradeoff
+    from .viz.queries import plot_query_pca, plot_query_similarity
+    from .viz.trajectory import plot_trajectory
+
     data = load_data(root, "r2r", ["val_unseen"])
-    n = len(data.splits["val_unseen"])
-    stages.start("evaluation", f"teacher, student and a random walk on val_unseen, {n} episodes each")
-    bar = _bar(2 * n, "evaluate", progress)
+    episodes = data.splits["val_unseen"]
+    n = len(episodes)
+    stages.start("evaluation", f"teacher, both students and a random walk on val_unseen, {n} episodes each")
+    bar = _bar(3 * n, "evaluate", progress)
     paces = {}
 
-    def evaluate(run: Path, name: str, left: int):
+    def evaluate_model(name: str, left: int):
         t = time.time()
-        ev = evaluate_run(run, data, "val_unseen", 15, bar=bar or _Counted(), batch_size=16)
+        ev = evaluate_run(models.checkpoints[name], data, "val_unseen", 15, bar=bar or _Counted(), batch_size=16)
         took = time.time() - t
         stages.estimate(stages.elapsed() + left * took / n, f"{took / n:.2f} s an episode for the {name}")
         batch_steps = sum(
             max(len(p["trajectory"]) for p in ev.predictions[i : i + 16]) - 1 for i in range(0, len(ev.predictions), 16)
         )
         paces[name] = took / max(1, batch_steps)  # seconds a step of a batch of 16
+        ev.name = name
         return ev
 
     try:
         evals = [
-            evaluate(teacher, "teacher", n),
-            evaluate(student / "best", "student", 0),
+            evaluate_model("teacher", 2 * n),
+            evaluate_model("student", n),
+            evaluate_model("student-alone", 0),
             evaluate_baseline("random", data, "val_unseen", seed),
         ]
     finally:
         if bar is not None:
             bar.close()
-    evals[1].name = "student"
+    (out / "preds").mkdir(exist_ok=True)
+    scored = {}
+    for ev in evals:
+        write_predictions(out / "preds" / f"{ev.name}.json", ev.predictions)
+        scored[ev.name] = evaluate(data.graphs, episodes, load_predictions(out / "preds" / f"{ev.name}.json"))
+    versus = paired_comparison(
+        scored["student"]["per_episode"],
+        scored["student-alone"]["per_episode"],
+        path_groups(episodes, scored["student"]["per_episode"]),
+    )
     stages.done()
-    configs = {
-        "teacher": NavigatorConfig.from_json_file(teacher / "best" / "config.json"),
-        "student": NavigatorConfig.from_json_file(student / "best" / "config.json"),
-    }
+    configs = {name: _config_of(models.checkpoints[name]) for name in ("teacher", "student")}
     repeats, warmup = 20, 5
-    steps = warmup + repeats + math.ceil(repeats / 5) + 2  # untimed, timed, a round's untimed, GFLOPs
+    steps = 2 * (warmup + repeats + math.ceil(repeats / 5)) + 2  # both thread counts; then GFLOPs
     guess = steps * sum(paces.values()) / 10  # a batch-16 step of the evaluation: some 10 of batch 1
+    threads = torch.get_num_threads()
     stages.start(
         "efficiency",
-        f"Params, GFLOPs and steps/s of both ({warmup} + {repeats} steps each)",
+        f"Params, GFLOPs and steps/s of both, at {threads} threads and at one ({warmup} + {repeats} steps each)",
         guess,
         "from the evaluation's pace",
     )
     timer = TimeBar(guess, "efficiency", progress)
     try:
-        eff = benchmark(list(configs), threads=torch.get_num_threads(), repeats=repeats, warmup=warmup, configs=configs)
+        eff = benchmark(list(configs), threads=threads, repeats=repeats, warmup=warmup, configs=configs)
+        one = benchmark(list(configs), threads=1, repeats=repeats, warmup=warmup, configs=configs, clock="cpu")
     finally:
+        torch.set_num_threads(threads)
         timer.close()
     stages.done()
     stages.start("report", "figures, episode pages, report.md and report.html", 10, "a few pictures")
-    results = {"models": eff["models"], "results": {e.name: e.summary for e in evals}, "protocol": eff["protocol"]}
+    eff["models"]["student-alone"] = eff["models"]["student"]  # the same architecture
+    results = {
+        "models": eff["models"],
+        "models_1_thread": one["models"],
+        "threads": threads,
+        "results": {e.name: e.summary for e in evals},
+        "distilled_vs_undistilled": {k: versus[k] for k in ("sr", "spl") if k in versus},
+        "protocol": eff["protocol"],
+        "made": models.made,
+    }
+    results["targets"] = targets(results)
     atomic_write_text(out / "results.json", json.dumps(results, indent=1))
 
     figs = out / "figures"
-    ep = data.splits["val_unseen"][0]
+    ep = episodes[0]
     paths = {
         e.name: [t[0] for t in p["trajectory"]]
         for e in evals[:2]
@@ -228,50 +356,65 @@ def run(
             goals=ep.goals,
             title=ep.instr_id,
         ),
-        "curves_teacher": plot_curves(teacher / "log.jsonl", figs / "curves_teacher.png"),
-        "curves_student": plot_curves(student / "finetune" / "log.jsonl", figs / "curves_student.png"),
+        "curves_teacher": plot_curves(models.logs["teacher"], figs / "curves_teacher.png"),
+        "curves_student": plot_curves(models.logs["student"], figs / "curves_student.png"),
+        "curves_alone": plot_curves(models.logs["student-alone"], figs / "curves_student_alone.png"),
     }
     rows = [
         {
             "name": e.name,
             "sr": e.summary["sr"],
             "gflops": eff["models"][e.name]["gflops"],
-            "params": eff["models"][e.name]["params"],
+            "params": eff["models"][e.name]["params_no_embed"],
         }
-        for e in evals
-        if e.name in eff["models"]
+        for e in evals[:2]
     ]
     pictures["tradeoff"] = plot_tradeoff(rows, figs / "tradeoff.png")
-    pairs = query_pairs(teacher, student / "best", data, "val_unseen")
+    pairs = query_pairs(models.checkpoints["teacher"], models.checkpoints["student"], data, "val_unseen")
     if pairs:
         t = {k: v[0] for k, v in pairs.items()}
         s = {k: v[1] for k, v in pairs.items()}
         pictures["query_similarity"] = plot_query_similarity(t, s, figs / "query_similarity.png")
         pictures["query_pca"] = plot_query_pca(t, s, figs / "query_pca.png")
-    table = [
-        {
-            "model": e.name,
-            **{k: round(e.summary.get(k, float("nan")), 2) for k in ("sr", "spl", "osr", "ne", "tl")},
-            "params_M": round(eff["models"][e.name]["params"] / 1e6, 2) if e.name in eff["models"] else "",
-            "gflops": round(eff["models"][e.name]["gflops"], 2) if e.name in eff["models"] else "",
-            "steps_per_s": round(eff["models"][e.name]["steps_per_s"], 1) if e.name in eff["models"] else "",
-        }
-        for e in evals
-    ]
+    labels = {"student": "student (distilled)", "student-alone": "student without the teacher"}
+    table = []
+    for e in evals:
+        m, m1 = eff["models"].get(e.name), one["models"].get("student" if e.name == "student-alone" else e.name)
+        table.append(
+            {
+                "model": labels.get(e.name, e.name),
+                **{k: round(e.summary.get(k, float("nan")), 2) for k in ("sr", "spl", "osr", "ne", "tl")},
+                "params_M": round(m["params_no_embed"] / 1e6, 2) if m else "",
+                "gflops": round(m["gflops"], 2) if m else "",
+                f"steps_per_s ({threads} thr.)": round(m["steps_per_s"], 1) if m else "",
+                "steps_per_s (1 thr.)": round(m1["steps_per_s"], 1) if m1 else "",
+            }
+        )
+    goal_rows = [{**r, "met": "yes" if r["met"] else "**no**"} for r in results["targets"]]
+    d = versus["sr"]
     sections = [
         Section(
             "What ran",
-            f"The built-in world ({root}), a `teacher-small` QAD teacher trained {iters} iterations "
-            f"(teacher forcing), a `student-small` distilled from it in two stages (NTD in pretraining, "
-            f"NTD + policy KL in fine-tuning, {distill_iters} iterations), both evaluated greedily on "
-            f"val_unseen beside a random walk. Total time {time.time() - t0:.0f} s. A demo budget: see "
-            "docs/results.md for trained-to-convergence numbers.",
+            f"The built-in world ({root}); a `demo-teacher` QAD teacher (frozen MiniLM text encoder, a 152-wide "
+            "navigator at the paper's depths 6/2/4/3, K_L = K_G = 32), a `demo-student` (no text layer: the frozen "
+            "word embeddings; width 64, depths 0/1/1/1) distilled from it in two stages (NTD in pretraining, NTD + "
+            f"policy KL in fine-tuning), and the same student trained without the teacher: {models.made}. All "
+            f"evaluated live here, greedily, on val_unseen beside a random walk. Total time {time.time() - t0:.0f} s. "
+            "`qad demo --from-scratch` retrains all three.",
         ),
         Section(
             "Results (val_unseen)",
-            "SR/SPL/OSR in %, NE/TL in metres; Params, GFLOPs (batch 8, thop) and "
-            "steps/s (batch 1, FP32) from `qad bench efficiency`'s protocol.",
+            "SR/SPL/OSR in %, NE/TL in metres; Params in millions without the word-embedding table (the text part "
+            "is the frozen MiniLM encoder: 6 layers in the teacher, none in the students), GFLOPs (batch 8, thop) "
+            "and steps/s (batch 1, FP32) from `qad bench efficiency`'s protocol.",
             tables=[table],
+        ),
+        Section(
+            "Targets",
+            "What issue 27 asks of the demo, against what this run measured. Distillation against no teacher: "
+            f"SR {d['diff']:+.2f} (95% interval [{d['lo']:+.2f}, {d['hi']:+.2f}] over reference paths, sign test "
+            f"p = {d['p']:.3g}).",
+            tables=[goal_rows],
         ),
         Section(
             "A trajectory",
@@ -279,7 +422,11 @@ def run(
             images=[pictures["trajectory"]],
         ),
         Section("Accuracy vs cost", "", images=[pictures["tradeoff"]]),
-        Section("Training curves", "", images=[pictures["curves_teacher"], pictures["curves_student"]]),
+        Section(
+            "Training curves",
+            "The teacher, the distilled student (fine-tuning) and the student without the teacher.",
+            images=[pictures["curves_teacher"], pictures["curves_student"], pictures["curves_alone"]],
+        ),
     ]
     if "query_similarity" in pictures:
         sections.append(
@@ -292,11 +439,21 @@ def run(
         )
     from .viz.episode import episode_pages  # the shown episode, step by step (episodes/<id>.html)
 
-    sections.append(episode_pages(out, teacher, data, "val_unseen", [ep], student_run=student / "best"))
+    sections.append(
+        episode_pages(
+            out, models.checkpoints["teacher"], data, "val_unseen", [ep], student_run=models.checkpoints["student"]
+        )
+    )
     md, html = write_report(out, "qad demo", sections)
     stages.done()
     summary(log, out, Path(md), Path(html), results, time.time() - t0)
-    return out
+
+
+def _config_of(checkpoint: Path):
+    from .models import NavigatorConfig
+    from .train.runs import checkpoint_dir
+
+    return NavigatorConfig.from_json_file(checkpoint_dir(checkpoint) / "config.json")
 
 
 class _Counted:
@@ -307,23 +464,18 @@ class _Counted:
 
 
 def summary(log, out: Path, md: Path, html: Path, results: dict, seconds: float) -> None:
-    """What to open, and the headline numbers."""
+    """What to open, the headline numbers, and the targets."""
     sr = results["results"]
-    models = results["models"]
     log(f"[demo] done in {say_time(seconds)}. Open:")
     log(f"  report    {html}  (also {md.name})")
     pages = sorted((out / "episodes").glob("*.html"))
     if pages:
         log(f"  episodes  {pages[0]}" + (f"  (+{len(pages) - 1} more)" if len(pages) > 1 else ""))
     log(f"  results   {out / 'results.json'}")
-    log(f"  runs      {out / 'teacher'}  {out / 'student'}")
+    log(f"  preds     {out / 'preds'}")
     line = "  val_unseen SR: " + ", ".join(
-        f"{k} {sr[k]['sr']:.1f}" for k in ("teacher", "student", "random") if k in sr and "sr" in sr[k]
+        f"{k} {sr[k]['sr']:.1f}" for k in ("teacher", "student", "student-alone", "random") if k in sr and "sr" in sr[k]
     )
     log(line)
-    if {"teacher", "student"} <= set(models):
-        t, s = models["teacher"], models["student"]
-        log(
-            f"  student: {100 * s['params'] / t['params']:.0f}% of the teacher's parameters, "
-            f"{s['steps_per_s'] / t['steps_per_s']:.1f}x its steps/s (batch 1)"
-        )
+    for row in results.get("targets", []):
+        log(f"  {'met' if row['met'] else 'NOT met'}: {row['target']}: {row['measured']}")

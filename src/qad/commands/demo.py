@@ -6,24 +6,57 @@ from .common import positive_int, seed_int
 
 
 def register(sub) -> None:
+    from ..demo import DISTILL_ITERS, TEACHER_ITERS
+
     p = sub.add_parser(
         "demo",
-        help="build the world, train a teacher, distil a student, evaluate, report",
-        description="From nothing: build the built-in world, train a small QAD teacher, distil a "
-        "small student (NTD + policy KL), evaluate both on val_unseen beside a random walk, measure "
-        "Params/GFLOPs/steps-per-second, and write report.md and report.html with every picture. "
-        "A second run reuses what the first built.",
+        help="a teacher, its distilled student and the same student without it: evaluated, measured, reported",
+        description="On the built-in world (built once and cached): a QAD teacher, a student distilled from it "
+        "(NTD + policy KL) and the same student trained without the teacher, from the shipped weights "
+        "(qad/demo_weights, checked by sha256) or, with --from-scratch, trained here; all three evaluated live on "
+        "val_unseen beside a random walk, Params/GFLOPs/steps-per-second measured, report.md and report.html "
+        "written with every picture and an episode viewer page. A second run reuses what the first built.",
     )
     p.add_argument("--out", default="runs/demo", metavar="RUN_DIR", help="run directory (default runs/demo)")
-    p.add_argument("--iters", type=positive_int, default=60, help="teacher training iterations (default 60)")
-    p.add_argument("--distill-iters", type=positive_int, default=60, help="student fine-tuning iterations (default 60)")
+    p.add_argument(
+        "--from-scratch",
+        action="store_true",
+        help="train the three models here with the shipped weights' recipe instead of loading them "
+        "(about 30 min on 2 CPU cores; docs/results.md)",
+    )
+    p.add_argument(
+        "--iters",
+        type=positive_int,
+        default=None,
+        help=f"with --from-scratch: teacher training iterations (default {TEACHER_ITERS}, the shipped recipe)",
+    )
+    p.add_argument(
+        "--distill-iters",
+        type=positive_int,
+        default=None,
+        help=f"with --from-scratch: student fine-tuning iterations (default {DISTILL_ITERS}); distillation "
+        "pretraining runs a fifth of them first, and the student without the teacher trains for both together",
+    )
     p.add_argument(
         "--data-root",
         default=None,
         metavar="DIR",
-        help="dataset root to run on (default: the built-in world, built once and cached)",
+        help="dataset root to run on (default: the built-in world); implies --from-scratch",
     )
     p.add_argument("--seed", type=seed_int, default=0)
+    p.add_argument(
+        "--weights",
+        default=None,
+        metavar="DIR",
+        help="the shipped-weights folder to use, or to write with --pack-weights (default: qad/demo_weights)",
+    )
+    p.add_argument(
+        "--pack-weights",
+        default=None,
+        metavar="RUN_DIR",
+        help="instead of a demo: write the shipped weights from a finished --from-scratch RUN_DIR (its teacher, "
+        "student and student-alone runs) into --weights",
+    )
     p.add_argument(
         "--no-progress",
         action="store_true",
@@ -35,6 +68,13 @@ def register(sub) -> None:
 def run(args) -> int:
     import sys
 
+    if args.pack_weights:
+        from .. import shipped
+
+        dest = args.weights or shipped.SHIPPED
+        manifest = shipped.pack(args.pack_weights, dest)
+        print(f"wrote {dest} ({manifest['bytes'] / 1e6:.1f} MB): " + ", ".join(manifest["models"]))
+        return 0
     from ..demo import run as run_demo
 
     run_demo(
@@ -44,5 +84,7 @@ def run(args) -> int:
         seed=args.seed,
         data_root=args.data_root,
         progress=not args.no_progress and sys.stderr.isatty(),
+        from_scratch=args.from_scratch,
+        weights=args.weights,
     )
     return 0

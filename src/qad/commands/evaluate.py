@@ -87,19 +87,18 @@ def handler(args) -> int:
     print(format_table(result["summary"]))
     print(format_outcomes(result["outcomes"]))
     if args.against:
-        from ..eval.compare import format_comparison, paired_comparison
+        from ..eval.compare import format_comparison, paired_comparison, path_groups
 
         other = evaluate(
             graphs, episodes, load_predictions(args.against), only_present=args.only_present, protocol=args.protocol
         )
-        path_of = {ep.instr_id: f"{ep.scan}/{ep.path_id or ep.instr_id}" for ep in episodes}
         result["against"] = {
             "preds": args.against,
             "summary": other["summary"],
             "comparison": paired_comparison(
                 result["per_episode"],
                 other["per_episode"],
-                [path_of[e["instr_id"]] for e in result["per_episode"]],
+                path_groups(episodes, result["per_episode"]),
                 resamples=args.resamples,
             ),
         }

@@ -89,7 +89,7 @@ def load_text_encoder(
     path = resolve_encoder_dir(name_or_path)
     config = AutoConfig.from_pretrained(str(path), local_files_only=True)
     if num_layers is not None:
-        if not 1 <= num_layers <= config.num_hidden_layers:
+        if not 0 <= num_layers <= config.num_hidden_layers:
             raise ConfigError(f"{path}: has {config.num_hidden_layers} layers, cannot keep {num_layers}")
         config.num_hidden_layers = num_layers
     kwargs: dict[str, Any] = {"attn_implementation": attn_implementation} if attn_implementation else {}

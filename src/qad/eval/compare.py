@@ -23,6 +23,13 @@ from .metrics import GROUNDING_KEYS, LABELS, NAV_KEYS, RATE_KEYS
 BINARY_KEYS = ("sr", "osr", "rgs")
 
 
+def path_groups(episodes, scored: Sequence[dict]) -> list[str]:
+    """The resampling unit of each scored episode (``scored``: per-episode scores, in order): its reference path
+    (``scan/path_id``; the episode itself where it has no path id)."""
+    path_of = {ep.instr_id: f"{ep.scan}/{ep.path_id or ep.instr_id}" for ep in episodes}
+    return [path_of[e["instr_id"]] for e in scored]
+
+
 def paired_comparison(
     a: Sequence[dict],
     b: Sequence[dict],

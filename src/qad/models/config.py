@@ -44,14 +44,16 @@ CONFIG_RULES = {
             "hidden_size",
             "num_heads",
             "ffn_mult",
-            "text_layers",
             "img_feat_dim",
             "max_steps",
             "num_local_queries",
             "num_global_queries",
         )
     },
-    **{name: at_least(0) for name in ("pano_layers", "nqg_layers", "iqa_layers", "cross_layers", "obj_feat_dim")},
+    **{
+        name: at_least(0)
+        for name in ("text_layers", "pano_layers", "nqg_layers", "iqa_layers", "cross_layers", "obj_feat_dim")
+    },
     "dropout": between(0, 1, hi_open=True),
     "feat_dropout": between(0, 1, hi_open=True),
 }
@@ -67,7 +69,8 @@ class NavigatorConfig:
     ffn_mult: int = 4  # FFN inner width = ffn_mult * hidden_size
     text_encoder: str | None = None  # None: packaged MiniLM-L6; else a local Hugging Face BERT folder
     text_init: bool = True  # load the text encoder's pretrained weights (False: random init)
-    text_layers: int = 6
+    text_layers: int = 6  # 0: the pretrained embeddings only (word + position + LayerNorm), no transformer layer
+    text_frozen: bool = False  # the text backbone is not trained (True with text_init: the packaged weights)
     pano_layers: int = 2
     nqg_layers: int = 4  # qad/shared: query-generator blocks (per branch for qad)
     iqa_layers: int = 3  # qad/shared: aligner layers
@@ -180,6 +183,10 @@ PRESETS: dict[str, dict] = {
     "teacher-paper": dict(_TEACHER, **PAPER_SWITCHES),
     "student-paper": dict(_STUDENT, **PAPER_SWITCHES, hidden_size=256, num_heads=4),
     "teacher-paper-small": dict(_TEACHER, **_SMALL, nqg_layers=2, iqa_layers=2, **PAPER_SWITCHES),
+    # ``qad demo``'s pair (shipped weights, qad/demo_weights): a frozen MiniLM teacher with a narrow navigator,
+    # and a student that reads the frozen word embeddings without any text layer
+    "demo-teacher": dict(_TEACHER, hidden_size=152, num_heads=4, text_frozen=True),
+    "demo-student": dict(_STUDENT, hidden_size=64, num_heads=2, text_layers=0, text_frozen=True),
     "student-paper-small": {**_STUDENT, **_SMALL, "hidden_size": 128, "num_heads": 4, **PAPER_SWITCHES},
 }
 

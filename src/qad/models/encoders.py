@@ -29,7 +29,7 @@ def build_text_backbone(name_or_path: str | None, num_layers: int, pretrained: b
     else:
         path = resolve_encoder_dir(name_or_path)
         bert_config = AutoConfig.from_pretrained(str(path), local_files_only=True)
-        if not 1 <= num_layers <= bert_config.num_hidden_layers:
+        if not 0 <= num_layers <= bert_config.num_hidden_layers:
             raise ConfigError(f"{path}: has {bert_config.num_hidden_layers} layers, cannot keep {num_layers}")
         bert_config.num_hidden_layers = num_layers
         backbone = AutoModel.from_config(bert_config, attn_implementation=TEXT_ATTENTION)
@@ -43,8 +43,18 @@ class TextEncoder(nn.Module):
     def __init__(self, config: NavigatorConfig):
         super().__init__()
         self.bert = build_text_backbone(config.text_encoder, config.text_layers, config.text_init)
+        self.frozen = config.text_frozen
+        if self.frozen:  # no gradient, no dropout: a fixed feature extractor (``proj`` still trains)
+            self.bert.requires_grad_(False)
+            self.bert.eval()
         width = int(self.bert.config.hidden_size)
         self.proj = nn.Linear(width, config.hidden_size) if width != config.hidden_size else nn.Identity()
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.frozen:
+            self.bert.eval()
+        return self
 
     @property
     def word_embeddings(self) -> nn.Embedding:

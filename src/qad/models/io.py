@@ -5,7 +5,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ..errors import DataError
+import torch
+
+from ..errors import ConfigError, DataError
 from ..paths import atomic_write_bytes, atomic_write_text
 from .config import NavigatorConfig
 
@@ -13,14 +15,56 @@ WEIGHTS_NAME = "model.safetensors"
 CONFIG_NAME = "config.json"
 
 
-def save_pretrained(model, directory: str | os.PathLike) -> None:
-    """Write weights then config, each atomically. Tied tensors are cloned (safetensors forbids sharing)."""
+def save_pretrained(model, directory: str | os.PathLike, share_text: bool = False) -> None:
+    """Write weights then config, each atomically. Tied tensors are cloned (safetensors forbids sharing).
+
+    ``share_text``: leave out the text backbone's tensors (``text.bert.*``) and record their digest instead; only
+    for a frozen, pretrained backbone (``text_frozen`` and ``text_init``) whose tensors are still exactly those
+    of the encoder it was built from, which ``load_pretrained`` then rebuilds and checks (a checkpoint of a few MB
+    instead of the encoder's 50-90)."""
     from safetensors.torch import save
 
     directory = Path(directory)
     tensors = {name: t.detach().to("cpu").clone().contiguous() for name, t in model.state_dict().items()}
-    atomic_write_bytes(directory / WEIGHTS_NAME, save(tensors, metadata={"format": "pt"}))
+    metadata = {"format": "pt"}
+    if share_text:
+        config = model.config
+        if not (config.text_frozen and config.text_init):
+            raise ConfigError("share_text: only a frozen pretrained text backbone (text_frozen, text_init) is shared")
+        digest = text_digest(tensors)
+        fresh = text_digest(_fresh_text_tensors(config))
+        if digest != fresh:
+            raise ConfigError(
+                f"share_text: the model's text backbone (sha256 {digest[:12]}) is not the encoder's "
+                f"{config.text_encoder or 'packaged MiniLM'} (sha256 {fresh[:12]}): it cannot be left out"
+            )
+        tensors = {k: v for k, v in tensors.items() if not k.startswith(TEXT_PREFIX)}
+        metadata["text_backbone"] = digest
+    atomic_write_bytes(directory / WEIGHTS_NAME, save(tensors, metadata=metadata))
     atomic_write_text(directory / CONFIG_NAME, model.config.to_json())
+
+
+TEXT_PREFIX = "text.bert."
+
+
+def text_digest(tensors: dict) -> str:
+    """sha256 over the text backbone's tensors (``text.bert.*``: names, dtypes, shapes and bytes, in name order)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in sorted(k for k in tensors if k.startswith(TEXT_PREFIX)):
+        t = tensors[name].detach().to("cpu").contiguous()
+        h.update(f"{name} {t.dtype} {list(t.shape)}\n".encode())
+        h.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def _fresh_text_tensors(config: NavigatorConfig) -> dict:
+    """The text backbone's tensors as ``config``'s encoder gives them (keyed as in the navigator)."""
+    from .encoders import build_text_backbone
+
+    backbone = build_text_backbone(config.text_encoder, config.text_layers, pretrained=True)
+    return {TEXT_PREFIX + k: v for k, v in backbone.state_dict().items()}
 
 
 def load_pretrained(cls, directory: str | os.PathLike, map_location="cpu"):
@@ -29,7 +73,7 @@ def load_pretrained(cls, directory: str | os.PathLike, map_location="cpu"):
     Raises ConfigError for a bad config and DataError naming every missing, unexpected or
     mis-shaped tensor, or a tensor holding NaN/inf.
     """
-    from safetensors import SafetensorError
+    from safetensors import SafetensorError, safe_open
     from safetensors.torch import load_file
 
     directory = Path(directory)
@@ -39,10 +83,26 @@ def load_pretrained(cls, directory: str | os.PathLike, map_location="cpu"):
         raise DataError(weights, "weights file not found")
     try:
         tensors = load_file(str(weights), device=str(map_location))
+        with safe_open(str(weights), framework="pt") as f:
+            shared = (f.metadata() or {}).get("text_backbone")
     except (SafetensorError, OSError) as exc:
         raise DataError(weights, f"cannot read safetensors: {exc}") from None
-    model = cls(config.replace(text_init=False))  # the file supplies every weight
-    model.config = config
+    if shared is None:
+        model = cls(config.replace(text_init=False))  # the file supplies every weight
+        model.config = config
+    else:  # the text backbone is the pretrained encoder's, left out of the file (save_pretrained's share_text)
+        if not (config.text_frozen and config.text_init):
+            raise DataError(weights, "leaves the text backbone out, but config.json's is not a frozen pretrained one")
+        model = cls(config)
+        own = text_digest(model.state_dict())
+        if own != shared:
+            raise DataError(
+                weights,
+                f"its text backbone is encoder {config.text_encoder or 'packaged MiniLM'}'s as it was (sha256 "
+                f"{shared[:12]}), but that encoder here differs (sha256 {own[:12]}): install the encoder it was "
+                "trained with, or retrain",
+            )
+        tensors = {**{k: v for k, v in model.state_dict().items() if k.startswith(TEXT_PREFIX)}, **tensors}
     expected = model.state_dict()
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))

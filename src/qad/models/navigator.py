@@ -376,8 +376,8 @@ class Navigator(nn.Module):
         )
 
     # ---- persistence ----------------------------------------------------------------------------
-    def save_pretrained(self, directory) -> None:
-        save_pretrained(self, directory)
+    def save_pretrained(self, directory, share_text: bool = False) -> None:
+        save_pretrained(self, directory, share_text=share_text)
 
     @classmethod
     def from_pretrained(cls, directory, map_location="cpu") -> "Navigator":

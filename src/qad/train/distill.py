@@ -115,20 +115,28 @@ def distillation_terms(
     return ntd, kl
 
 
+QUERY_PROJECTION_FILE = "query_projection.safetensors"
+
+
 def load_query_projection(checkpoint_dir) -> QueryProjection | None:
-    """The QueryProjection trained beside a distilled student (kept in its checkpoint), or None."""
+    """The QueryProjection trained beside a distilled student (kept in its checkpoint's optimizer state, or on
+    its own in ``query_projection.safetensors``, as the shipped demo weights have it), or None."""
     from pathlib import Path
 
     from safetensors.torch import load_file
 
+    own = Path(checkpoint_dir) / QUERY_PROJECTION_FILE
     path = Path(checkpoint_dir) / "optimizer.safetensors"
-    if not path.exists():
+    if own.exists():
+        tensors = load_file(str(own))
+    elif path.exists():
+        tensors = {
+            k[len("module.query_projection.") :]: v
+            for k, v in load_file(str(path)).items()
+            if k.startswith("module.query_projection.")
+        }
+    else:
         return None
-    tensors = {
-        k[len("module.query_projection.") :]: v
-        for k, v in load_file(str(path)).items()
-        if k.startswith("module.query_projection.")
-    }
     if not tensors:
         return None
     d_teacher, d_student = tensors["proj.weight"].shape
