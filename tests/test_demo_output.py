@@ -32,7 +32,7 @@ def test_demo_prints_its_stages_estimates_times_and_what_to_open(tiny_root, tmp_
         assert re.fullmatch(r"done in \d+ (s|min \d+ s|min)", ended), ended   # its time as it ends
     assert "training demo-teacher for 2 iterations" in lines[1][2]
     assert "1 + 2 iterations" in lines[3][2]
-    assert "without the teacher for 3 iterations" in lines[5][2]     # the distilled student's 1 + 2
+    assert "without the teacher for 6 iterations" in lines[5][2]     # as long as the distillation's 1 + 2 took
     assert "9 episodes" in lines[7][2]
     assert "\r" not in first.err                                   # --no-progress: no bar
     summary = first.out[first.out.index("[demo] done in"):]
@@ -95,11 +95,11 @@ def test_demo_from_the_shipped_weights_trains_nothing_and_reports_what_they_scor
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--no-progress"]) == 0
     text = capsys.readouterr().out
-    lines = _stage_lines(text)
-    for _, name, line in lines[1:4]:
+    lines = [(name, line) for _, name, line in _stage_lines(text) if name in ("teacher", "student", "undistilled")]
+    assert [name for name, _ in lines] == ["teacher", "student", "undistilled"]    # one line each: nothing trains
+    for name, line in lines:
         assert re.fullmatch(r"shipped weights \(demo-(teacher|student), \d+ iterations, trained in .*\), "
                             r"sha256 checked \(0 s\)", line), (name, line)
-    assert [name for _, name, _ in lines[1:4]] == ["teacher", "student", "undistilled"]
     assert not any((out / name).exists() for name in ("teacher", "student", "student-alone"))   # nothing trained
     results = json.loads((out / "results.json").read_text())
     data = load_data(default_world_root(), "r2r", ["val_unseen"])

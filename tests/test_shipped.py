@@ -153,7 +153,7 @@ def test_the_shipped_set_is_the_from_scratch_recipe():
     models = manifest["models"]
     assert models["teacher"]["preset"] == "demo-teacher" and models["teacher"]["iterations"] == demo.TEACHER_ITERS
     assert [s["iterations"] for s in models["student"]["stages"]] == [demo.DISTILL_PRETRAIN_ITERS, demo.DISTILL_ITERS]
-    assert models["student-alone"]["iterations"] == demo.DISTILL_PRETRAIN_ITERS + demo.DISTILL_ITERS
+    assert models["student-alone"]["iterations"] == demo.UNDISTILLED_ITERS
     assert max(1, demo.DISTILL_ITERS // 5) == demo.DISTILL_PRETRAIN_ITERS  # what --from-scratch derives
     for name in shipped.MODELS:
         config = json.loads((shipped.SHIPPED / name / "config.json").read_text())

@@ -61,8 +61,9 @@ def query_pairs(teacher_run: Path, student_run: Path, data, split: str, n_episod
 STAGES = ["world", "teacher", "student", "undistilled", "evaluation", "efficiency", "report"]
 
 # The from-scratch recipe: what the shipped weights were trained with (qad/demo_weights/MANIFEST.json; a test
-# keeps the two the same). Iterations at batch 16; the undistilled student gets the distilled one's iterations.
-TEACHER_ITERS, DISTILL_PRETRAIN_ITERS, DISTILL_ITERS = 600, 100, 500
+# keeps the two the same). Iterations at batch 16. The undistilled student trains as long as the distillation took:
+# on the packing machine its 100 + 500 iterations took 864 s, and 600 iterations without a teacher 390 s.
+TEACHER_ITERS, DISTILL_PRETRAIN_ITERS, DISTILL_ITERS, UNDISTILLED_ITERS = 600, 100, 500, 1300
 BATCH, VAL_EPISODES = 16, 60
 TARGETS = {"teacher_vs_random": 3.0, "student_sr_share": 0.9, "student_params_share": 0.1, "student_speedup": 5.0}
 
@@ -162,7 +163,9 @@ def _train(out: Path, root: Path, stages: Stages, iters: int, distill_iters: int
     quiet = lambda msg: None  # noqa: E731  (the stage lines say it)
     fields: dict[str, Any] = dict(seed=seed, val_max_episodes=VAL_EPISODES, batch_size=BATCH)
     pretrain_iters = max(1, distill_iters // 5)
-    alone_iters = pretrain_iters + distill_iters
+    alone_iters = max(
+        1, round((pretrain_iters + distill_iters) * UNDISTILLED_ITERS / (DISTILL_PRETRAIN_ITERS + DISTILL_ITERS))
+    )
     teacher, student, alone = out / "teacher", out / "student", out / "student-alone"
 
     def train_one(stage: str, run: Path, preset: str, n: int, what: str) -> None:
@@ -250,7 +253,8 @@ def targets(results: dict) -> list[dict]:
         "student steps/s >= 5x the teacher's (batch 1, FP32, one thread)",
         one,
         TARGETS["student_speedup"],
-        f"{one:.1f}x at one thread; {many:.1f}x at {results['threads']}",
+        f"{one:.1f}x at one thread"
+        + (f"; {many:.1f}x at {results['threads']} threads" if results["threads"] > 1 else ""),
     )
     return rows
 
@@ -312,7 +316,8 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
     threads = torch.get_num_threads()
     stages.start(
         "efficiency",
-        f"Params, GFLOPs and steps/s of both, at {threads} threads and at one ({warmup} + {repeats} steps each)",
+        f"Params, GFLOPs and steps/s of both, at {f'{threads} threads and at ' if threads > 1 else ''}one "
+        f"({warmup} + {repeats} steps each)",
         guess,
         "from the evaluation's pace",
     )

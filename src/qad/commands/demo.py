@@ -35,7 +35,8 @@ def register(sub) -> None:
         type=positive_int,
         default=None,
         help=f"with --from-scratch: student fine-tuning iterations (default {DISTILL_ITERS}); distillation "
-        "pretraining runs a fifth of them first, and the student without the teacher trains for both together",
+        "pretraining runs a fifth of them first, and the student without the teacher trains as long (in time, on "
+        "the machine that made the shipped weights) as both together",
     )
     p.add_argument(
         "--data-root",

@@ -14,6 +14,11 @@ already ~44 M); NTD then projects its queries to the teacher's width.
 ``student-small`` is the CPU student: depths 1/1/1/1 at width 128 (4 heads), about 11% of
 ``teacher-small``'s parameters without the word table (the one MiniLM text layer alone is 1.8 M).
 
+``demo-teacher`` / ``demo-student``: ``qad demo``'s pair, small enough to ship (``qad/demo_weights``, under 25 MB):
+the teacher a frozen MiniLM-L6 (``text_frozen``: its weights are the package's, so checkpoints can leave them out)
+under a 152-wide navigator at the paper's depths 6/2/4/3 and K_L = K_G = 32; the student reads the frozen word
+embeddings with no text layer (``text_layers`` 0) under a 64-wide navigator at depths 1/1/1, the same slots.
+
 ``*-small``: CPU-sized versions for training on R2R here. Width 384 equals MiniLM's, so the
 pretrained text encoder feeds the navigator without a projection; 6 heads keep 64-dim heads as at 768;
 K_L = K_G = 16 is below the typical token count of each branch (1 + ~37 panorama tokens locally,
