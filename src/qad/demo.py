@@ -395,7 +395,7 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
                 "steps_per_s (1 thr.)": round(m1["steps_per_s"], 1) if m1 else "",
             }
         )
-    goal_rows = [{**r, "met": "yes" if r["met"] else "**no**"} for r in results["targets"]]
+    goal_rows = [{**r, "met": "yes" if r["met"] else "NO"} for r in results["targets"]]
     d = versus["sr"]
     sections = [
         Section(
