@@ -193,6 +193,10 @@ def test_resume_refuses_every_flag_that_would_change_the_run(tiny_root, tmp_path
     assert "--device," not in line and "--no-progress," not in line
     line = refused(["pretrain", "--out", str(run), "--resume", "--seed", "3"], capsys)
     assert "--seed" in line
+    TrainConfig(iters=5, batch_size=2, lr=1e-3, seed=5).save(run / "train_config.json")
+    line = refused(["train", "--out", str(run), "--resume", "--seed", "0", "--batch-size", "2"], capsys)
+    assert "--seed" in line and "--batch-size" not in line    # typed at its default, but not the run's value
+    TrainConfig(iters=5, batch_size=2, lr=1e-3).save(run / "train_config.json")
     line = refused(["distill", "--out", str(run), "--teacher", str(tmp_path / "t"), "--resume", "--alpha", "0.3",
                     "--student-config", "student"], capsys)
     assert "--alpha" in line and "--student-config" in line and "--teacher" not in line

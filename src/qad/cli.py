@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # what was typed: which flags were given at all
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

@@ -180,12 +180,17 @@ def check_train_flags(args, parser: argparse.ArgumentParser, single_run: bool = 
         if single_run and not (out / "train_config.json").is_file():
             raise ConfigError(f"--resume {args.out}: no train_config.json there (not a run to continue)")
         saved = _saved_run(out) if single_run else None
+        given = given_flags(parser, args)
         changed = [
             action.option_strings[-1]
             for action in parser._actions
             if action.option_strings
             and action.dest not in RESUME_MAY_CHANGE | {"help"}
-            and getattr(args, action.dest, action.default) != action.default
+            and (
+                action.dest in given
+                if given is not None
+                else getattr(args, action.dest, action.default) != action.default
+            )
             and not (saved and _same_as_saved(args, action.dest, *saved))
         ]
         if changed:
@@ -211,6 +216,24 @@ def check_train_flags(args, parser: argparse.ArgumentParser, single_run: bool = 
             model_config(spec)  # a bad preset name or config file fails here, before data is read
     if not args.resume:
         train_options(args.train_config)  # likewise the training options
+
+
+def given_flags(parser: argparse.ArgumentParser, args) -> set[str] | None:
+    """The destinations of the flags typed on the command line (``args.argv``, set by ``qad.cli.main``), a flag
+    given its default value included; None when the command line is not known (a call from Python)."""
+    argv = getattr(args, "argv", None)
+    name = parser.prog.split()[-1]
+    if argv is None or name not in argv:
+        return None
+    defaults = [(action, action.default) for action in parser._actions]
+    for action, _ in defaults:
+        action.default = argparse.SUPPRESS
+    try:
+        typed, _ = parser.parse_known_args(argv[argv.index(name) + 1 :], argparse.Namespace())
+    finally:
+        for action, default in defaults:
+            action.default = default
+    return set(vars(typed))
 
 
 # Flags whose value a run saves in its train_config.json: on --resume, a flag equal to the saved value is no change.
