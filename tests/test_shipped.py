@@ -161,3 +161,20 @@ def test_the_shipped_set_is_the_from_scratch_recipe():
         assert config == get_config(preset).to_dict(), name
         for stage in models[name]["stages"]:
             assert "--batch-size 16" in stage["command"] and "--seed 0" in stage["command"]
+
+
+def test_a_shared_checkpoint_that_still_holds_backbone_tensors_is_refused(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    frozen = Navigator(get_config("student", **FROZEN))
+    frozen.save_pretrained(tmp_path / "c", share_text=True)
+    weights = tmp_path / "c" / "model.safetensors"
+    tensors = load_file(str(weights))
+    from safetensors import safe_open
+
+    with safe_open(str(weights), framework="pt") as f:
+        digest = f.metadata()["text_backbone"]
+    extra = {"text.bert.embeddings.LayerNorm.bias": torch.zeros(384)}
+    save_file({**tensors, **extra}, str(weights), metadata={"format": "pt", "text_backbone": digest})
+    with pytest.raises(DataError, match="leaves the text backbone out, yet holds text.bert"):
+        Navigator.from_pretrained(tmp_path / "c")

@@ -121,7 +121,8 @@ def run(
     if not from_scratch and (iters is not None or distill_iters is not None):
         raise ConfigError("--iters and --distill-iters set the training of --from-scratch: add --from-scratch")
     t0 = time.time()
-    manifest = None if from_scratch else shipped.check(Path(weights) if weights else shipped.SHIPPED)
+    weights = Path(weights) if weights else shipped.SHIPPED
+    manifest = None if from_scratch else shipped.check(weights)
     stages = Stages(STAGES, log)
     out = Path(out).resolve()  # the report links its pictures relative to this folder
     out.mkdir(parents=True, exist_ok=True)
@@ -136,7 +137,7 @@ def run(
         root = default_world_root()
         stages.done()
     if manifest is not None:
-        models = _shipped(Path(weights) if weights else shipped.SHIPPED, manifest, stages)
+        models = _shipped(weights, manifest, stages)
     else:
         models = _train(out, root, stages, iters or TEACHER_ITERS, distill_iters or DISTILL_ITERS, seed, progress)
     _evaluate_and_report(out, root, models, stages, seed, progress, log, t0)
@@ -309,7 +310,9 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
         path_groups(episodes, scored["student"]["per_episode"]),
     )
     stages.done()
-    configs = {name: _config_of(models.checkpoints[name]) for name in ("teacher", "student")}
+    configs = {name: _config_of(models.checkpoints[name]) for name in ("teacher", "student", "student-alone")}
+    if configs["student-alone"] == configs["student"]:
+        del configs["student-alone"]  # the same architecture: the student's numbers are its numbers
     repeats, warmup = 20, 5
     steps = 2 * (warmup + repeats + math.ceil(repeats / 5)) + 2  # both thread counts; then GFLOPs
     guess = steps * sum(paces.values()) / 10  # a batch-16 step of the evaluation: some 10 of batch 1
@@ -330,7 +333,8 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
         timer.close()
     stages.done()
     stages.start("report", "figures, episode pages, report.md and report.html", 10, "a few pictures")
-    eff["models"]["student-alone"] = eff["models"]["student"]  # the same architecture
+    for measured in (eff["models"], one["models"]):
+        measured.setdefault("student-alone", measured["student"])
     results = {
         "models": eff["models"],
         "models_1_thread": one["models"],
@@ -384,7 +388,7 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
     labels = {"student": "student (distilled)", "student-alone": "student without the teacher"}
     table = []
     for e in evals:
-        m, m1 = eff["models"].get(e.name), one["models"].get("student" if e.name == "student-alone" else e.name)
+        m, m1 = eff["models"].get(e.name), one["models"].get(e.name)
         table.append(
             {
                 "model": labels.get(e.name, e.name),
@@ -400,18 +404,16 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
     sections = [
         Section(
             "What ran",
-            f"The built-in world ({root}); a `demo-teacher` QAD teacher (frozen MiniLM text encoder, a 152-wide "
-            "navigator at the paper's depths 6/2/4/3, K_L = K_G = 32), a `demo-student` (no text layer: the frozen "
-            "word embeddings; width 64, depths 0/1/1/1) distilled from it in two stages (NTD in pretraining, NTD + "
+            f"The world {root}; a QAD teacher ({_describe(configs['teacher'])}), a student "
+            f"({_describe(configs['student'])}) distilled from it in two stages (NTD in pretraining, NTD + "
             f"policy KL in fine-tuning), and the same student trained without the teacher: {models.made}. All "
             f"evaluated live here, greedily, on val_unseen beside a random walk. Total time {time.time() - t0:.0f} s. "
             "`qad demo --from-scratch` retrains all three.",
         ),
         Section(
             "Results (val_unseen)",
-            "SR/SPL/OSR in %, NE/TL in metres; Params in millions without the word-embedding table (the text part "
-            "is the frozen MiniLM encoder: 6 layers in the teacher, none in the students), GFLOPs (batch 8, thop) "
-            "and steps/s (batch 1, FP32) from `qad bench efficiency`'s protocol.",
+            "SR/SPL/OSR in %, NE/TL in metres; Params in millions without the word-embedding table, GFLOPs "
+            "(batch 8, thop) and steps/s (batch 1, FP32) from `qad bench efficiency`'s protocol.",
             tables=[table],
         ),
         Section(
@@ -452,6 +454,16 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
     md, html = write_report(out, "qad demo", sections)
     stages.done()
     summary(log, out, Path(md), Path(html), results, time.time() - t0)
+
+
+def _describe(config) -> str:
+    """A config in a few words: text encoder, width, depths, query slots."""
+    text = f"{config.text_layers} text layers" if config.text_layers else "no text layer (the word embeddings only)"
+    return (
+        f"{'frozen ' if config.text_frozen else ''}{config.text_encoder or 'MiniLM'} text encoder with {text}; a "
+        f"{config.hidden_size}-wide navigator at depths {config.text_layers}/{config.pano_layers}/{config.nqg_layers}/"
+        f"{config.iqa_layers}, K_L = {config.num_local_queries}, K_G = {config.num_global_queries}"
+    )
 
 
 def _config_of(checkpoint: Path):

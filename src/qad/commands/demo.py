@@ -22,7 +22,7 @@ def register(sub) -> None:
         "--from-scratch",
         action="store_true",
         help="train the three models here with the shipped weights' recipe instead of loading them "
-        "(about 30 min on 2 CPU cores; docs/results.md)",
+        "(the shipped set's training took 53 min, each run on one core: its MANIFEST.json)",
     )
     p.add_argument(
         "--iters",
@@ -44,7 +44,12 @@ def register(sub) -> None:
         metavar="DIR",
         help="dataset root to run on (default: the built-in world); implies --from-scratch",
     )
-    p.add_argument("--seed", type=seed_int, default=0)
+    p.add_argument(
+        "--seed",
+        type=seed_int,
+        default=0,
+        help="seed of the random walk, and of training with --from-scratch (default 0)",
+    )
     p.add_argument(
         "--weights",
         default=None,

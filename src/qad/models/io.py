@@ -93,6 +93,11 @@ def load_pretrained(cls, directory: str | os.PathLike, map_location="cpu"):
     else:  # the text backbone is the pretrained encoder's, left out of the file (save_pretrained's share_text)
         if not (config.text_frozen and config.text_init):
             raise DataError(weights, "leaves the text backbone out, but config.json's is not a frozen pretrained one")
+        stored = sorted(k for k in tensors if k.startswith(TEXT_PREFIX))
+        if stored:
+            raise DataError(
+                weights, f"leaves the text backbone out, yet holds {stored[0]} (and {len(stored) - 1} more)"
+            )
         model = cls(config)
         own = text_digest(model.state_dict())
         if own != shared:
