@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 TORCH := $(shell grep -o 'torch==[0-9.]*' pyproject.toml)
 export PIP_NO_CACHE_DIR := 1
 
-.PHONY: setup demo test check browser clean device-check
+.PHONY: setup demo test check browser clean device-check simulator-build simulator-check
 
 setup: $(VENV)/.installed
 
@@ -46,6 +46,17 @@ DEVICE ?= cuda
 # (no setup: a GPU machine without network uses the python it has where .venv is absent)
 device-check:
 	PYTHONPATH=$(CURDIR)/src$${PYTHONPATH:+:$$PYTHONPATH} $(if $(wildcard $(BIN)/python),$(BIN)/python,$(PYTHON)) -m qad.commands.device_check --device $(DEVICE) $(if $(OUT),--out $(OUT),)
+
+# The real Matterport3D Simulator built headless (OSMesa, rendering off) into qad's cache folder, and qad's own
+# `MatterSim` package compared with it on every viewpoint of a data root (docs/mattersim.md); not part of `make test`.
+# The source is a bare git mirror of peteanderson80/Matterport3DSimulator (MATTERSIM_MIRROR) or a source tree
+# (MATTERSIM_SRC); nothing is downloaded. DATA: the data root (connectivity/ inside).
+DATA ?= ../shared/data
+simulator-build:
+	tools/build_mattersim.sh
+
+simulator-check: setup simulator-build
+	OMP_NUM_THREADS=1 $(BIN)/python tools/mattersim_check.py --data $(DATA)
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info
