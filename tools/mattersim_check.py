@@ -12,6 +12,7 @@ exactly; positions and angles as the largest absolute difference. Protocol, per 
   from each, every navigable location (action k, no turn) and the four camera turns, each a new episode + action;
 - ``cont``: continuous angles, default camera (vfov 0.8, 320x240): the same starts and moves, turns of +-0.4 rad
   heading and +-0.25 rad elevation, and a start above the elevation limit;
+  both with three more starts: headings -0.7 and 7.5 (wrapped) and pi/12 (a tie of the 30-degree rounding);
 - ``free``: ``setRestrictedNavigation(False)``: one start, every neighbour in any direction, each move;
 - ``duet``: DUET's ``make_candidate`` loop (newEpisode at view 0, then makeAction([0], [1.0], [0 or 1.0]) through
   the 36 views) with the candidate list it derives (first view seen, replaced by a closer one);
@@ -114,7 +115,9 @@ def record_scan(ms, sims: dict, connectivity: str, scan: str, light: bool = Fals
     elevations = ELEVATIONS[:2] if light else ELEVATIONS
     for mode in ("disc", "cont"):
         sim, turns = sims[mode], DISC_TURNS if mode == "disc" else CONT_TURNS
-        starts = [(h, e) for h in headings for e in elevations] + ([] if mode == "disc" or light else [(2.0, 1.2)])
+        starts = [(h, e) for h in headings for e in elevations]
+        if not light:  # wrap-around headings, a tie of the 30-degree rounding, an elevation over the limit
+            starts += [(-0.7, 0.0), (7.5, -0.1), (math.pi / 12, 0.0)] + ([(2.0, 1.2)] if mode == "cont" else [])
         for vp in vps:
             for h, e in starts:
                 start = ["new", [scan], [vp], [h], [e]]
