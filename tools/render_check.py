@@ -80,7 +80,7 @@ def pattern(size: int, seed: int) -> np.ndarray:
     return np.stack(faces)
 
 
-def write_dataset(folder: Path, faces: np.ndarray, vp_poses: list[np.ndarray]) -> tuple[Path, Path]:
+def write_dataset(folder: Path, faces: np.ndarray, vp_poses: list[np.ndarray], jpeg: bool) -> tuple[Path, Path]:
     from PIL import Image
 
     data = folder / "data"
@@ -91,7 +91,11 @@ def write_dataset(folder: Path, faces: np.ndarray, vp_poses: list[np.ndarray]) -
     records = []
     for k, (vp, pose) in enumerate(zip(VIEWPOINTS, vp_poses)):
         strip = np.concatenate(list(faces[k]), axis=1)
-        Image.fromarray(strip).save(sky / f"{vp}_skybox_small.jpg", format="PNG")  # PNG bytes, read by content
+        name = sky / f"{vp}_skybox_small.jpg"
+        if jpeg:  # a real JPEG: each side decodes it with its own library (OpenCV's, PIL's libjpeg)
+            Image.fromarray(strip).save(name, format="JPEG", quality=95)
+        else:  # PNG bytes under the .jpg name: both read a file by its content, so both sample the same texels
+            Image.fromarray(strip).save(name, format="PNG")
         records.append(
             {
                 "image_id": vp,
@@ -165,7 +169,9 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float("inf") if mse == 0 else 10 * math.log10(255.0**2 / mse)
 
 
-def run(build: Path, python: str, face: int, camera, keep: Path | None = None, only: int | None = None) -> dict:
+def run(
+    build: Path, python: str, face: int, camera, keep: Path | None = None, only: int | None = None, jpeg: bool = False
+) -> dict:
     from qad.data.render import load_skybox, pose_rotation, render_views
 
     heads, elevs = angles()
@@ -173,14 +179,14 @@ def run(build: Path, python: str, face: int, camera, keep: Path | None = None, o
     faces = np.stack([pattern(face, seed=k) for k in range(len(VIEWPOINTS))])
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        data, conn = write_dataset(folder, faces, vp_poses)
+        data, conn = write_dataset(folder, faces, vp_poses, jpeg)
         chosen = list(range(len(VIEWPOINTS))) if only is None else [only]
         sim = simulate(build, python, folder, data, conn, camera, heads, elevs, [VIEWPOINTS[k] for k in chosen])
         ours = []
         for k in chosen:
             vp = VIEWPOINTS[k]
             loaded = load_skybox(data, SCAN, vp, face_size=None)
-            assert np.array_equal(loaded, faces[k]), "skybox read back differs from what was written"
+            assert jpeg or np.array_equal(loaded, faces[k]), "skybox read back differs from what was written"
             ours.append(render_views(loaded, heads, elevs, camera, pose_rotation(vp_poses[k])))
     qad = np.stack(ours)
     rows = []
@@ -209,13 +215,14 @@ def run(build: Path, python: str, face: int, camera, keep: Path | None = None, o
             camera=np.array([camera.width, camera.height, camera.vfov]),
             sim=sim,
         )
-    return {"face": face, "camera": [camera.width, camera.height, camera.vfov], "rows": rows}
+    return {"face": face, "camera": [camera.width, camera.height, camera.vfov], "jpeg": jpeg, "rows": rows}
 
 
 def report(result: dict) -> None:
     rows = result["rows"]
     w, h, vfov = result["camera"]
-    print(f"faces {result['face']} px, views {w}x{h}, vfov {math.degrees(vfov):.1f} deg: {len(rows)} views")
+    kind = "JPEG" if result["jpeg"] else "PNG"
+    print(f"{kind} faces {result['face']} px, views {w}x{h}, vfov {math.degrees(vfov):.1f} deg: {len(rows)} views")
     print("vp view heading elev   PSNR dB  max  pixels>2/255")
     for r in rows:
         print(
@@ -239,16 +246,20 @@ def main() -> int:
     ap.add_argument("--face", type=int, default=512, help="face size of the full check (the simulator's 512)")
     ap.add_argument("--fixture", type=Path, default=None, help="also record a 64 x 48 run of one viewpoint here (.npz)")
     ap.add_argument("--json", type=Path, default=None, help="write the per-view numbers here")
+    ap.add_argument("--jpeg", action="store_true", help="also run the full check on JPEG-encoded skyboxes")
     args = ap.parse_args()
     if not list(args.build.glob("MatterSim*.so")):
         print(f"no MatterSim*.so in {args.build} (build it with tools/build_mattersim.sh)", file=sys.stderr)
         return 2
     results = [run(args.build, args.python, args.face, Camera())]
     report(results[0])
+    if args.jpeg:
+        results.append(run(args.build, args.python, args.face, Camera(), jpeg=True))
+        report(results[-1])
     if args.fixture is not None:
         fixture_camera = Camera(64, 48, math.radians(60))
         results.append(run(args.build, args.python, 64, fixture_camera, keep=args.fixture, only=1))
-        report(results[1])
+        report(results[-1])
         print(f"fixture: {args.fixture} ({args.fixture.stat().st_size / 1024:.0f} KB)")
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=1))
