@@ -57,9 +57,35 @@ def main(argv=None) -> int:
     except Terminated:
         print("qad: terminated (SIGTERM)", file=sys.stderr)
         return 143
+    except (OSError, ModuleNotFoundError) as exc:  # what no qad check names: still one line, never a traceback
+        message, code = environment_error(exc)
+        print(f"qad: error: {message}", file=sys.stderr)
+        return code
     except KeyboardInterrupt:
         print("qad: interrupted", file=sys.stderr)
         return 130
+
+
+# optional packages and the extra of pyproject.toml that brings them
+EXTRAS = {"onnx": "export", "onnxruntime": "export", "onnxscript": "export"}
+
+
+def environment_error(exc: BaseException) -> tuple[str, int]:
+    """The one line and exit code of an error of the machine rather than of qad's input: a file the OS refuses
+    (named, with the OS's reason: exit 2; a full disk or quota: exit 1, a fault met while working) or an optional
+    package that is not installed (exit 2, with the command that installs it)."""
+    import errno
+
+    if isinstance(exc, ModuleNotFoundError):
+        name = (exc.name or "?").split(".")[0]
+        extra = EXTRAS.get(name)
+        hint = f"pip install 'qad[{extra}]'" if extra else f"pip install {name}"
+        return f"this needs the Python package {name}, which is not installed ({hint})", 2
+    assert isinstance(exc, OSError)
+    where = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    code = 1 if exc.errno in (errno.ENOSPC, errno.EDQUOT) else 2
+    return (f"{where}: {reason}" if where else reason), code
 
 
 def _closed_pipe() -> int:

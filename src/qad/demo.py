@@ -124,8 +124,10 @@ def run(
     weights = Path(weights) if weights else shipped.SHIPPED
     manifest = None if from_scratch else shipped.check(weights)
     stages = Stages(STAGES, log)
-    out = Path(out).resolve()  # the report links its pictures relative to this folder
-    out.mkdir(parents=True, exist_ok=True)
+    from .train.rundir import check_out_dir, check_out_kind
+
+    check_out_kind(out, "demo")  # never over a folder of the user's or a run of another kind (issue 34)
+    out = check_out_dir(Path(out).resolve())  # the report links its pictures relative to this folder
     if data_root:
         root = Path(data_root)
         stages.reused("world", f"data root {root}, given")

@@ -27,6 +27,19 @@ class ConfigError(QadError):
     """A bad configuration, preset name or command-line combination."""
 
 
+class OutputError(QadError):
+    """A file qad cannot write (a directory in its place, a name too long, no permission, a full disk): names the
+    file. Exit code 2, or 1 when the disk or quota is full (a fault met while working, not bad input)."""
+
+    def __init__(self, path, message: str, errno: int | None = None):
+        import errno as codes
+
+        self.path = str(path)
+        if errno in (codes.ENOSPC, codes.EDQUOT):
+            self.exit_code = 1
+        super().__init__(f"cannot write {self.path}: {message}")
+
+
 class RunFault(QadError):
     """A fault met while working (a run that diverged, a run directory held by another process): exit code 1."""
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -31,15 +32,30 @@ def root_cache(data_root: str | os.PathLike) -> Path:
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write a file so that readers never see a partial one."""
+    """Write a file so that readers never see a partial one: a temporary file beside it, renamed over it. On any
+    error (a directory in the way, a name too long, a full disk, an interrupt) the temporary file is removed and the
+    old file, if any, is left as it was; an OS error becomes a one-line ``OutputError`` naming ``path``."""
+    from .errors import OutputError
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise OutputError(path, "is a directory, not a file")
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    if len(os.fsencode(tmp.name)) > 255:  # a long final name is refused by the OS itself, in its own words
+        tmp = path.with_name(f".qad-tmp{os.getpid()}-{hashlib.sha1(os.fsencode(path.name)).hexdigest()[:12]}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if isinstance(exc, OSError):
+            raise OutputError(path, exc.strerror or str(exc), exc.errno) from None
+        raise
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

@@ -28,9 +28,12 @@ def handler(args) -> int:
     from ..data.objects import BBoxIndex
     from ..eval.baselines import run_baseline
     from ..eval.evaluator import write_predictions
+    from ..train.rundir import check_not_input, check_out_file
     from ..train.tasks import get_task
 
     root = resolve_data_root(args.data_root)
+    check_not_input(args.out, roots=[root])  # never over the annotations it reads
+    check_out_file(args.out)
     graphs = GraphStore(root)
     episodes = load_episodes(root, args.dataset, args.split, graphs)
     objects_at = BBoxIndex(root).object_ids if get_task(args.dataset).grounding else None

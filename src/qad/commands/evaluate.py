@@ -77,6 +77,11 @@ def handler(args) -> int:
     from ..paths import atomic_write_text
 
     root = resolve_data_root(args.data_root)
+    if args.out:  # before any work: never over its own inputs, and writable
+        from ..train.rundir import check_not_input, check_out_file
+
+        check_not_input(args.out, inputs=[args.preds, args.against], roots=[root])
+        check_out_file(args.out)
     graphs = GraphStore(root)
     predictions = load_predictions(args.preds)
     episodes = load_episodes(root, args.dataset, args.split, graphs)

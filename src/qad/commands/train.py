@@ -360,9 +360,19 @@ def run_train(args, parser: argparse.ArgumentParser | None = None) -> int:
     return 0
 
 
+RUN_RECORDS = ("run.json", "train_config.json", "log.jsonl", "teachers.json", "distill_config.json", "results.json")
+
+
 def run_predict(args) -> int:
+    from ..train.rundir import check_not_input
     from ..train.runs import predict
 
+    run = Path(args.run)
+    check_not_input(
+        args.out,
+        inputs=[run / name for name in RUN_RECORDS],
+        roots=[run / "best", run / "last", args.data_root],
+    )
     model = None
     if args.onnx:
         import torch

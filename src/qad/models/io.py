@@ -13,6 +13,50 @@ from .config import NavigatorConfig
 
 WEIGHTS_NAME = "model.safetensors"
 CONFIG_NAME = "config.json"
+# A run checkpoint's JSON (qad.train.checkpoint): its "sha256" maps each file of the checkpoint to its digest
+# (checked on load; a checkpoint written before the digests has none and loads as before).
+DIGESTS_FILE = "trainer_state.json"
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def check_digests(directory: str | os.PathLike, names=(WEIGHTS_NAME, CONFIG_NAME)) -> None:
+    """The files ``names`` of a run checkpoint are the bytes that were saved: each against the sha256 its
+    ``DIGESTS_FILE`` records (DataError naming the file). Nothing recorded (an older checkpoint, a folder that is
+    not a run checkpoint): nothing to check."""
+    directory = Path(directory)
+    record = directory / DIGESTS_FILE
+    if not record.is_file():
+        return
+    from ..paths import read_json
+
+    state = read_json(record)
+    digests = state.get("sha256") if isinstance(state, dict) else None
+    if not isinstance(digests, dict):
+        return
+    for name in names:
+        want = digests.get(name)
+        path = directory / name
+        if not isinstance(want, str) or not path.is_file():
+            continue
+        try:
+            got = file_sha256(path)
+        except OSError as exc:
+            raise DataError(path, f"cannot read: {exc.strerror or exc}") from None
+        if got != want:
+            raise DataError(
+                path,
+                f"changed since it was saved (sha256 {got[:12]}, {record.name} records {want[:12]}): a corrupt "
+                "or edited checkpoint is not loaded",
+            )
 
 
 def save_pretrained(model, directory: str | os.PathLike, share_text: bool = False) -> None:
@@ -77,6 +121,7 @@ def load_pretrained(cls, directory: str | os.PathLike, map_location="cpu"):
     from safetensors.torch import load_file
 
     directory = Path(directory)
+    check_digests(directory)  # a run checkpoint's files against the sha256 its JSON records
     config = NavigatorConfig.from_json_file(directory / CONFIG_NAME)
     weights = directory / WEIGHTS_NAME
     if not weights.exists():

@@ -14,7 +14,10 @@ is either the old or the new complete checkpoint; the old version is removed aft
 (at every start and resume) removes what a killed save left behind (temp folders, temp links, versions no link
 names), points a missing link at its newest complete version, and converts a pre-symlink run's real
 ``last/``/``best/`` folders. Weights (and every other floating tensor) are checked finite before anything is
-written (``RunFault``) and when loaded (``DataError`` naming the file and the tensor).
+written (``RunFault``) and when loaded (``DataError`` naming the file and the tensor). ``trainer_state.json`` records
+the sha256 of every other file (``"sha256"``), checked whenever they are loaded (``models.io.check_digests``): a
+flipped byte that still reads as a finite weight is refused, not used; checkpoints older than the digests load as
+before.
 """
 
 from __future__ import annotations
@@ -33,9 +36,12 @@ from safetensors.torch import load as load_bytes
 from safetensors.torch import save as save_bytes
 
 from ..errors import DataError, RunFault
+from ..models.io import DIGESTS_FILE, check_digests, file_sha256
 from ..paths import link_or_copy, read_json
 
 STORE = ".ckpt"
+# the files whose sha256 a checkpoint's trainer_state.json records ("sha256"), checked whenever they are loaded
+CHECKED = ("model.safetensors", "config.json", "optimizer.safetensors")
 
 
 def _flatten_optimizer(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
@@ -269,7 +275,8 @@ def save_checkpoint(
     tensors.update(rng_t)
     tensors.update(extra_tensors or {})
     tensor_bytes = save_bytes(tensors)
-    state_bytes = json.dumps(dict(trainer_state, optimizer=meta, rng=rng_m), indent=1).encode("utf-8")
+    state = dict(trainer_state, optimizer=meta, rng=rng_m)
+    json.dumps(state)  # not serialisable: fails here, before anything is written
     shared = Path(same_weights_as) if same_weights_as is not None else None
 
     def build(folder: Path) -> None:
@@ -279,7 +286,9 @@ def save_checkpoint(
         else:
             model.save_pretrained(folder)
         _write(folder / "optimizer.safetensors", tensor_bytes)
-        _write(folder / "trainer_state.json", state_bytes)  # last: a folder with it is complete
+        digests = {name: file_sha256(folder / name) for name in CHECKED}  # checked on load (models.io)
+        state_bytes = json.dumps(dict(state, sha256=digests), indent=1).encode("utf-8")
+        _write(folder / DIGESTS_FILE, state_bytes)  # last: a folder with it is complete
 
     return publish(path, build)
 
@@ -299,6 +308,7 @@ def load_checkpoint(path: str | os.PathLike, optimizer=None, restore_rng: bool =
     state = read_json(state_file)
     if not isinstance(state, dict) or any(k not in state for k in STATE_KEYS):
         raise DataError(state_file, f"not a trainer state (needs {', '.join(STATE_KEYS)})")
+    check_digests(path, CHECKED)  # every file as it was saved (a checkpoint older than the digests: unchecked)
     try:
         with open(tensor_file, "rb") as fh:
             tensors = load_bytes(fh.read())

@@ -64,6 +64,117 @@ def check_out_file(path: str | os.PathLike, flag: str = "--out") -> Path:
     return path
 
 
+IGNORED = (LOCK_NAME, ".qad-write-probe")  # what a folder may hold and still count as empty
+
+
+def _json_keys(path: Path) -> set:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return set()
+    return set(data) if isinstance(data, dict) else set()
+
+
+def output_kind(folder: str | os.PathLike) -> str | None:
+    """The kind of qad output ``folder`` holds, read from its records (older folders too): ``distill``
+    (teachers.json), ``demo`` (its results.json, or its teacher run), ``export`` (onnx_export.json), ``train``
+    (train_config.json, a checkpoint, or a run.json naming its stage), None for none of these."""
+    folder = Path(folder)
+    if (folder / "teachers.json").is_file() or (folder / "distill_config.json").is_file():
+        return "distill"
+    if {"targets", "made"} <= _json_keys(folder / "results.json") or any(
+        (folder / name).is_file() for name in ("teacher/run.json", "preds/teacher.json")
+    ):
+        return "demo"
+    if (folder / "onnx_export.json").is_file():
+        return "export"
+    if any((folder / name).exists() for name in ("train_config.json", "last", "best")):
+        return "train"
+    if "stage" in _json_keys(folder / "run.json"):
+        return "train"
+    return None
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_not_input(out: str | os.PathLike, inputs=(), roots=(), flag: str = "--out") -> None:
+    """Refuse (ConfigError) an output that is one of the command's ``inputs`` (the same file, links resolved), an
+    existing file inside one of its input folders ``roots`` (a data root, a run), or a folder holding an input."""
+    out = Path(out)
+    for given in inputs:
+        if given is not None and (_same_file(out, Path(given)) or out.resolve() == Path(given).resolve()):
+            raise ConfigError(f"{flag} {out}: is an input of this command ({given}); choose another output")
+    resolved = out.resolve()
+    for root in roots:
+        if root is None:
+            continue
+        root = Path(root).resolve()
+        if resolved == root or (root in resolved.parents and out.exists()):
+            raise ConfigError(f"{flag} {out}: lies in {root}, an input of this command; choose another output")
+        if out.is_dir() and resolved in root.parents:
+            raise ConfigError(f"{flag} {out}: holds {root}, an input of this command; choose another output")
+    for given in inputs:
+        if given is not None and out.is_dir() and resolved in Path(given).resolve().parents:
+            raise ConfigError(f"{flag} {out}: holds {given}, an input of this command; choose another output")
+
+
+def check_out_kind(out: str | os.PathLike, kind: str, flag: str = "--out") -> Path:
+    """The output-folder rule, before any work: ``out`` is new, empty, or the ``kind`` command's own previous
+    output; a run of another kind or a folder of the user's (anything else, not empty) is refused (ConfigError)."""
+    out = Path(out)
+    if not out.is_dir():
+        return out
+    found = output_kind(out)
+    if found is not None and found != kind:
+        raise ConfigError(
+            f"{flag} {out}: holds a qad {found} output, not a {kind} one; choose another folder (qad never "
+            f"writes one kind of output over another)"
+        )
+    if found is None:
+        try:
+            entries = [e.name for e in out.iterdir() if not e.name.startswith(IGNORED)]
+        except OSError as exc:
+            raise ConfigError(f"{flag} {out}: cannot read the folder ({exc.strerror or exc})") from None
+        if entries:
+            raise ConfigError(
+                f"{flag} {out}: is a folder that is not empty and not a qad {kind} output (it holds "
+                f"{len(entries)} entries, e.g. {sorted(entries)[0]!r}); choose a new or empty folder"
+            )
+    return out
+
+
+def same_record(path: str | os.PathLike, data, what: str, flag: str = "--out", ignore=()) -> None:
+    """A finished or started run re-entered: its record ``path`` (JSON) must say what ``data`` says (``ignore``: keys
+    a run may change itself), else the run would be silently skipped or mixed with another's (ConfigError naming
+    the keys that differ)."""
+    path = Path(path)
+    if not path.exists():
+        return
+    from ..paths import read_json
+
+    saved = read_json(path)
+    data = json.loads(json.dumps(data))  # as it would be recorded: tuples as lists
+    if isinstance(saved, dict) and isinstance(data, dict):
+        saved = {k: v for k, v in saved.items() if k not in ignore}
+        data = {k: v for k, v in data.items() if k not in ignore}
+    if saved == data:
+        return
+    if isinstance(saved, dict) and isinstance(data, dict):
+        keys = sorted(k for k in saved.keys() | data.keys() if saved.get(k) != data.get(k))
+    else:
+        keys = ["(all)"]
+    shown = ", ".join(keys[:6]) + (", ..." if len(keys) > 6 else "")
+    raise ConfigError(
+        f"{flag} {path.parent}: holds a {what} with other settings ({path.name} differs in {shown}); "
+        f"choose another folder (or --resume it as it was)"
+    )
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -198,10 +309,12 @@ def launch_rank() -> int:
 
 
 @contextlib.contextmanager
-def run_directory(out: str | os.PathLike, flag: str = "--out"):
-    """Everything a run into ``out`` holds for its duration: a writable ``out`` (checked first, exit 2), its lock
-    (exit 1 when busy; taken by rank 0 of a ``torchrun`` launch for all its processes), and SIGTERM turned into
-    an interrupt."""
+def run_directory(out: str | os.PathLike, flag: str = "--out", kind: str | None = None):
+    """Everything a run into ``out`` holds for its duration: the output-folder rule for a ``kind`` run
+    (``check_out_kind``) and a writable ``out`` (checked first, exit 2), its lock (exit 1 when busy; taken by rank 0
+    of a ``torchrun`` launch for all its processes), and SIGTERM turned into an interrupt."""
+    if kind is not None:
+        check_out_kind(out, kind, flag)
     path = check_out_dir(out, flag)
     with sigterm_as_interrupt(), RunLock(path) if launch_rank() == 0 else contextlib.nullcontext():
         yield path

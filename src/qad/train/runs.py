@@ -277,7 +277,7 @@ def run(
         raise ConfigError(f"--resume {out}: no such run directory")
     if model_cfg is None and init is None and not resume and model is None:
         model_cfg = DEFAULT_MODEL
-    with run_directory(out):
+    with run_directory(out, kind="train"):
         return _run(
             Path(out),
             train_cfg,
@@ -507,7 +507,7 @@ def distill(
     folder too); the other arguments are ``run``'s."""
     from .rundir import run_directory
 
-    with run_directory(out):
+    with run_directory(out, kind="distill"):
         return _distill(
             Path(out),
             teacher_run,
@@ -572,17 +572,22 @@ def _distill(
     TrainConfig.from_dict(options, "distill options")
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
+        from .rundir import same_record
+
+        teachers = {
+            "pretrain": str(checkpoint_dir(pre_spec or teacher_run, None if pre_spec else "best").absolute()),
+            "finetune": str(checkpoint_dir(teacher_run, "best").absolute()),
+        }
+        # a distillation re-entered with other settings is refused, never skipped with new records (issue 34)
+        same_record(out / "teachers.json", teachers, "distillation")
+        same_record(out / "distill_config.json", options, "distillation")
+        for name, cfg in (("pretrain", pretrain_cfg), ("finetune", train_cfg)):
+            if cfg is not None:
+                same_record(
+                    out / name / "train_config.json", cfg.to_dict(), f"distillation {name} stage", ignore={"batch_size"}
+                )
         atomic_write_text(out / "distill_config.json", json.dumps(options, indent=1))  # the options given
-        atomic_write_text(
-            out / "teachers.json",
-            json.dumps(
-                {
-                    "pretrain": str(checkpoint_dir(pre_spec or teacher_run, None if pre_spec else "best").absolute()),
-                    "finetune": str(checkpoint_dir(teacher_run, "best").absolute()),
-                },
-                indent=1,
-            ),
-        )
+        atomic_write_text(out / "teachers.json", json.dumps(teachers, indent=1))
 
     def stage(name: str, cfg, init, **kw):
         return run(
