@@ -124,7 +124,7 @@ def record_scan(ms, sims: dict, connectivity: str, scan: str, light: bool = Fals
                 first = run_calls(sim, [start])
                 yield {"mode": mode, "calls": [start], "states": first}
                 n = len(first[0][6])
-                actions = [(k, 0.0, 0.0) for k in range(n)] + ([] if light else [(0, dh, de) for dh, de in turns])
+                actions = [(k, 0.0, 0.0) for k in range(n)] + [(0, dh, de) for dh, de in turns]
                 for k, dh, de in actions:
                     calls = [start, ["act", [k], [dh], [de]]]
                     yield {"mode": mode, "calls": calls, "states": run_calls(sim, calls)}
@@ -336,7 +336,7 @@ def main(argv=None) -> int:
     r.add_argument("--connectivity", required=True)
     r.add_argument("--scans", required=True, help="comma-separated scan ids")
     r.add_argument("--out", help="file (.gz: gzip); default stdout")
-    r.add_argument("--light", action="store_true", help="fewer starts and no turns (the test fixture)")
+    r.add_argument("--light", action="store_true", help="fewer starts (the test fixture)")
     p.add_argument("--data", default="../shared/data", help="data root with connectivity/ (default ../shared/data)")
     p.add_argument("--scans", help="comma-separated scan ids (default: all in connectivity/scans.txt)")
     p.add_argument("--build", help="folder of the real MatterSim*.so (default: qad's cache, mattersim/build)")
