@@ -50,13 +50,15 @@ device-check:
 # The real Matterport3D Simulator built headless (OSMesa, rendering off) into qad's cache folder, and qad's own
 # `MatterSim` package compared with it on every viewpoint of a data root (docs/mattersim.md); not part of `make test`.
 # The source is a bare git mirror of peteanderson80/Matterport3DSimulator (MATTERSIM_MIRROR) or a source tree
-# (MATTERSIM_SRC); nothing is downloaded. DATA: the data root (connectivity/ inside).
-DATA ?= ../shared/data
+# (MATTERSIM_SRC); nothing is downloaded. SIM_DATA: the data root (connectivity/ inside). With DUET_MIRROR (a bare
+# git mirror of cshizhe/VLN-DUET), DUET's own r2r/env.py also runs on both (tools/duet_env_check.py).
+SIM_DATA ?= ../shared/data
 simulator-build:
 	tools/build_mattersim.sh
 
 simulator-check: setup simulator-build
-	OMP_NUM_THREADS=1 $(BIN)/python tools/mattersim_check.py --data $(DATA)
+	OMP_NUM_THREADS=1 $(BIN)/python tools/mattersim_check.py --data $(SIM_DATA)
+	$(if $(DUET_MIRROR),$(BIN)/python tools/duet_env_check.py --duet $(DUET_MIRROR) --data $(SIM_DATA),)
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info
