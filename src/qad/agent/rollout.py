@@ -111,6 +111,22 @@ class _Track:
         return model.navigate(inputs, return_attentions=attentions), gb
 
 
+def _check_finite(probs: torch.Tensor, active: list[bool], env: NavEnv) -> None:
+    """DataError naming the first active episode whose action distribution is not finite (NaN/inf logits: features
+    or weights the model cannot use, e.g. a feature of 1e38)."""
+    bad = (~torch.isfinite(probs).all(-1)).tolist()
+    for b, a in enumerate(env.agents):
+        if active[b] and bad[b]:
+            from ..errors import DataError
+
+            raise DataError(
+                f"episode {a.episode.instr_id}",
+                f"the model's action scores at viewpoint {a.graph.viewpoints[a.node]} of scan {a.episode.scan} "
+                "are not finite (NaN/inf): its input features or weights hold values it cannot use (e.g. a feature "
+                "of 1e38); no prediction is written",
+            )
+
+
 def rollout(
     model,
     env: NavEnv,
@@ -168,6 +184,8 @@ def rollout(
         labels = torch.full((B,), IGNORE, dtype=torch.long, device=device)
         targets: list[int | None] = [None] * B
         probs = torch.softmax(logits.detach().float(), dim=-1)
+        if mode == "argmax":  # evaluation: a non-finite score is an error naming the episode, never a prediction
+            _check_finite(probs, active, env)
         if mode == "sample" and temperature > 0:
             acting = probs if temperature == 1.0 else torch.softmax(logits.detach().float() / temperature, dim=-1)
             choice = torch.multinomial(acting, 1, generator=generator).squeeze(1).tolist()

@@ -20,19 +20,49 @@ def register(sub) -> None:
     p.add_argument(
         "--budget",
         choices=("tiny", "small", "full"),
-        default="small",
-        help="iterations per stage: tiny (smoke test), small (CPU, hours), full (GPU)",
+        default=None,
+        help="iterations per stage: tiny (smoke test), small (CPU, hours), full (GPU); without it (and without "
+        "--yes) the plan and its time estimate are printed and nothing runs",
     )
+    p.add_argument("--yes", action="store_true", help="run the small budget's plan without --budget")
     p.add_argument("--seeds", type=seed_int, nargs="+", default=[0], help="seeds; several give mean and std")
     p.add_argument("--student-config", default="student-small", metavar="PRESET|FILE")
     p.add_argument("--out", default="runs/reproduce", metavar="RUN_DIR")
     p.set_defaults(func=run)
 
 
+# seconds per training iteration on one CPU core, for the plan's estimate: the shipped demo-teacher's 600
+# iterations took 390 s (qad/demo_weights/MANIFEST.json); evaluation and benchmarks come on top
+SECONDS_PER_ITER = 0.65
+
+
+def plan(budget: str, seeds) -> tuple[str, float]:
+    """What ``qad reproduce --budget budget`` trains (one line per kind of run) and its estimated seconds."""
+    from ..pipeline import BUDGETS, STUDENTS, TEACHERS
+
+    b = BUDGETS[budget]
+    teacher, student = b["pretrain"] + b["teacher"], b["distill_pretrain"] + b["student"]
+    iters = len(seeds) * (len(TEACHERS) * teacher + len(STUDENTS) * student)
+    text = (
+        f"qad reproduce --budget {budget}, {len(seeds)} seed(s): {len(TEACHERS)} teachers of {teacher} iterations "
+        f"and {len(STUDENTS)} students of {student} each, per seed: {iters} training iterations, about "
+        f"{iters * SECONDS_PER_ITER / 60:.0f} min on one CPU core before evaluation (at {SECONDS_PER_ITER} s per "
+        "iteration)"
+    )
+    return text, iters * SECONDS_PER_ITER
+
+
 def run(args) -> int:
+    from ..errors import ConfigError
     from ..pipeline import run_reproduce
     from .common import resolve_data_root
 
+    if args.budget is None:
+        if not args.yes:
+            for budget in ("tiny", "small", "full"):
+                print(plan(budget, args.seeds)[0])
+            raise ConfigError("qad reproduce trains for a long time: give --budget tiny|small|full, or --yes for small")
+        args.budget = "small"
     run_reproduce(
         resolve_data_root(args.data_root), args.out, args.budget, args.seeds, args.dataset, args.student_config
     )

@@ -51,6 +51,12 @@ def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
         help="training episodes: splits of the dataset (R2R/R2R_<NAME>.json, ...) and/or annotation files "
         "in its release format, e.g. train prevalent_aug or train aug/my_paths.json (default: train)",
     )
+    p.add_argument(
+        "--train-on-val",
+        action="store_true",
+        help="allow --train-splits to hold a validation split (the one best/ is chosen on): recorded as a warning "
+        "in run.json; refused without this flag",
+    )
     add_run_args(p)
     p.add_argument(
         "--config",
@@ -328,7 +334,38 @@ def train_config_from_args(args, iters: int | None = None, options: dict | None 
         from ..train.data import is_split_file
 
         fields["train_splits"] = [str(Path(s).resolve()) if is_split_file(s) else s for s in args.train_splits]
-    return make_train_config(base, "command line", **fields)
+    cfg = make_train_config(base, "command line", **fields)
+    check_splits(cfg, args)
+    return cfg
+
+
+def check_splits(cfg, args) -> None:
+    """Validation splits are split names (their predictions go to RUN_DIR/preds/<name>_iter<N>.json, inside the
+    run); no training split is named twice (a split and its file's path count as one); a validation split among
+    the training splits only with --train-on-val (run.json then records it as a warning)."""
+    import re
+
+    from ..data.annotations import split_problems
+    from .common import resolve_data_root
+
+    for name in cfg.val_splits:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) or ".." in name:
+            raise ConfigError(
+                f"val_splits {name!r}: a validation split is a split name of the dataset (e.g. val_unseen), not a "
+                "path: its predictions are written inside the run folder, as preds/<name>_iter<N>.json"
+            )
+    root = resolve_data_root(args.data_root)
+    twice, on_val = split_problems(root, cfg.dataset, cfg.train_splits, cfg.val_splits)
+    if twice:
+        raise ConfigError(
+            f"--train-splits names {', '.join(twice)} twice: each episode would be trained on twice as often; "
+            "name each split once"
+        )
+    if on_val and not getattr(args, "train_on_val", False):
+        raise ConfigError(
+            f"--train-splits holds {', '.join(on_val)}, which chooses best/ and is reported as held out: drop "
+            "it, or pass --train-on-val (run.json then records the warning)"
+        )
 
 
 def run_stage(args, stage: str = "train", step_factory=None, modules_fn=None) -> dict:

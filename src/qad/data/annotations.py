@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
@@ -187,13 +188,24 @@ def parse_reverie(
     return episodes
 
 
+def language_code(text: str) -> str:
+    """A language tag as RxR writes it (``en-US``), whatever its case and separator (``EN_us``)."""
+    parts = text.strip().replace("_", "-").split("-")
+    return "-".join([parts[0].lower(), *(p.upper() for p in parts[1:])])
+
+
 def parse_rxr(records: list, path: Path, languages=("en-US", "en-IN")) -> list[Episode]:
+    """RxR's records of ``languages`` (tags matched whatever their case and separator: ``EN_us`` is ``en-US``); the
+    records of other languages are left out with a note on stderr that counts them per language."""
     episodes = []
+    wanted = {language_code(code) for code in languages}
+    left_out: dict[str, int] = {}
     for n, rec in enumerate(records):
         name = f"instruction_id {rec.get('instruction_id', '?')}" if isinstance(rec, dict) else f"line {n + 1}"
         _need(rec, ("instruction_id", "scan", "path", "heading", "instruction", "language"), path, name)
-        language = _text(rec, "language", path, name)
-        if not language.startswith("en") or (languages and language not in languages):
+        language = language_code(_text(rec, "language", path, name))
+        if not language.startswith("en") or (wanted and language not in wanted):
+            left_out[language] = left_out.get(language, 0) + 1
             continue
         vps = _viewpoints(rec, path, name)
         episodes.append(
@@ -208,6 +220,13 @@ def parse_rxr(records: list, path: Path, languages=("en-US", "en-IN")) -> list[E
                 goals=[vps[-1]],
                 extras={"language": language},
             )
+        )
+    if left_out:
+        counts = ", ".join(f"{code} {k}" for code, k in sorted(left_out.items()))
+        print(
+            f"qad: note: {path}: {len(episodes)} records in {', '.join(sorted(wanted))} read, "
+            f"{sum(left_out.values())} of other languages left out ({counts})",
+            file=sys.stderr,
         )
     return episodes
 
@@ -299,6 +318,31 @@ def annotation_file(data_root: str | os.PathLike, dataset: str, split: str) -> P
         root / folder / "annotations" / f"{stem}_enc.{ext}",
     ]
     return next((p for p in candidates if p.is_file()), candidates[0])
+
+
+def split_source(data_root: str | os.PathLike, dataset: str, entry: str) -> Path:
+    """The annotation file a training or validation entry reads: a split's file, or the file it names."""
+    text = str(entry)
+    if "/" in text or "\\" in text or text.endswith((".json", ".jsonl")):
+        return Path(text).resolve()
+    return annotation_file(data_root, dataset, text).resolve()
+
+
+def split_problems(data_root, dataset: str, train_splits, val_splits) -> tuple[list[str], list[str]]:
+    """(the training entries named twice, the training entries that are validation splits): by the file each
+    reads, so that a split and its file's path count as one."""
+    seen: dict[Path, str] = {}
+    twice = []
+    for entry in train_splits:
+        source = split_source(data_root, dataset, entry)
+        if source in seen:
+            twice.append(entry if entry == seen[source] else f"{entry} (= {seen[source]})")
+        seen.setdefault(source, entry)
+    validation = {split_source(data_root, dataset, v): v for v in val_splits}
+    on_val = [
+        f"{entry} (validation split {validation[source]})" for source, entry in seen.items() if source in validation
+    ]
+    return twice, on_val
 
 
 def validate_episodes(

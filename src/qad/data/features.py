@@ -53,8 +53,8 @@ def first_width(path: str | os.PathLike, objects: bool = False) -> int | None:
     try:
         with h5py.File(path, "r") as h5:
             for key in h5.keys():
-                ds = h5[key]
-                if not isinstance(ds, h5py.Dataset) or ds.ndim != 2:
+                ds = float_dataset(path, h5, key)
+                if ds.ndim != 2:
                     raise DataError(
                         path,
                         f"record has shape {list(getattr(ds, 'shape', []))}, expected a "
@@ -79,6 +79,18 @@ def fit_width(path, width: int, dim: int | None, what: str, wanted: str) -> int:
     why = f"DUET's layout: {dim} features + {LOGITS} logits" if width == dim + LOGITS else f"the model's {wanted}"
     note(f"{path}: {what} {width} wide, using its first {dim} columns ({why})")
     return dim
+
+
+def float_dataset(path, h5, key: str):
+    """The HDF5 dataset ``key`` of a feature file, which must be an array of floating-point numbers: a group, a
+    string array or integer/boolean features (an int8 file reads like all-zero features) are a DataError naming
+    the file and the record."""
+    ds = h5[key]
+    if not isinstance(ds, h5py.Dataset):
+        raise DataError(path, f"is an HDF5 {type(ds).__name__.lower()}, not an array of features", record=key)
+    if ds.dtype.kind != "f":
+        raise DataError(path, f"holds {ds.dtype} values, expected floating-point features", record=key)
+    return ds
 
 
 def _check_views(path, key: str, arr: np.ndarray, dim: int | None) -> np.ndarray:
@@ -108,7 +120,7 @@ class FeatureStore:
         keys = list(self._h5.keys())
         if not keys:
             raise DataError(self.path, "feature file holds no viewpoints")
-        first = self._h5[keys[0]]
+        first = float_dataset(self.path, self._h5, keys[0])
         if len(first.shape) != 2:
             raise DataError(self.path, f"feature has shape {list(first.shape)}, expected [36, D]", record=keys[0])
         self.width = int(first.shape[-1])
@@ -116,9 +128,7 @@ class FeatureStore:
         self.keys = set(keys)
         self._mem: dict[str, np.ndarray] | None = None
         if in_memory:
-            self._mem = {
-                k: _check_views(self.path, k, self._h5[k][()][:, : self.dim].astype(np.float32), self.dim) for k in keys
-            }
+            self._mem = {k: _check_views(self.path, k, self._read(k), self.dim) for k in keys}
             self._h5.close()
             self._h5 = None
 
@@ -131,7 +141,13 @@ class FeatureStore:
             raise DataError(self.path, "no feature for this viewpoint", record=key)
         if self._mem is not None:
             return self._mem[key]
-        return _check_views(self.path, key, self._h5[key][()][:, : self.dim].astype(np.float32), self.dim)
+        return _check_views(self.path, key, self._read(key), self.dim)
+
+    def _read(self, key: str) -> np.ndarray:
+        ds = float_dataset(self.path, self._h5, key)
+        if ds.ndim != 2:
+            raise DataError(self.path, f"feature has shape {list(ds.shape)}, expected [36, D]", record=key)
+        return ds[()][:, : self.dim].astype(np.float32)
 
     def check_covers(self, scan: str, viewpoints) -> None:
         """Fail now (not mid-run) if any viewpoint of a scan lacks a feature."""
@@ -183,7 +199,7 @@ class ObjectFeatureStore:
             raise DataError(self.path, f"cannot open HDF5: {exc}") from None
         with h5:
             for key in h5.keys():
-                ds = h5[key]
+                ds = float_dataset(self.path, h5, key)
                 feats = ds[()].astype(np.float32)
                 if feats.ndim != 2 or (len(feats) and feats.shape[1] < keep):
                     raise DataError(

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -15,7 +14,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
 from ..errors import DataError
-from ..paths import atomic_write_bytes, root_cache
+from ..paths import atomic_write_bytes, read_json, root_cache
 from .geometry import heading_elevation, view_index
 
 GRAPH_CACHE_VERSION = 1
@@ -152,30 +151,55 @@ class ScanGraph:
         return self.candidates_idx(self.idx(viewpoint))
 
 
+def _is_flag(value) -> bool:
+    """A connectivity flag: JSON true/false (0 and 1 read alike); a string such as "false" is not one."""
+    return isinstance(value, bool) or (type(value) is int and value in (0, 1))
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def parse_connectivity(path: str | os.PathLike, scan: str | None = None):
     """Read a connectivity JSON into (viewpoints, positions, edges, visible) over included nodes."""
     path = Path(path)
     scan = scan or path.name.replace("_connectivity.json", "")
-    try:
-        records = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise DataError(path, f"cannot read connectivity JSON: {exc}") from None
+    records = read_json(path)
     if not isinstance(records, list) or not records:
         raise DataError(path, "expected a non-empty list of viewpoint records")
     n_all = len(records)
     keep, viewpoints, positions = [], [], []
+    seen: dict[str, int] = {}
     for k, rec in enumerate(records):
         name = rec.get("image_id", f"#{k}") if isinstance(rec, dict) else f"#{k}"
         try:
             pose = rec["pose"]
-            if len(pose) != 16 or len(rec["unobstructed"]) != n_all or len(rec["visible"]) != n_all:
-                raise ValueError("pose must have 16 numbers and unobstructed/visible one flag per viewpoint")
+            if not isinstance(pose, list) or len(pose) != 16 or not all(_is_number(x) for x in pose):
+                raise ValueError("pose must be a list of 16 finite numbers")
+            if not isinstance(rec["image_id"], str) or not rec["image_id"]:
+                raise ValueError(f"image_id must be a non-empty string, not {rec['image_id']!r}")
+            for key in ("unobstructed", "visible"):
+                flags = rec[key]
+                if not isinstance(flags, list) or len(flags) != n_all:
+                    raise ValueError(f"{key} must be a list of one flag per viewpoint ({n_all})")
+                bad = next((f for f in flags if not _is_flag(f)), None)
+                if bad is not None:
+                    raise ValueError(f"{key} holds {bad!r}: flags must be true/false")
+            if not _is_flag(rec["included"]):
+                raise ValueError(f"included must be true/false, not {rec['included']!r}")
+            if rec["image_id"] in seen:
+                raise ValueError(
+                    f"viewpoint id {rec['image_id']!r} is used again (first by record #{seen[rec['image_id']]})"
+                )
+            seen[rec["image_id"]] = k
             if rec["included"]:
                 keep.append(k)
-                viewpoints.append(str(rec["image_id"]))
+                viewpoints.append(rec["image_id"])
                 positions.append([float(pose[3]), float(pose[7]), float(pose[11])])
         except (KeyError, TypeError, ValueError) as exc:
-            raise DataError(path, f"malformed viewpoint record: {exc}", record=name) from None
+            raise DataError(
+                path, f"malformed viewpoint record: {exc}", record=name if isinstance(name, str) else f"#{k}"
+            ) from None
     keep_set = {k: i for i, k in enumerate(keep)}
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
     edges = []

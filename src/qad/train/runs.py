@@ -213,7 +213,9 @@ def used_feature_files(data) -> dict:
     }
 
 
-def write_run_info(out: Path, stage: str, data_root: Path, dataset: str, config=None, init=None, data=None) -> None:
+def write_run_info(
+    out: Path, stage: str, data_root: Path, dataset: str, config=None, init=None, data=None, warnings=()
+) -> None:
     mix: Any = getattr(data, "features", None) if data is not None else None
     mix = (
         {
@@ -232,6 +234,7 @@ def write_run_info(out: Path, stage: str, data_root: Path, dataset: str, config=
         "init": None if init is None else str(init),
         **(used_feature_files(data) if data is not None else {}),
         **mix,
+        **({"warnings": list(warnings)} if warnings else {}),
         "command": " ".join(sys.argv),
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
@@ -339,6 +342,12 @@ def _run(
         data_root = resolve_data_root(None if data_root is None else str(data_root))
         if (out / "last").exists():
             raise ConfigError(f"{out} already holds a run: pass --resume to continue it or choose another --out")
+        if (out / "log.jsonl").exists() and launch_rank() == 0:  # a run killed before its first checkpoint
+            import shutil
+
+            (out / "log.jsonl").unlink()
+            shutil.rmtree(out / "tb", ignore_errors=True)
+            print(f"qad: note: {out}: a run stopped before its first checkpoint: its log is replaced", file=sys.stderr)
     seed_everything(cfg.seed)
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("--device cuda: no CUDA device is available")
@@ -388,7 +397,11 @@ def _run(
     if step_factory is not None:
         trainer.step_fn = step_factory(trainer)
     if trainer.rank == 0 and not resume:
-        write_run_info(out, stage, data_root, cfg.dataset, spec, init, data)
+        from ..data.annotations import split_problems
+
+        on_val = split_problems(data_root, cfg.dataset, cfg.train_splits, cfg.val_splits)[1]
+        warnings = [f"trains on {entry}: its scores are not held out" for entry in on_val]
+        write_run_info(out, stage, data_root, cfg.dataset, spec, init, data, warnings)
     t0 = time.time()
     summary = trainer.train()
     summary["seconds"] = round(time.time() - t0, 1)
