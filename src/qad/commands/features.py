@@ -1,4 +1,5 @@
-"""``qad features build``: object-observation view and object features of a data root (docs/features.md)."""
+"""``qad features build``: object-observation view and object features of a data root (docs/features.md);
+``qad features extract``: view features rendered from skybox images through an image model (docs/rendering.md)."""
 
 from __future__ import annotations
 
@@ -47,6 +48,7 @@ def register(subparsers) -> None:
         help="skip bad BBox records and report how many (default: stop at the first one)",
     )
     b.set_defaults(func=build_handler)
+    add_extract_parser(actions)
     p.set_defaults(func=lambda args: p.print_help() or 2)
 
 
@@ -68,4 +70,87 @@ def build_handler(args) -> int:
     for kind, path in (("views", used.views), ("objects", used.objects)):
         if args.out is None and path != getattr(paths, kind):
             print(f"note: commands use the user-supplied {path} for {kind}")
+    return 0
+
+
+def add_extract_parser(actions) -> None:
+    e = actions.add_parser(
+        "extract",
+        help="render the 36 views of each viewpoint from its skybox images and embed them with an image model",
+        description="Render the 36 discretized views of every included viewpoint of a data root from its skybox "
+        "images, as the Matterport3D Simulator renders them, run a local image model over them and write a "
+        "DUET-layout HDF5 file of [36, D] float32 per <scan>_<viewpoint> (docs/rendering.md). Resumable: run "
+        "the same command again after a kill.",
+    )
+    add_data_args(e, split=None, dataset=False)
+    e.add_argument(
+        "--skyboxes",
+        metavar="DIR",
+        required=True,
+        help="skybox images: <DIR>/<scan>/matterport_skybox_images/<viewpoint>_skybox<i>_sami.jpg (or "
+        "<viewpoint>_skybox_small.jpg, the simulator's strip; <DIR>/<scan>/ directly also works)",
+    )
+    e.add_argument(
+        "--model",
+        metavar="DIR",
+        required=True,
+        help="local transformers folder (config.json + model.safetensors): ViTModel, ViTForImageClassification, "
+        "CLIPVisionModel or CLIPVisionModelWithProjection; nothing is downloaded",
+    )
+    e.add_argument("--out", metavar="FILE", required=True, help="output HDF5 file (e.g. views_vit.hdf5)")
+    e.add_argument("--logits", action="store_true", help="append the classification logits (DUET's 768 + 1000 layout)")
+    e.add_argument("--batch-size", type=positive_int, default=36, metavar="N", help="images per forward (36)")
+    e.add_argument("--device", default="cpu", help="cpu or cuda (default cpu): rendering and the model")
+    e.add_argument("--width", type=positive_int, default=640, help="view width in pixels (DUET's 640)")
+    e.add_argument("--height", type=positive_int, default=480, help="view height in pixels (DUET's 480)")
+    e.add_argument("--vfov", type=float, default=60.0, help="vertical field of view in degrees (DUET's 60)")
+    e.add_argument(
+        "--face-size",
+        type=positive_int,
+        default=512,
+        help="area-downsize larger skybox faces to this size first, as the simulator's images were (512)",
+    )
+    e.add_argument("--scans", nargs="+", metavar="SCAN", default=None, help="only these scans (default all)")
+    e.add_argument("--force", action="store_true", help="rewrite --out if it exists")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e.set_defaults(func=extract_handler)
+
+
+def extract_handler(args) -> int:
+    import math
+    from pathlib import Path
+
+    from ..data.extract import ExtractConfig, extract_features
+    from ..data.render import Camera
+    from ..errors import ConfigError
+
+    if not 0 < args.vfov < 180:
+        raise ConfigError(f"--vfov {args.vfov}: must be between 0 and 180 degrees")
+    if args.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(f"--device {args.device}: no CUDA device here")
+    root = resolve_data_root(args.data_root)
+    cfg = ExtractConfig(
+        data_root=root,
+        skyboxes=Path(args.skyboxes),
+        model=Path(args.model),
+        out=Path(args.out),
+        logits=args.logits,
+        batch_size=args.batch_size,
+        device=args.device,
+        camera=Camera(args.width, args.height, math.radians(args.vfov)),
+        face_size=args.face_size,
+        scans=args.scans,
+        progress=not args.no_progress,
+        force=args.force,
+    )
+    res = extract_features(cfg)
+    print(f"view features of {res.keys} viewpoints [36, {res.width}] -> {res.out}")
+    if res.resumed:
+        print(f"resumed: {res.resumed} viewpoints were done by an earlier run, {res.computed} computed now")
+    if res.computed:
+        print(f"{res.computed * 36} images in {res.seconds:.1f} s ({res.images_per_s:.1f} images/s on {args.device})")
+    print(f"preprocessing: {res.preprocess}")
     return 0

@@ -234,38 +234,46 @@ def _read_image(path: Path, record: str) -> np.ndarray:
         raise DataError(path, f"cannot read image: {exc}", record=record) from None
 
 
-def load_skybox(skybox_root: str | os.PathLike, scan: str, viewpoint: str, face_size: int | None = SIM_FACE):
-    """The six faces ``[6, S, S, 3]`` uint8 RGB of a viewpoint, in the dataset's order: from its six
-    ``<viewpoint>_skybox<i>_sami.jpg`` when all are there, else the simulator's ``<viewpoint>_skybox_small.jpg``
-    strip. ``face_size`` (default 512, the simulator's) area-downsizes larger faces by an integer factor;
-    None keeps them as they are. Missing faces, unreadable images and wrong sizes raise one DataError naming
-    the file and ``<scan>_<viewpoint>``."""
+def find_skybox(skybox_root: str | os.PathLike, scan: str, viewpoint: str) -> list[Path]:
+    """A viewpoint's skybox files: its six ``<viewpoint>_skybox<i>_sami.jpg`` when all are there, else the
+    simulator's ``<viewpoint>_skybox_small.jpg`` strip; a DataError naming what is missing otherwise."""
     folder = skybox_dir(skybox_root, scan)
-    record = f"{scan}_{viewpoint}"
     sami = [folder / SAMI.format(viewpoint=viewpoint, face=i) for i in range(SKYBOX_FACES)]
-    small = folder / SMALL.format(viewpoint=viewpoint)
     found = [p.is_file() for p in sami]
-    faces: list[np.ndarray] = []
     if all(found):
-        for path in sami:
+        return sami
+    small = folder / SMALL.format(viewpoint=viewpoint)
+    if small.is_file():
+        return [small]
+    missing = [p.name for p, ok in zip(sami, found) if not ok]
+    where = sami[found.index(False)] if any(found) else folder
+    raise DataError(where, f"missing skybox faces: {', '.join(missing)} (and no {small.name})", f"{scan}_{viewpoint}")
+
+
+def load_skybox(skybox_root: str | os.PathLike, scan: str, viewpoint: str, face_size: int | None = SIM_FACE):
+    """The six faces ``[6, S, S, 3]`` uint8 RGB of a viewpoint, in the dataset's order, from ``find_skybox``'s
+    files. ``face_size`` (default 512, the simulator's) area-downsizes larger faces by an integer factor; None
+    keeps them as they are. Missing faces, unreadable images and wrong sizes raise one DataError naming the
+    file and ``<scan>_<viewpoint>``."""
+    record = f"{scan}_{viewpoint}"
+    files = find_skybox(skybox_root, scan, viewpoint)
+    faces: list[np.ndarray] = []
+    if len(files) == SKYBOX_FACES:
+        for path in files:
             img = _read_image(path, record)
             if img.shape[0] != img.shape[1] or (faces and img.shape != faces[0].shape):
                 want = f"{faces[0].shape[0]} x {faces[0].shape[0]}" if faces else "square"
                 raise DataError(path, f"skybox face is {img.shape[1]} x {img.shape[0]}, expected {want}", record)
             faces.append(img)
-    elif small.is_file():
-        strip = _read_image(small, record)
+    else:
+        strip = _read_image(files[0], record)
         h, w = strip.shape[:2]
         if w != SKYBOX_FACES * h:
-            raise DataError(small, f"skybox strip is {w} x {h}, expected 6 square faces side by side", record)
+            raise DataError(files[0], f"skybox strip is {w} x {h}, expected 6 square faces side by side", record)
         faces = [strip[:, i * h : (i + 1) * h] for i in range(SKYBOX_FACES)]
-    else:
-        missing = [p.name for p, ok in zip(sami, found) if not ok]
-        where = sami[found.index(False)] if any(found) else folder
-        raise DataError(where, f"missing skybox faces: {', '.join(missing)} (and no {small.name})", record)
     if face_size is not None and faces[0].shape[0] > face_size:
         try:
             faces = [area_downsize(f, face_size) for f in faces]
         except ValueError as exc:
-            raise DataError(folder, str(exc), record) from None
+            raise DataError(files[0], str(exc), record) from None
     return np.stack(faces)
