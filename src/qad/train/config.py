@@ -31,6 +31,7 @@ NTD_WEIGHTINGS = ("adaptive", "uniform")
 NTD_BRANCHES = ("local", "global")
 DISTILL_METHODS = ("ntd", "magic")
 PRETRAIN_TASKS = ("mlm", "sap", "og")
+TEACHER_CACHE_MODES = ("auto", "memory", "disk", "off")  # qad.train.teacher_cache
 
 
 @dataclass
@@ -81,6 +82,8 @@ class TrainConfig:
     use_ntd: bool = True
     use_kl: bool = True
     distill_obj_kl: bool = True  # goal tasks: the KL term also matches the object scores (paper: actions only)
+    teacher_cache: str = "auto"  # the teacher's outputs in teacher-forced stages computed once, reused every epoch:
+    # "auto" (in memory where they fit, else on disk under qad's cache), "memory", "disk", or "off" (teacher online)
     # pretraining
     pretrain_tasks: dict[str, float] = field(default_factory=lambda: {"mlm": 1.0, "sap": 1.0})
     mask_prob: float = 0.15
@@ -163,6 +166,7 @@ TRAIN_RULES = {
     "ntd_weighting": one_of(*NTD_WEIGHTINGS),
     "ntd_branches": each(one_of(*NTD_BRANCHES)),
     "distill_method": one_of(*DISTILL_METHODS),
+    "teacher_cache": one_of(*TEACHER_CACHE_MODES),
     "pretrain_tasks": every(
         keys_in(*PRETRAIN_TASKS),
         values(at_least(0)),

@@ -103,7 +103,8 @@ class _FiniteLogits:
 
 
 def finetune_rollouts(trainer, batch: list[Episode], it: int, txt_embeds, followers=(), attentions: bool = False):
-    """Yield (mode, weight, RolloutResult) for each rollout of one fine-tuning iteration."""
+    """Yield (mode, weight, RolloutResult) for each rollout of one fine-tuning iteration. ``followers``: the models
+    run beside the driver, or a function of the rollout's mode giving them (none where a teacher cache answers)."""
     for mode, weight in finetune_modes(trainer.cfg, it):
         sample = mode == "sample"
         yield (
@@ -115,7 +116,7 @@ def finetune_rollouts(trainer, batch: list[Episode], it: int, txt_embeds, follow
                 batch,
                 trainer.data.tokenizer,
                 mode=mode,
-                followers=followers,
+                followers=followers(mode) if callable(followers) else followers,
                 generator=trainer.gen if sample else None,
                 txt_embeds=txt_embeds,
                 attentions=attentions,
