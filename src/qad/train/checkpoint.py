@@ -308,7 +308,6 @@ def load_checkpoint(path: str | os.PathLike, optimizer=None, restore_rng: bool =
     state = read_json(state_file)
     if not isinstance(state, dict) or any(k not in state for k in STATE_KEYS):
         raise DataError(state_file, f"not a trainer state (needs {', '.join(STATE_KEYS)})")
-    check_digests(path, CHECKED)  # every file as it was saved (a checkpoint older than the digests: unchecked)
     try:
         with open(tensor_file, "rb") as fh:
             tensors = load_bytes(fh.read())
@@ -317,6 +316,7 @@ def load_checkpoint(path: str | os.PathLike, optimizer=None, restore_rng: bool =
     bad = nonfinite_tensors(tensors)
     if bad:
         raise DataError(tensor_file, f"non-finite values (NaN/inf) in tensor {bad[0]}")
+    check_digests(path, CHECKED)  # every file as it was saved (a checkpoint older than the digests: unchecked)
     if optimizer is not None and state.get("optimizer") is not None:
         try:
             optimizer.load_state_dict(_unflatten_optimizer(tensors, state["optimizer"]))

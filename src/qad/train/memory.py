@@ -2,14 +2,18 @@
 
 A training step's memory grows linearly with its batch (activations of every rollout step are kept for the
 backward pass). ``check_batch_memory`` runs the step function once to warm up, then on ``PROBE_SIZES`` episodes,
-reads the peak resident memory after each (Linux: ``VmHWM`` of ``/proc/self/status``, reset through
-``/proc/self/clear_refs``; CUDA: the allocator's peak), extrapolates to the configured batch and refuses one that
-would not fit in the memory available now, with one line, before the step that would have been killed. The probes
-leave no trace: gradients are dropped, the optimizer is not stepped and every random state is restored. Small
-batches are not probed (``PROBE_FROM``), and where peak memory cannot be read nothing is checked.
+measures what each probe step itself allocates, extrapolates to the configured batch and refuses one that would not
+fit in the memory available now, with one line, before the step that would have been killed. What a step allocates
+is counted by torch, not read from the process: on CUDA the allocator's peak (reset before the step); on the CPU the
+bytes of every tensor autograd keeps for the backward pass (``torch.autograd.graph.saved_tensors_hooks``, each
+storage once) plus the gradients. The count does not depend on the process's history: a warm process (a pytest
+worker, a notebook) whose freed pages the probe reuses measures what a fresh one does (the resident-size peak,
+``VmHWM``, read about 0 there). The probes leave no trace: gradients are dropped, the optimizer is not stepped and
+every random state is restored. Small batches are not probed (``PROBE_FROM``).
 
-Measured on the small built-in world (``student-small``, 2026-12-18): about 23 MiB an episode, so the 1080-episode
-batch of ``--batch-size 100000`` (capped at the split) is refused at 23.9 GiB where it used to be killed at 24 GiB.
+The first measure (resident peak, a fresh process, the small built-in world, ``student-small``, 2026-12-18) was about
+23 MiB an episode, so that the 1080-episode batch of ``--batch-size 100000`` (capped at the split) was refused at
+23.9 GiB where it used to be killed at 24 GiB.
 """
 
 from __future__ import annotations
@@ -27,29 +31,6 @@ PROBE_FROM = 32  # batches below this are not probed
 HEADROOM = 0.9  # the share of the available memory a run may plan to use
 
 
-def _peak_bytes(device: str) -> int | None:
-    if device.startswith("cuda"):
-        return int(torch.cuda.max_memory_allocated(device))
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        return None
-    return None
-
-
-def _reset_peak(device: str) -> bool:
-    if device.startswith("cuda"):
-        torch.cuda.reset_peak_memory_stats(device)
-        return True
-    try:
-        Path("/proc/self/clear_refs").write_text("5")  # resets VmHWM to the current resident size
-        return True
-    except OSError:
-        return False
-
-
 def available_bytes(device: str) -> int | None:
     """Memory a run can still take: free GPU memory, or ``MemAvailable`` of ``/proc/meminfo``."""
     if device.startswith("cuda"):
@@ -63,16 +44,32 @@ def available_bytes(device: str) -> int | None:
     return None
 
 
-def _probe(step, episodes: list, device: str) -> int | None:
-    """Peak memory of one step on ``episodes`` above the memory in use before it."""
-    if not _reset_peak(device):
-        return None
-    before = _peak_bytes(device)
-    loss, _ = step(episodes, 0)
+def _probe(step, episodes: list, device: str, params=()) -> int | None:
+    """The memory one step on ``episodes`` allocates: the CUDA allocator's peak above the memory in use before it,
+    or (CPU) the bytes of the tensors saved for its backward pass, each storage once, plus its gradients."""
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats(device)
+        before = torch.cuda.max_memory_allocated(device)
+        loss, _ = step(episodes, 0)
+        if torch.is_tensor(loss) and loss.requires_grad:
+            loss.backward()
+        return max(0, int(torch.cuda.max_memory_allocated(device)) - int(before))
+    storages: dict[int, int] = {}
+
+    def pack(tensor: torch.Tensor) -> torch.Tensor:
+        try:
+            storage = tensor.untyped_storage()
+            storages[storage.data_ptr()] = storage.nbytes()
+        except (RuntimeError, NotImplementedError):  # a tensor without storage (sparse, nested): not counted
+            pass
+        return tensor
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        loss, _ = step(episodes, 0)
     if torch.is_tensor(loss) and loss.requires_grad:
         loss.backward()
-    after = _peak_bytes(device)
-    return None if before is None or after is None else max(0, after - before)
+    grads = {id(p.grad): p.grad.nbytes for p in params if p.grad is not None}
+    return sum(storages.values()) + sum(grads.values())
 
 
 def check_batch_memory(trainer, batch_size: int) -> int | None:
@@ -85,11 +82,12 @@ def check_batch_memory(trainer, batch_size: int) -> int | None:
     cuda_states = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
     trainer.model.train()
     try:
-        _probe(trainer.step_fn, episodes[: PROBE_SIZES[0]], trainer.device)  # warm-up: one-time allocations
+        params = [p for group in trainer.optimizer.param_groups for p in group["params"]]
+        _probe(trainer.step_fn, episodes[: PROBE_SIZES[0]], trainer.device, params)  # warm-up: one-time allocations
         trainer.optimizer.zero_grad(set_to_none=True)
         peaks = []
         for size in PROBE_SIZES:
-            peak = _probe(trainer.step_fn, episodes[:size], trainer.device)
+            peak = _probe(trainer.step_fn, episodes[:size], trainer.device, params)
             trainer.optimizer.zero_grad(set_to_none=True)
             if peak is None:
                 return None
@@ -101,8 +99,8 @@ def check_batch_memory(trainer, batch_size: int) -> int | None:
         trainer.gen.set_state(states[3])
         if cuda_states is not None:
             torch.cuda.set_rng_state_all(cuda_states)
-    # memory the allocator kept from earlier steps absorbs part of a probe's growth, so take the larger of the slope
-    # and the larger probe's mean per episode (which also counts the step's fixed part: an overestimate)
+    # the larger of the slope and the larger probe's mean per episode (which also counts the step's fixed part, the
+    # gradients: an overestimate, on the side of safety)
     per_episode = max((peaks[1] - peaks[0]) / (PROBE_SIZES[1] - PROBE_SIZES[0]), peaks[1] / PROBE_SIZES[1])
     need = int(peaks[1] + per_episode * (batch_size - PROBE_SIZES[1]))
     free = available_bytes(trainer.device)

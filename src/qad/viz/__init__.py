@@ -19,9 +19,12 @@ DPI = 120
 
 
 def figure(width: float, height: float):
-    """A new headless figure of ``width`` x ``height`` inches, with constrained layout."""
+    """A new headless figure of ``width`` x ``height`` inches, with constrained layout. Text is never math: an id,
+    label or file name holding ``$`` (``$\\frac$``) is drawn as written, not parsed by matplotlib's mathtext."""
+    import matplotlib
     from matplotlib.figure import Figure
 
+    matplotlib.rcParams["text.parse_math"] = False
     return Figure(figsize=(width, height), dpi=DPI, layout="constrained")
 
 

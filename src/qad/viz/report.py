@@ -94,6 +94,22 @@ def html_table(rows: list[dict]) -> str:
     return f"<table>\n<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody>\n</table>"
 
 
+SAFE_SCHEMES = ("http", "https", "mailto")  # links of any other scheme (javascript:, data:, vbscript:) stay text
+
+
+def safe_href(url: str) -> bool:
+    """Whether ``url`` may be a link: a relative path or anchor, or one of ``SAFE_SCHEMES`` (the scheme read as a
+    browser reads it: case, whitespace and control characters ignored)."""
+    bare = re.sub(r"[\x00-\x20\x7f]+", "", html.unescape(url)).lower()
+    scheme = re.match(r"^([a-z][a-z0-9+.-]*):", bare)
+    return scheme is None or scheme[1] in SAFE_SCHEMES
+
+
+def _link(m: re.Match) -> str:
+    """A markdown link ``[text](url)`` (already escaped) as HTML, or as its text when the url is not safe."""
+    return f'<a href="{html.escape(html.unescape(m[2]))}">{m[1]}</a>' if safe_href(m[2]) else m[0]
+
+
 def _inline(text: str) -> str:
     """Escape ``text`` and render inline code, bold, italic and links."""
     parts = re.split(r"(`[^`]+`)", text)
@@ -103,7 +119,7 @@ def _inline(text: str) -> str:
             out.append(f"<code>{html.escape(part[1:-1])}</code>")
             continue
         s = html.escape(part, quote=False)
-        s = re.sub(r"\[([^\]]+)\]\(([^)\s]+)\)", lambda m: f'<a href="{html.escape(m[2])}">{m[1]}</a>', s)
+        s = re.sub(r"\[([^\]]+)\]\(([^)\s]+)\)", _link, s)
         s = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", s)
         s = re.sub(r"(?<![\w*])\*(?!\s)(.+?)(?<!\s)\*(?![\w*])", r"<em>\1</em>", s)
         out.append(s)
