@@ -270,3 +270,35 @@ def test_importable_from_any_folder(tmp_path):
     out = subprocess.run([sys.executable, "-c", "import MatterSim; print(MatterSim.__file__)"], cwd=tmp_path,
                          capture_output=True, text=True, check=True)  # fmt: skip
     assert Path(out.stdout.strip()).parts[-2:] == ("MatterSim", "__init__.py")  # qad's, not a built .so
+
+
+@pytest.mark.shared
+def test_the_readme_example_runs(shared_data, monkeypatch):
+    import re
+
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## Use qad's MatterSim with your code", 1)[1].split("\n## ", 1)[0]
+    (block,) = re.findall(r"```python\n(.*?)```", section, flags=re.S)
+    monkeypatch.chdir(ROOT)
+    scope: dict = {}
+    exec(block, scope)
+    state = scope["state"]
+    assert (state.scanId, state.step, state.viewIndex) == ("17DRP5sb8fy", 1, 13)
+    assert state.location.viewpointId == "10c252c90fa24ef3b698c6f54d984c5c"
+
+
+@pytest.mark.shared
+def test_the_c_librarys_atan2f_gives_the_same_states(shared_data, monkeypatch):
+    """Where numpy's float32 arctan2 is not libm's (SIMD builds), the module calls libm's: that path replays too."""
+    from MatterSim import _graph
+
+    with_libm = _graph.libm_atan2f()
+    if with_libm is None:
+        pytest.skip("no C math library to call through ctypes")
+    monkeypatch.setattr(_graph, "_ATAN2F", [with_libm])
+    tool = check_tool()
+    with gzip.open(FIXTURE, "rt") as f:
+        lines = [line for line in f if '"scan":"GdvgFV5R1Z5"' in line]
+    tally = tool.compare_stream(lines, MatterSim, str(shared_data / "connectivity"))
+    assert tally.records > 100 and tally.n_mismatches == 0
+    assert max(tally.max_diff.values()) <= 2e-6  # 0 here (Debian 12, glibc 2.36)

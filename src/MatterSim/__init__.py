@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from ._graph import InvalidScanError, NavGraph, nav_graph
+from ._graph import InvalidScanError, NavGraph, atan2f, nav_graph
 
 __all__ = [
     "BatchSizeError",
@@ -383,7 +383,7 @@ class Simulator:
             if len(nb.index):
                 dx, dy = nb.xy[:, 0], nb.xy[:, 1]
                 cos_angle = nb.normed[:, 0] * cam[0] + nb.normed[:, 1] * cam[1]
-                rel_heading = np.arctan2(dx * cam[1] - dy * cam[0], dx * cam[0] + dy * cam[1])
+                rel_heading = atan2f(dx * cam[1] - dy * cam[0], dx * cam[0] + dy * cam[1])
                 rel_elevation = nb.elevation - state.elevation
                 keep = (
                     range(len(nb.index))

@@ -3,9 +3,13 @@ them), 32-bit positions, and the per-node geometry of each navigable neighbour t
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
+import math
 import os
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,10 +64,47 @@ class Scan:
             with np.errstate(divide="ignore", invalid="ignore"):
                 inv = np.float32(1.0) / hlen  # glm::normalize: v * (1 / sqrt(dot(v, v)))
             normed = xy * inv[:, None]
-            elevation = np.arctan2(delta[:, 2].astype(np.float64), hlen.astype(np.float64))
+            elevation = np.array([math.atan2(z, h) for z, h in zip(delta[:, 2].tolist(), hlen.tolist())])
             cached = Neighbours(idx, xy, normed, distance, elevation)
             self._neighbours[ix] = cached
         return cached
+
+
+_ATAN2F: list[Callable[[np.ndarray, np.ndarray], np.ndarray]] = []
+
+
+def atan2f(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The C library's single-precision ``atan2f``, which the simulator's ``atan2`` of two floats calls: numpy's
+    float32 arctan2 where it gives the same bits (it calls atan2f unless it has a SIMD version of its own, as on
+    AVX-512, one unit of the last place apart on some inputs), else atan2f itself through ctypes."""
+    if not _ATAN2F:
+        _ATAN2F.append(_pick_atan2f())
+    return _ATAN2F[0](y, x)
+
+
+def libm_atan2f() -> Callable[[np.ndarray, np.ndarray], np.ndarray] | None:
+    """The C library's atan2f over float32 arrays, through ctypes (None without a C math library)."""
+    try:
+        libm = ctypes.CDLL(ctypes.util.find_library("m") or "libm.so.6")
+        c_atan2f = libm.atan2f
+    except (OSError, AttributeError):
+        return None
+    c_atan2f.argtypes = [ctypes.c_float, ctypes.c_float]
+    c_atan2f.restype = ctypes.c_float
+
+    def with_libm(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        return np.array([c_atan2f(a, b) for a, b in zip(y.tolist(), x.tolist())], dtype=np.float32)
+
+    return with_libm
+
+
+def _pick_atan2f() -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    with_libm = libm_atan2f()
+    if with_libm is None:
+        return np.arctan2  # no C library to ask (the real simulator does not build there either)
+    rng = np.random.default_rng(0)
+    y, x = (rng.standard_normal((2, 4096)) * 4).astype(np.float32)
+    return np.arctan2 if np.array_equal(np.arctan2(y, x), with_libm(y, x)) else with_libm
 
 
 def _read_scan(path: Path, scan: str) -> Scan:
