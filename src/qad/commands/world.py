@@ -62,6 +62,11 @@ def _stats(args: argparse.Namespace) -> int:
 
     root = resolve_data_root(args.data_root)
     stats = world_statistics(root)
+    splits = sorted({key.split("/", 1)[1] for key in stats["episodes"] if "/" in key})
+    if splits and args.split not in splits:
+        from ..errors import ConfigError
+
+        raise ConfigError(f"--split {args.split}: {root} has no such split (it has {', '.join(splits)})")
     stats["blind"] = {}
     for dataset in ("r2r", "reverie", "rxr", "soon"):
         key = f"{dataset}/{args.split}"

@@ -71,6 +71,12 @@ def _steps(traj, source: str, instr_id: str) -> tuple[tuple[str, float | None, f
                 )
             steps.append((step[0], float(step[1]), float(step[2])))
         elif isinstance(step, (list, tuple)) and step and all(isinstance(vp, str) for vp in step):
+            if len(step) == 3 and all(_numeric_text(x) for x in step[1:]):
+                raise DataError(
+                    source,
+                    f"trajectory step {k}: heading and elevation must be numbers, not strings: {step!r}",
+                    record=instr_id,
+                )
             steps.extend((vp, None, None) for vp in step)
         else:
             raise DataError(
@@ -79,6 +85,15 @@ def _steps(traj, source: str, instr_id: str) -> tuple[tuple[str, float | None, f
                 record=instr_id,
             )
     return tuple(steps)
+
+
+def _numeric_text(text: str) -> bool:
+    """Whether a string reads as a number ("4.75"): an angle written as text, not a viewpoint id."""
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _object_id(rec: dict, source: str, instr_id: str) -> str | None:
@@ -165,7 +180,10 @@ def parse_predictions(records, source: str = "<predictions>") -> dict[str, Predi
 def load_predictions(path: str | os.PathLike) -> dict[str, Prediction]:
     """Read a submission file: ``{instr_id: Prediction}``."""
     path = Path(path)
-    return parse_predictions(read_json(path, missing="predictions file not found"), str(path))
+    predictions = parse_predictions(read_json(path, missing="predictions file not found"), str(path))
+    if not predictions:
+        raise DataError(path, "holds no predictions (an empty list)")
+    return predictions
 
 
 def write_predictions(path: str | os.PathLike, records: Iterable[dict], dataset: str | None = None) -> None:
@@ -211,10 +229,15 @@ def evaluate(
         predictions = load_predictions(predictions)
     source = next(iter(predictions.values())).source if predictions else "<predictions>"
     goalless = [ep for ep in episodes if not ep.has_goal]
-    if goalless:
+    if goalless and len(goalless) == len(episodes):
         raise ConfigError(
             f"{len(goalless)} episode(s), e.g. {goalless[0].instr_id}, have no goal: a test split, "
             "whose goals are unreleased, cannot be evaluated locally"
+        )
+    if goalless:
+        raise ConfigError(
+            f"{len(goalless)} of the split's {len(episodes)} episodes have no goal, e.g. {goalless[0].instr_id} "
+            "(its path is only a start): fix or remove that record of the annotation file"
         )
     by_id = {ep.instr_id: ep for ep in episodes}
     unknown = [i for i in predictions if i not in by_id]
