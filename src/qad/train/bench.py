@@ -6,6 +6,14 @@ scratch directory; ``warmup`` untimed steps, then ``iters`` timed ones on the tr
 EpisodeSampler draws them. On CUDA the device is synchronised around the timed steps and the peak is
 ``torch.cuda.max_memory_allocated`` over them; on CPU the peak is the process's maximum resident set size
 (``ru_maxrss``, the whole process since it started: data, every preset measured before, the interpreter).
+
+``distill_cost`` (``qad bench train --teacher PRESET``): what a distillation iteration costs over a plain training
+iteration of the same student on the same batch. Three trainers of one student (the same initial weights): plain
+training, distillation with the teacher cache (``teacher_cache``, in memory) and distillation with the teacher
+online (the cache off), the teacher a frozen model of the preset with random weights. After ``warmup`` steps of each,
+the cached trainer runs once over the timed batches (its first epoch: the teacher online, the outputs stored; timed
+as ``fill``), then every timed batch is stepped by the three in turn (the order rotating, so a load from elsewhere on
+the machine falls on all three alike), ``repeats`` times; each repeat gives the ratios of the summed seconds.
 """
 
 from __future__ import annotations
@@ -138,5 +146,174 @@ def markdown_table(result: dict) -> str:
         rows.append(
             f"| {r['preset']} | {r['device']} | {r['params'] / 1e6:.2f} | {r['batch_size']} "
             f"| {r['iters_per_s']:.2f} | {r['samples_per_s']:.1f} | {r['peak_memory_mb']:.0f} |"
+        )
+    return "\n".join(rows)
+
+
+def distill_cost(
+    students,
+    teacher: str,
+    data_root=None,
+    dataset: str = "r2r",
+    device: str = "cpu",
+    batch_size: int = 8,
+    iters: int = 5,
+    warmup: int = 2,
+    train_config: str | None = None,
+    seed: int = 0,
+    max_steps: int | None = None,
+    repeats: int = 3,
+) -> dict:
+    """``{"protocol": {...}, "runs": [{student, teacher, plain_s, cached_s, online_s, fill_s (per iteration, medians
+    over repeats), ratio_cached / ratio_online: {median, min, max, repeats}}]}`` (see the module docstring)."""
+    import dataclasses
+    import statistics
+
+    from ..data.root import resolve_data_root
+    from ..models import Navigator, get_config
+    from .config import TrainConfig, train_options
+    from .data import load_data
+    from .stages import distill_step_factory, freeze, projection_for
+    from .tasks import get_task
+    from .trainer import Trainer, seed_everything
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: no CUDA device is available")
+    if repeats < 1:
+        raise ConfigError(f"--repeats {repeats}: at least 1")
+    root = resolve_data_root(data_root)
+    task = get_task(dataset)
+    options = {
+        **train_options(train_config),
+        "dataset": dataset,
+        "batch_size": batch_size,
+        "seed": seed,
+        "iters": warmup + iters * (repeats + 1),
+        "val_every": 0,
+        "log_every": 10**6,
+        "max_steps": max_steps or task.max_steps,
+    }
+    options.pop("time_budget_s", None)
+    cfg = TrainConfig.from_dict(options, "bench train")
+    data = load_data(root, dataset, list(cfg.train_splits), progress=False)
+    changes: dict[str, Any] = {"img_feat_dim": data.features.dim, "text_init": False}
+    if data.objects is not None:
+        changes["obj_feat_dim"] = data.objects.dim
+    result: dict[str, Any] = {
+        "protocol": {
+            "data_root": str(root),
+            "dataset": dataset,
+            "teacher": teacher,
+            "train_alg": cfg.train_alg,
+            "batch_size": batch_size,
+            "warmup_iters": warmup,
+            "timed_iters": iters,
+            "repeats": repeats,
+            "train_config": train_config,
+            "amp": cfg.amp if device.startswith("cuda") else cfg.amp_cpu,
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+            "machine": platform.processor() or platform.machine(),
+            "weights": "random (text_init=False)",
+            "cache": "memory, float16 query slots",
+        },
+        "runs": [],
+    }
+    if device.startswith("cuda"):
+        result["protocol"]["gpu"] = torch.cuda.get_device_name(device)
+    seed_everything(seed)
+    frozen = freeze(Navigator(get_config(teacher, **changes)).to(device))
+    for name in students:
+
+        def student(name=name):
+            seed_everything(seed)
+            return Navigator(get_config(name, **changes)).to(device)
+
+        with tempfile.TemporaryDirectory(prefix="qad-bench-distill-") as out:
+            plain = Trainer(student(), cfg, data, f"{out}/plain", device=device, progress=False)
+            trainers = {"plain": plain}
+            for kind, mode in (("cached", "memory"), ("online", "off")):
+                model = student()
+                trainer = Trainer(
+                    model,
+                    dataclasses.replace(cfg, teacher_cache=mode),
+                    data,
+                    f"{out}/{kind}",
+                    device=device,
+                    progress=False,
+                    extra_modules=projection_for(model, frozen),
+                )
+                trainer.step_fn = distill_step_factory(frozen)(trainer)
+                trainers[kind] = trainer
+            for trainer in trainers.values():
+                trainer.model.train()
+            batches = [[plain.train_eps[i] for i in plain.sampler.next()] for _ in range(warmup + iters)]
+            stats: dict[str, Any] = {"skipped_steps": 0}
+
+            def timed(trainer, batch, stats=stats) -> float:
+                _sync(device)
+                start = time.perf_counter()
+                logs = trainer._step(batch)
+                _sync(device)
+                took = time.perf_counter() - start
+                if isinstance(logs, str):
+                    stats["skipped_steps"] += 1
+                elif "teacher_cache_hits" in logs:  # the cached trainer's hits and misses
+                    stats.update({k: v for k, v in logs.items() if k.startswith("teacher_cache")})
+                return took
+
+            for batch in batches[:warmup]:
+                for trainer in trainers.values():
+                    timed(trainer, batch)
+            fill = sum(timed(trainers["cached"], batch) for batch in batches[warmup:]) / iters
+            seconds: dict[str, list[float]] = {kind: [] for kind in trainers}
+            kinds = list(trainers)
+            for _ in range(repeats):
+                total = dict.fromkeys(kinds, 0.0)
+                for i, batch in enumerate(batches[warmup:]):
+                    for kind in kinds[i % 3 :] + kinds[: i % 3]:
+                        total[kind] += timed(trainers[kind], batch)
+                for kind in kinds:
+                    seconds[kind].append(total[kind] / iters)
+        ratios = {kind: [d / p for d, p in zip(seconds[kind], seconds["plain"])] for kind in ("cached", "online")}
+        result["runs"].append(
+            {
+                "student": name,
+                "teacher": teacher,
+                "device": device,
+                "batch_size": plain.cfg.batch_size,
+                "plain_s": statistics.median(seconds["plain"]),
+                "cached_s": statistics.median(seconds["cached"]),
+                "online_s": statistics.median(seconds["online"]),
+                "fill_s": fill,
+                "seconds": seconds,
+                **stats,  # skipped steps; the cache's misses fall in warm-up and fill only
+                **{
+                    f"ratio_{kind}": {
+                        "median": statistics.median(r),
+                        "min": min(r),
+                        "max": max(r),
+                        "repeats": r,
+                    }
+                    for kind, r in ratios.items()
+                },
+            }
+        )
+        del trainers, plain
+    return result
+
+
+def distill_table(result: dict) -> str:
+    rows = [
+        "| student <- teacher | batch | plain s/it | distill cached s/it | distill online s/it | first epoch s/it "
+        "| cached / plain (median, min-max) | online / plain (median, min-max) |",
+        "|---|---:|---:|---:|---:|---:|---|---|",
+    ]
+    for r in result["runs"]:
+        c, o = r["ratio_cached"], r["ratio_online"]
+        rows.append(
+            f"| {r['student']} <- {r['teacher']} | {r['batch_size']} | {r['plain_s']:.3f} | {r['cached_s']:.3f} "
+            f"| {r['online_s']:.3f} | {r['fill_s']:.3f} | {c['median']:.2f}x ({c['min']:.2f}-{c['max']:.2f}) "
+            f"| {o['median']:.2f}x ({o['min']:.2f}-{o['max']:.2f}) |"
         )
     return "\n".join(rows)
