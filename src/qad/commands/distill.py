@@ -50,6 +50,14 @@ def register(sub) -> None:
         help="ntd: the paper's NTD + policy KL (default); magic: a MAGIC-style attention + feature + "
         "logit baseline in the fine-tuning stage",
     )
+    p.add_argument(
+        "--teacher-cache",
+        choices=("auto", "memory", "disk", "off"),
+        default=None,
+        help="the teacher's outputs on teacher-forced states computed once and reused every epoch: in memory where "
+        "they fit, else on disk under qad's cache (auto, the default), or off (the teacher runs every iteration); "
+        "sampled (DAgger) rollouts always run it",
+    )
     p.set_defaults(func=lambda args: run(args, p))
 
 
@@ -80,6 +88,7 @@ def run(args, parser=None) -> int:
         ("weighting", "ntd_weighting"),
         ("branches", "ntd_branches"),
         ("method", "distill_method"),
+        ("teacher_cache", "teacher_cache"),
     ):
         if getattr(args, flag) is not None:
             options[key] = getattr(args, flag)
