@@ -53,6 +53,9 @@ def register(subparsers) -> None:
 
 
 def handler(args) -> int:
+    import onnx  # noqa: F401  (the [export] extra: missing, it is one line naming it, before any work)
+    import onnxruntime  # noqa: F401
+
     from ..export.onnx import OPSET, export_onnx, quantize_int8
     from ..train.runs import checkpoint_dir, load_run_model
 
