@@ -120,31 +120,49 @@ def centre_direction(heading: float, elevation: float, rotation=None) -> np.ndar
     return d / np.linalg.norm(d)
 
 
+# per GL face: the axis and sign of sc and tc (OpenGL 4.6 spec, table 8.19)
+_S_AXIS = (2, 2, 0, 0, 0, 0)
+_S_SIGN = (-1.0, 1.0, 1.0, 1.0, 1.0, -1.0)
+_T_AXIS = (1, 1, 2, 2, 1, 1)
+_T_SIGN = (-1.0, -1.0, 1.0, -1.0, -1.0, -1.0)
+
+
 def cube_lookup(directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """GL's cube-map face selection (OpenGL 4.6 spec, table 8.19): ``(face, s, t)`` of each direction, face in
-    GL order (+X, -X, +Y, -Y, +Z, -Z), s and t in [0, 1]. Ties go to X, then Y (as Mesa does)."""
-    x, y, z = directions.unbind(-1)
-    ax, ay, az = x.abs(), y.abs(), z.abs()
-    use_x = (ax >= ay) & (ax >= az)
-    use_y = ~use_x & (ay >= az)
-    use_z = ~use_x & ~use_y
-    face = torch.where(
-        use_x, torch.where(x >= 0, 0, 1), torch.where(use_y, torch.where(y >= 0, 2, 3), torch.where(z >= 0, 4, 5))
-    )
-    ma = torch.where(use_x, ax, torch.where(use_y, ay, az))
-    sc = torch.where(use_x, torch.where(x >= 0, -z, z), torch.where(use_y, x, torch.where(z >= 0, x, -x)))
-    tc = torch.where(use_y, torch.where(y >= 0, z, -z), -y)
-    del use_z
-    s = (sc / ma + 1) / 2
-    t = (tc / ma + 1) / 2
+    """GL's cube-map face selection: ``(face, s, t)`` of each direction, face in GL order (+X, -X, +Y, -Y, +Z,
+    -Z), s and t in [0, 1]. The major axis is the largest |component|, ties going to X, then Y (as Mesa)."""
+    axis = directions.abs().argmax(dim=-1, keepdim=True)  # the first of equal maxima: X, then Y
+    major = directions.gather(-1, axis)
+    face = (2 * axis + (major < 0).long()).squeeze(-1)
+    dev = directions.device
+    s_axis = torch.tensor(_S_AXIS, device=dev)[face].unsqueeze(-1)
+    t_axis = torch.tensor(_T_AXIS, device=dev)[face].unsqueeze(-1)
+    s_sign = torch.tensor(_S_SIGN, device=dev, dtype=directions.dtype)[face]
+    t_sign = torch.tensor(_T_SIGN, device=dev, dtype=directions.dtype)[face]
+    ma = major.squeeze(-1).abs()
+    s = (s_sign * directions.gather(-1, s_axis).squeeze(-1) / ma + 1) / 2
+    t = (t_sign * directions.gather(-1, t_axis).squeeze(-1) / ma + 1) / 2
     return face, s, t
+
+
+def _pack(faces: torch.Tensor) -> torch.Tensor:
+    """``[6, S, S, C]`` uint8 (C <= 3) -> ``[6 * S * S]`` int32, the channels in one word (one gather, not C)."""
+    flat = faces.reshape(-1, faces.shape[-1]).to(torch.int32)
+    word = flat[:, 0].clone()
+    for c in range(1, flat.shape[1]):
+        word |= flat[:, c] << (8 * c)
+    return word
+
+
+def _unpack(word: torch.Tensor, channels: int) -> torch.Tensor:
+    return torch.stack([((word >> (8 * c)) & 255) for c in range(channels)], dim=-1).to(torch.float32)
 
 
 def sample_cube(faces: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
     """Bilinear GL_LINEAR / GL_CLAMP_TO_EDGE lookup of ``faces`` ``[6, S, S, C]`` (GL order, row 0 = t 0) at
     ``directions`` ``[..., 3]``: float ``[..., C]``."""
-    size = faces.shape[1]
-    flat = faces.reshape(-1, faces.shape[-1]).to(torch.float32)
+    size, channels = faces.shape[1], faces.shape[-1]
+    packed = faces.dtype == torch.uint8 and channels <= 3
+    table = _pack(faces) if packed else faces.reshape(-1, channels).to(torch.float32)
     face, s, t = cube_lookup(directions)
     u = s * size - 0.5
     v = t * size - 0.5
@@ -152,17 +170,17 @@ def sample_cube(faces: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
     v0 = torch.floor(v)
     fu = (u - u0).unsqueeze(-1)
     fv = (v - v0).unsqueeze(-1)
-    u0i = u0.long()
-    v0i = v0.long()
-    base = face.long() * (size * size)
+    base = face * (size * size)
+    cols = u0.long().clamp_(0, size - 1), (u0.long() + 1).clamp_(0, size - 1)
+    rows = v0.long().clamp_(0, size - 1) * size, (v0.long() + 1).clamp_(0, size - 1) * size
 
-    def texel(vi: torch.Tensor, ui: torch.Tensor) -> torch.Tensor:
-        idx = base + vi.clamp(0, size - 1) * size + ui.clamp(0, size - 1)
-        return flat[idx]
+    def texel(row: torch.Tensor, col: torch.Tensor) -> torch.Tensor:
+        got = table[base + row + col]
+        return _unpack(got, channels) if packed else got
 
-    top = texel(v0i, u0i) * (1 - fu) + texel(v0i, u0i + 1) * fu
-    bottom = texel(v0i + 1, u0i) * (1 - fu) + texel(v0i + 1, u0i + 1) * fu
-    return top * (1 - fv) + bottom * fv
+    top = torch.lerp(texel(rows[0], cols[0]), texel(rows[0], cols[1]), fu)
+    bottom = torch.lerp(texel(rows[1], cols[0]), texel(rows[1], cols[1]), fu)
+    return torch.lerp(top, bottom, fv)
 
 
 def gl_faces(skybox: np.ndarray) -> np.ndarray:
