@@ -366,3 +366,21 @@ def test_the_memory_probe_does_not_depend_on_the_process_history(tiny_root, tmp_
         del waste
         estimates.add(memory.check_batch_memory(trainer, 64))
     assert len(estimates) == 1 and next(iter(estimates)) > 0
+
+
+def test_a_text_encoder_holding_only_a_pickled_checkpoint_is_one_line(tiny_root, tmp_path, capsys):
+    """A --text-encoder folder with pytorch_model.bin and no model.safetensors: refused, never unpickled."""
+    from qad.data.text import resolve_encoder_dir
+
+    packaged = resolve_encoder_dir(None)
+    enc = tmp_path / "enc"
+    enc.mkdir()
+    for name in ("config.json", "vocab.txt", "tokenizer.json", "tokenizer_config.json", "special_tokens_map.json"):
+        if (packaged / name).exists():
+            (enc / name).write_bytes((packaged / name).read_bytes())
+    (enc / "pytorch_model.bin").write_bytes(b"\x80\x04not really a checkpoint")
+    out = tmp_path / "run"
+    assert main(["train", "--data-root", str(tiny_root), "--config", "student-small", "--iters", "1",
+                 "--text-encoder", str(enc), "--no-progress", "--out", str(out)]) == 2
+    _one_line(capsys, "model.safetensors")
+    assert not (out / "last").exists() and not (out / "best").exists()

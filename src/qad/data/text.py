@@ -93,7 +93,8 @@ def load_text_encoder(
             raise ConfigError(f"{path}: has {config.num_hidden_layers} layers, cannot keep {num_layers}")
         config.num_hidden_layers = num_layers
     kwargs: dict[str, Any] = {"attn_implementation": attn_implementation} if attn_implementation else {}
-    return AutoModel.from_pretrained(str(path), config=config, local_files_only=True, **kwargs)
+    # safetensors only: a pickled pytorch_model.bin is never loaded (docs/reliability.md, "No pickle")
+    return AutoModel.from_pretrained(str(path), config=config, local_files_only=True, use_safetensors=True, **kwargs)
 
 
 class PhraseEmbedder:
