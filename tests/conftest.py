@@ -142,3 +142,14 @@ def _isolated_cache(tmp_path, monkeypatch):
     """Every test writes qad's cache under its own tmp dir, never ~/.cache."""
     monkeypatch.setenv("QAD_CACHE", str(tmp_path / "qad_cache"))
 
+
+@pytest.fixture
+def tiny_bert(tmp_path):
+    """A local BERT folder (config only): 24 wide, so the navigator (32 wide) needs its projection."""
+    folder = tmp_path / "tiny-bert"
+    folder.mkdir()
+    (folder / "config.json").write_text(json.dumps({
+        "model_type": "bert", "architectures": ["BertModel"], "vocab_size": 120, "hidden_size": 24,
+        "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 48,
+        "max_position_embeddings": 64, "type_vocab_size": 2}))
+    return str(folder)

@@ -15,18 +15,6 @@ FEAT = 16
 VOCAB = 120
 
 
-@pytest.fixture
-def tiny_bert(tmp_path):
-    """A local BERT folder (config only): 24 wide, so the navigator (32 wide) needs its projection."""
-    folder = tmp_path / "tiny-bert"
-    folder.mkdir()
-    (folder / "config.json").write_text(json.dumps({
-        "model_type": "bert", "architectures": ["BertModel"], "vocab_size": VOCAB, "hidden_size": 24,
-        "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 48,
-        "max_position_embeddings": 64, "type_vocab_size": 2}))
-    return str(folder)
-
-
 def tiny_config(tiny_bert, **changes) -> NavigatorConfig:
     base = dict(hidden_size=32, num_heads=4, text_encoder=tiny_bert, text_init=False, text_layers=1,
                 pano_layers=1, nqg_layers=2, iqa_layers=1, cross_layers=2, num_local_queries=4,
@@ -205,19 +193,22 @@ def test_object_tokens_use_their_own_projection_when_widths_differ(tiny_bert):
 
 
 def test_ablation_switches_change_the_modules(tiny_bert):
-    def names(**changes):
-        return {n.split(".")[0] for n, _ in Navigator(tiny_config(tiny_bert, **changes)).named_parameters()}
+    def names(**changes):  # the modules (and slots) holding parameters, as paths below the interaction
+        model = Navigator(tiny_config(tiny_bert, **changes))
+        return {".".join(n.split(".")[1:3]) for n, _ in model.interaction.named_parameters(prefix="i")}
 
     full = names()
-    assert {"nqg_local", "nqg_global", "local_queries", "iqa_self", "iqa_text", "head_local_attn"} <= full
+    assert {"generator.local_layers", "generator.global_layers", "generator.local_queries", "aligner.self_layers",
+            "aligner.text_layers", "readout.local_attn"} <= full
     no_nqg = names(use_nqg=False)
-    assert not {"nqg_local", "nqg_global", "local_queries", "global_queries"} & no_nqg and "iqa_self" in no_nqg
+    assert not any(n.startswith("generator") for n in no_nqg) and "aligner.self_layers" in no_nqg
     no_iqa = names(use_iqa=False)
-    assert not {"iqa_self", "iqa_text"} & no_iqa and "nqg_local" in no_iqa
+    assert not any(n.startswith("aligner") for n in no_iqa) and "generator.local_layers" in no_iqa
     shared = names(interaction="shared")
-    assert {"queries", "nqg_shared"} <= shared and "nqg_local" not in shared
+    assert {"generator.queries", "generator.layers"} <= shared and "generator.local_layers" not in shared
     dense = names(interaction="dense")
-    assert {"local_layers", "global_layers", "graph_bias"} <= dense and "iqa_self" not in dense
+    assert {"local_layers.0", "global_layers.0", "graph_bias.weight"} <= dense
+    assert not any(n.startswith("aligner") for n in dense)
 
     for changes in (dict(use_nqg=False), dict(use_iqa=False), dict(num_local_queries=6, num_global_queries=2)):
         model = Navigator(tiny_config(tiny_bert, **changes)).eval()
@@ -233,7 +224,7 @@ def test_ablation_switches_change_the_modules(tiny_bert):
 
 def test_save_load_round_trip_is_exact(tiny_bert, tmp_path):
     model = Navigator(tiny_config(tiny_bert, interaction="qad")).eval()
-    model.obj_head.net[3].weight = model.local_head.net[3].weight   # a tied tensor must survive safetensors
+    model.grounding.head.net[3].weight = model.fusion.local_head.net[3].weight   # a tied tensor must survive
     model.save_pretrained(tmp_path / "ckpt")
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [CONFIG_NAME, WEIGHTS_NAME]
     loaded = Navigator.from_pretrained(tmp_path / "ckpt").eval()
@@ -251,12 +242,12 @@ def test_load_names_missing_and_unexpected_tensors(tiny_bert, tmp_path):
     Navigator(tiny_config(tiny_bert)).save_pretrained(tmp_path / "ckpt")
     weights = tmp_path / "ckpt" / WEIGHTS_NAME
     tensors = load_file(str(weights))
-    del tensors["gate.net.0.weight"]
+    del tensors["fusion.gate.net.0.weight"]
     tensors["extra.bias"] = torch.zeros(3)
     save_file(tensors, str(weights))
     with pytest.raises(DataError) as err:
         Navigator.from_pretrained(tmp_path / "ckpt")
-    assert "missing tensors: gate.net.0.weight" in str(err.value)
+    assert "missing tensors: fusion.gate.net.0.weight" in str(err.value)
     assert "unexpected tensors: extra.bias" in str(err.value) and WEIGHTS_NAME in str(err.value)
 
     config = json.loads((tmp_path / "ckpt" / CONFIG_NAME).read_text())
@@ -295,16 +286,17 @@ def test_presets_build_with_the_stated_depths(name, text, pano, nqg, iqa, cross)
         model = Navigator(get_config(name, text_init=False))
     cfg = model.config
     assert len(model.text.bert.encoder.layer) == text and len(model.pano.layers) == pano
+    part = model.interaction
     if cfg.interaction == "qad":
-        assert len(model.nqg_local) == len(model.nqg_global) == nqg
-        assert model.local_queries.shape[0] == cfg.num_local_queries
+        assert len(part.generator.local_layers) == len(part.generator.global_layers) == nqg
+        assert part.generator.local_queries.shape[0] == cfg.num_local_queries
     elif cfg.interaction == "shared":
-        assert len(model.nqg_shared) == nqg
-        assert model.queries.shape[0] == cfg.num_local_queries + cfg.num_global_queries
+        assert len(part.generator.layers) == nqg
+        assert part.generator.queries.shape[0] == cfg.num_local_queries + cfg.num_global_queries
     if iqa is not None:
-        assert len(model.iqa_self) == len(model.iqa_text) == iqa
+        assert len(part.aligner.self_layers) == len(part.aligner.text_layers) == iqa
     if cross is not None:
-        assert len(model.local_layers) == len(model.global_layers) == cross
+        assert len(part.local_layers) == len(part.global_layers) == cross
     assert cfg.hidden_size == {"student-small": 128}.get(name, 768 if "small" not in name else 384)
     if name in ("teacher", "student", "shared"):
         assert cfg.num_local_queries == cfg.num_global_queries == 32
@@ -336,15 +328,16 @@ def test_slot_pooled_state_scores_bound_the_mean_and_match_it_for_equal_slots(ti
     memory = torch.randn(2, 6, 32, generator=gen)
     mask = torch.tensor([[True] * 6, [True] * 4 + [False] * 2])
     with torch.no_grad():
-        mean_l, mean_g = model._state_scores(memory, mask, local, glob)
-        lse_l, lse_g = slots._state_scores(memory, mask, local, glob)
+        mean_l, mean_g = model.interaction.readout.scorer(memory, mask, local, glob)
+        lse_l, lse_g = slots.interaction.readout.scorer(memory, mask, local, glob)
         assert (lse_l >= mean_l - 1e-5).all() and (lse_g >= mean_g - 1e-5).all()
         assert (lse_l - mean_l).abs().max() > 1e-2
         padded = memory.clone()
         padded[1, 4:] = 1e3    # what padding slots hold must not matter
-        assert torch.allclose(slots._state_scores(padded, mask, local, glob)[0], lse_l)
+        assert torch.allclose(slots.interaction.readout.scorer(padded, mask, local, glob)[0], lse_l)
         same = memory[:, :1].expand(-1, 6, -1)
-        for a, b in zip(model._state_scores(same, mask, local, glob), slots._state_scores(same, mask, local, glob)):
+        mean_scorer, slot_scorer = model.interaction.readout.scorer, slots.interaction.readout.scorer
+        for a, b in zip(mean_scorer(same, mask, local, glob), slot_scorer(same, mask, local, glob)):
             assert torch.allclose(a, b, atol=1e-5)
     with pytest.raises(ConfigError, match="state_pooling"):
         tiny_config(tiny_bert, state_pooling="max")
@@ -372,7 +365,7 @@ def test_object_scores_read_the_instruction_through_the_state_scores(tiny_bert):
 
     matching = Navigator(tiny_config(tiny_bert, obj_feat_dim=FEAT)).eval()   # goal-oriented: + token match
     matching.load_state_dict(with_state.state_dict(), strict=False)
-    assert matching.obj_text is not None and with_state.obj_text is None
+    assert matching.grounding.text_match is not None and with_state.grounding.text_match is None
     moved = {name: abs(object_margin(m, texts[0]) - object_margin(m, texts[1]))
              for name, m in (("with", with_state), ("without", without), ("matching", matching))}
     assert moved["with"] > 10 * moved["without"], moved

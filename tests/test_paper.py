@@ -115,11 +115,12 @@ def _navigator(paper: bool) -> Navigator:
     torch.manual_seed(0)
     cfg = NavigatorConfig(**TINY, text_init=False, img_feat_dim=16).replace(**(PAPER_SWITCHES if paper else {}))
     model = Navigator(cfg).eval()
-    for layer in (*model.nqg_local, *model.nqg_global):
+    nqg, aligner = model.interaction.generator, model.interaction.aligner
+    for layer in (*nqg.local_layers, *nqg.global_layers):
         _constant_attention(layer.cross, cfg.hidden_size, 0.5)
         _zero_ffn(layer)
-    _constant_attention(model.iqa_self[0].attn, cfg.hidden_size, -0.75)
-    _zero_ffn(model.iqa_self[0])
+    _constant_attention(aligner.self_layers[0].attn, cfg.hidden_size, -0.75)
+    _zero_ffn(aligner.self_layers[0])
     return model
 
 
@@ -128,17 +129,18 @@ def test_paper_mode_emits_the_queries_and_aligner_as_written(paper):
     model = _navigator(paper)
     inputs = make_protocol_inputs(model.config, 2)
     seen = {}
-    model.iqa_self[0].register_forward_hook(lambda m, args, out: seen.update(inp=args[0], out=out[0]))
+    model.interaction.aligner.self_layers[0].register_forward_hook(lambda m, args, out: seen.update(inp=args[0], out=out[0]))
     with torch.no_grad():
         txt = model.encode_text(inputs.txt_ids, inputs.txt_mask)
         view = model.encode_panorama(inputs.view_feats, inputs.view_loc, inputs.nav_types, inputs.view_mask)
         out = model.navigate(inputs.nav_inputs(txt, view))
-    slots = model.local_queries.expand(2, -1, -1)
+    slots = model.interaction.generator.local_queries.expand(2, -1, -1)
     if paper:   # the queries the NQG emits, no residual and no LayerNorm: every slot is the attention's 0.5
         assert torch.allclose(out.q_local, torch.full_like(out.q_local, 0.5), atol=1e-6)
         assert torch.allclose(out.q_global, torch.full_like(out.q_global, 0.5), atol=1e-6)
         assert torch.allclose(seen["out"], torch.full_like(seen["out"], -0.75), atol=1e-6)   # eq. 3: Q^ = MHSA(Q)
-        assert isinstance(model.iqa_norm, torch.nn.Identity) and isinstance(model.nqg_local_norm, torch.nn.Identity)
+        assert isinstance(model.interaction.aligner.norm, torch.nn.Identity)
+        assert isinstance(model.interaction.generator.local_norm, torch.nn.Identity)
     else:       # the defaults: Q0 + 0.5, then a LayerNorm; Q + MHSA(Q)
         assert torch.allclose(out.q_local, torch.nn.functional.layer_norm(slots + 0.5, (32,)), atol=1e-5)
         assert torch.allclose(seen["out"], seen["inp"] - 0.75, atol=1e-6)
@@ -159,9 +161,9 @@ def test_paper_presets_switch_every_addition_off_and_leave_the_others_alone():
     # the additions' parameters exist only where they are switched on
     on = Navigator(NavigatorConfig(**TINY, text_init=False, obj_feat_dim=8))
     off = Navigator(NavigatorConfig(**TINY, text_init=False, obj_feat_dim=8, **PAPER_SWITCHES))
-    for attr in ("slot_dist_scale", "state_local", "state_global"):
-        assert hasattr(on, attr) and not hasattr(off, attr)
-    assert on.obj_text is not None and off.obj_text is None
+    for part in (lambda m: m.interaction.generator.slot_dist_scale, lambda m: m.interaction.readout.scorer,
+                 lambda m: m.grounding.text_match):
+        assert part(on) is not None and part(off) is None
     assert sum(p.numel() for p in off.parameters()) < sum(p.numel() for p in on.parameters())
 
 

@@ -258,26 +258,21 @@ def backend_table(result: dict) -> str:
 
 # ---- the field's reading: raw thop MACs per module, with and without the text encoder --------------------------
 
-# Navigator children -> module of the per-module table (parameters held directly by the Navigator, the slots and
-# [STOP] vectors, do no MACs)
+# Navigator modules (dotted paths) -> module of the per-module table (the slots and [STOP] vectors do no MACs)
 MODULE_GROUPS = {
     "text": ("text",),
     "panorama": ("pano",),
-    "tokens": ("local_pos", "local_norm", "step_embed", "global_pos", "global_norm"),
-    "nqg": ("nqg_local", "nqg_global", "nqg_local_norm", "nqg_global_norm", "nqg_shared", "nqg_shared_norm"),
-    "iqa": ("iqa_self", "iqa_text", "iqa_norm"),
-    "cross": ("local_layers", "global_layers", "local_out_norm", "global_out_norm", "graph_bias"),  # dense
-    "heads": (
-        "head_local_attn",
-        "head_global_attn",
-        "state_local",
-        "state_global",
-        "local_head",
-        "global_head",
-        "gate",
-        "obj_head",
-        "obj_text",
+    "tokens": ("local_tokens", "global_tokens"),
+    "nqg": ("interaction.generator",),
+    "iqa": ("interaction.aligner",),
+    "cross": (  # dense
+        "interaction.local_layers",
+        "interaction.global_layers",
+        "interaction.local_out_norm",
+        "interaction.global_out_norm",
+        "interaction.graph_bias",
     ),
+    "heads": ("interaction.readout", "fusion", "grounding"),
 }
 MAP_SIZES = (6, 30, 90)
 
@@ -319,11 +314,16 @@ def module_macs(model: Navigator, batch: int = 8, n_visited: int = 6, device: st
             total, _, layers = thop.profile(
                 EpisodeStep(net, inputs), inputs=(inputs.txt_ids, inputs.view_feats), verbose=False, ret_layer_info=True
             )
-    children = layers["model"][2]
-    out = {
-        group: float(sum(children[name][0] for name in names if name in children))
-        for group, names in MODULE_GROUPS.items()
-    }
+
+    def macs(path: str) -> float:  # thop's layer info: name -> (ops, params, children)
+        node: tuple = (0.0, 0, layers["model"][2])
+        for name in path.split("."):
+            if name not in node[2]:
+                return 0.0
+            node = node[2][name]
+        return float(node[0])
+
+    out = {group: sum(macs(path) for path in paths) for group, paths in MODULE_GROUPS.items()}
     out["other"] = float(total) - sum(out.values())
     out.update(total=float(total), total_no_text=float(total) - out["text"])
     return out

@@ -132,6 +132,9 @@ def load_pretrained(cls, directory: str | os.PathLike, map_location="cpu"):
             shared = (f.metadata() or {}).get("text_backbone")
     except (SafetensorError, OSError) as exc:
         raise DataError(weights, f"cannot read safetensors: {exc}") from None
+    upgrade = getattr(cls, "upgrade_state_dict", None)  # tensor names of an older layout of the class
+    if upgrade is not None:
+        tensors = upgrade(tensors)
     if shared is None:
         model = cls(config.replace(text_init=False))  # the file supplies every weight
         model.config = config

@@ -1,7 +1,7 @@
 """The navigator: QAD (Navigable Query Generator + Instruction-Query Aligner), and its dense and
-shared-bank baselines, selected by ``config.interaction``.
+shared-bank baselines, selected once by ``config.interaction`` (``parts.INTERACTIONS``).
 
-One decision step, top to bottom (``navigate``):
+One decision step, top to bottom (``forward``; the parts are in ``parts.py``):
 1. branch tokens: local = [STOP] + panorama tokens (+ 14-d position), global = [STOP] + map nodes
    (+ step id + 7-d position);
 2. interaction:
@@ -26,10 +26,18 @@ from torch import nn
 from .config import NavigatorConfig
 from .encoders import PanoramaEncoder, TextEncoder
 from .io import load_pretrained, save_pretrained
-from .layers import MASK_VALUE, Block, ClsHead, key_bias
+from .layers import MASK_VALUE
+from .parts import (
+    GLOBAL_POS_DIM,
+    INTERACTIONS,
+    LOCAL_POS_DIM,
+    DualScaleFusion,
+    GlobalBranchTokens,
+    LocalBranchTokens,
+    ObjectGrounding,
+)
 
-LOCAL_POS_DIM = 14  # start node relative to current (7) + candidate node relative to current (7)
-GLOBAL_POS_DIM = 7  # [sin h, cos h, sin e, cos e, euclid/30, graphdist/30, hops/10]
+__all__ = ["GLOBAL_POS_DIM", "LOCAL_POS_DIM", "LEGACY_KEYS", "Navigator", "NavInputs", "NavOutputs"]
 
 
 @dataclass
@@ -82,93 +90,72 @@ class NavOutputs:
     attentions: dict | None = None
 
 
-def _finite(dists: torch.Tensor) -> torch.Tensor:
-    return torch.where(torch.isfinite(dists), dists, torch.zeros_like(dists))
-
-
-def _current_distances(gmap_dists, gmap_step_ids) -> torch.Tensor:
-    """Graph distance ``[B,N]`` from the current node (largest step id) to every node."""
-    dists = _finite(gmap_dists)
-    current = gmap_step_ids.argmax(dim=1)
-    return dists.gather(1, current[:, None, None].expand(-1, 1, dists.shape[-1])).squeeze(1)
+# Checkpoints written before the parts were modules (the shipped demo weights among them): the first component
+# of each old tensor name -> its module path now; ``Navigator.upgrade_state_dict`` applies it.
+LEGACY_KEYS = {
+    "local_stop": "local_tokens.stop",
+    "local_pos": "local_tokens.pos",
+    "local_norm": "local_tokens.norm",
+    "global_stop": "global_tokens.stop",
+    "step_embed": "global_tokens.step_embed",
+    "global_pos": "global_tokens.pos",
+    "global_norm": "global_tokens.norm",
+    # qad
+    "local_queries": "interaction.generator.local_queries",
+    "global_queries": "interaction.generator.global_queries",
+    "nqg_local": "interaction.generator.local_layers",
+    "nqg_global": "interaction.generator.global_layers",
+    "nqg_local_norm": "interaction.generator.local_norm",
+    "nqg_global_norm": "interaction.generator.global_norm",
+    "slot_dist_scale": "interaction.generator.slot_dist_scale",
+    # shared
+    "queries": "interaction.generator.queries",
+    "nqg_shared": "interaction.generator.layers",
+    "nqg_shared_norm": "interaction.generator.norm",
+    "iqa_self": "interaction.aligner.self_layers",
+    "iqa_text": "interaction.aligner.text_layers",
+    "iqa_norm": "interaction.aligner.norm",
+    "head_local_attn": "interaction.readout.local_attn",
+    "head_global_attn": "interaction.readout.global_attn",
+    "state_local": "interaction.readout.scorer.local",
+    "state_global": "interaction.readout.scorer.glob",
+    # dense
+    "local_layers": "interaction.local_layers",
+    "global_layers": "interaction.global_layers",
+    "local_out_norm": "interaction.local_out_norm",
+    "global_out_norm": "interaction.global_out_norm",
+    "graph_bias": "interaction.graph_bias",
+    # heads
+    "local_head": "fusion.local_head",
+    "global_head": "fusion.global_head",
+    "gate": "fusion.gate",
+    "obj_head": "grounding.head",
+    "obj_text": "grounding.text_match",
+}
 
 
 class Navigator(nn.Module):
-    """``encode_text``, ``encode_panorama`` and ``navigate`` for every interaction variant."""
+    """``encode_text`` and ``encode_panorama`` (once per episode / step), then ``forward`` (= ``navigate``): one
+    decision step for every interaction variant."""
 
     def __init__(self, config: NavigatorConfig):
         super().__init__()
         config.validate()
         self.config = config
-        d, cfg = config.hidden_size, config
-
-        def block(**kind):
-            return Block(d, cfg.num_heads, cfg.dropout, ffn_mult=cfg.ffn_mult, **kind)
-
-        norm = (lambda: nn.LayerNorm(d)) if cfg.query_norm else nn.Identity  # the distilled queries' last LN
-
-        self.text = TextEncoder(cfg)
-        self.pano = PanoramaEncoder(cfg)
-
-        self.local_stop = nn.Parameter(torch.zeros(d))
-        self.local_pos = nn.Sequential(nn.Linear(LOCAL_POS_DIM, d), nn.LayerNorm(d))
-        self.local_norm = nn.LayerNorm(d)
-        self.global_stop = nn.Parameter(torch.zeros(d))
-        self.step_embed = nn.Embedding(cfg.max_steps, d)
-        self.global_pos = nn.Sequential(nn.Linear(GLOBAL_POS_DIM, d), nn.LayerNorm(d))
-        self.global_norm = nn.LayerNorm(d)
-
-        if cfg.interaction == "dense":
-            self.local_layers = nn.ModuleList(block(cross=True, self_attn=True) for _ in range(cfg.cross_layers))
-            self.global_layers = nn.ModuleList(block(cross=True, self_attn=True) for _ in range(cfg.cross_layers))
-            self.local_out_norm = nn.LayerNorm(d)
-            self.global_out_norm = nn.LayerNorm(d)
-            self.graph_bias = nn.Linear(1, 1)  # DUET's graph_sprels: a * dist + b on self-attention logits
-        else:
-            k_l, k_g = cfg.num_local_queries, cfg.num_global_queries
-            if cfg.use_nqg and cfg.interaction == "qad":
-                self.local_queries = nn.Parameter(torch.zeros(k_l, d))
-                self.global_queries = nn.Parameter(torch.zeros(k_g, d))
-                self.nqg_local = nn.ModuleList(
-                    block(cross=True, attn_residual=cfg.nqg_attn_residual) for _ in range(cfg.nqg_layers)
-                )
-                self.nqg_global = nn.ModuleList(
-                    block(cross=True, attn_residual=cfg.nqg_attn_residual) for _ in range(cfg.nqg_layers)
-                )
-                self.nqg_local_norm = norm()
-                self.nqg_global_norm = norm()
-                if cfg.slot_dist_bias:
-                    self.slot_dist_scale = nn.Parameter(torch.zeros(k_g))  # per-slot a_k in a_k * dist(cur, j)
-            elif cfg.use_nqg:
-                self.queries = nn.Parameter(torch.zeros(k_l + k_g, d))
-                self.nqg_shared = nn.ModuleList(
-                    block(cross=True, attn_residual=cfg.nqg_attn_residual) for _ in range(cfg.nqg_layers)
-                )
-                self.nqg_shared_norm = norm()
-                if cfg.slot_dist_bias:
-                    self.slot_dist_scale = nn.Parameter(torch.zeros(k_l + k_g))
-            if cfg.use_iqa:
-                self.iqa_self = nn.ModuleList(
-                    block(self_attn=True, attn_residual=cfg.iqa_self_residual) for _ in range(cfg.iqa_layers)
-                )
-                self.iqa_text = nn.ModuleList(block(cross=True) for _ in range(cfg.iqa_layers))
-                self.iqa_norm = nn.LayerNorm(d) if cfg.state_norm else nn.Identity()
-            self.head_local_attn = block(cross=True, ffn=False)
-            self.head_global_attn = block(cross=True, ffn=False)
-            if cfg.state_scoring:
-                self.state_local = nn.Linear(d, d)
-                self.state_global = nn.Linear(d, d)
-
-        self.local_head = ClsHead(d)
-        self.global_head = ClsHead(d)
-        self.gate = ClsHead(d, 2 * d)
-        self.obj_head = ClsHead(d)
-        # goal-oriented data: object tokens also match the instruction's tokens directly
-        self.obj_text = nn.Linear(d, d) if cfg.obj_feat_dim and cfg.obj_text_match else None
+        d = config.hidden_size
+        self.text = TextEncoder(config)
+        self.pano = PanoramaEncoder(config)
+        self.local_tokens = LocalBranchTokens(d)
+        self.global_tokens = GlobalBranchTokens(d, config.max_steps)
+        self.interaction = INTERACTIONS[config.interaction](config)
+        self.fusion = DualScaleFusion(d)
+        self.grounding = ObjectGrounding(d, text_match=bool(config.obj_feat_dim and config.obj_text_match))
         self._init_weights()
 
     def _init_weights(self) -> None:
-        """BERT-style init of everything but the (pretrained or self-initialised) text backbone."""
+        """BERT-style init of everything but the (pretrained or self-initialised) text backbone; the [STOP]
+        vectors and the query slots N(0, 0.02) (drawn in this order, so a seed gives the same model as before
+        the parts were modules)."""
         for name, module in self.named_modules():
             if name.startswith("text.bert"):
                 continue
@@ -176,9 +163,8 @@ class Navigator(nn.Module):
                 nn.init.normal_(module.weight, std=0.02)
             if isinstance(module, nn.Linear) and module.bias is not None:
                 nn.init.zeros_(module.bias)
-        for name, param in self.named_parameters():
-            if name in ("local_stop", "global_stop", "local_queries", "global_queries", "queries"):
-                nn.init.normal_(param, std=0.02)
+        for param in (self.local_tokens.stop, self.global_tokens.stop, *self.interaction.slots()):
+            nn.init.normal_(param, std=0.02)
 
     # ---- encoders -------------------------------------------------------------------------------
     def encode_text(self, txt_ids, txt_mask):
@@ -190,178 +176,16 @@ class Navigator(nn.Module):
         return self.pano(view_feats, view_loc, nav_types, view_mask)
 
     # ---- one decision step ----------------------------------------------------------------------
-    def navigate(self, x: NavInputs, return_attentions: bool = False) -> NavOutputs:
+    def forward(self, x: NavInputs, return_attentions: bool = False) -> NavOutputs:
+        """One decision step of every agent in the batch (``NavInputs`` -> ``NavOutputs``)."""
         attn: dict | None = {} if return_attentions else None
-        local, local_mask = self._local_tokens(x)
-        glob, global_mask = self._global_tokens(x)
-        q_local = q_global = state = bonus = None
-        if self.config.interaction == "dense":
-            local, glob = self._dense(x, local, local_mask, glob, global_mask, attn)
-        else:
-            q_local, q_global = self._generate_queries(x, local, local_mask, glob, global_mask, attn)
-            if q_local is not None:
-                slots = torch.cat([q_local, q_global], dim=1)
-                slot_mask = torch.ones(slots.shape[:2], dtype=torch.bool, device=slots.device)
-            else:  # no NQG: the aligner works on the branch tokens themselves
-                slots, slot_mask = torch.cat([local, glob], dim=1), torch.cat([local_mask, global_mask], dim=1)
-            if self.config.use_iqa:
-                state = self._align(slots, slot_mask, x, attn)
-                memory, memory_mask = state, slot_mask
-            else:  # no IQA: the queries are not grounded; the head reads them next to the instruction
-                state = slots
-                memory = torch.cat([slots, x.txt_embeds], dim=1)
-                memory_mask = torch.cat([slot_mask, x.txt_mask], dim=1)
-            memory_bias = key_bias(memory_mask)
-            local, local_probs = self.head_local_attn(local, memory_bias, memory)
-            glob, global_probs = self.head_global_attn(glob, memory_bias, memory)
-            self._record(attn, "head_local", local_probs)
-            self._record(attn, "head_global", global_probs)
-            if self.config.state_scoring:
-                bonus = self._state_scores(memory, memory_mask, local, glob)
-        out = self._decide(x, local, local_mask, glob, global_mask, bonus)
-        out.q_local, out.q_global, out.state, out.attentions = q_local, q_global, state, attn
-        return out
-
-    @staticmethod
-    def _record(attn, name, probs):
-        if attn is not None:
-            attn.setdefault(name, []).append(probs)
-
-    def _local_tokens(self, x: NavInputs):
-        """[STOP] + panorama tokens ``[B,1+V,d]`` and mask; [STOP]'s position is the start-node part only."""
-        batch = x.view_embeds.shape[0]
-        start = x.local_pos[:, :1, :7]
-        stop_pos = torch.cat([start, torch.zeros_like(start)], dim=-1)
-        pos = torch.cat([stop_pos, x.local_pos], dim=1)
-        tokens = torch.cat([self.local_stop.expand(batch, 1, -1), x.view_embeds], dim=1) + self.local_pos(pos)
-        mask = torch.cat([x.view_mask.new_ones(batch, 1), x.view_mask], dim=1)
-        return self.local_norm(tokens), mask
-
-    def _global_tokens(self, x: NavInputs):
-        """[STOP] + map nodes ``[B,N,d]`` with step and position embeddings, and mask ([STOP] valid)."""
-        batch = x.gmap_embeds.shape[0]
-        nodes = torch.cat([self.global_stop.expand(batch, 1, -1), x.gmap_embeds[:, 1:]], dim=1)
-        tokens = nodes + self.step_embed(x.gmap_step_ids) + self.global_pos(x.gmap_pos)
-        mask = torch.cat([x.gmap_mask.new_ones(batch, 1), x.gmap_mask[:, 1:]], dim=1)
-        return self.global_norm(tokens), mask
-
-    def _dense(self, x, local, local_mask, glob, global_mask, attn):
-        txt_bias = key_bias(x.txt_mask)
-        local_bias = key_bias(local_mask)
-        dists = _finite(x.gmap_dists).unsqueeze(-1)  # [B,N,N,1]
-        global_bias = key_bias(global_mask) + self.graph_bias(dists).squeeze(-1).unsqueeze(1)
-        for layer in self.local_layers:
-            local, probs = layer(local, txt_bias, x.txt_embeds, local_bias)
-            self._record(attn, "local_text", probs)
-        for layer in self.global_layers:
-            glob, probs = layer(glob, txt_bias, x.txt_embeds, global_bias)
-            self._record(attn, "global_text", probs)
-        return self.local_out_norm(local), self.global_out_norm(glob)
-
-    def _generate_queries(self, x, local, local_mask, glob, global_mask, attn):
-        """NQG: ``q_local [B,K_L,d]``, ``q_global [B,K_G,d]``; (None, None) without it."""
-        cfg = self.config
-        if not cfg.use_nqg:
-            return None, None
-        batch = local.shape[0]
-        cur_dist = _current_distances(x.gmap_dists, x.gmap_step_ids)[:, None, None, :]  # [B,1,1,N]
-        if cfg.interaction == "qad":
-            q_local = self.local_queries.expand(batch, -1, -1)
-            local_bias = key_bias(local_mask)
-            for layer in self.nqg_local:
-                q_local, probs = layer(q_local, local_bias, local)
-                self._record(attn, "nqg_local", probs)
-            q_global = self.global_queries.expand(batch, -1, -1)
-            global_bias = key_bias(global_mask)
-            if cfg.slot_dist_bias:
-                global_bias = global_bias + self.slot_dist_scale[None, None, :, None] * cur_dist
-            for layer in self.nqg_global:
-                q_global, probs = layer(q_global, global_bias, glob)
-                self._record(attn, "nqg_global", probs)
-            return self.nqg_local_norm(q_local), self.nqg_global_norm(q_global)
-        tokens = torch.cat([local, glob], dim=1)
-        no_dist = cur_dist.new_zeros(batch, 1, 1, local.shape[1])
-        bias = key_bias(torch.cat([local_mask, global_mask], dim=1))
-        if cfg.slot_dist_bias:
-            bias = bias + self.slot_dist_scale[None, None, :, None] * torch.cat([no_dist, cur_dist], dim=-1)
-        queries = self.queries.expand(batch, -1, -1)
-        for layer in self.nqg_shared:
-            queries, probs = layer(queries, bias, tokens)
-            self._record(attn, "nqg_shared", probs)
-        queries = self.nqg_shared_norm(queries)
-        return queries[:, : cfg.num_local_queries], queries[:, cfg.num_local_queries :]
-
-    def _align(self, slots, slot_mask, x, attn):
-        """IQA: (self-attention + FFN, then instruction cross-attention + FFN) x N -> F* ``[B,K,d]``; the
-        self-attention without its residual (eq. 3) where ``iqa_self_residual`` is off, a last LayerNorm
-        where ``state_norm`` is on."""
-        slot_bias, txt_bias = key_bias(slot_mask), key_bias(x.txt_mask)
-        for self_layer, text_layer in zip(self.iqa_self, self.iqa_text):
-            slots, _ = self_layer(slots, self_bias=slot_bias)
-            slots, probs = text_layer(slots, txt_bias, x.txt_embeds)
-            self._record(attn, "iqa_text", probs)
-        return self.iqa_norm(slots)
-
-    def _state_scores(self, memory, memory_mask, local, glob):
-        """Bilinear scores of each local/global token against the state ``memory [B,K,d]``:
-        ``([B,1+V], [B,N])``. They give every candidate a first-order, candidate-specific use of the
-        instruction-grounded state (an additive cross-attention update does not, early in training).
-        ``state_pooling`` "mean": against the mean of the K slots; "slots": the log-mean-exp of the K
-        per-slot scores, which is at least the mean's score and lets one slot's match decide."""
-        scale = memory.shape[-1] ** -0.5
-        if self.config.state_pooling == "slots":
-            count = memory_mask.sum(1).clamp(min=1).log()[:, None]  # [B,1]
-
-            def score(tokens):  # [B,T,d] -> [B,T]
-                sims = torch.einsum("btd,bkd->btk", tokens, memory).float() * scale
-                return (sims.masked_fill(~memory_mask[:, None, :], MASK_VALUE).logsumexp(-1) - count).to(tokens.dtype)
-
-            return score(self.state_local(local)), score(self.state_global(glob))
-        weights = memory_mask.to(memory.dtype).unsqueeze(-1)
-        pooled = (memory * weights).sum(1) / weights.sum(1).clamp(min=1)
-        return (
-            (self.state_local(local) * pooled[:, None]).sum(-1) * scale,
-            (self.state_global(glob) * pooled[:, None]).sum(-1) * scale,
+        local, local_mask = self.local_tokens(x.view_embeds, x.view_mask, x.local_pos)
+        glob, global_mask = self.global_tokens(x.gmap_embeds, x.gmap_mask, x.gmap_step_ids, x.gmap_pos)
+        step = self.interaction(x, local, local_mask, glob, global_mask, attn)
+        global_scores, local_scores, fused, fused_mask, local_valid = self.fusion(
+            x, step.local, local_mask, step.glob, global_mask, step.bonus
         )
-
-    def _text_match(self, tokens, txt_embeds, txt_mask):
-        """``[B,V]``: each token's best bilinear match with an instruction token (padding excluded), so
-        an object can be picked by what the instruction names rather than through the pooled state."""
-        assert self.obj_text is not None  # called only when built (cfg.obj_text_match)
-        sims = torch.einsum("bvd,bld->bvl", self.obj_text(tokens), txt_embeds) * tokens.shape[-1] ** -0.5
-        return sims.masked_fill(~txt_mask[:, None, :], MASK_VALUE).amax(-1)
-
-    def _decide(self, x, local, local_mask, glob, global_mask, bonus=None) -> NavOutputs:
-        """Heads (plus the state scores ``bonus``, on candidates and object tokens alike), DUET's dynamic
-        gate and the fusion of local scores onto map nodes."""
-        sigma = torch.sigmoid(self.gate(torch.cat([glob[:, 0], local[:, 0]], dim=-1)))[:, None]  # [B,1]
-        local_scores, global_scores = self.local_head(local), self.global_head(glob)
-        if bonus is not None:
-            local_scores, global_scores = local_scores + bonus[0], global_scores + bonus[1]
-        global_scores = global_scores * sigma  # [B,N]
-        local_scores = local_scores * (1 - sigma)  # [B,1+V]
-
-        cand = x.view_mask & (x.nav_types == 1)  # [B,V]
-        local_valid = torch.cat([cand.new_ones(cand.shape[0], 1), cand], dim=1)
-        fused_mask = global_mask & ~x.gmap_visited
-        fused_mask = torch.cat([fused_mask.new_ones(fused_mask.shape[0], 1), fused_mask[:, 1:]], dim=1)
-
-        cand_scores = local_scores[:, 1:]
-        idx = torch.where(cand, x.cand_gmap_idx, torch.zeros_like(x.cand_gmap_idx))
-        cand_visited = x.gmap_visited.gather(1, idx) & cand
-        fresh = cand & ~cand_visited
-        backtrack = (cand_scores * cand_visited).sum(dim=1, keepdim=True)  # [B,1]
-        from_cand = torch.zeros_like(global_scores).scatter_add(1, idx, cand_scores * fresh)
-        is_cand_node = torch.zeros_like(global_scores).scatter_add(1, idx, fresh.to(global_scores.dtype)) > 0
-        fused = global_scores + torch.where(is_cand_node, from_cand, backtrack)
-        fused = torch.cat([global_scores[:, :1] + local_scores[:, :1], fused[:, 1:]], dim=1)
-
-        obj_mask = x.view_mask & (x.nav_types == 2)
-        obj_scores = self.obj_head(local[:, 1:])
-        if bonus is not None:  # the object tokens' own state scores: grounding reads the instruction too
-            obj_scores = obj_scores + bonus[0][:, 1:]
-        if self.obj_text is not None:
-            obj_scores = obj_scores + self._text_match(local[:, 1:], x.txt_embeds, x.txt_mask)
+        obj_scores, obj_mask = self.grounding(x, step.local, step.bonus)
         return NavOutputs(
             global_logits=global_scores.masked_fill(~fused_mask, MASK_VALUE),
             local_logits=local_scores.masked_fill(~local_valid, MASK_VALUE),
@@ -370,12 +194,28 @@ class Navigator(nn.Module):
             local_mask=local_valid,
             obj_logits=obj_scores.masked_fill(~obj_mask, MASK_VALUE),
             obj_mask=obj_mask,
-            q_local=None,
-            q_global=None,
-            state=None,
+            q_local=step.q_local,
+            q_global=step.q_global,
+            state=step.state,
+            attentions=attn,
         )
 
+    def navigate(self, x: NavInputs, return_attentions: bool = False) -> NavOutputs:
+        """``forward`` through ``__call__`` (hooks apply)."""
+        return self(x, return_attentions=return_attentions)
+
     # ---- persistence ----------------------------------------------------------------------------
+    @staticmethod
+    def upgrade_state_dict(tensors: dict) -> dict:
+        """Tensor names of a checkpoint written before the parts were modules, renamed by ``LEGACY_KEYS``
+        (names already current, ``text.*`` and ``pano.*`` pass unchanged)."""
+        out = {}
+        for name, tensor in tensors.items():
+            first, _, rest = name.partition(".")
+            new = LEGACY_KEYS.get(first)
+            out[f"{new}.{rest}" if new and rest else new or name] = tensor
+        return out
+
     def save_pretrained(self, directory, share_text: bool = False) -> None:
         save_pretrained(self, directory, share_text=share_text)
 

@@ -94,6 +94,25 @@ def cpu_has_bf16() -> bool:
 StepFn = Callable[[list[Episode], int], tuple[torch.Tensor, dict]]
 
 
+# The order of the model's parameters, which the optimizer's moments follow: 2 since the navigator's parts are
+# modules (qad.models.parts); a checkpoint of layout 1 (no "param_layout") holds moments in the old order.
+PARAM_LAYOUT = 2
+
+
+def _check_param_layout(last: Path) -> None:
+    """ConfigError when ``last``'s optimizer moments were saved in another parameter order than this model's."""
+    from ..paths import read_json
+
+    state_file = last / "trainer_state.json"
+    state = read_json(state_file) if state_file.exists() else {}
+    layout = state.get("param_layout", 1) if isinstance(state, dict) else PARAM_LAYOUT
+    if layout != PARAM_LAYOUT:
+        raise ConfigError(
+            f"{last}: written by an older qad (parameter layout {layout}, this one {PARAM_LAYOUT}): its weights "
+            "load (predict, evaluate, --init), but its optimizer state cannot be resumed; continue with --init"
+        )
+
+
 class Trainer:
     """Runs ``cfg.iters`` iterations of ``step_fn`` (fewer with ``fit_schedule``) with validation, logging and
     exact resume."""
@@ -395,6 +414,7 @@ class Trainer:
                 "best": self.best,
                 "train_config": self.cfg.to_dict(),
                 "nonfinite_steps": self.nonfinite,
+                "param_layout": PARAM_LAYOUT,
             }
             extra = {"generator.sample": self.gen.get_state()}
             extra.update({f"module.{k}": v.detach().cpu().clone() for k, v in self.extra_modules.state_dict().items()})
@@ -412,6 +432,7 @@ class Trainer:
 
     def _resume(self) -> None:
         last = self.out / "last"
+        _check_param_layout(last)
         state, extra = load_checkpoint(last, self.optimizer)  # the model itself was built from last/
         try:
             self.iter = int(state["iter"])
