@@ -254,3 +254,40 @@ def test_strip_layout_and_existing_output(tiny_root, tmp_path, capsys):
     _refused(capsys, extract_args(tiny_root, sky, model_dir, out), "exists (--force rewrites it)")
     assert main(extract_args(tiny_root, sky, model_dir, out, "--force")) == 0
     assert sorted(GraphStore(tiny_root, cache=None).scans()) == ["scanA", "scanB"]
+
+
+def test_object_features_from_box_crops(tiny_root, sky, tmp_path, capsys):
+    from qad.data.feature_builder import box_direction
+    from qad.data.features import ObjectFeatureStore
+
+    model_dir = vit(tmp_path / "vit")
+    out, objects = tmp_path / "v.hdf5", tmp_path / "objects.hdf5"
+    assert main(extract_args(tiny_root, sky, model_dir, out, "--objects", str(objects), "--logits")) == 0
+    assert "object features of 4 boxed objects" in capsys.readouterr().out
+    with h5py.File(objects, "r") as h5:
+        assert sorted(h5.keys()) == ["scanA_a2", "scanA_a3", "scanB_b1", "scanB_b2"]  # boxed viewpoints only
+    store = ObjectFeatureStore(objects)
+    rec = store._mem["scanB_b1"]
+    assert rec.obj_ids == ["3"] and rec.feats.shape == (1, 42)
+    assert np.allclose(rec.sizes, [[80, 60]])  # the largest box, (100, 120, 80, 60) in view 13
+    heading, elevation = box_direction(np.array([13]), 100, 120, 80, 60)
+    assert np.allclose(rec.directions, [[heading[0], elevation[0]]], atol=1e-6)
+    # the crop by hand: the box scaled to the 32 x 24 view is columns 5-8, rows 6-8
+    model = ImageModel(model_dir)
+    conn = json.loads((tiny_root / "connectivity" / "scanB_connectivity.json").read_text())
+    pose = next(r["pose"] for r in conn if r["image_id"] == "b1")
+    view = render_36(load_skybox(sky, "scanB", "b1", 16), Camera(32, 24), pose_rotation(pose), as_uint8=False)[13]
+    want = model(view.round()[6:9, 5:9].unsqueeze(0), logits=True).numpy()
+    assert np.allclose(rec.feats, want, atol=1e-4)
+    with h5py.File(out, "r") as h5:
+        assert not np.allclose(h5["scanB_b1"][13], rec.feats[0])  # the crop, not the whole view
+
+
+def test_objects_without_boxes_are_refused(tiny_root, sky, tmp_path, capsys):
+    import shutil
+
+    shutil.rmtree(tiny_root / "REVERIE" / "BBox")
+    out, objects = tmp_path / "v.hdf5", tmp_path / "objects.hdf5"
+    _refused(capsys, extract_args(tiny_root, sky, vit(tmp_path / "vit"), out, "--objects", str(objects)),
+             "--objects: the root has no REVERIE boxes")
+    assert not out.exists() and not objects.exists()

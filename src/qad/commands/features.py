@@ -98,6 +98,13 @@ def add_extract_parser(actions) -> None:
         "CLIPVisionModel or CLIPVisionModelWithProjection; nothing is downloaded",
     )
     e.add_argument("--out", metavar="FILE", required=True, help="output HDF5 file (e.g. views_vit.hdf5)")
+    e.add_argument(
+        "--objects",
+        metavar="FILE",
+        default=None,
+        help="also write object features: each REVERIE box cropped from its rendered view, through the same "
+        "model, in the REVERIE/DUET object layout (needs the root's REVERIE boxes)",
+    )
     e.add_argument("--logits", action="store_true", help="append the classification logits (DUET's 768 + 1000 layout)")
     e.add_argument("--batch-size", type=positive_int, default=36, metavar="N", help="images per forward (36)")
     e.add_argument("--device", default="cpu", help="cpu or cuda (default cpu): rendering and the model")
@@ -137,6 +144,7 @@ def extract_handler(args) -> int:
         skyboxes=Path(args.skyboxes),
         model=Path(args.model),
         out=Path(args.out),
+        objects=None if args.objects is None else Path(args.objects),
         logits=args.logits,
         batch_size=args.batch_size,
         device=args.device,
@@ -148,6 +156,8 @@ def extract_handler(args) -> int:
     )
     res = extract_features(cfg)
     print(f"view features of {res.keys} viewpoints [36, {res.width}] -> {res.out}")
+    if args.objects is not None:
+        print(f"object features of {res.objects} boxed objects -> {args.objects}")
     if res.resumed:
         print(f"resumed: {res.resumed} viewpoints were done by an earlier run, {res.computed} computed now")
     if res.computed:

@@ -14,6 +14,11 @@ Resuming: each viewpoint's features are written, whole, to ``<out>.partial/<key>
 into place) as soon as they are computed; a run that is killed leaves only whole keys there, and the next run
 with the same options skips them. The HDF5 file is assembled from them at the end and renamed into place, then
 the partial folder is removed.
+
+Object features (``objects``, where the root has REVERIE boxes): each object boxed around a viewpoint is cropped
+from the rendered view of its largest box (boxes are in 640 x 480 views, scaled to the camera), run through the
+same model, and written in the REVERIE/DUET object layout (qad.data.features): rows ordered by box area, with the
+box centre's ``directions`` and the box ``sizes`` as ``qad features build`` writes them.
 """
 
 from __future__ import annotations
@@ -32,9 +37,11 @@ import torch
 
 from ..errors import ConfigError, DataError
 from ..paths import atomic_write_bytes, read_json
+from .feature_builder import scan_object_features
 from .features import _atomic_h5, feature_key
 from .geometry import NUM_VIEWS
 from .graph import GraphStore
+from .objects import IMAGE_H, IMAGE_W, BBoxIndex, ObjectBox
 from .render import Camera, find_skybox, load_skybox, pose_rotation, render_36
 
 SUPPORTED = {
@@ -176,10 +183,13 @@ class ImageModel:
             self.dim = int(self.model.config.hidden_size)
         self.num_labels = int(self.model.config.num_labels) if self.has_head else 0
 
-    @torch.no_grad()
     def __call__(self, images: torch.Tensor, logits: bool = False) -> torch.Tensor:
         """``images`` ``[n, H, W, 3]`` RGB 0..255 -> ``[n, D]`` (``[n, D + labels]`` with ``logits``)."""
-        pixels = self.preprocess(images.to(self.device))
+        return self.embed(self.preprocess(images.to(self.device)), logits)
+
+    @torch.no_grad()
+    def embed(self, pixels: torch.Tensor, logits: bool = False) -> torch.Tensor:
+        """Preprocessed ``[n, 3, h, w]`` model input -> ``[n, D]`` (``[n, D + labels]`` with ``logits``)."""
         m = self.model
         if self.arch == "ViTForImageClassification":
             feats = m.vit(pixel_values=pixels).last_hidden_state[:, 0]
@@ -200,6 +210,7 @@ class ExtractConfig:
     skyboxes: Path
     model: Path
     out: Path
+    objects: Path | None = None
     logits: bool = False
     batch_size: int = 36
     device: str = "cpu"
@@ -220,6 +231,7 @@ class ExtractResult:
     images_per_s: float
     seconds: float
     preprocess: str
+    objects: int = 0
 
 
 def _partial_dir(out: Path) -> Path:
@@ -256,8 +268,12 @@ def extract_features(cfg: ExtractConfig) -> ExtractResult:
     from tqdm import tqdm
 
     out = Path(cfg.out)
-    if out.exists() and not cfg.force:
-        raise ConfigError(f"{out} exists (--force rewrites it)")
+    for path in (out, cfg.objects):
+        if path is not None and Path(path).exists() and not cfg.force:
+            raise ConfigError(f"{path} exists (--force rewrites it)")
+    boxes = BBoxIndex(cfg.data_root) if cfg.objects is not None else None
+    if boxes is not None and not boxes.has_boxes():
+        raise DataError(cfg.data_root, "--objects: the root has no REVERIE boxes (REVERIE/BBox/ or BBoxes.json)")
     if not Path(cfg.skyboxes).is_dir():
         raise DataError(cfg.skyboxes, "skybox folder not found")
     if cfg.batch_size < 1:
@@ -277,6 +293,7 @@ def extract_features(cfg: ExtractConfig) -> ExtractResult:
         "camera": asdict(cfg.camera),
         "face_size": cfg.face_size,
         "skyboxes": str(Path(cfg.skyboxes).resolve()),
+        "objects": cfg.objects is not None,
     }
     partial = _partial_dir(out)
     stamp = partial / "options.json"
@@ -309,6 +326,9 @@ def extract_features(cfg: ExtractConfig) -> ExtractResult:
             feats = torch.cat(chunks).numpy().astype(np.float32)
             if feats.shape != (NUM_VIEWS, width) or not np.isfinite(feats).all():
                 raise DataError(cfg.model, f"model gave non-finite or mis-shaped features {list(feats.shape)}", key)
+            if boxes is not None:  # written before the view file, which marks the key done
+                objs = boxes.scan_objects(scan).get(vp, [])
+                _save_objects(partial / f"{key}.objects.npz", *object_features(model, views, objs, cfg))
             _save_npy(partial / f"{key}.npy", feats)
     except BaseException:
         if not any(partial.glob("*.npy")):  # nothing to resume from: leave nothing behind
@@ -325,6 +345,60 @@ def extract_features(cfg: ExtractConfig) -> ExtractResult:
             if arr.shape != (NUM_VIEWS, width):
                 raise DataError(partial / f"{key}.npy", f"has shape {list(arr.shape)}, expected [36, {width}]")
             h5.create_dataset(key, data=arr.astype(np.float32))
+    n_objects = 0
+    if cfg.objects is not None:
+        with _atomic_h5(Path(cfg.objects), attrs) as h5:
+            for scan, vp, _ in todo:
+                key = feature_key(scan, vp)
+                with np.load(partial / f"{key}.objects.npz", allow_pickle=False) as rec:
+                    if len(rec["feats"]) == 0:
+                        continue  # the layout: a missing key means no objects
+                    ds = h5.create_dataset(key, data=rec["feats"].astype(np.float32))
+                    ds.attrs["directions"] = rec["directions"].astype(np.float32)
+                    ds.attrs["sizes"] = rec["sizes"].astype(np.float32)
+                    ds.attrs["obj_ids"] = np.asarray([str(i) for i in rec["obj_ids"]], dtype="S")
+                    n_objects += len(rec["feats"])
     shutil.rmtree(partial)
     rate = len(remaining) * NUM_VIEWS / seconds if remaining and seconds > 0 else 0.0
-    return ExtractResult(out, len(todo), len(remaining), resumed, width, rate, seconds, model.preprocess_source)
+    return ExtractResult(
+        out, len(todo), len(remaining), resumed, width, rate, seconds, model.preprocess_source, n_objects
+    )
+
+
+def crop_box(view: torch.Tensor, box: tuple[float, float, float, float], camera: Camera) -> torch.Tensor:
+    """The pixels ``[h, w, 3]`` of a REVERIE box ``(x, y, w, h)`` (in a 640 x 480 view) in a rendered ``view``
+    of ``camera``'s size: the box scaled to the camera, widened to whole pixels, at least one pixel."""
+    sx, sy = camera.width / IMAGE_W, camera.height / IMAGE_H
+    x, y, w, h = box
+    x0 = min(max(int(np.floor(x * sx)), 0), camera.width - 1)
+    y0 = min(max(int(np.floor(y * sy)), 0), camera.height - 1)
+    x1 = min(max(int(np.ceil((x + w) * sx)), x0 + 1), camera.width)
+    y1 = min(max(int(np.ceil((y + h) * sy)), y0 + 1), camera.height)
+    return view[y0:y1, x0:x1]
+
+
+def object_features(model: ImageModel, views: torch.Tensor, objs: list[ObjectBox], cfg: ExtractConfig):
+    """(feats, directions, sizes, obj_ids) of a viewpoint's objects, in ``qad features build``'s row order, each
+    the model's embedding of the crop of its largest box."""
+    width = model.dim + (model.num_labels if cfg.logits else 0)
+    layout = scan_object_features("", {"": objs}, {o.words: 0 for o in objs}, np.zeros((1, 0), np.float32))
+    if "_" not in layout:
+        return np.zeros((0, width), np.float32), np.zeros((0, 2)), np.zeros((0, 2)), []
+    rec = layout["_"]
+    by_id = {o.obj_id: o for o in objs}
+    pixels = []
+    for obj_id in rec.obj_ids:
+        view, *box = max(by_id[obj_id].boxes, key=lambda b: b[3] * b[4])
+        crop = crop_box(views[int(view)], (box[0], box[1], box[2], box[3]), cfg.camera)
+        pixels.append(model.preprocess(crop.unsqueeze(0).to(model.device)))
+    feats = []
+    for k in range(0, len(pixels), cfg.batch_size):
+        feats.append(model.embed(torch.cat(pixels[k : k + cfg.batch_size]), logits=cfg.logits).float().cpu())
+    return torch.cat(feats).numpy(), rec.directions, rec.sizes, list(rec.obj_ids)
+
+
+def _save_objects(path: Path, feats, directions, sizes, obj_ids) -> None:
+    buf = io.BytesIO()
+    ids = np.asarray([str(i) for i in obj_ids], dtype="U64") if obj_ids else np.zeros(0, dtype="U1")
+    np.savez(buf, feats=feats, directions=directions, sizes=sizes, obj_ids=ids)
+    atomic_write_bytes(path, buf.getvalue())
