@@ -261,14 +261,21 @@ def test_report_links_only_of_safe_schemes(tmp_path):
     assert hrefs == ["https://example.org/a?b=1&amp;c=2"], hrefs  # the hostile links stay text
     assert "<script>" not in html and 'href="https://example.org/a?b=1&amp;c=2"' in html
     assert not safe_href(" java\tscript:x") and safe_href("episodes/a.html") and safe_href("#top")
-    try:
-        from test_viewer import browse, chromium
 
-        chromium()
-    except BaseException:  # noqa: BLE001  (no browser here: the static checks above stand)
-        return
+
+def test_hostile_ids_and_instructions_in_the_browser(tmp_path):
+    """The report and the episode viewer with a hostile path_id and instruction, in headless Chromium: no script
+    runs (nothing on the console, the page's text unchanged) and no link has a script scheme."""
+    from test_viewer import browse
+
+    from qad.viz import Section, write_report
+
+    text = f"- [{HOSTILE}](episodes/p0.html)\n- <script>document.title='pwned'</script><img src=x onerror=alert(1)>"
+    _, page = write_report(tmp_path, "<script>document.title='pwned'</script>", [Section("Episodes", text)])
     dom, console = browse(page.as_uri(), "--dump-dom")
-    assert console == [] and not [h for h in re.findall(r'href="([^"]*)"', dom) if "script:" in h.lower()]
+    assert console == [], console
+    assert "pwned</title>" not in dom and not re.search(r"<script|<img[^>]*onerror", dom)
+    assert not [h for h in re.findall(r'href="([^"]*)"', dom) if "script:" in h.lower()]
 
 
 # ------------------------------------------------------------------------------------------ tracebacks
@@ -282,7 +289,8 @@ def test_an_output_the_os_refuses_is_one_line_and_leaves_no_temp_file(tiny_root,
     if case == "directory":
         out.mkdir()
     assert main(["evaluate", "--data-root", str(tiny_root), "--preds", str(preds), "--out", str(out)]) == 2
-    _one_line(capsys, "--out" if case != "long name" else "File name too long")
+    line = _one_line(capsys, str(out))
+    assert case != "long name" or "too long" in line or "longer than this file system allows" in line
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp file left
     assert preds.is_file() and (case != "directory" or list(out.iterdir()) == [])
 
@@ -302,6 +310,21 @@ def test_a_full_disk_is_exit_1_in_one_line_with_the_old_file_kept(tmp_path, monk
         paths.atomic_write_text(target, "new")
     assert info.value.exit_code == 1 and "No space left on device" in str(info.value)
     assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
+
+
+def test_a_full_disk_during_train_is_exit_1_in_one_line_and_no_half_checkpoint(tiny_root, tmp_path, monkeypatch,
+                                                                               capsys):
+    from qad.train import checkpoint
+
+    def full(path, data):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(checkpoint, "_write", full)
+    out = tmp_path / "run"
+    assert main(_train_args(tiny_root, tmp_path, out)) == 1
+    _one_line(capsys, "No space left on device")
+    assert not (out / "last").exists() and not (out / "best").exists() and not (out / ".lock").exists()
+    assert not [p.name for p in (out / ".ckpt").iterdir()] if (out / ".ckpt").exists() else True
 
 
 def test_dollar_signs_in_labels_are_drawn_as_text(tmp_path):

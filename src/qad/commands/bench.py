@@ -95,6 +95,10 @@ def _run_efficiency(args) -> int:
     from ..eval.efficiency import backend_table, benchmark, markdown_table, ratio_lines
     from ..paths import atomic_write_text
 
+    if args.out:  # before the benchmark: a bad --out fails first, in one line
+        from ..train.rundir import check_out_file
+
+        check_out_file(args.out)
     result = benchmark(
         args.presets,
         threads=args.threads,

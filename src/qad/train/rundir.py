@@ -60,6 +60,12 @@ def check_out_file(path: str | os.PathLike, flag: str = "--out") -> Path:
         raise ConfigError(f"{flag} {path}: cannot create {parent} ({exc.strerror or exc})") from None
     if path.exists() and not os.access(path, os.W_OK):
         raise ConfigError(f"{flag} {path}: not writable")
+    try:
+        longest = os.pathconf(parent, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        longest = 255
+    if len(os.fsencode(path.name)) > longest:
+        raise ConfigError(f"{flag} {path}: the file name is longer than this file system allows ({longest} bytes)")
     _probe(parent, flag, path)
     return path
 
