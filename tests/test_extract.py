@@ -29,12 +29,17 @@ SMALL = ["--width", "32", "--height", "24", "--face-size", "16", "--no-progress"
 
 def vit(folder: Path, hidden: int = 32, labels: int | None = 10, image: int = 32, preprocessor: bool = True) -> Path:
     from transformers import ViTConfig, ViTForImageClassification, ViTModel
+    from transformers.utils import logging as hf_logging
 
     torch.manual_seed(0)
     cfg = ViTConfig(image_size=image, patch_size=16, hidden_size=hidden, num_hidden_layers=1, num_attention_heads=4,
                     intermediate_size=64, num_labels=labels or 2)
     model = ViTForImageClassification(cfg) if labels else ViTModel(cfg, add_pooling_layer=False)
-    model.save_pretrained(folder)
+    hf_logging.disable_progress_bar()  # no "Writing model shards" bar in the captured stderr
+    try:
+        model.save_pretrained(folder)
+    finally:
+        hf_logging.enable_progress_bar()
     if preprocessor:
         (folder / "preprocessor_config.json").write_text(json.dumps({
             "do_resize": True, "size": {"height": image, "width": image}, "resample": 2, "do_rescale": True,
@@ -190,6 +195,7 @@ def test_resume_with_other_options_is_refused(tiny_root, sky, tmp_path, capsys):
 
 
 def _refused(capsys, argv, *parts) -> str:
+    capsys.readouterr()  # what building the arguments printed (a model saved)
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err

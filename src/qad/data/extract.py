@@ -164,13 +164,19 @@ class ImageModel:
             known = ", ".join(SUPPORTED)
             raise DataError(cfg_path, f"architecture {arch!r} is not supported (supported: {known})")
         import transformers
+        from transformers.utils import logging as hf_logging
 
         cls = getattr(transformers, arch)
+        bar = hf_logging.is_progress_bar_enabled()
+        hf_logging.disable_progress_bar()  # its "Loading weights" bar is not ours to show
         try:
             self.model = cls.from_pretrained(self.folder, local_files_only=True, use_safetensors=True)
         except (OSError, ValueError, RuntimeError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise DataError(self.folder, f"cannot load the model: {first}") from None
+        finally:
+            if bar:
+                hf_logging.enable_progress_bar()
         self.arch = arch
         self.family = SUPPORTED[arch]
         self.model.eval().to(device)
