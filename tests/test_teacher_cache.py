@@ -222,3 +222,25 @@ def test_inputs_drawn_per_iteration_keep_the_teacher_online(data):
     assert "training mode" in tc.cache_refusal(data, _tiny(32, 1).train())
     with pytest.raises(ConfigError, match="teacher_cache"):
         TrainConfig(teacher_cache="sometimes")
+
+
+def test_bench_train_reports_the_distillation_cost_ratio(tiny_root, tmp_path, capsys):
+    from qad.cli import main as qad_main
+
+    out = tmp_path / "cost.json"
+    assert qad_main(["bench", "train", "--presets", "student-paper-small", "--teacher", "teacher-paper-small",
+                     "--data-root", str(tiny_root), "--batch-size", "3", "--iters", "2", "--warmup", "1",
+                     "--repeats", "2", "--train-config", "demo-student", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    (run,) = result["runs"]
+    assert result["protocol"]["teacher"] == "teacher-paper-small" and result["protocol"]["repeats"] == 2
+    assert run["student"] == "student-paper-small" and run["skipped_steps"] == 0
+    assert len(run["seconds"]["plain"]) == len(run["ratio_cached"]["repeats"]) == 2
+    for kind in ("cached", "online"):
+        r = run[f"ratio_{kind}"]
+        ratios = [s / p for s, p in zip(run["seconds"][kind], run["seconds"]["plain"])]  # per repeat
+        assert r["repeats"] == ratios and r["min"] == min(ratios) and r["max"] == max(ratios)
+        assert r["median"] == pytest.approx(sum(ratios) / 2)
+    # warm-up and fill ran the teacher on 3 + 6 episodes; both timed passes read all 6 from the cache
+    assert run["teacher_cache_misses"] == 9 and run["teacher_cache_hits"] == 12
+    assert "| student-paper-small <- teacher-paper-small | 3 |" in capsys.readouterr().out

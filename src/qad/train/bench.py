@@ -11,9 +11,9 @@ EpisodeSampler draws them. On CUDA the device is synchronised around the timed s
 iteration of the same student on the same batch. Three trainers of one student (the same initial weights): plain
 training, distillation with the teacher cache (``teacher_cache``, in memory) and distillation with the teacher
 online (the cache off), the teacher a frozen model of the preset with random weights. After ``warmup`` steps of each,
-the cached trainer runs once over the timed batches (its first epoch: the teacher online, the outputs stored; timed
-as ``fill``), then every timed batch is stepped by the three in turn (the order rotating, so a load from elsewhere on
-the machine falls on all three alike), ``repeats`` times; each repeat gives the ratios of the summed seconds.
+every timed batch is stepped by the three in turn (the order rotating, so a load from elsewhere on the machine falls
+on all three alike): once while the cache fills (the cached trainer's first epoch, the teacher online and its outputs
+stored: ``fill``), then ``repeats`` times reading it; each pass gives the ratios of the summed seconds.
 """
 
 from __future__ import annotations
@@ -150,6 +150,32 @@ def markdown_table(result: dict) -> str:
     return "\n".join(rows)
 
 
+def _timed_step(trainer, batch, device: str, stats: dict) -> float:
+    """Seconds of one optimiser step of ``trainer`` on ``batch``; ``stats`` counts skipped steps and keeps the
+    teacher cache's hits and misses from the step's logs."""
+    _sync(device)
+    start = time.perf_counter()
+    logs = trainer._step(batch)
+    _sync(device)
+    took = time.perf_counter() - start
+    if isinstance(logs, str):
+        stats["skipped_steps"] += 1
+    elif "teacher_cache_hits" in logs:
+        stats.update({k: v for k, v in logs.items() if k.startswith("teacher_cache")})
+    return took
+
+
+def _interleaved(trainers: dict, batches: list, device: str, stats: dict) -> dict[str, float]:
+    """Seconds per iteration of each trainer over ``batches``, each batch stepped by all of them in turn (the order
+    rotating from batch to batch)."""
+    kinds = list(trainers)
+    total = dict.fromkeys(kinds, 0.0)
+    for i, batch in enumerate(batches):
+        for kind in kinds[i % len(kinds) :] + kinds[: i % len(kinds)]:
+            total[kind] += _timed_step(trainers[kind], batch, device, stats)
+    return {kind: t / len(batches) for kind, t in total.items()}
+
+
 def distill_cost(
     students,
     teacher: str,
@@ -249,33 +275,18 @@ def distill_cost(
                 trainer.model.train()
             batches = [[plain.train_eps[i] for i in plain.sampler.next()] for _ in range(warmup + iters)]
             stats: dict[str, Any] = {"skipped_steps": 0}
-
-            def timed(trainer, batch, stats=stats) -> float:
-                _sync(device)
-                start = time.perf_counter()
-                logs = trainer._step(batch)
-                _sync(device)
-                took = time.perf_counter() - start
-                if isinstance(logs, str):
-                    stats["skipped_steps"] += 1
-                elif "teacher_cache_hits" in logs:  # the cached trainer's hits and misses
-                    stats.update({k: v for k, v in logs.items() if k.startswith("teacher_cache")})
-                return took
-
             for batch in batches[:warmup]:
                 for trainer in trainers.values():
-                    timed(trainer, batch)
-            fill = sum(timed(trainers["cached"], batch) for batch in batches[warmup:]) / iters
+                    _timed_step(trainer, batch, device, stats)
+            # the cached trainer's first epoch (every episode missing: the teacher online, its outputs stored), then
+            # the repeats reading the cache
+            first = _interleaved(trainers, batches[warmup:], device, stats)
             seconds: dict[str, list[float]] = {kind: [] for kind in trainers}
-            kinds = list(trainers)
             for _ in range(repeats):
-                total = dict.fromkeys(kinds, 0.0)
-                for i, batch in enumerate(batches[warmup:]):
-                    for kind in kinds[i % 3 :] + kinds[: i % 3]:
-                        total[kind] += timed(trainers[kind], batch)
-                for kind in kinds:
-                    seconds[kind].append(total[kind] / iters)
+                for kind, t in _interleaved(trainers, batches[warmup:], device, stats).items():
+                    seconds[kind].append(t)
         ratios = {kind: [d / p for d, p in zip(seconds[kind], seconds["plain"])] for kind in ("cached", "online")}
+        fill = first["cached"]
         result["runs"].append(
             {
                 "student": name,
@@ -286,6 +297,7 @@ def distill_cost(
                 "cached_s": statistics.median(seconds["cached"]),
                 "online_s": statistics.median(seconds["online"]),
                 "fill_s": fill,
+                "ratio_fill": fill / first["plain"],  # the first epoch's cost over plain training's, interleaved
                 "seconds": seconds,
                 **stats,  # skipped steps; the cache's misses fall in warm-up and fill only
                 **{
@@ -305,15 +317,16 @@ def distill_cost(
 
 def distill_table(result: dict) -> str:
     rows = [
-        "| student <- teacher | batch | plain s/it | distill cached s/it | distill online s/it | first epoch s/it "
-        "| cached / plain (median, min-max) | online / plain (median, min-max) |",
+        "| student <- teacher | batch | plain s/it | distill cached s/it | distill online s/it "
+        "| first epoch s/it (x plain) | cached / plain (median, min-max) | online / plain (median, min-max) |",
         "|---|---:|---:|---:|---:|---:|---|---|",
     ]
     for r in result["runs"]:
         c, o = r["ratio_cached"], r["ratio_online"]
         rows.append(
             f"| {r['student']} <- {r['teacher']} | {r['batch_size']} | {r['plain_s']:.3f} | {r['cached_s']:.3f} "
-            f"| {r['online_s']:.3f} | {r['fill_s']:.3f} | {c['median']:.2f}x ({c['min']:.2f}-{c['max']:.2f}) "
+            f"| {r['online_s']:.3f} | {r['fill_s']:.3f} ({r['ratio_fill']:.2f}x) "
+            f"| {c['median']:.2f}x ({c['min']:.2f}-{c['max']:.2f}) "
             f"| {o['median']:.2f}x ({o['min']:.2f}-{o['max']:.2f}) |"
         )
     return "\n".join(rows)
