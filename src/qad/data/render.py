@@ -196,14 +196,20 @@ def render_views(
     rotation=None,
     device: str | torch.device = "cpu",
     as_uint8: bool = True,
+    chunk: int = 6,
 ) -> np.ndarray | torch.Tensor:
     """Render views of one viewpoint: ``skybox`` ``[6, S, S, C]`` uint8 faces in the dataset's order,
     ``headings``/``elevations`` in radians (any length n), ``rotation`` the viewpoint's pose rotation.
     Returns ``[n, height, width, C]``: uint8 numpy (rounded as GL writes an 8-bit frame) when ``as_uint8``,
-    else a float32 torch tensor in [0, 255] on ``device``."""
-    dirs = torch.as_tensor(view_directions(camera, headings, elevations, rotation), dtype=torch.float32)
+    else a float32 torch tensor in [0, 255] on ``device``. ``chunk`` views at a time bound the memory (about
+    40 MB a 640 x 480 view)."""
+    heads, elevs = np.atleast_1d(headings), np.atleast_1d(elevations)
     faces = torch.as_tensor(gl_faces(np.asarray(skybox))).to(device)
-    img = sample_cube(faces, dirs.to(device))
+    parts = []
+    for k in range(0, len(heads), max(chunk, 1)):
+        dirs = view_directions(camera, heads[k : k + chunk], elevs[k : k + chunk], rotation)
+        parts.append(sample_cube(faces, torch.as_tensor(dirs, dtype=torch.float32).to(device)))
+    img = torch.cat(parts)
     if not as_uint8:
         return img
     return img.round().clamp(0, 255).to(torch.uint8).cpu().numpy()
