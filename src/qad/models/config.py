@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ConfigError
-from ..schema import at_least, between, check_dict, check_fields, one_of
+from ..schema import above, at_least, between, check_dict, check_fields, one_of
 
 INTERACTIONS = ("qad", "dense", "shared")
 STATE_POOLINGS = ("mean", "slots")
@@ -60,6 +60,7 @@ CONFIG_RULES = {
         for name in ("text_layers", "pano_layers", "nqg_layers", "iqa_layers", "cross_layers", "obj_feat_dim")
     },
     "dropout": between(0, 1, hi_open=True),
+    "slot_init_std": above(0),
     "feat_dropout": between(0, 1, hi_open=True),
 }
 
@@ -82,6 +83,10 @@ class NavigatorConfig:
     cross_layers: int = 4  # dense: cross-modal layers per branch
     num_local_queries: int = 32  # K_L
     num_global_queries: int = 32  # K_G
+    # std of the learnable slots' N(0, std) init: at 0.02 (BERT's) a slot's norm is ~0.02 sqrt(d), some 30x
+    # below the first NQG block's update, so the residual stream loses which slot it was and the K slots leave
+    # the NQG as one direction (docs/results.md, "Query slots"); ~1 keeps them apart (DETR's N(0, 1) queries)
+    slot_init_std: float = 0.02
     use_nqg: bool = True  # False: the aligner runs on the branch tokens themselves
     use_iqa: bool = True  # False: no aligner; the policy head reads [queries; instruction]
     state_scoring: bool = True  # qad/shared: policy head adds bilinear token-vs-pooled-F* scores

@@ -154,8 +154,8 @@ class Navigator(nn.Module):
 
     def _init_weights(self) -> None:
         """BERT-style init of everything but the (pretrained or self-initialised) text backbone; the [STOP]
-        vectors and the query slots N(0, 0.02) (drawn in this order, so a seed gives the same model as before
-        the parts were modules)."""
+        vectors N(0, 0.02), the query slots N(0, ``slot_init_std``) (drawn in this order, so a seed gives the
+        same model as before the parts were modules)."""
         for name, module in self.named_modules():
             if name.startswith("text.bert"):
                 continue
@@ -163,8 +163,10 @@ class Navigator(nn.Module):
                 nn.init.normal_(module.weight, std=0.02)
             if isinstance(module, nn.Linear) and module.bias is not None:
                 nn.init.zeros_(module.bias)
-        for param in (self.local_tokens.stop, self.global_tokens.stop, *self.interaction.slots()):
+        for param in (self.local_tokens.stop, self.global_tokens.stop):
             nn.init.normal_(param, std=0.02)
+        for param in self.interaction.slots():
+            nn.init.normal_(param, std=self.config.slot_init_std)
 
     # ---- encoders -------------------------------------------------------------------------------
     def encode_text(self, txt_ids, txt_mask):

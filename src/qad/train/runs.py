@@ -421,31 +421,14 @@ def load_run_model(run: str | Path, prefer: str | None = None, device: str = "cp
     return Navigator.from_pretrained(checkpoint_dir(run, prefer)).to(device).eval()
 
 
-def predict(
-    run,
-    split: str = "val_unseen",
-    out=None,
-    *,
-    data_root=None,
-    checkpoint: str | None = None,
-    device: str = "cpu",
-    view_features=None,
-    object_features=None,
-    sample: int | None = None,
-    seed: int = 0,
-    model=None,
-) -> tuple[dict, list]:
-    """Greedy rollouts of a run's checkpoint (``checkpoint``: best or last; default best/, else last/) on ``split``,
-    written to ``out`` in the dataset's submission form; returns (summary, predictions). ``data_root`` and the
-    feature files default to those the run recorded; ``sample``: only that many episodes, drawn with ``seed``;
-    ``model``: what drives the agent instead of the checkpoint (e.g. an ``OnnxNavigator``)."""
+def run_model_and_data(
+    run, split: str, data_root=None, checkpoint=None, device="cpu", view_features=None, object_features=None, model=None
+):
+    """A run's model (its checkpoint unless ``model`` is given), the data of ``split`` as the run recorded it (its
+    data root, features and tokenizer; ``data_root`` and the feature files override) and its TrainConfig."""
     from ..data.root import resolve_data_root
-    from ..eval.evaluator import write_predictions
-    from ..eval.rollouts import evaluate_split
     from .data import load_data
-    from .rundir import check_out_file
 
-    check_out_file(out)  # before any rollout: a bad --out fails first, in one line
     run = Path(run)
     info_file = run / "run.json"
     info = read_json(info_file) if info_file.exists() else {}
@@ -468,6 +451,45 @@ def predict(
         img_feat_dim=mcfg.img_feat_dim,
         obj_feat_dim=mcfg.obj_feat_dim or mcfg.img_feat_dim,
         tokenizer_path=getattr(mcfg, "text_encoder", None),
+    )
+    return model, data, cfg
+
+
+def slot_report(run, split: str = "val_unseen", episodes: int = 16, data_root=None, checkpoint=None, device="cpu"):
+    """``qad.eval.slots.measure_slots`` of a run's checkpoint on the first ``episodes`` episodes of ``split``."""
+    from ..env.env import NavEnv
+    from ..eval.slots import measure_slots
+
+    model, data, cfg = run_model_and_data(run, split, data_root, checkpoint, device)
+    env = NavEnv(data.graphs, data.features, max_steps=cfg.max_steps, objects=data.objects)
+    return measure_slots(model, env, data.splits[split][:episodes], data.tokenizer)
+
+
+def predict(
+    run,
+    split: str = "val_unseen",
+    out=None,
+    *,
+    data_root=None,
+    checkpoint: str | None = None,
+    device: str = "cpu",
+    view_features=None,
+    object_features=None,
+    sample: int | None = None,
+    seed: int = 0,
+    model=None,
+) -> tuple[dict, list]:
+    """Greedy rollouts of a run's checkpoint (``checkpoint``: best or last; default best/, else last/) on ``split``,
+    written to ``out`` in the dataset's submission form; returns (summary, predictions). ``data_root`` and the
+    feature files default to those the run recorded; ``sample``: only that many episodes, drawn with ``seed``;
+    ``model``: what drives the agent instead of the checkpoint (e.g. an ``OnnxNavigator``)."""
+    from ..eval.evaluator import write_predictions
+    from ..eval.rollouts import evaluate_split
+    from .rundir import check_out_file
+
+    check_out_file(out)  # before any rollout: a bad --out fails first, in one line
+    model, data, cfg = run_model_and_data(
+        run, split, data_root, checkpoint, device, view_features, object_features, model
     )
     if sample is not None:
         episodes = data.splits[split]
