@@ -329,6 +329,47 @@ def check(args) -> int:
     return 0 if tally.n_mismatches == 0 else 1
 
 
+def qad_candidates(args) -> int:
+    """qad's own graph candidates (qad.data.graph: what NavEnv observes) against those DUET-style code derives from
+    qad's MatterSim (the same as the real simulator's, above): sets, view index, order, absolute angles, distance."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+    import MatterSim as ours
+    from qad.data.graph import load_graph
+
+    connectivity = os.path.join(args.data, "connectivity")
+    with open(os.path.join(connectivity, "scans.txt")) as f:
+        scans = args.scans.split(",") if args.scans else f.read().split()
+    sim = new_sim(ours, connectivity, "duet")
+    worst = {"heading": 0.0, "elevation": 0.0, "distance": 0.0}
+    out: dict = {"scans": len(scans), "viewpoints": 0, "candidates": 0, "set_differs": 0, "view_index_differs": 0,
+                 "order_differs_viewpoints": 0, "max_abs_diff": worst}  # fmt: skip
+    for scan in scans:
+        graph = load_graph(os.path.join(connectivity, f"{scan}_connectivity.json"), cache=None)
+        for vp in graph.viewpoints:
+            out["viewpoints"] += 1
+            _, duet = duet_candidates(sim, scan, vp)
+            mine = {c.viewpoint: c for c in graph.candidates(vp)}
+            out["candidates"] += len(duet)
+            if set(mine) != {c[0] for c in duet}:
+                out["set_differs"] += 1
+                continue
+            if [c.viewpoint for c in graph.candidates(vp)] != [c[0] for c in duet]:
+                out["order_differs_viewpoints"] += 1
+            for c in duet:
+                q = mine[c[0]]
+                out["view_index_differs"] += int(q.view_index != c[1])
+                dh = abs((q.heading - c[3] + math.pi) % (2 * math.pi) - math.pi)
+                worst["heading"] = max(worst["heading"], dh)
+                worst["elevation"] = max(worst["elevation"], abs(q.elevation - c[4]))
+                dist = math.dist((c[6], c[7], c[8]), tuple(graph.positions[graph.idx(vp)]))
+                worst["distance"] = max(worst["distance"], abs(q.distance - dist))
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd")
@@ -337,6 +378,7 @@ def main(argv=None) -> int:
     r.add_argument("--scans", required=True, help="comma-separated scan ids")
     r.add_argument("--out", help="file (.gz: gzip); default stdout")
     r.add_argument("--light", action="store_true", help="fewer starts (the test fixture)")
+    sub.add_parser("qad-candidates", help="qad's graph candidates against DUET-style ones from qad's MatterSim")
     p.add_argument("--data", default="../shared/data", help="data root with connectivity/ (default ../shared/data)")
     p.add_argument("--scans", help="comma-separated scan ids (default: all in connectivity/scans.txt)")
     p.add_argument("--build", help="folder of the real MatterSim*.so (default: qad's cache, mattersim/build)")
@@ -344,6 +386,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", help="write the summary JSON here too")
     p.add_argument("--fixture", help="also save the real simulator's records (light protocol) here, .jsonl.gz")
     args = p.parse_args(argv)
+    if args.cmd == "qad-candidates":
+        return qad_candidates(args)
     return record(args) if args.cmd == "record" else check(args)
 
 
