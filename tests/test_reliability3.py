@@ -407,3 +407,24 @@ def test_a_text_encoder_holding_only_a_pickled_checkpoint_is_one_line(tiny_root,
                  "--text-encoder", str(enc), "--no-progress", "--out", str(out)]) == 2
     _one_line(capsys, "model.safetensors")
     assert not (out / "last").exists() and not (out / "best").exists()
+
+
+def test_a_pipeline_run_of_other_settings_is_refused_not_reused(trained, tmp_path, capsys):
+    """The demo's and reproduce's stages: the same settings reuse a finished run; other iterations are refused."""
+    from qad.errors import ConfigError
+    from qad.pipeline import stage_config, train_stage
+
+    root, run = trained
+    import shutil
+
+    copy = tmp_path / "teacher"
+    shutil.copytree(run, copy, symlinks=True)
+    saved = json.loads((copy / "train_config.json").read_text())
+    cfg = stage_config(saved, iters=saved["iters"])
+    before = _snapshot(copy)
+    assert train_stage(copy, lambda msg: None, str(run.parent / "tiny.json"), cfg, data_root=str(root)) == copy
+    assert _snapshot(copy) == before                                   # reused as it was
+    with pytest.raises(ConfigError, match=r"train_config.json differs in iters"):
+        train_stage(copy, lambda msg: None, str(run.parent / "tiny.json"), stage_config(saved, iters=7),
+                    data_root=str(root))
+    assert _snapshot(copy) == before

@@ -24,6 +24,7 @@ from .pipeline import (
     distill_stage,
     evaluate_baseline,
     evaluate_run,
+    same_run,
     say_time,
     stage_config,
     stage_done,
@@ -172,9 +173,10 @@ def _train(out: Path, root: Path, stages: Stages, iters: int, distill_iters: int
     teacher, student, alone = out / "teacher", out / "student", out / "student-alone"
 
     def train_one(stage: str, run: Path, preset: str, n: int, what: str) -> None:
+        cfg = stage_config(preset, iters=n, val_every=max(1, n // 6), **fields)
+        same_run(run, cfg)  # a run of other iterations there is refused, never reused as this one
         if stage_done(run):
             return stages.reused(stage)
-        cfg = stage_config(preset, iters=n, val_every=max(1, n // 6), **fields)
         stages.start(stage, f"{'resuming' if (run / 'last').exists() else 'training'} {what} for {n} iterations")
         clock = IterationClock([(run, n)], stages.estimate, cfg.time_budget_s)
         try:
@@ -188,6 +190,8 @@ def _train(out: Path, root: Path, stages: Stages, iters: int, distill_iters: int
     student_fields: dict[str, Any] = dict(val_every=max(1, distill_iters // 5), **fields)
     student_cfg = stage_config(student_options, iters=distill_iters, **student_fields)
     pretrain_cfg = stage_config(student_options, iters=pretrain_iters, **student_fields)
+    same_run(student / "finetune", student_cfg)
+    same_run(student / "pretrain", pretrain_cfg)
     if (student / "best").exists() and stage_done(student / "finetune"):
         stages.reused("student")
     else:

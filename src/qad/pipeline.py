@@ -30,12 +30,22 @@ def stage_config(recipe=None, dataset: str = "r2r", iters: int = 100, seed: int 
     return make_train_config(recipe, "command line", dataset=dataset, iters=iters, seed=seed, **given)
 
 
+def same_run(out: Path, train_cfg) -> None:
+    """ConfigError when ``out`` holds a run of other training options than ``train_cfg`` (``rundir.TRAINED``: not
+    those a run resolves itself): a finished or stopped run is reused or resumed only as what it is."""
+    from .train.rundir import TRAINED, same_record
+
+    same_record(out / "train_config.json", train_cfg.to_dict(), "run", only=TRAINED)
+
+
 def train_stage(
     out: Path, log, model_cfg, train_cfg, data_root=None, init=None, progress: bool = True, **run_kw
 ) -> Path:
-    """Train (or resume, or reuse) one run of ``model_cfg`` with ``train_cfg``; returns its directory."""
+    """Train (or resume, or reuse) one run of ``model_cfg`` with ``train_cfg``; returns its directory. A run there of
+    other training options is refused (``same_run``), never reused or resumed as if it were this one."""
     from .train.runs import run
 
+    same_run(out, train_cfg)
     if stage_done(out):
         log(f"reusing {out}")
         return out
@@ -56,9 +66,13 @@ def distill_stage(
     data_root=None,
     progress: bool = True,
 ) -> Path:
-    """Distil (or resume, or reuse) ``teacher`` into a ``student_cfg`` student (``qad.train.runs.distill``)."""
+    """Distil (or resume, or reuse) ``teacher`` into a ``student_cfg`` student (``qad.train.runs.distill``); stages
+    of other training options are refused (``same_run``)."""
     from .train.runs import distill
 
+    same_run(out / "finetune", train_cfg)
+    if pretrain_cfg is not None:
+        same_run(out / "pretrain", pretrain_cfg)
     if (out / "best").exists() and stage_done(out / "finetune"):
         log(f"reusing {out}")
         return out

@@ -154,10 +154,36 @@ def check_out_kind(out: str | os.PathLike, kind: str, flag: str = "--out") -> Pa
     return out
 
 
-def same_record(path: str | os.PathLike, data, what: str, flag: str = "--out", ignore=()) -> None:
+# The training options that say what a run trains (not those a run resolves or caps itself, such as the batch size
+# at the split or amp_cpu): a run re-entered with others is refused (``same_record(..., only=TRAINED)``).
+TRAINED = (
+    "dataset",
+    "iters",
+    "lr",
+    "optimizer",
+    "weight_decay",
+    "train_alg",
+    "ml_weight",
+    "seed",
+    "blind",
+    "train_splits",
+    "val_splits",
+    "max_steps",
+    "distill_alpha",
+    "distill_weight",
+    "ntd_weighting",
+    "ntd_branches",
+    "distill_method",
+    "use_ntd",
+    "use_kl",
+    "pretrain_tasks",
+)
+
+
+def same_record(path: str | os.PathLike, data, what: str, flag: str = "--out", ignore=(), only=None) -> None:
     """A finished or started run re-entered: its record ``path`` (JSON) must say what ``data`` says (``ignore``: keys
-    a run may change itself), else the run would be silently skipped or mixed with another's (ConfigError naming
-    the keys that differ)."""
+    a run may change itself; ``only``: compare these keys alone), else the run would be silently skipped or mixed
+    with another's (ConfigError naming the keys that differ)."""
     path = Path(path)
     if not path.exists():
         return
@@ -166,8 +192,9 @@ def same_record(path: str | os.PathLike, data, what: str, flag: str = "--out", i
     saved = read_json(path)
     data = json.loads(json.dumps(data))  # as it would be recorded: tuples as lists
     if isinstance(saved, dict) and isinstance(data, dict):
-        saved = {k: v for k, v in saved.items() if k not in ignore}
-        data = {k: v for k, v in data.items() if k not in ignore}
+        keep = (lambda k: k in only) if only is not None else (lambda k: k not in ignore)
+        saved = {k: v for k, v in saved.items() if keep(k)}
+        data = {k: v for k, v in data.items() if keep(k)}
     if saved == data:
         return
     if isinstance(saved, dict) and isinstance(data, dict):

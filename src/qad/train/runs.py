@@ -607,7 +607,7 @@ def _distill(
     TrainConfig.from_dict(options, "distill options")
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
-        from .rundir import same_record
+        from .rundir import TRAINED, same_record
 
         teachers = {
             "pretrain": str(checkpoint_dir(pre_spec or teacher_run, None if pre_spec else "best").absolute()),
@@ -618,9 +618,7 @@ def _distill(
         same_record(out / "distill_config.json", options, "distillation")
         for name, cfg in (("pretrain", pretrain_cfg), ("finetune", train_cfg)):
             if cfg is not None:
-                same_record(
-                    out / name / "train_config.json", cfg.to_dict(), f"distillation {name} stage", ignore={"batch_size"}
-                )
+                same_record(out / name / "train_config.json", cfg.to_dict(), f"distillation {name} stage", only=TRAINED)
         atomic_write_text(out / "distill_config.json", json.dumps(options, indent=1))  # the options given
         atomic_write_text(out / "teachers.json", json.dumps(teachers, indent=1))
 
