@@ -228,3 +228,20 @@ def test_every_readme_command_runs(tiny_root, tmp_path, monkeypatch, capsys):
         assert main(args) == 0, f"qad {' '.join(args)}"
         captured = capsys.readouterr()
         check_output(args, captured.out + captured.err, tiny_root, datasets)
+
+
+def test_readme_python_example_runs(tiny_root, tmp_path, monkeypatch):
+    """The README's Python block, on the tiny root with 2 iterations: a teacher, its student, their scores."""
+    block = re.search(r"```python\n(.*?)```", README.read_text(), flags=re.S).group(1)
+    line = 'root, iters = "../shared/data", 300'
+    assert line in block
+    code = block.replace(line, f"root, iters = {str(tiny_root)!r}, 2")
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    from qad.models import Navigator
+
+    assert isinstance(scope["student"], Navigator) and scope["student"].config.hidden_size == 128
+    preds = json.loads((tmp_path / "runs" / "py-student.json").read_text())
+    assert {r["instr_id"] for r in preds} == {e.instr_id for e in _episodes(tiny_root, "r2r", "val_unseen")[1]}
+    assert Navigator.from_pretrained(tmp_path / "runs" / "py-teacher").config.hidden_size == 384  # a run folder

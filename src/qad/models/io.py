@@ -111,6 +111,15 @@ def _fresh_text_tensors(config: NavigatorConfig) -> dict:
     return {TEXT_PREFIX + k: v for k, v in backbone.state_dict().items()}
 
 
+def run_checkpoint(directory: Path) -> Path:
+    """``directory`` itself when it holds a config.json, else a run folder's best/ (or last/) checkpoint."""
+    if not (directory / CONFIG_NAME).exists():
+        for name in ("best", "last"):
+            if (directory / name / CONFIG_NAME).exists():
+                return directory / name
+    return directory
+
+
 def load_pretrained(cls, directory: str | os.PathLike, map_location="cpu"):
     """Build ``cls`` (the navigator class) of ``config.json`` and load ``model.safetensors`` strictly.
 
@@ -120,7 +129,7 @@ def load_pretrained(cls, directory: str | os.PathLike, map_location="cpu"):
     from safetensors import SafetensorError, safe_open
     from safetensors.torch import load_file
 
-    directory = Path(directory)
+    directory = run_checkpoint(Path(directory))
     check_digests(directory)  # a run checkpoint's files against the sha256 its JSON records
     config = NavigatorConfig.from_json_file(directory / CONFIG_NAME)
     weights = directory / WEIGHTS_NAME

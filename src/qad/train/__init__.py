@@ -2,8 +2,12 @@
 
 ``qad.train.run``, ``qad.train.distill`` and ``qad.train.predict`` (``qad.train.runs``) take typed configs;
 ``qad.train.make_train_config`` builds a ``TrainConfig`` from a recipe of ``TRAIN_PRESETS``. They load on first use,
-so that importing the configs (as the command line does to list its choices) stays light.
+so that importing the configs (as the command line does to list its choices) stays light. The package itself is
+callable: ``qad.train(...)`` (``from qad import train``) is ``qad.train.run(...)``.
 """
+
+import sys
+import types
 
 _RUNS = ("run", "distill", "predict", "load_run_model", "checkpoint_dir")
 _CONFIG = ("TrainConfig", "TRAIN_PRESETS", "make_train_config", "train_options")
@@ -19,3 +23,15 @@ def __getattr__(name: str):
 
         return getattr(config, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+class _CallablePackage(types.ModuleType):
+    """``qad.train`` as the façade's ``train``: calling the package runs one training stage (``runs.run``)."""
+
+    def __call__(self, *args, **kwargs):
+        from .runs import run
+
+        return run(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallablePackage
