@@ -143,15 +143,23 @@ def check_out_kind(out: str | os.PathLike, kind: str, flag: str = "--out") -> Pa
         )
     if found is None:
         try:
-            entries = [e.name for e in out.iterdir() if not e.name.startswith(IGNORED)]
+            entries = [e.name for e in out.iterdir() if not _empty(e)]
         except OSError as exc:
             raise ConfigError(f"{flag} {out}: cannot read the folder ({exc.strerror or exc})") from None
         if entries:
             raise ConfigError(
                 f"{flag} {out}: is a folder that is not empty and not a qad {kind} output (it holds "
-                f"{len(entries)} entries, e.g. {sorted(entries)[0]!r}); choose a new or empty folder"
+                f"{len(entries)} {'entry' if len(entries) == 1 else 'entries'}, e.g. {sorted(entries)[0]!r}); "
+                "choose a new or empty folder"
             )
     return out
+
+
+def _empty(entry: Path) -> bool:
+    """A lock, a write probe, or a folder holding nothing but these (what a run stopped at its start leaves)."""
+    if entry.name.startswith(IGNORED):
+        return True
+    return entry.is_dir() and not entry.is_symlink() and all(_empty(e) for e in entry.iterdir())
 
 
 # The training options that say what a run trains (not those a run resolves or caps itself, such as the batch size
