@@ -43,10 +43,11 @@ def _train_args(root: Path, tmp: Path, out: Path, *more) -> list[str]:
 def trained(tmp_path_factory):
     """One tiny finished train run on the tiny root (shared by the tests that only read it)."""
     base = tmp_path_factory.mktemp("trained")
-    os.environ.setdefault("QAD_CACHE", str(base / "cache"))
-    root = conftest.tiny_root.__wrapped__(base)
-    run = base / "teacher"
-    assert main(_train_args(root, base, run)) == 0
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("QAD_CACHE", str(base / "cache"))
+        root = conftest.tiny_root.__wrapped__(base)
+        run = base / "teacher"
+        assert main(_train_args(root, base, run)) == 0
     return root, run
 
 
