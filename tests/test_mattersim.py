@@ -302,3 +302,38 @@ def test_the_c_librarys_atan2f_gives_the_same_states(shared_data, monkeypatch):
     tally = tool.compare_stream(lines, MatterSim, str(shared_data / "connectivity"))
     assert tally.records > 100 and tally.n_mismatches == 0
     assert max(tally.max_diff.values()) <= 2e-6  # 0 here (Debian 12, glibc 2.36)
+
+
+# ------------------------------------------------------------------ the simulator v0.1's calls (R2R-EnvDrop and its heirs)
+
+
+def test_v01_scalar_calls_give_one_snapshot_state(tiny_root):
+    sim = MatterSim.Simulator()
+    sim.setNavGraphPath(str(tiny_root / "connectivity"))
+    sim.setRenderingEnabled(False)
+    sim.setDiscretizedViewingAngles(True)
+    sim.init()
+    sim.newEpisode("scanA", "a0", math.pi / 2, 0)
+    first = sim.getState()
+    assert isinstance(first, MatterSim.SimState) and first.rgb is None
+    assert first.location.point == [0.0, 0.0, 1.5] and first.viewIndex == 15
+    assert [v.viewpointId for v in first.navigableLocations] == ["a0", "a1"]
+    sim.makeAction(1, 0.0, 0.0)
+    moved = sim.getState()
+    assert (moved.location.viewpointId, moved.step) == ("a1", 1)
+    assert (first.location.viewpointId, first.step) == ("a0", 0)  # v0.1's getState() was a copy
+    assert first.navigableLocations[1].rel_distance > 0  # the copy's candidate kept its offsets
+    batched = sim_on(tiny_root)  # the same rules as the batched calls
+    batched.newEpisode(["scanA"], ["a0"], [math.pi / 2], [0.0])
+    batched.makeAction([1], [0.0], [0.0])
+    tool = check_tool()
+    assert tool.state_rec(moved) == tool.state_rec(batched.getState()[0])
+    sim.newEpisode("scanA")  # no viewpoint: a random included one
+    assert sim.getState().location.viewpointId in {"a0", "a1", "a2", "a3", "a4"}
+    with pytest.raises(MatterSim.InvalidActionError):
+        sim.makeAction(7, 0.0, 0.0)
+    wide = sim_on(tiny_root, batch=2)
+    with pytest.raises(MatterSim.BatchSizeError, match="batch size 1"):
+        wide.newEpisode("scanA", "a0", 0.0, 0.0)
+    with pytest.raises(TypeError, match="three numbers"):
+        sim.makeAction(0, [0.0], 0.0)

@@ -26,7 +26,7 @@ import math
 import operator
 import random as _random
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -94,6 +94,11 @@ class ViewPoint:
         self.rel_elevation = rel_elevation
         self.rel_distance = rel_distance
 
+    @property
+    def point(self) -> list[float]:
+        """``[x, y, z]``, the simulator v0.1's name for the position."""
+        return [self.x, self.y, self.z]
+
     def __repr__(self) -> str:
         return (
             f"ViewPoint({self.viewpointId!r}, ix={self.ix}, rel_heading={self.rel_heading:.4f}, "
@@ -128,6 +133,20 @@ class SimState:
         )
 
 
+def _snapshot(state: SimState) -> SimState:
+    """A copy of a state and its ViewPoints, as v0.1's getState() returns (not updated by later calls)."""
+    copy = object.__new__(SimState)
+    copy.__dict__.update(state.__dict__)
+    copy.rgb = copy.depth = None  # type: ignore[assignment]
+    copy.location = _copy_viewpoint(state.location) if state.location else None
+    copy._navigable = [_copy_viewpoint(v) for v in state._navigable]
+    return copy
+
+
+def _copy_viewpoint(v: ViewPoint) -> ViewPoint:
+    return ViewPoint(v.viewpointId, v.ix, v.x, v.y, v.z, v.rel_heading, v.rel_elevation, v.rel_distance)
+
+
 def _lround(x: float) -> int:
     """C's lround: nearest integer, halves away from zero."""
     whole = math.floor(abs(x))
@@ -135,7 +154,7 @@ def _lround(x: float) -> int:
     return int(step if x >= 0 else -step)
 
 
-def _floats(name: str, values: Sequence[Any], size: int) -> list[float]:
+def _floats(name: str, values: Any, size: int) -> list[float]:
     values = _sized(name, values, size)
     try:
         return [float(v) for v in values]
@@ -143,7 +162,7 @@ def _floats(name: str, values: Sequence[Any], size: int) -> list[float]:
         raise TypeError(f"MatterSim: {name} must be numbers, got {list(values)!r}") from None
 
 
-def _sized(name: str, values: Sequence[Any], size: int) -> list[Any]:
+def _sized(name: str, values: Any, size: int) -> list[Any]:
     if isinstance(values, (str, bytes)) or not hasattr(values, "__len__"):
         raise TypeError(f"MatterSim: {name} must be a list with one entry per batch element, got {values!r}")
     values = list(values)
@@ -175,6 +194,8 @@ class Simulator:
         self._states: list[SimState] = []
         self._graph: NavGraph | None = None
         self._episode_started = False
+        self._v01 = False  # started by v0.1's scalar newEpisode: getState() returns one snapshot
+        self._rng: _random.Random | None = None
 
     # setters: like the real ones, those of settings fixed at initialize() are ignored afterwards
     def setDatasetPath(self, path: str) -> None:
@@ -243,13 +264,33 @@ class Simulator:
         self._states = [SimState(self.width, self.height) for _ in range(self.batchSize)]
         self.initialized = True
 
+    def init(self) -> None:
+        """The simulator v0.1's name of initialize() (R2R-EnvDrop and the code built on it)."""
+        self.initialize()
+
+    def _random(self) -> _random.Random:
+        if self._rng is None:
+            self._rng = _random.Random(self.randomSeed)
+        return self._rng
+
     def _nav(self) -> NavGraph:
         if self._graph is None:
             self._graph = nav_graph(self.navGraphPath)
         return self._graph
 
-    def newEpisode(self, scanId: Sequence[str], viewpointId: Sequence[str], heading: Sequence[float],
-                   elevation: Sequence[float]) -> None:  # fmt: skip
+    def newEpisode(
+        self,
+        scanId: Sequence[str] | str,
+        viewpointId: Sequence[str] | str = "",
+        heading: Sequence[float] | float = 0.0,
+        elevation: Sequence[float] | float = 0.0,
+    ) -> None:
+        """Batched: one list entry per batch element. With a string scan id, the simulator v0.1's call
+        ``newEpisode(scanId, viewpointId="", heading=0, elevation=0)`` (batch size 1; an empty viewpoint id starts at a
+        random included viewpoint), after which ``getState()`` returns one state, as v0.1's does."""
+        if isinstance(scanId, str):
+            self._new_episode_v01(scanId, viewpointId, heading, elevation)
+            return
         if not self.initialized:
             self.initialize()
         n = self.batchSize
@@ -282,6 +323,27 @@ class Simulator:
         self._populate_navigable()
         self._render()
 
+    def _new_episode_v01(self, scan_id: str, vp: Any, heading: Any, elevation: Any) -> None:
+        if not isinstance(vp, str) or np.ndim(heading) or np.ndim(elevation):
+            raise TypeError(
+                "MatterSim: newEpisode takes lists (one entry per batch element) or, as in v0.1, a scan id, a "
+                f"viewpoint id and two numbers; got {scan_id!r}, {vp!r}, {heading!r}, {elevation!r}"
+            )
+        if self.batchSize != 1:
+            raise BatchSizeError(
+                f"MatterSim: v0.1's newEpisode({scan_id!r}, ...) needs batch size 1, not {self.batchSize}"
+            )
+        if not vp:
+            if not self.initialized:
+                self.initialize()
+            scan = self._nav().scan(scan_id)
+            choices = np.flatnonzero(scan.included)
+            if len(choices) == 0:
+                raise InvalidViewpointError(f"MatterSim: ScanId: {scan_id} has no included viewpoints!")
+            vp = scan.viewpoints[int(choices[self._random().randrange(len(choices))])]
+        self.newEpisode([scan_id], [vp], [float(heading)], [float(elevation)])
+        self._v01 = True
+
     def newRandomEpisode(self, scanId: Sequence[str]) -> None:
         """A random included viewpoint and heading per scan (elevation 0), from a generator seeded by setSeed (the
         real simulator's draws, from its C++ generators, differ)."""
@@ -289,7 +351,7 @@ class Simulator:
             self.initialize()
         scans = [str(s) for s in _sized("scanId", scanId, self.batchSize)]
         graph = self._nav()
-        rng = _random.Random(self.randomSeed)
+        rng = self._random()
         vps, headings = [], []
         for scan_id in scans:
             scan = graph.scan(scan_id)
@@ -299,11 +361,25 @@ class Simulator:
             vps.append(scan.viewpoints[int(choices[rng.randrange(len(choices))])])
             headings.append(rng.uniform(0.0, TWO_PI))
         self.newEpisode(scans, vps, headings, [0.0] * len(scans))
+        self._v01 = False
 
-    def getState(self) -> list[SimState]:
+    def getState(self) -> Any:
+        """The batch's SimStates (the same objects, updated in place); after v0.1's scalar newEpisode, one copy of the
+        state, as v0.1's getState() returns (``rgb`` None with rendering off)."""
+        if self._v01:
+            return _snapshot(self._states[0])
         return list(self._states)
 
-    def makeAction(self, index: Sequence[int], heading: Sequence[float], elevation: Sequence[float]) -> None:
+    def makeAction(self, index: Sequence[int] | int, heading: Sequence[float] | float,
+                   elevation: Sequence[float] | float) -> None:  # fmt: skip
+        """Batched lists, or v0.1's ``makeAction(index, heading, elevation)`` with numbers (batch size 1)."""
+        if isinstance(index, (int, np.integer)):
+            if self.batchSize != 1:
+                raise BatchSizeError(f"MatterSim: makeAction({index!r}, ...) needs batch size 1, not {self.batchSize}")
+            if np.ndim(heading) or np.ndim(elevation):
+                raise TypeError("MatterSim: makeAction takes three lists, or three numbers as in v0.1")
+            self.makeAction([index], [cast(float, heading)], [cast(float, elevation)])
+            return
         if not self._episode_started:
             raise RuntimeError("MatterSim: newEpisode must be called before makeAction")
         n = self.batchSize
