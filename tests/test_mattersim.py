@@ -220,6 +220,7 @@ def started(tiny_root):
         (("act", [-1, 0]), MatterSim.InvalidActionError, ["-1", "environment 0", "scanA"]),
         (("act", [0]), MatterSim.BatchSizeError, ["index", "batch size of 2"]),
         (("act", [0, 0.5]), TypeError, ["integer", "0.5"]),
+        (("new", ["scanA", "scanB"], ["a0", "b0"], [0.3, float("nan")]), ValueError, ["heading", "finite"]),
     ],
 )
 def test_a_bad_call_raises_and_changes_nothing(started, call, error, words):
@@ -227,7 +228,7 @@ def test_a_bad_call_raises_and_changes_nothing(started, call, error, words):
     with pytest.raises(error) as caught:
         if call[0] == "new":
             n = len(call[1])
-            started.newEpisode(call[1], call[2], [0.3] * n, [0.2] * n)
+            started.newEpisode(call[1], call[2], call[3] if len(call) > 3 else [0.3] * n, [0.2] * n)
         else:
             started.makeAction(call[1], [1.0] * len(call[1]), [1.0] * len(call[1]))
     for word in words:

@@ -133,11 +133,13 @@ class SimState:
         )
 
 
-def _snapshot(state: SimState) -> SimState:
-    """A copy of a state and its ViewPoints, as v0.1's getState() returns (not updated by later calls)."""
+def _snapshot(state: SimState, rendered: bool) -> SimState:
+    """A copy of a state and its ViewPoints, as v0.1's getState() returns (not updated by later calls); ``rgb`` a
+    copy of the image when rendering, else None."""
     copy = object.__new__(SimState)
     copy.__dict__.update(state.__dict__)
-    copy.rgb = copy.depth = None  # type: ignore[assignment]
+    copy.rgb = state.rgb.copy() if rendered else None  # type: ignore[assignment]
+    copy.depth = None  # type: ignore[assignment]
     copy.location = _copy_viewpoint(state.location) if state.location else None
     copy._navigable = [_copy_viewpoint(v) for v in state._navigable]
     return copy
@@ -157,9 +159,12 @@ def _lround(x: float) -> int:
 def _floats(name: str, values: Any, size: int) -> list[float]:
     values = _sized(name, values, size)
     try:
-        return [float(v) for v in values]
+        out = [float(v) for v in values]
     except (TypeError, ValueError):
         raise TypeError(f"MatterSim: {name} must be numbers, got {list(values)!r}") from None
+    if not all(math.isfinite(v) for v in out):
+        raise ValueError(f"MatterSim: {name} must be finite numbers, got {out!r}")
+    return out
 
 
 def _sized(name: str, values: Any, size: int) -> list[Any]:
@@ -367,7 +372,7 @@ class Simulator:
         """The batch's SimStates (the same objects, updated in place); after v0.1's scalar newEpisode, one copy of the
         state, as v0.1's getState() returns (``rgb`` None with rendering off)."""
         if self._v01:
-            return _snapshot(self._states[0])
+            return _snapshot(self._states[0], self.renderingEnabled)
         return list(self._states)
 
     def makeAction(self, index: Sequence[int] | int, heading: Sequence[float] | float,
