@@ -338,3 +338,15 @@ def test_v01_scalar_calls_give_one_snapshot_state(tiny_root):
         wide.newEpisode("scanA", "a0", 0.0, 0.0)
     with pytest.raises(TypeError, match="three numbers"):
         sim.makeAction(0, [0.0], 0.0)
+
+
+def test_a_batched_episode_after_v01_calls_returns_the_list_again(tiny_root):
+    sim = sim_on(tiny_root)
+    sim.newEpisode("scanB", "b0", 0.0, 0.0)
+    assert isinstance(sim.getState(), MatterSim.SimState)
+    sim.newEpisode(["scanB"], ["b1"], [0.0], [0.0])
+    (state,) = sim.getState()
+    assert state.location.viewpointId == "b1"
+    with pytest.raises(TypeError, match="heading must be numbers"):
+        sim.newEpisode("scanB", "b0", "north", 0.0)
+    assert sim.getState()[0] is state and state.location.viewpointId == "b1"

@@ -325,6 +325,7 @@ class Simulator:
             state.location = ViewPoint(scan.viewpoints[ix], int(ix), x, y, z)
         self._set_heading_elevation(headings, elevations)
         self._episode_started = True
+        self._v01 = False
         self._populate_navigable()
         self._render()
 
@@ -346,7 +347,7 @@ class Simulator:
             if len(choices) == 0:
                 raise InvalidViewpointError(f"MatterSim: ScanId: {scan_id} has no included viewpoints!")
             vp = scan.viewpoints[int(choices[self._random().randrange(len(choices))])]
-        self.newEpisode([scan_id], [vp], [float(heading)], [float(elevation)])
+        self.newEpisode([scan_id], [vp], [heading], [elevation])
         self._v01 = True
 
     def newRandomEpisode(self, scanId: Sequence[str]) -> None:
@@ -366,7 +367,6 @@ class Simulator:
             vps.append(scan.viewpoints[int(choices[rng.randrange(len(choices))])])
             headings.append(rng.uniform(0.0, TWO_PI))
         self.newEpisode(scans, vps, headings, [0.0] * len(scans))
-        self._v01 = False
 
     def getState(self) -> Any:
         """The batch's SimStates (the same objects, updated in place); after v0.1's scalar newEpisode, one copy of the
@@ -411,7 +411,7 @@ class Simulator:
             loc.rel_heading = loc.rel_elevation = loc.rel_distance = 0.0
             state.location = loc
             state.step += 1
-            if self.discretizeViews:  # one step by sign (NaN and 0 pass through, as in the real one)
+            if self.discretizeViews:  # one step by sign (0 stays 0)
                 h = TWO_PI / HEADING_COUNT if h > 0.0 else -TWO_PI / HEADING_COUNT if h < 0.0 else h
                 e = ELEVATION_INCREMENT if e > 0.0 else -ELEVATION_INCREMENT if e < 0.0 else e
             new_h.append(state.heading + h)
