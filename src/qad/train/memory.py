@@ -99,9 +99,10 @@ def check_batch_memory(trainer, batch_size: int) -> int | None:
         trainer.gen.set_state(states[3])
         if cuda_states is not None:
             torch.cuda.set_rng_state_all(cuda_states)
-    # the larger of the slope and the larger probe's mean per episode (which also counts the step's fixed part, the
-    # gradients: an overestimate, on the side of safety)
-    per_episode = max((peaks[1] - peaks[0]) / (PROBE_SIZES[1] - PROBE_SIZES[0]), peaks[1] / PROBE_SIZES[1])
+    # the counts do not depend on the process's history, so the slope between the probes is what an episode adds
+    # (the larger probe's mean per episode, which also counts the step's fixed part, only if the slope is not > 0)
+    slope = (peaks[1] - peaks[0]) / (PROBE_SIZES[1] - PROBE_SIZES[0])
+    per_episode = slope if slope > 0 else peaks[1] / PROBE_SIZES[1]
     need = int(peaks[1] + per_episode * (batch_size - PROBE_SIZES[1]))
     free = available_bytes(trainer.device)
     if free is not None and need > HEADROOM * free:
