@@ -11,9 +11,10 @@ worker, a notebook) whose freed pages the probe reuses measures what a fresh one
 ``VmHWM``, read about 0 there). The probes leave no trace: gradients are dropped, the optimizer is not stepped and
 every random state is restored. Small batches are not probed (``PROBE_FROM``).
 
-The first measure (resident peak, a fresh process, the small built-in world, ``student-small``, 2026-12-18) was about
-23 MiB an episode, so that the 1080-episode batch of ``--batch-size 100000`` (capped at the split) was refused at
-23.9 GiB where it used to be killed at 24 GiB.
+On the small built-in world (``student-small``, DAgger, one CPU thread, 2026-12-19) the probes of 4 and 16 episodes
+count 187 and 849 MiB: 55 MiB an episode, so the 1080-episode batch of ``--batch-size 100000`` (capped at the split)
+is refused at 58 GiB. (The former measure, the resident peak in a fresh process, read 23 MiB an episode there on
+2026-12-18 and about 0 in a warm one; the run it refused was killed at 24 GiB.)
 """
 
 from __future__ import annotations
