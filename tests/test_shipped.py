@@ -12,7 +12,7 @@ import torch
 
 from qad import shipped
 from qad.errors import ConfigError, DataError
-from qad.models import Navigator, get_config
+from qad.models import Navigator, NavigatorConfig, get_config
 from test_train import TINY_MODEL
 
 FROZEN = {**TINY_MODEL, "text_init": True, "text_frozen": True}
@@ -158,7 +158,9 @@ def test_the_shipped_set_is_the_from_scratch_recipe():
     for name in shipped.MODELS:
         config = json.loads((shipped.SHIPPED / name / "config.json").read_text())
         preset = "demo-teacher" if name == "teacher" else "demo-student"
-        assert config == get_config(preset).to_dict(), name
+        # fields added since (defaulting to what the shipped models were built with) may be absent from the file
+        assert set(config) <= set(get_config(preset).to_dict()), name
+        assert NavigatorConfig.from_dict(config) == get_config(preset), name
         for stage in models[name]["stages"]:
             assert "--batch-size 16" in stage["command"] and "--seed 0" in stage["command"]
 

@@ -10,7 +10,7 @@ the states the driving model visits; their outputs are returned beside the drive
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import torch
 
@@ -24,6 +24,22 @@ if TYPE_CHECKING:
     from ..models.navigator import NavOutputs
 
 IGNORE = -100
+
+
+@dataclass
+class StepContext:
+    """What a ``logits_hook`` sees of one decision step: its index, per agent the graph nodes of map rows 1..
+    (``nodes``; row 0 is STOP), the current viewpoint's navigable neighbours (``candidates``) and whether the agent
+    still acts (``active``)."""
+
+    step: int
+    nodes: list[list[int]]
+    candidates: list[list[int]]
+    active: list[bool]
+
+
+# ``hook(outputs, context)``: may change ``outputs.fused_logits`` in place (e.g. mask actions) before the step acts
+LogitsHook = Callable[["NavOutputs", StepContext], None]
 
 
 @dataclass
@@ -140,6 +156,7 @@ def rollout(
     attentions: bool = False,
     temperature: float = 1.0,
     expert_prob: float = 0.0,
+    logits_hook: LogitsHook | None = None,
 ) -> RolloutResult:
     """Run one batch of episodes to the end. Labels are expert actions as map-row indices (0 = STOP).
 
@@ -150,7 +167,8 @@ def rollout(
 
     ``txt_embeds`` ``[B,L,d]`` reuses the driver's instruction encoding (e.g. across the two rollouts
     of a DAgger iteration); by default it is computed here. ``attentions`` asks every model for its
-    attention maps (MAGIC-style distillation).
+    attention maps (MAGIC-style distillation). ``logits_hook`` sees the driver's outputs of every step before it
+    acts (``LogitsHook``).
     """
     if mode not in ("teacher", "sample", "argmax"):
         raise ValueError(f"unknown rollout mode {mode!r}")
@@ -167,65 +185,38 @@ def rollout(
     with torch.no_grad():
         follower_tracks = [_Track(f, env, txt_mask, f.encode_text(txt_ids, txt_mask)) for f in followers]
     result = RolloutResult(trajectories=[])
-    B = len(episodes)
-    grounding = env.objects is not None
     result.goal_dists = [
         a.graph.dist[:, [a.graph.index[g] for g in a.episode.goals]].min(1) if a.episode.goals else None
         for a in env.agents
     ]
-    node_objects: list[dict[int, tuple[str, tuple[float, float]]]] = [{} for _ in range(B)]
-    # the best object seen at each node: its id and absolute (heading, elevation)
+    grounding = _Grounding(len(episodes), device) if env.objects is not None else None
     while not env.all_done:
         active = [not a.done for a in env.agents]
         out, gb = track.step(obs, active, attentions)
         with torch.no_grad():
             f_outs = [ft.step(obs, active, attentions)[0] for ft in follower_tracks]
-        logits = out.fused_logits
-        labels = torch.full((B,), IGNORE, dtype=torch.long, device=device)
-        targets: list[int | None] = [None] * B
-        probs = torch.softmax(logits.detach().float(), dim=-1)
+        if logits_hook is not None:
+            logits_hook(out, StepContext(len(result.steps), gb.nodes, track.pano.cand_nodes, active))
+        probs, choice, follow_expert = _act(out.fused_logits, mode, temperature, generator, expert_prob)
         if mode == "argmax":  # evaluation: a non-finite score is an error naming the episode, never a prediction
             _check_finite(probs, active, env)
-        if mode == "sample" and temperature > 0:
-            acting = probs if temperature == 1.0 else torch.softmax(logits.detach().float() / temperature, dim=-1)
-            choice = torch.multinomial(acting, 1, generator=generator).squeeze(1).tolist()
-        else:
-            choice = probs.argmax(-1).tolist()
-        obj_labels = torch.full((B,), IGNORE, dtype=torch.long, device=device) if grounding else None
-        follow_expert = (
-            (torch.rand(B, generator=generator) < expert_prob).tolist()
-            if mode == "sample" and expert_prob > 0
-            else [False] * B
-        )
+        labels = torch.full((len(episodes),), IGNORE, dtype=torch.long, device=device)
+        obj_labels = grounding.start_step() if grounding is not None else None
+        targets: list[int | None] = [None] * len(episodes)
         for b, a in enumerate(env.agents):
             if not active[b]:
                 continue
-            rows = gb.nodes[b]
-            if grounding:
-                ids = track.pano.obj_ids[b]
-                if ids:
-                    first = track.pano.n_views[b]
-                    k = int(out.obj_logits[b, first : first + len(ids)].argmax())
-                    objects = obs[b].objects
-                    assert objects is not None  # ids come from them
-                    heading, elevation = (float(x) for x in objects.directions[k])
-                    node_objects[b][a.node] = (ids[k], (heading, elevation))
-                    ep = a.episode
-                    if ep.obj_id is not None and a.graph.viewpoints[a.node] in ep.goals and ep.obj_id in ids:
-                        assert obj_labels is not None  # made when grounding
-                        obj_labels[b] = first + ids.index(ep.obj_id)
+            if grounding is not None:
+                grounding.observe(b, a, track.pano, out, obs[b])
             track.maps[b].stop_probs[a.node] = float(probs[b, 0])
+            rows = gb.nodes[b]
+            target = None
             if expert is not None:
-                history = [a.graph.index[t[0]] for t in a.trajectory] if expert.kind == "ndtw" else None
-                target = expert(a.graph, a.episode, a.node, a.step, track.maps[b].frontier(), history)
-                row = 0 if target is None else rows.index(target) + 1 if target in rows else -1
-                # a visited or unmapped target (no frontier left) cannot be scored: no label there
-                labels[b] = row if row >= 0 and bool(out.fused_mask[b, row]) else IGNORE
+                target, labels[b] = _expert_label(expert, a, track.maps[b], rows, out.fused_mask[b])
             if mode == "teacher" or follow_expert[b]:
                 targets[b] = target
             else:
-                k = choice[b]
-                targets[b] = None if k == 0 else rows[k - 1]
+                targets[b] = None if choice[b] == 0 else rows[choice[b] - 1]
         result.steps.append(
             StepRecord(
                 out,
@@ -238,6 +229,75 @@ def rollout(
             )
         )
         obs = env.step(targets)
+    _finish(result, env, track, mode, grounding)
+    return result
+
+
+def _act(logits: torch.Tensor, mode: str, temperature: float, generator, expert_prob: float):
+    """The step's action probabilities ``[B,N]`` (softmax of the fused logits), each agent's own choice (a map row:
+    sampled in ``sample`` mode at ``temperature`` > 0, else the argmax) and whether it follows the expert instead
+    (DAgger's beta, ``sample`` mode only)."""
+    probs = torch.softmax(logits.detach().float(), dim=-1)
+    if mode == "sample" and temperature > 0:
+        acting = probs if temperature == 1.0 else torch.softmax(logits.detach().float() / temperature, dim=-1)
+        choice = torch.multinomial(acting, 1, generator=generator).squeeze(1).tolist()
+    else:
+        choice = probs.argmax(-1).tolist()
+    batch = logits.shape[0]
+    if mode == "sample" and expert_prob > 0:
+        follow = (torch.rand(batch, generator=generator) < expert_prob).tolist()
+    else:
+        follow = [False] * batch
+    return probs, choice, follow
+
+
+def _expert_label(expert: ExpertPolicy, agent, topo: TopoMap, rows: list[int], fused_mask: torch.Tensor):
+    """The expert's next node for ``agent`` (None: STOP) and its label, the map row to score (0 STOP), or IGNORE
+    where the target is visited or unmapped (no frontier left)."""
+    history = [agent.graph.index[t[0]] for t in agent.trajectory] if expert.kind == "ndtw" else None
+    target = expert(agent.graph, agent.episode, agent.node, agent.step, topo.frontier(), history)
+    row = 0 if target is None else rows.index(target) + 1 if target in rows else -1
+    return target, row if row >= 0 and bool(fused_mask[row]) else IGNORE
+
+
+class _Grounding:
+    """Object grounding along a rollout: the best-scored object seen at each node (its id and absolute heading and
+    elevation), and each step's object labels ``[B]`` (the target's token at a goal viewpoint, else IGNORE)."""
+
+    def __init__(self, batch: int, device):
+        self.batch, self.device = batch, device
+        self.node_objects: list[dict[int, tuple[str, tuple[float, float]]]] = [{} for _ in range(batch)]
+        self.labels = torch.full((batch,), IGNORE, dtype=torch.long, device=device)
+
+    def start_step(self) -> torch.Tensor:
+        self.labels = torch.full((self.batch,), IGNORE, dtype=torch.long, device=self.device)
+        return self.labels
+
+    def observe(self, b: int, agent, pano, out, obs: Observation) -> None:
+        ids = pano.obj_ids[b]
+        if not ids:
+            return
+        first = pano.n_views[b]
+        k = int(out.obj_logits[b, first : first + len(ids)].argmax())
+        assert obs.objects is not None  # ids come from them
+        heading, elevation = (float(x) for x in obs.objects.directions[k])
+        self.node_objects[b][agent.node] = (ids[k], (heading, elevation))
+        ep = agent.episode
+        if ep.obj_id is not None and agent.graph.viewpoints[agent.node] in ep.goals and ep.obj_id in ids:
+            self.labels[b] = first + ids.index(ep.obj_id)
+
+    def predict(self, trajectories: list[dict], agents) -> None:
+        """Each trajectory's ``pred_objid`` (and SOON's direction) from the objects seen where it ended."""
+        for b, (traj, a) in enumerate(zip(trajectories, agents)):
+            objid, direction = self.node_objects[b].get(a.node, (None, None))
+            traj["pred_objid"] = objid
+            if a.episode.dataset == "soon" and direction is not None:  # SOON grounds by direction
+                traj["obj_heading"], traj["obj_elevation"] = soon_angles(*direction)
+
+
+def _finish(result: RolloutResult, env: NavEnv, track: _Track, mode: str, grounding: _Grounding | None) -> None:
+    """End the rollout: in ``argmax`` mode an agent that never stopped ends at its visited node of highest stop
+    probability (that walk counts in its trajectory); the trajectories, and the objects they ground."""
     for b, a in enumerate(env.agents):
         if mode == "argmax" and not a.stopped:
             sp = track.maps[b].stop_probs
@@ -245,10 +305,5 @@ def rollout(
             env.teleport_walk(b, best)
         result.stop_nodes.append(a.graph.viewpoints[a.node])
     result.trajectories = env.trajectories()
-    if grounding:
-        for b, (traj, a) in enumerate(zip(result.trajectories, env.agents)):
-            objid, direction = node_objects[b].get(a.node, (None, None))
-            traj["pred_objid"] = objid
-            if a.episode.dataset == "soon" and direction is not None:  # SOON grounds by direction
-                traj["obj_heading"], traj["obj_elevation"] = soon_angles(*direction)
-    return result
+    if grounding is not None:
+        grounding.predict(result.trajectories, env.agents)

@@ -35,9 +35,11 @@ def evaluate_split(
     rank: int = 0,
     world: int = 1,
     subset: str = "spread",
+    logits_hook=None,
 ):
     """Greedy rollouts on a split (or ``max_episodes`` of it, see ``validation_episodes``); returns
-    (summary, per_episode, predictions) gathered over ranks. ``data``: a ``qad.train.data.Data`` (graphs,
+    (summary, per_episode, predictions) gathered over ranks; ``logits_hook``: see ``agent.rollout.LogitsHook``.
+    ``data``: a ``qad.train.data.Data`` (graphs,
     features, objects, tokenizer, splits)."""
     import torch
 
@@ -55,7 +57,7 @@ def evaluate_split(
     with torch.no_grad():
         for start in range(0, len(mine), batch_size):
             batch = mine[start : start + batch_size]
-            res = rollout(model, env, batch, data.tokenizer, mode="argmax")
+            res = rollout(model, env, batch, data.tokenizer, mode="argmax", logits_hook=logits_hook)
             for ep, traj in zip(batch, res.trajectories):
                 preds.append(traj)
                 if ep.has_goal:
