@@ -424,7 +424,7 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
         ),
         Section(
             "Targets",
-            "What issue 27 asks of the demo, against what this run measured. Distillation against no teacher: "
+            "What the demo sets out to show, against what this run measured. Distillation against no teacher: "
             f"SR {d['diff']:+.2f} (95% interval [{d['lo']:+.2f}, {d['hi']:+.2f}] over reference paths, sign test "
             f"p = {d['p']:.3g}).",
             tables=[goal_rows],
