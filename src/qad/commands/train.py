@@ -354,7 +354,7 @@ def check_splits(cfg, args) -> None:
                 f"val_splits {name!r}: a validation split is a split name of the dataset (e.g. val_unseen), not a "
                 "path: its predictions are written inside the run folder, as preds/<name>_iter<N>.json"
             )
-    root = resolve_data_root(args.data_root)
+    root = resolve_data_root(getattr(args, "data_root", None))
     twice, on_val = split_problems(root, cfg.dataset, cfg.train_splits, cfg.val_splits)
     if twice:
         raise ConfigError(
