@@ -125,3 +125,28 @@ def test_expert_ties_go_to_the_first_frontier_node(make_graph):
     assert cost[0] == cost[1] and np.isfinite(cost).all()  # 3 + 5 both ways
     assert spl_expert_action(graph, episode, cur, [p, q]) == p
     assert spl_expert_action(graph, episode, cur, [q, p]) == q
+
+
+# ---- checkpoints of the layout before the parts were modules --------------------------------------------------
+def test_resume_refuses_optimizer_moments_of_the_old_parameter_order(tiny_root, tmp_path, capsys):
+    import json
+
+    from test_faults import _tiny_config_files
+
+    from qad.cli import main
+
+    model_cfg, train_cfg = _tiny_config_files(tmp_path, checkpoint_every=2)
+    run = tmp_path / "run"
+    args = ["train", "--data-root", tiny_root, "--config", model_cfg, "--train-config", train_cfg, "--iters", 4,
+            "--no-progress", "--out", run]
+    assert main([str(a) for a in args]) == 0
+    state_file = run / "last" / "trainer_state.json"
+    state = json.loads(state_file.read_text())
+    assert state["param_layout"] == 2
+    del state["param_layout"]  # as qad wrote it before
+    state_file.write_text(json.dumps(state))
+    capsys.readouterr()
+    assert main(["train", "--resume", "--out", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "older qad" in err[0] and "--init" in err[0], err
+    assert Navigator.from_pretrained(run).config.hidden_size == 32  # its weights still load

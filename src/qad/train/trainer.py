@@ -35,7 +35,7 @@ from ..distributed import average_gradients, barrier, init_from_env, shard
 from ..env.env import NavEnv
 from ..errors import ConfigError, DataError, RunFault
 from ..eval.rollouts import evaluate_split
-from .checkpoint import load_checkpoint, recover_checkpoints, save_checkpoint
+from .checkpoint import STATE_KEYS, load_checkpoint, recover_checkpoints, save_checkpoint
 from .config import TrainConfig
 from .data import Data
 from .losses import NonFiniteStep, ProgressMonitor, finetune_rollouts, own_loss
@@ -104,8 +104,13 @@ def _check_param_layout(last: Path) -> None:
     from ..paths import read_json
 
     state_file = last / "trainer_state.json"
-    state = read_json(state_file) if state_file.exists() else {}
-    layout = state.get("param_layout", 1) if isinstance(state, dict) else PARAM_LAYOUT
+    try:
+        state = read_json(state_file)
+    except DataError:
+        return  # a missing or unreadable state: load_checkpoint names it
+    if not isinstance(state, dict) or any(k not in state for k in STATE_KEYS):
+        return  # not a whole trainer state: load_checkpoint names it
+    layout = state.get("param_layout", 1)
     if layout != PARAM_LAYOUT:
         raise ConfigError(
             f"{last}: written by an older qad (parameter layout {layout}, this one {PARAM_LAYOUT}): its weights "
