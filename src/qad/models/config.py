@@ -85,7 +85,8 @@ class NavigatorConfig:
     num_global_queries: int = 32  # K_G
     # std of the learnable slots' N(0, std) init: at 0.02 (BERT's) a slot's norm is ~0.02 sqrt(d), some 30x
     # below the first NQG block's update, so the residual stream loses which slot it was and the K slots leave
-    # the NQG as one direction (docs/results.md, "Query slots"); ~1 keeps them apart (DETR's N(0, 1) queries)
+    # the NQG as one direction (docs/results.md, "Query slots"); 1.0 keeps them apart (DETR's N(0, 1) queries), yet
+    # cost demo-student 13 SR trained alone on the small world, so no preset uses it yet
     slot_init_std: float = 0.02
     use_nqg: bool = True  # False: the aligner runs on the branch tokens themselves
     use_iqa: bool = True  # False: no aligner; the policy head reads [queries; instruction]
