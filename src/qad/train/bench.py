@@ -34,6 +34,35 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def _protocol(root, dataset: str, cfg, train_config, batch_size: int, warmup: int, iters: int, device: str) -> dict:
+    """The fields every training benchmark records: data, recipe, batch, steps, precision, torch and machine."""
+    protocol: dict[str, Any] = {
+        "data_root": str(root),
+        "dataset": dataset,
+        "train_alg": cfg.train_alg,
+        "batch_size": batch_size,
+        "warmup_iters": warmup,
+        "timed_iters": iters,
+        "train_config": train_config,
+        "amp": cfg.amp if device.startswith("cuda") else cfg.amp_cpu,
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "machine": platform.processor() or platform.machine(),
+        "weights": "random (text_init=False)",
+    }
+    if device.startswith("cuda"):
+        protocol["gpu"] = torch.cuda.get_device_name(device)
+    return protocol
+
+
+def _widths(data) -> dict[str, Any]:
+    """The random-weight model changes that fit ``data``'s feature files."""
+    changes: dict[str, Any] = {"img_feat_dim": data.features.dim, "text_init": False}
+    if data.objects is not None:
+        changes["obj_feat_dim"] = data.objects.dim
+    return changes
+
+
 def bench_train(
     presets,
     data_root=None,
@@ -73,31 +102,15 @@ def bench_train(
     data = load_data(root, dataset, list(cfg.train_splits), progress=False)
     result: dict[str, Any] = {
         "protocol": {
-            "data_root": str(root),
-            "dataset": dataset,
+            **_protocol(root, dataset, cfg, train_config, batch_size, warmup, iters, device),
             "train_splits": list(cfg.train_splits),
-            "train_alg": cfg.train_alg,
-            "batch_size": batch_size,
-            "warmup_iters": warmup,
-            "timed_iters": iters,
-            "train_config": train_config,
-            "amp": cfg.amp if device.startswith("cuda") else cfg.amp_cpu,
-            "torch": torch.__version__,
-            "threads": torch.get_num_threads(),
-            "machine": platform.processor() or platform.machine(),
-            "weights": "random (text_init=False)",
             "peak_memory": "cuda: max_memory_allocated over the timed steps; cpu: process max RSS (ru_maxrss)",
         },
         "runs": [],
     }
-    if device.startswith("cuda"):
-        result["protocol"]["gpu"] = torch.cuda.get_device_name(device)
     for name in presets:
         seed_everything(seed)
-        changes = {"img_feat_dim": data.features.dim, "text_init": False}
-        if data.objects is not None:
-            changes["obj_feat_dim"] = data.objects.dim
-        model = Navigator(get_config(name, **changes)).to(device)
+        model = Navigator(get_config(name, **_widths(data))).to(device)
         with tempfile.TemporaryDirectory(prefix="qad-bench-train-") as out:
             trainer = Trainer(model, cfg, data, out, device=device, progress=False)
             model.train()
@@ -222,31 +235,16 @@ def distill_cost(
     options.pop("time_budget_s", None)
     cfg = TrainConfig.from_dict(options, "bench train")
     data = load_data(root, dataset, list(cfg.train_splits), progress=False)
-    changes: dict[str, Any] = {"img_feat_dim": data.features.dim, "text_init": False}
-    if data.objects is not None:
-        changes["obj_feat_dim"] = data.objects.dim
+    changes = _widths(data)
     result: dict[str, Any] = {
         "protocol": {
-            "data_root": str(root),
-            "dataset": dataset,
+            **_protocol(root, dataset, cfg, train_config, batch_size, warmup, iters, device),
             "teacher": teacher,
-            "train_alg": cfg.train_alg,
-            "batch_size": batch_size,
-            "warmup_iters": warmup,
-            "timed_iters": iters,
             "repeats": repeats,
-            "train_config": train_config,
-            "amp": cfg.amp if device.startswith("cuda") else cfg.amp_cpu,
-            "torch": torch.__version__,
-            "threads": torch.get_num_threads(),
-            "machine": platform.processor() or platform.machine(),
-            "weights": "random (text_init=False)",
             "cache": "memory, float16 query slots",
         },
         "runs": [],
     }
-    if device.startswith("cuda"):
-        result["protocol"]["gpu"] = torch.cuda.get_device_name(device)
     seed_everything(seed)
     frozen = freeze(Navigator(get_config(teacher, **changes)).to(device))
     for name in students:
