@@ -112,11 +112,11 @@ def _fresh_text_tensors(config: NavigatorConfig) -> dict:
 
 
 def run_checkpoint(directory: Path) -> Path:
-    """``directory`` itself when it holds a config.json, else a run folder's best/ (or last/) checkpoint."""
-    if not (directory / CONFIG_NAME).exists():
-        for name in ("best", "last"):
-            if (directory / name / CONFIG_NAME).exists():
-                return directory / name
+    """A run folder's checkpoint: its best/, else its last/ (the first holding weights), else ``directory`` itself
+    (a checkpoint folder)."""
+    for name in ("best", "last"):
+        if (directory / name / WEIGHTS_NAME).exists():
+            return directory / name
     return directory
 
 

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
+from ..models.io import run_checkpoint
 from ..paths import atomic_write_text, link_or_copy, read_json
 from .config import TrainConfig
 from .tasks import get_task
@@ -52,10 +53,9 @@ def checkpoint_dir(run: str | Path, prefer: str | None = None) -> Path:
             )
         )
         raise ConfigError(f"{run}: no {prefer}/ checkpoint ({prefer}/model.safetensors); {has}")
-    if names:
-        return run / names[0]
-    if (run / "model.safetensors").exists():
-        return run
+    found = run_checkpoint(run)
+    if found != run or (run / "model.safetensors").exists():
+        return found
     raise ConfigError(f"{run}: no checkpoint (best/ or last/ with model.safetensors)")
 
 
