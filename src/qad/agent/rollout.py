@@ -229,7 +229,7 @@ def rollout(
             )
         )
         obs = env.step(targets)
-    _finish(result, env, track, mode, grounding)
+    _finish(result, env, track.maps, mode, grounding)
     return result
 
 
@@ -295,12 +295,12 @@ class _Grounding:
                 traj["obj_heading"], traj["obj_elevation"] = soon_angles(*direction)
 
 
-def _finish(result: RolloutResult, env: NavEnv, track: _Track, mode: str, grounding: _Grounding | None) -> None:
+def _finish(result: RolloutResult, env: NavEnv, maps: list[TopoMap], mode: str, grounding: _Grounding | None) -> None:
     """End the rollout: in ``argmax`` mode an agent that never stopped ends at its visited node of highest stop
     probability (that walk counts in its trajectory); the trajectories, and the objects they ground."""
     for b, a in enumerate(env.agents):
         if mode == "argmax" and not a.stopped:
-            sp = track.maps[b].stop_probs
+            sp = maps[b].stop_probs
             best = max(sp, key=lambda node: sp[node]) if sp else a.node
             env.teleport_walk(b, best)
         result.stop_nodes.append(a.graph.viewpoints[a.node])

@@ -36,17 +36,21 @@ def evaluate_split(
     world: int = 1,
     subset: str = "spread",
     logits_hook=None,
+    runner=None,
 ):
     """Greedy rollouts on a split (or ``max_episodes`` of it, see ``validation_episodes``); returns
     (summary, per_episode, predictions) gathered over ranks; ``logits_hook``: see ``agent.rollout.LogitsHook``.
     ``data``: a ``qad.train.data.Data`` (graphs,
-    features, objects, tokenizer, splits)."""
+    features, objects, tokenizer, splits). ``runner``: what runs a batch instead of ``agent.rollout.rollout`` (same
+    signature; e.g. ``agent.engine.greedy_rollout`` with an ``Engine`` as ``model``)."""
     import torch
 
     from ..agent.rollout import rollout
     from ..distributed import gather_lists, shard
     from ..env.env import NavEnv
     from .metrics import score_episode, summarize
+
+    run = rollout if runner is None else runner
 
     episodes = validation_episodes(data.splits[split], max_episodes, subset)
     mine = shard(episodes, rank, world)
@@ -57,7 +61,7 @@ def evaluate_split(
     with torch.no_grad():
         for start in range(0, len(mine), batch_size):
             batch = mine[start : start + batch_size]
-            res = rollout(model, env, batch, data.tokenizer, mode="argmax", logits_hook=logits_hook)
+            res = run(model, env, batch, data.tokenizer, mode="argmax", logits_hook=logits_hook)
             for ep, traj in zip(batch, res.trajectories):
                 preds.append(traj)
                 if ep.has_goal:
