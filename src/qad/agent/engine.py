@@ -77,18 +77,24 @@ def _onnxruntime_or_refuse() -> None:
         ) from None
 
 
+def check_backend(backend: str) -> None:
+    """ConfigError for a backend not in ``BACKENDS``, or an onnxruntime one without the onnxruntime package."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend {backend!r}: one of {', '.join(BACKENDS)}")
+    if backend.startswith("onnxruntime"):
+        _onnxruntime_or_refuse()
+
+
 def compile_backend(model, backend: str, threads: int | None = None, workdir: str | os.PathLike | None = None):
     """What runs ``model``'s three methods for ``backend`` (``BACKENDS``). ONNX backends export into ``workdir``
     (default a temporary folder, removed once the sessions hold the graphs)."""
-    if backend not in BACKENDS:
-        raise ConfigError(f"backend {backend!r}: one of {', '.join(BACKENDS)}")
+    check_backend(backend)
     if backend == "torch":
         return model.eval()
     if backend == "torchscript":
         from ..export.torchscript import TorchScriptNavigator
 
         return TorchScriptNavigator(model)
-    _onnxruntime_or_refuse()
     from ..export.onnx import OnnxNavigator, export_onnx, quantize_int8
 
     with contextlib.ExitStack() as stack:

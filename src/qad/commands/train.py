@@ -1,4 +1,4 @@
-"""`qad train` (imitation/DAgger fine-tuning) and `qad predict` (submission files from a run)."""
+"""`qad train` (imitation/DAgger fine-tuning); `qad predict` is in ``predict.py``."""
 
 from __future__ import annotations
 
@@ -14,7 +14,6 @@ from .common import (
     nonnegative_int,
     positive_float,
     positive_int,
-    seed_int,
 )
 
 DEFAULT_MODEL = "teacher-small"
@@ -136,41 +135,6 @@ def register(sub) -> None:
     add_train_args(p, default_iters=2000)
     p.add_argument("--alg", choices=("dagger", "imitation"), default=None, help="training algorithm (default dagger)")
     p.set_defaults(func=lambda args: run_train(args, p))
-
-    q = sub.add_parser(
-        "predict",
-        help="write submission-format predictions of a trained run",
-        description="Greedy rollouts of RUN_DIR/best (or last) on a split, in the submission "
-        "format that `qad evaluate` scores.",
-    )
-    q.add_argument("--run", required=True, metavar="RUN_DIR")
-    add_data_args(q, split="val_unseen", dataset=False)
-    add_feature_args(q)
-    q.add_argument("--out", required=True, metavar="FILE")
-    q.add_argument(
-        "--checkpoint",
-        choices=("best", "last"),
-        default=None,
-        help="checkpoint folder inside the run (default best/, else last/)",
-    )
-    q.add_argument("--device", default="cpu")
-    q.add_argument(
-        "--sample",
-        type=positive_int,
-        default=None,
-        metavar="N",
-        help="only N episodes of the split, drawn at random with --seed (score them with "
-        "`qad evaluate --only-present`)",
-    )
-    q.add_argument("--seed", type=seed_int, default=0, help="seed of --sample (default 0)")
-    q.add_argument(
-        "--onnx",
-        default=None,
-        metavar="EXPORT_DIR",
-        help="drive the agent with an ONNX export of the run (`qad export onnx`, FP32 or --int8) in "
-        "onnxruntime instead of the PyTorch checkpoint",
-    )
-    q.set_defaults(func=run_predict)
 
 
 def check_train_flags(args, parser: argparse.ArgumentParser, single_run: bool = True) -> None:
@@ -394,46 +358,4 @@ def run_train(args, parser: argparse.ArgumentParser | None = None) -> int:
     if parser is not None:
         check_train_flags(args, parser)
     run_stage(args, "train")
-    return 0
-
-
-RUN_RECORDS = ("run.json", "train_config.json", "log.jsonl", "teachers.json", "distill_config.json", "results.json")
-
-
-def run_predict(args) -> int:
-    from ..train.rundir import check_not_input
-    from ..train.runs import predict
-
-    run = Path(args.run)
-    check_not_input(
-        args.out,
-        inputs=[run / name for name in RUN_RECORDS],
-        roots=[run / "best", run / "last", args.data_root],
-    )
-    model = None
-    if args.onnx:
-        import torch
-
-        from ..export.onnx import OnnxNavigator
-        from ..train.rundir import check_out_file
-
-        check_out_file(args.out)  # before the export is read: a bad --out fails first, in one line
-        model = OnnxNavigator(args.onnx, threads=torch.get_num_threads())
-    summary, preds = predict(
-        args.run,
-        args.split,
-        args.out,
-        data_root=args.data_root,
-        checkpoint=args.checkpoint,
-        device=args.device,
-        view_features=args.view_features,
-        object_features=args.object_features,
-        sample=args.sample,
-        seed=args.seed,
-        model=model,
-    )
-    line = f"wrote {len(preds)} predictions to {args.out}"
-    if summary:
-        line += f" (SR {summary['sr']:.2f} SPL {summary['spl']:.2f})"
-    print(line)
     return 0

@@ -478,16 +478,23 @@ def predict(
     sample: int | None = None,
     seed: int = 0,
     model=None,
+    backend: str = "torch",
 ) -> tuple[dict, list]:
     """Greedy rollouts of a run's checkpoint (``checkpoint``: best or last; default best/, else last/) on ``split``,
     written to ``out`` in the dataset's submission form; returns (summary, predictions). ``data_root`` and the
     feature files default to those the run recorded; ``sample``: only that many episodes, drawn with ``seed``;
-    ``model``: what drives the agent instead of the checkpoint (e.g. an ``OnnxNavigator``)."""
+    ``model``: what drives the agent instead of the checkpoint (e.g. an ``OnnxNavigator``); ``backend``: the
+    inference engine's (``agent.engine.BACKENDS``: torch, torchscript, onnxruntime, onnxruntime-int8; the same
+    actions as eager but for INT8), or ``eager`` (the training loop's rollouts)."""
     from ..eval.evaluator import write_predictions
     from ..eval.rollouts import evaluate_split
     from .rundir import check_out_file
 
     check_out_file(out)  # before any rollout: a bad --out fails first, in one line
+    if backend != "eager":  # an unknown backend, or onnxruntime missing: one line before any data is read
+        from ..agent.engine import check_backend
+
+        check_backend(backend)
     model, data, cfg = run_model_and_data(
         run, split, data_root, checkpoint, device, view_features, object_features, model
     )
@@ -497,7 +504,14 @@ def predict(
             raise ConfigError(f"--sample {sample}: the {split} split has {len(episodes)} episodes")
         keep = np.sort(np.random.default_rng(seed).choice(len(episodes), sample, replace=False))
         data.splits[split] = [episodes[i] for i in keep]
-    summary, _, preds = evaluate_split(model, data, split, max_steps=cfg.max_steps)
+    runner = None
+    if backend != "eager":
+        import torch
+
+        from ..agent.engine import Engine, greedy_rollout
+
+        model, runner = Engine(model, backend, threads=torch.get_num_threads()), greedy_rollout
+    summary, _, preds = evaluate_split(model, data, split, max_steps=cfg.max_steps, runner=runner)
     write_predictions(out, preds, cfg.dataset)
     return summary, preds
 

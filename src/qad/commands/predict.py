@@ -1,0 +1,113 @@
+"""``qad predict``: submission-format predictions of a trained run, greedy episodes through the inference engine
+(``qad.agent.engine``) on the backend of ``--backend``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import ConfigError
+from .common import add_data_args, add_feature_args, positive_int, seed_int
+
+RUN_RECORDS = ("run.json", "train_config.json", "log.jsonl", "teachers.json", "distill_config.json", "results.json")
+BACKEND_CHOICES = ("torch", "torchscript", "onnxruntime", "eager")
+
+
+def register(sub) -> None:
+    q = sub.add_parser(
+        "predict",
+        help="write submission-format predictions of a trained run",
+        description="Greedy rollouts of RUN_DIR/best (or last) on a split, in the submission format that `qad "
+        "evaluate` scores, run by the inference engine (the map's tensors updated in place each step) on "
+        "--backend: the same actions as the training loop's eager rollouts (INT8 aside).",
+    )
+    q.add_argument("--run", required=True, metavar="RUN_DIR")
+    add_data_args(q, split="val_unseen", dataset=False)
+    add_feature_args(q)
+    q.add_argument("--out", required=True, metavar="FILE")
+    q.add_argument(
+        "--checkpoint",
+        choices=("best", "last"),
+        default=None,
+        help="checkpoint folder inside the run (default best/, else last/)",
+    )
+    q.add_argument("--device", default="cpu")
+    q.add_argument(
+        "--sample",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="only N episodes of the split, drawn at random with --seed (score them with "
+        "`qad evaluate --only-present`)",
+    )
+    q.add_argument("--seed", type=seed_int, default=0, help="seed of --sample (default 0)")
+    q.add_argument(
+        "--backend",
+        choices=BACKEND_CHOICES,
+        default="torch",
+        help="torch: the checkpoint in PyTorch (default); torchscript: frozen traced graphs; onnxruntime: the "
+        "checkpoint exported to ONNX (a temporary folder) in onnxruntime, CPU; eager: the training loop's "
+        "rollouts (agent.rollout, the reference the others are held to)",
+    )
+    q.add_argument(
+        "--int8",
+        action="store_true",
+        help="with --backend onnxruntime: dynamic INT8 quantisation of the export (scores not eager's)",
+    )
+    q.add_argument(
+        "--onnx",
+        default=None,
+        metavar="EXPORT_DIR",
+        help="drive the agent with an existing ONNX export of the run (`qad export onnx`, FP32 or --int8) in "
+        "onnxruntime instead of the PyTorch checkpoint",
+    )
+    q.set_defaults(func=run_predict)
+
+
+def backend_of(args) -> str:
+    """The engine backend the flags name (``onnxruntime-int8`` for ``--backend onnxruntime --int8``)."""
+    if args.int8 and args.backend != "onnxruntime":
+        raise ConfigError(f"--int8 quantises the ONNX export: give it with --backend onnxruntime, not {args.backend}")
+    if args.onnx and args.backend != "torch":
+        raise ConfigError(f"--onnx runs that export as it is: leave out --backend {args.backend}")
+    return "onnxruntime-int8" if args.int8 else args.backend
+
+
+def run_predict(args) -> int:
+    from ..train.rundir import check_not_input
+    from ..train.runs import predict
+
+    backend = backend_of(args)
+    run = Path(args.run)
+    check_not_input(
+        args.out,
+        inputs=[run / name for name in RUN_RECORDS],
+        roots=[run / "best", run / "last", args.data_root],
+    )
+    model = None
+    if args.onnx:
+        import torch
+
+        from ..export.onnx import OnnxNavigator
+        from ..train.rundir import check_out_file
+
+        check_out_file(args.out)  # before the export is read: a bad --out fails first, in one line
+        model = OnnxNavigator(args.onnx, threads=torch.get_num_threads())
+    summary, preds = predict(
+        args.run,
+        args.split,
+        args.out,
+        data_root=args.data_root,
+        checkpoint=args.checkpoint,
+        device=args.device,
+        view_features=args.view_features,
+        object_features=args.object_features,
+        sample=args.sample,
+        seed=args.seed,
+        model=model,
+        backend=backend,
+    )
+    line = f"wrote {len(preds)} predictions to {args.out}"
+    if summary:
+        line += f" (SR {summary['sr']:.2f} SPL {summary['spl']:.2f})"
+    print(line)
+    return 0
