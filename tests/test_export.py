@@ -113,7 +113,9 @@ def test_other_variants_export_with_dynamic_axes(variant, tmp_path):
 
 
 def test_int8_navigator_runs_an_episode(data, tmp_path):  # noqa: F811
-    model = tiny_model().eval()
+    from test_engine import walking_model
+
+    model = walking_model(data, data.splits["train"][:3] + data.splits["val_unseen"])
     fp32_dir = export_onnx(model, tmp_path / "onnx")
     int8_dir = quantize_int8(fp32_dir)
     assert int8_dir == tmp_path / "onnx_int8"
@@ -132,7 +134,12 @@ def test_int8_navigator_runs_an_episode(data, tmp_path):  # noqa: F811
     env = NavEnv(data.graphs, data.features, max_steps=6)
     with torch.no_grad():
         res = rollout(int8, env, episodes, data.tokenizer, mode="argmax")
-    assert len(res.trajectories) == 3 and len(res.steps) >= 1
+        ref = rollout(model, env, episodes, data.tokenizer, mode="argmax")
+    # the INT8 agent walks (an agent that stops at once fails here) and takes the FP32 agent's actions: at this
+    # size quantisation moves scores by < 0.05 (below), far less than the gaps between this agent's choices
+    assert len(res.trajectories) == 3 and len(res.steps) == len(ref.steps) >= 3
+    assert max(len(t["trajectory"]) for t in res.trajectories) >= 3
+    assert res.trajectories == ref.trajectories
     for ep, traj in zip(episodes, res.trajectories):
         graph = data.graphs[ep.scan]
         path = [vp for vp, _, _ in traj["trajectory"]]
@@ -147,6 +154,7 @@ def test_int8_navigator_runs_an_episode(data, tmp_path):  # noqa: F811
         assert path[0] == ep.path[0] and all(a == b or data.graphs[ep.scan].is_edge(a, b)
                                              for a, b in zip(path, path[1:]))
     # its SR is the share of those walks that end within 3 m of the goal, worked out here from the graph
+    assert max(len(p["trajectory"]) for p in preds) >= 2                  # it moves on val_unseen too
     ends = [data.graphs[ep.scan].distance(p["trajectory"][-1][0], ep.goals[0]) for ep, p in zip(episodes, preds)]
     assert summary["num_episodes"] == len(episodes)
     assert summary["sr"] == pytest.approx(100.0 * sum(d < 3.0 for d in ends) / len(ends))

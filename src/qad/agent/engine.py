@@ -36,6 +36,7 @@ from .rollout import RolloutResult, StepContext, _check_finite, _finish, _Ground
 
 BACKENDS = ("torch", "torchscript", "onnxruntime", "onnxruntime-int8")
 PHASES = ("text", "panorama", "navigate", "inputs", "env")
+CAPACITY = 16  # map rows the buffers start with (they double as a map outgrows them)
 
 
 @dataclass
@@ -189,7 +190,8 @@ class MapInputs:
     and appends the distances of nodes that joined; only the positions (relative to the current node and heading)
     are recomputed for every node."""
 
-    def __init__(self, agents, d_model: int, device, capacity: int = 16):
+    def __init__(self, agents, d_model: int, device, capacity: int | None = None):
+        capacity = capacity or CAPACITY
         self.maps = [TopoMap(a.graph, a.node) for a in agents]
         self.rows: list[dict[int, int]] = [{} for _ in agents]  # graph node -> map row (1..)
         self.device = device
