@@ -78,8 +78,18 @@ def test_duet_file_trains_predicts_and_evaluates_from_the_cli(tiny_root, tmp_pat
     scores = tmp_path / "scores.json"
     assert main(["evaluate", "--data-root", str(root), "--split", "val_unseen", "--preds", str(preds),
                  "--out", str(scores)]) == 0
-    summary = json.loads(scores.read_text())["summary"]
-    assert summary["num_episodes"] == 9 and 0 <= summary["sr"] <= 100
+    result = json.loads(scores.read_text())
+    summary = result["summary"]
+    assert summary["num_episodes"] == 9 and len(result["per_episode"]) == 9
+    from qad.eval.metrics import RATE_KEYS
+
+    rates = RATE_KEYS & summary.keys()
+    assert {"sr", "osr", "spl", "ndtw", "sdtw", "cls"} <= rates          # every percentage of R2R is reported
+    for key in rates:                                                     # and each is a percentage
+        assert 0 <= summary[key] <= 100, (key, summary[key])
+        assert all(0 <= ep[key] <= 1 for ep in result["per_episode"]), key
+    assert summary["spl"] <= summary["sr"] <= summary["osr"] and summary["sdtw"] <= summary["ndtw"]
+    assert 0 <= summary["ne"] < float("inf") and 0 <= summary["tl"] < float("inf")
     assert main(["train", "--out", str(run), "--resume", "--no-progress"]) == 0
 
     # the store holds the file's values (float16 on disk, float32 in memory)

@@ -22,8 +22,11 @@ def register(subparsers) -> None:
     p.set_defaults(func=handler)
 
 
+GOAL_AGENTS = ("shortest", "oracle-random-object")  # the agents that route to the goal
+
+
 def handler(args) -> int:
-    from ..data.annotations import load_episodes
+    from ..data.annotations import annotation_file, load_episodes, require_goals
     from ..data.graph import GraphStore
     from ..data.objects import BBoxIndex
     from ..eval.baselines import run_baseline
@@ -36,6 +39,10 @@ def handler(args) -> int:
     check_out_file(args.out)
     graphs = GraphStore(root)
     episodes = load_episodes(root, args.dataset, args.split, graphs)
+    if args.agent in GOAL_AGENTS:
+        require_goals(
+            episodes, annotation_file(root, args.dataset, args.split), args.split, f"run the {args.agent} agent"
+        )
     objects_at = BBoxIndex(root).object_ids if get_task(args.dataset).grounding else None
     records = run_baseline(args.agent, graphs, episodes, seed=args.seed, objects_at=objects_at)
     write_predictions(args.out, records, args.dataset)

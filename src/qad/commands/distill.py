@@ -79,6 +79,10 @@ def run(args, parser=None) -> int:
         )
     if parser is not None:
         check_train_flags(args, parser, single_run=False)
+    if args.text_encoder:  # before the run folder is made: a folder transformers refuses is one line
+        from ..data.text import check_encoder_dir
+
+        check_encoder_dir(args.text_encoder)
     args.config = None  # each stage's model config is --student-config
 
     # the options given (a recipe and the distillation flags), recorded in distill_config.json

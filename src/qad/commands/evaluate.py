@@ -71,7 +71,7 @@ def format_outcomes(outcomes: dict) -> str:
 
 
 def handler(args) -> int:
-    from ..data.annotations import load_episodes
+    from ..data.annotations import annotation_file, load_episodes, require_goals
     from ..data.graph import GraphStore
     from ..eval.evaluator import evaluate, load_predictions
     from ..paths import atomic_write_text
@@ -85,6 +85,7 @@ def handler(args) -> int:
     graphs = GraphStore(root)
     predictions = load_predictions(args.preds)
     episodes = load_episodes(root, args.dataset, args.split, graphs)
+    require_goals(episodes, annotation_file(root, args.dataset, args.split), args.split)
     result = evaluate(graphs, episodes, predictions, only_present=args.only_present, protocol=args.protocol)
     for line in result["warnings"]:
         print(f"qad: warning: {line}", file=sys.stderr)

@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
+from ..errors import ConfigError
 from .common import add_data_args, positive_int, resolve_data_root
 
 
@@ -56,6 +58,12 @@ def build_handler(args) -> int:
     from ..data.feature_builder import build_features, feature_paths
 
     root = resolve_data_root(args.data_root)
+    if args.out is not None:  # never among what it reads: the root's graphs and boxes, the encoder
+        from ..train.rundir import check_folder_not_input
+
+        if Path(args.out).resolve() == root.resolve():
+            raise ConfigError(f"--out {args.out}: is the data root it reads; choose another folder")
+        check_folder_not_input(args.out, inputs=[root / "connectivity", root / "REVERIE", args.encoder])
     start = time.perf_counter()
     paths = build_features(
         root, out_dir=args.out, encoder=args.encoder, dim=args.dim, force=args.force, strict=not args.skip_bad
@@ -125,11 +133,9 @@ def add_extract_parser(actions) -> None:
 
 def extract_handler(args) -> int:
     import math
-    from pathlib import Path
 
     from ..data.extract import ExtractConfig, extract_features
     from ..data.render import Camera
-    from ..errors import ConfigError
 
     if not 0 < args.vfov < 180:
         raise ConfigError(f"--vfov {args.vfov}: must be between 0 and 180 degrees")
@@ -139,6 +145,14 @@ def extract_handler(args) -> int:
         if not torch.cuda.is_available():
             raise ConfigError(f"--device {args.device}: no CUDA device here")
     root = resolve_data_root(args.data_root)
+    from ..train.rundir import check_not_input, check_out_file
+
+    reads = [args.skyboxes, args.model, root / "connectivity", root / "REVERIE"]
+    outputs = [("--out", args.out), ("--objects", args.objects)]
+    for flag, out in outputs:  # before any work: never over what it reads, nor both outputs one file
+        if out is not None:
+            check_not_input(out, inputs=[o for f, o in outputs if f != flag], roots=reads, flag=flag)
+            check_out_file(out, flag)
     cfg = ExtractConfig(
         data_root=root,
         skyboxes=Path(args.skyboxes),

@@ -304,21 +304,19 @@ def train_config_from_args(args, iters: int | None = None, options: dict | None 
 
 
 def check_splits(cfg, args) -> None:
-    """Validation splits are split names (their predictions go to RUN_DIR/preds/<name>_iter<N>.json, inside the
-    run); no training split is named twice (a split and its file's path count as one); a validation split among
-    the training splits only with --train-on-val (run.json then records it as a warning)."""
-    import re
-
-    from ..data.annotations import split_problems
+    """Validation splits have goals (split names, their predictions inside the run: TrainConfig's rule); no
+    training split is named twice (a split and its file's path count as one); a validation split among the
+    training splits only with --train-on-val (run.json then records it as a warning)."""
+    from ..data.annotations import annotation_file, load_episodes, require_goals, split_problems
+    from ..data.graph import GraphStore
     from .common import resolve_data_root
 
-    for name in cfg.val_splits:
-        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) or ".." in name:
-            raise ConfigError(
-                f"val_splits {name!r}: a validation split is a split name of the dataset (e.g. val_unseen), not a "
-                "path: its predictions are written inside the run folder, as preds/<name>_iter<N>.json"
-            )
     root = resolve_data_root(getattr(args, "data_root", None))
+    if cfg.val_every:  # a validation split without goals would be left out of every validation without a word
+        graphs = GraphStore(root)
+        for name in cfg.val_splits:
+            episodes = load_episodes(root, cfg.dataset, name, graphs)
+            require_goals(episodes, annotation_file(root, cfg.dataset, name), name, "validate the run")
     twice, on_val = split_problems(root, cfg.dataset, cfg.train_splits, cfg.val_splits)
     if twice:
         raise ConfigError(
@@ -334,8 +332,11 @@ def check_splits(cfg, args) -> None:
 
 def run_stage(args, stage: str = "train", step_factory=None, modules_fn=None) -> dict:
     """One training stage of the flags (``qad train``, ``qad pretrain``)."""
+    from ..data.text import check_encoder_dir
     from ..train.runs import run
 
+    if args.text_encoder:  # before the run folder is made: a folder transformers refuses is one line
+        check_encoder_dir(args.text_encoder)
     return run(
         args.out,
         None if args.resume else train_config_from_args(args),

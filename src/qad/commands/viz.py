@@ -76,16 +76,18 @@ def trajectory_handler(args) -> int:
     from ..data.graph import GraphStore
     from ..eval.evaluator import check_trajectory, load_predictions
     from ..eval.metrics import GOAL_SET_DATASETS, SUCCESS_DISTANCE
+    from ..train.rundir import check_not_input
     from ..viz import picture_format
     from ..viz.trajectory import plot_trajectory
 
+    root = resolve_data_root(args.data_root)
+    check_not_input(args.out, inputs=args.preds, roots=[root])  # never over a prediction file or the root's data
     picture_format(args.out)
     labels = args.label or [Path(p).stem for p in args.preds]
     if len(labels) != len(args.preds):
         raise ConfigError(f"{len(labels)} --label for {len(args.preds)} --preds; give one per file or none")
     if len(set(labels)) != len(labels):
         raise ConfigError("--label names (or prediction file stems) must be distinct; pass --label")
-    root = resolve_data_root(args.data_root)
     graphs = GraphStore(root)
     episodes = {ep.instr_id: ep for ep in load_episodes(root, args.dataset, args.split, graphs)}
     episode = episodes.get(args.instr_id)
@@ -118,13 +120,14 @@ def trajectory_handler(args) -> int:
 
 
 def episode_handler(args) -> int:
-    from ..train.rundir import check_out_file
+    from ..train.rundir import check_not_run_input, check_out_file
     from ..viz.episode import episode_record_from_runs, write_episode_html
 
+    root = resolve_data_root(args.data_root)
+    check_not_run_input(args.out, runs=[args.run, args.student], roots=[root])  # never over what it reads
     if Path(args.out).suffix.lower() not in (".html", ".htm"):
         raise ConfigError(f"--out {args.out}: the episode viewer is an HTML page; name a .html file")
     check_out_file(args.out)
-    root = resolve_data_root(args.data_root)
     record = episode_record_from_runs(
         args.run, root, args.split, args.instr_id, student_run=args.student, dataset=args.dataset
     )
@@ -134,14 +137,18 @@ def episode_handler(args) -> int:
 
 
 def curves_handler(args) -> int:
+    from ..train.rundir import check_not_input
     from ..viz.charts import plot_curves
 
+    check_not_input(args.out, inputs=[args.log])
     print(f"wrote {plot_curves(args.log, args.out, keys=args.keys)}")
     return 0
 
 
 def tradeoff_handler(args) -> int:
+    from ..train.rundir import check_not_input
     from ..viz.charts import load_rows, plot_tradeoff
 
+    check_not_input(args.out, inputs=[args.results])
     print(f"wrote {plot_tradeoff(load_rows(args.results), args.out, title=args.title)}")
     return 0

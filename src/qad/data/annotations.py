@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -320,6 +321,18 @@ def annotation_file(data_root: str | os.PathLike, dataset: str, split: str) -> P
     return next((p for p in candidates if p.is_file()), candidates[0])
 
 
+SPLIT_NAME = (
+    "a split name of the dataset (e.g. val_unseen), not a path: its predictions are written inside the run folder, "
+    "as preds/<name>_iter<N>.json"
+)
+
+
+def is_split_name(name) -> bool:
+    """Whether ``name`` is a split name (``val_unseen``), not a path: what a validation split must be, since its
+    predictions are written inside the run folder as ``preds/<name>_iter<N>.json``."""
+    return isinstance(name, str) and re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) is not None and ".." not in name
+
+
 def split_source(data_root: str | os.PathLike, dataset: str, entry: str) -> Path:
     """The annotation file a training or validation entry reads: a split's file, or the file it names."""
     text = str(entry)
@@ -433,6 +446,16 @@ def load_episode_file(
             except DataError:
                 bad += 1
     episodes, skipped = validate_episodes(episodes, graphs, path, strict)
+    goalless = [ep for ep in episodes if not ep.has_goal]
+    if goalless and len(goalless) < len(episodes):  # a test split has no goal at all; a mix is a damaged record
+        if strict:
+            raise DataError(
+                path,
+                f"{len(goalless)} of its {len(episodes)} episodes have no goal (a path of only its start and no "
+                "distance) while the others have one: fix or remove that record",
+                record=goalless[0].instr_id,
+            )
+        episodes, skipped = [ep for ep in episodes if ep.has_goal], skipped + len(goalless)
     seen: set[str] = set()
     for ep in episodes:
         if ep.instr_id in seen:
@@ -442,6 +465,19 @@ def load_episode_file(
     if skipped and report is not None:
         report(f"{path}: skipped {skipped} invalid episode(s)")
     return episodes
+
+
+def require_goals(episodes: list[Episode], path: str | os.PathLike, split: str, why: str = "be scored") -> None:
+    """Refuse (DataError naming the split's file) a split none of whose episodes has a goal: a test split (its
+    goals are unreleased), or a validation split whose records lost their paths."""
+    if episodes and not any(ep.has_goal for ep in episodes):
+        kind = "a test split's goals are unreleased" if split.startswith("test") else "its records lost their paths?"
+        raise DataError(
+            path,
+            f"split {split}: none of its {len(episodes)} episodes has a goal (each path is only its start, with no "
+            f"distance), so it cannot {why} ({kind})",
+            record=episodes[0].instr_id,
+        )
 
 
 def available_splits(data_root: str | os.PathLike, dataset: str) -> list[str]:

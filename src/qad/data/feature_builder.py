@@ -279,6 +279,12 @@ def build_features(
     out = Path(out_dir) if out_dir is not None else default_out_dir(root)
     views_file, objects_file = out / VIEWS_FILE, out / OBJECTS_FILE
     paths = FeaturePaths(views_file, objects_file)
+    for path in (views_file, objects_file) if out_dir is not None else ():
+        if os.path.lexists(path) and "fingerprint" not in _recorded(path):  # a file of the user's, never replaced
+            raise ConfigError(
+                f"{path}: exists and was not written by qad features build (features of your own?); it is left "
+                "as it is: choose another output folder"
+            )
     graphs, index = GraphStore(root), BBoxIndex(root, strict=strict)
     selected = graphs.scans() if scans is None else sorted(set(scans))
     for scan in selected:

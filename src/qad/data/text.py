@@ -9,11 +9,14 @@ from __future__ import annotations
 import os
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..errors import ConfigError
+
+if TYPE_CHECKING:
+    from transformers import PreTrainedTokenizerBase
 
 DEFAULT_ENCODER = "minilm"
 
@@ -35,14 +38,77 @@ def resolve_encoder_dir(name_or_path: str | os.PathLike | None = None) -> Path:
     return path
 
 
+def _refused(flag: str, path: Path, what: str, exc: BaseException | None = None) -> ConfigError:
+    why = "" if exc is None else f" ({(str(exc).strip().splitlines() or [type(exc).__name__])[0]})"
+    return ConfigError(f"{flag} {path}: {what}{why}")
+
+
+def check_encoder_dir(
+    name_or_path: str | os.PathLike | None, flag: str = "--text-encoder", tokenizer: bool = True
+) -> Path:
+    """The encoder folder ``name_or_path`` as ``load_text_encoder`` and ``Tokenizer`` will read it, checked before
+    any work: a config.json transformers reads, a readable ``model.safetensors`` (a pickled ``pytorch_model.bin``
+    is never loaded) and (``tokenizer``) a tokenizer; else one ConfigError naming ``flag``."""
+    path = resolve_encoder_dir(name_or_path)
+    if name_or_path in (None, "", DEFAULT_ENCODER):
+        return path
+    from safetensors import safe_open
+    from transformers import AutoConfig
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.set_verbosity_error()  # its own warning about an unknown model type repeats what is refused
+
+    def refused(what: str, exc: BaseException | None = None) -> ConfigError:
+        return _refused(flag, path, what, exc)
+
+    try:
+        AutoConfig.from_pretrained(str(path), local_files_only=True)
+    except TRANSFORMERS_REFUSALS as exc:
+        raise refused("transformers cannot read its config.json", exc) from None
+    weights = path / "model.safetensors"
+    if not weights.is_file():
+        pickled = [p.name for p in path.glob("*.bin")]
+        hint = f"; it holds {pickled[0]}, a pickle qad never loads: save it as safetensors" if pickled else ""
+        raise refused(f"no model.safetensors there{hint}")
+    try:
+        with safe_open(str(weights), framework="pt") as fh:
+            fh.keys()
+    except Exception as exc:  # safetensors raises its own SafetensorError (not an OSError) for a damaged file
+        raise refused("model.safetensors is not a readable safetensors file", exc) from None
+    if tokenizer:
+        _read_tokenizer(path, flag)
+    return path
+
+
+VOCAB_FILES = ("vocab.txt", "tokenizer.json", "vocab.json", "spiece.model", "tokenizer.model")
+TRANSFORMERS_REFUSALS = (OSError, ValueError, KeyError, TypeError, AttributeError)  # what it raises for a bad folder
+
+
+def _read_tokenizer(path: Path, flag: str = "text encoder") -> PreTrainedTokenizerBase:
+    from transformers import AutoTokenizer
+
+    try:
+        tok = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
+    except TRANSFORMERS_REFUSALS as exc:
+        raise _refused(flag, path, "transformers cannot read its tokenizer", exc) from None
+    if len(tok) <= len(set(tok.all_special_tokens)):  # transformers builds one of special tokens alone
+        found = [name for name in VOCAB_FILES if (path / name).is_file()]
+        raise _refused(
+            flag,
+            path,
+            f"its tokenizer has no words ({len(tok)} tokens, all special; "
+            f"{'vocabulary ' + found[0] if found else 'no ' + ' or '.join(VOCAB_FILES[:2])}): every word would "
+            "read as [UNK]",
+        )
+    return tok
+
+
 class Tokenizer:
     """BERT WordPiece (uncased) tokenizer: [CLS] text [SEP], truncated to ``max_len`` tokens."""
 
     def __init__(self, name_or_path: str | os.PathLike | None = None, max_len: int = 80):
-        from transformers import AutoTokenizer
-
         self.path = resolve_encoder_dir(name_or_path)
-        self._tok = AutoTokenizer.from_pretrained(str(self.path), local_files_only=True)
+        self._tok = _read_tokenizer(self.path)
         self.max_len = max_len
         self.pad_id = int(self._tok.pad_token_id or 0)
         self.cls_id = int(self._tok.cls_token_id)
@@ -86,7 +152,7 @@ def load_text_encoder(
 
     hf_logging.set_verbosity_error()  # a truncated encoder's "unexpected layers" report is expected
     hf_logging.disable_progress_bar()
-    path = resolve_encoder_dir(name_or_path)
+    path = check_encoder_dir(name_or_path, "text encoder", tokenizer=False)
     config = AutoConfig.from_pretrained(str(path), local_files_only=True)
     if num_layers is not None:
         if not 0 <= num_layers <= config.num_hidden_layers:

@@ -7,6 +7,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..data.annotations import SPLIT_NAME, is_split_name
 from ..errors import ConfigError
 from ..eval.rollouts import VAL_SUBSETS
 from ..schema import (
@@ -161,6 +162,7 @@ TRAIN_RULES = {
     "seed": between(0, 2**32 - 1),  # numpy's seed range
     "amp_cpu": one_of(True, False, "auto"),
     "train_splits": every(not_empty(), each(not_empty())),
+    "val_splits": each(Rule(is_split_name, SPLIT_NAME)),
     "distill_alpha": between(0, 1),
     "distill_weight": at_least(0),
     "ntd_weighting": one_of(*NTD_WEIGHTINGS),

@@ -129,6 +129,38 @@ def check_not_input(out: str | os.PathLike, inputs=(), roots=(), flag: str = "--
             raise ConfigError(f"{flag} {out}: holds {given}, an input of this command; choose another output")
 
 
+def check_folder_not_input(out: str | os.PathLike, inputs=(), flag: str = "--out") -> None:
+    """Refuse (ConfigError) an output folder that is one of the command's input folders ``inputs`` or lies in one
+    (what the command writes there would land among what it reads)."""
+    resolved = Path(out).resolve()
+    for given in inputs:
+        if given is None:
+            continue
+        folder = Path(given).resolve()
+        if resolved == folder or folder in resolved.parents:
+            where = "is" if resolved == folder else "lies in"
+            raise ConfigError(f"{flag} {out}: {where} {given}, an input of this command; choose another folder")
+
+
+# The records of a run folder a command reads beside its checkpoints (never an output of another command).
+RUN_RECORDS = ("run.json", "train_config.json", "log.jsonl", "teachers.json", "distill_config.json", "results.json")
+
+
+def check_not_run_input(out: str | os.PathLike, runs=(), roots=(), flag: str = "--out") -> None:
+    """``check_not_input`` for a command that reads runs (a run folder, or a checkpoint folder itself): ``out`` is
+    none of their records, nor an existing file of their checkpoints, nor one of ``roots`` (a data root)."""
+    inputs, folders = [], list(roots)
+    for run in runs:
+        if run is None:
+            continue
+        run = Path(run)
+        inputs += [run / name for name in RUN_RECORDS]
+        folders += [run / "best", run / "last"]
+        if (run / "model.safetensors").exists():  # a checkpoint folder given directly
+            folders.append(run)
+    check_not_input(out, inputs=inputs, roots=folders, flag=flag)
+
+
 def check_out_kind(out: str | os.PathLike, kind: str, flag: str = "--out") -> Path:
     """The output-folder rule, before any work: ``out`` is new, empty, or the ``kind`` command's own previous
     output; a run of another kind or a folder of the user's (anything else, not empty) is refused (ConfigError)."""
@@ -356,6 +388,26 @@ def run_directory(out: str | os.PathLike, flag: str = "--out", kind: str | None 
     of a ``torchrun`` launch for all its processes), and SIGTERM turned into an interrupt."""
     if kind is not None:
         check_out_kind(out, kind, flag)
+    created = not os.path.lexists(out)
     path = check_out_dir(out, flag)
-    with sigterm_as_interrupt(), RunLock(path) if launch_rank() == 0 else contextlib.nullcontext():
-        yield path
+    try:
+        with sigterm_as_interrupt(), RunLock(path) if launch_rank() == 0 else contextlib.nullcontext():
+            yield path
+    except BaseException:
+        if created and launch_rank() == 0:
+            remove_if_empty(path)
+        raise
+
+
+def remove_if_empty(folder: Path) -> bool:
+    """Remove ``folder`` when it holds nothing but empty folders, locks and write probes (what a run that failed
+    before writing anything leaves): a refused run leaves no empty --out behind. Whether it was removed."""
+    if not folder.is_dir() or folder.is_symlink() or not _empty(folder):
+        return False
+    for dirpath, _, filenames in os.walk(folder, topdown=False):
+        for name in filenames:
+            with contextlib.suppress(OSError):
+                os.unlink(os.path.join(dirpath, name))
+        with contextlib.suppress(OSError):
+            os.rmdir(dirpath)
+    return not folder.exists()
