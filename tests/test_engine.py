@@ -162,3 +162,34 @@ def test_predict_refuses_onnxruntime_when_it_is_missing_and_int8_without_it(tiny
         assert len(err) == 1 and "onnxruntime package is not installed" in err[0] and "--backend torch" in err[0]
         assert not out.exists()
     assert cli.main([*common, "--out", str(out)]) == 0  # the torch backend does not need it
+
+
+def test_bench_rollout_times_every_model_and_backend_on_the_same_episodes(tiny_root, tmp_path, capsys):
+    run = _run(tmp_path, tiny_root)
+    other = tmp_path / "other"
+    torch.manual_seed(1)
+    Navigator(get_config("student", **{**TINY_MODEL, "hidden_size": 16})).save_pretrained(other / "best")
+    out = tmp_path / "bench.json"
+    assert cli.main(["bench", "rollout", "--runs", f"walker={run}", f"small={other}", "--data-root", str(tiny_root),
+                     "--backends", "eager", "torch", "onnxruntime", "--repeats", "1", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    proto, rows = result["protocol"], result["rows"]
+    assert proto["episodes"] == 9 and proto["batch_size"] == 1 and proto["clock"] == "cpu" and proto["threads"] == 1
+    assert [(r["model"], r["backend"]) for r in rows] == [(m, b) for m in ("walker", "small")
+                                                          for b in ("eager", "torch", "onnxruntime")]
+    for r in rows:
+        assert r["identical"] == 9 and r["identical_to"] == "eager"  # every backend walked eager's paths
+        assert r["steps_per_s"] == pytest.approx(1000 / r["ms_per_decision"])
+        assert sum(r["phase_ms"].values()) == pytest.approx(r["ms_per_decision"], rel=1e-6)
+        assert all(v > 0 for v in r["phase_ms"].values())
+    walker = [r for r in rows if r["model"] == "walker"]
+    assert len({r["decisions"] for r in walker}) == 1 and walker[0]["decisions"] > 9  # the same decisions, moving
+    by = {(r["model"], r["backend"]): r for r in rows}
+    ratios = {x["ratio"]: x["median"] for x in result["ratios"]}
+    assert ratios["walker: onnxruntime / eager"] == pytest.approx(
+        by["walker", "onnxruntime"]["steps_per_s"] / by["walker", "eager"]["steps_per_s"])
+    assert ratios["torch: walker / small"] == pytest.approx(
+        by["walker", "torch"]["steps_per_s"] / by["small", "torch"]["steps_per_s"])
+    assert "| walker | onnxruntime | 1 |" in capsys.readouterr().out
+    assert cli.main(["bench", "rollout", "--runs", str(run), "--data-root", str(tiny_root), "--threads", "2"]) == 2
+    assert "1 thread" in capsys.readouterr().err

@@ -31,7 +31,7 @@ import torch
 from ..data.geometry import NUM_VIEWS, angle_feature, view_angles
 from ..env.env import NavEnv, Observation
 from ..errors import ConfigError
-from .map import LOC_DIM, PanoBatch, TopoMap, local_positions, pano_batch, relative_positions
+from .map import LOC_DIM, PanoBatch, TopoMap, pano_batch, relative_positions
 from .rollout import RolloutResult, StepContext, _check_finite, _finish, _Grounding, encode_instructions
 
 BACKENDS = ("torch", "torchscript", "onnxruntime", "onnxruntime-int8")
@@ -157,14 +157,11 @@ class PanoramaTokens:
         return hit
 
     def _loc(self, o: Observation, others: np.ndarray) -> np.ndarray:
-        ang = np.concatenate(
-            [
-                angle_feature([c.rel_heading for c in o.candidates], [c.rel_elevation for c in o.candidates]).reshape(
-                    -1, 4
-                ),
-                angle_feature(self.view_h[others] - o.heading, self.view_e[others] - o.elevation).reshape(-1, 4),
-            ]
-        )
+        """``[n_views, 7]``: the angles of candidates then other views relative to the agent (one elementwise
+        ``angle_feature`` call over both), and ones for the box."""
+        heading = np.concatenate([[c.rel_heading for c in o.candidates], self.view_h[others] - o.heading])
+        elevation = np.concatenate([[c.rel_elevation for c in o.candidates], self.view_e[others] - o.elevation])
+        ang = angle_feature(heading, elevation).reshape(-1, 4)
         return np.concatenate([ang, np.ones((len(ang), 3), np.float32)], axis=1)
 
     def __call__(self, obs: list[Observation], stores: list) -> PanoBatch:
@@ -248,15 +245,19 @@ class MapInputs:
 
         counts = np.array([len(m.nodes) for m in self.maps])
         N = 1 + int(counts.max())
-        B = len(self.maps)
-        cur = [o.index for o in obs]
-        heads = [o.heading for o in obs]
+        B, V = pano.mask.shape
         pos = np.zeros((B, N, 7), np.float32)
-        for b, m in enumerate(self.maps):
-            if counts[b]:
-                pos[b, 1 : counts[b] + 1] = relative_positions(
-                    m.graph, cur[b], self.node_array[b, : counts[b]], heads[b]
-                )
+        local = np.zeros((B, V, 14), np.float32)
+        for b, (m, o) in enumerate(zip(self.maps, obs)):
+            # map nodes, the start, the candidates relative to the agent in one call (row by row, so each row is
+            # what agent.map's separate calls give)
+            n, cands = int(counts[b]), pano.cand_nodes[b]
+            rel = relative_positions(
+                m.graph, o.index, np.concatenate([self.node_array[b, :n], [m.start], cands]), o.heading
+            )
+            pos[b, 1 : n + 1] = rel[:n]
+            local[b, : pano.n_views[b] + len(pano.obj_ids[b]), :7] = rel[n]
+            local[b, : len(cands), 7:] = rel[n + 1 :]
         cand_idx = np.zeros(tuple(pano.mask.shape), np.int64)
         for b, cands in enumerate(pano.cand_nodes):
             if cands:
@@ -272,7 +273,7 @@ class MapInputs:
             view_embeds=view_embeds,
             view_mask=pano.mask,
             nav_types=pano.nav_types,
-            local_pos=local_positions(self.maps, cur, heads, pano),
+            local_pos=tensor(local),
             cand_gmap_idx=tensor(cand_idx),
             gmap_embeds=self.embeds[:, :N].clone(),
             gmap_mask=tensor(np.arange(N)[None, :] <= counts[:, None]),
