@@ -249,3 +249,108 @@ def test_a_run_refused_after_its_folder_was_made_leaves_no_empty_folder(tiny_roo
         (out / "log.jsonl").write_text("{}\n")
         raise ValueError("refused after a record was written")
     assert (out / "log.jsonl").read_text() == "{}\n"
+
+
+# ------------------------------------------------------------------ 5. the fresh hostile round
+@pytest.mark.parametrize("field, value, needle", [
+    ("instructions", [], "field instructions is an empty list: the record gives no episode"),
+    ("heading", 270, "field heading 270 is not an angle in radians (degrees?)"),
+    ("distance", -3, "field distance must be a finite number of metres >= 0, got -3"),
+])
+def test_records_that_give_no_episode_or_a_wrong_start_are_refused(tiny_root, tmp_path, capsys, field, value,
+                                                                   needle):
+    """Before: a record without instructions dropped out of every count; a heading in degrees (270) started the
+    agent facing another way; a negative reference distance was kept."""
+    ann = tiny_root / "R2R" / "R2R_val_unseen.json"
+    records = _records(ann)
+    records[0][field] = value
+    ann.write_text(json.dumps(records))
+    out = tmp_path / "p.json"
+    assert main(["baseline", "--agent", "stop", "--data-root", str(tiny_root), "--out", str(out)]) == 2
+    _one_line(capsys, str(ann), "[path_id 5]", needle)
+    assert not out.exists()
+
+
+def test_an_empty_validation_split_is_refused(tiny_root, tmp_path, capsys):
+    """An empty val_unseen: train validated on val_seen alone and printed its best as "(val_unseen)"."""
+    ann = tiny_root / "R2R" / "R2R_val_unseen.json"
+    ann.write_text("[]")
+    out = tmp_path / "run"
+    assert main(_train_args(tiny_root, tmp_path, out)) == 2
+    _one_line(capsys, str(ann), "split val_unseen holds no episodes, so it cannot validate the run")
+    assert not out.exists()
+    preds = tmp_path / "p.json"
+    preds.write_text(json.dumps([{"instr_id": "5_0", "trajectory": [["b0", 0.0, 0.0]]}]))
+    assert main(["evaluate", "--data-root", str(tiny_root), "--preds", str(preds)]) == 2
+    _one_line(capsys, str(ann), "split val_unseen holds no episodes, so it cannot be scored")
+
+
+def test_the_printed_best_names_the_split_that_chose_it(tiny_root, tmp_path, capsys):
+    recipe = tmp_path / "recipe.json"
+    recipe.write_text(json.dumps({"val_splits": ["val_seen"]}))
+    assert main(_train_args(tiny_root, tmp_path, tmp_path / "run", "--train-config", str(recipe))) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.endswith("(val_seen)") and "val_unseen" not in line, line
+
+
+def test_a_byte_order_mark_is_read_past(tiny_root, tmp_path, capsys):
+    """An annotation or prediction file saved with a UTF-8 byte-order mark (Windows editors) scores as without."""
+    preds = tmp_path / "p.json"
+    assert main(["baseline", "--agent", "shortest", "--data-root", str(tiny_root), "--out", str(preds)]) == 0
+    plain = tmp_path / "plain.json"
+    assert main(["evaluate", "--data-root", str(tiny_root), "--preds", str(preds), "--out", str(plain)]) == 0
+    for path in (tiny_root / "R2R" / "R2R_val_unseen.json", preds):
+        path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    marked = tmp_path / "marked.json"
+    assert main(["evaluate", "--data-root", str(tiny_root), "--preds", str(preds), "--out", str(marked)]) == 0
+    assert json.loads(marked.read_text())["summary"] == json.loads(plain.read_text())["summary"]
+    assert json.loads(plain.read_text())["summary"]["sr"] == 100.0
+
+
+@pytest.mark.parametrize("case", ["a list", "no weights entry", "a number"])
+def test_a_damaged_digest_record_is_refused_not_skipped(trained, tmp_path, capsys, case):  # noqa: F811
+    """A trainer_state.json whose sha256 is damaged loaded unchecked, as an older checkpoint without digests."""
+    root, run = trained
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy, symlinks=True)
+    record = (copy / "best").resolve() / "trainer_state.json"
+    state = json.loads(record.read_text())
+    if case == "a list":
+        state["sha256"] = list(state["sha256"].values())
+    elif case == "no weights entry":
+        del state["sha256"]["model.safetensors"]
+    else:
+        state["sha256"]["model.safetensors"] = 7
+    record.unlink()  # best/ and last/ may share the file (a hard link): change this copy only
+    record.write_text(json.dumps(state))
+    out = tmp_path / "p.json"
+    assert main(["predict", "--run", str(copy), "--out", str(out)]) == 2
+    _one_line(capsys, str(copy / "best" / "trainer_state.json"), "sha256 records no digest of model.safetensors")
+    assert not out.exists()
+
+
+def test_a_tradeoff_of_fractions_is_refused(tmp_path, capsys):
+    results = tmp_path / "r.json"
+    results.write_text(json.dumps({"models": {"a": {"gflops": 1.0}, "b": {"gflops": 2.0}},
+                                   "results": {"a": {"sr": 0.55}, "b": {"sr": 0.61}}}))
+    out = tmp_path / "chart.png"
+    assert main(["viz", "tradeoff", "--results", str(results), "--out", str(out)]) == 2
+    _one_line(capsys, str(results), "every sr is at most 1 (a 0.55, b 0.61): fractions?")
+    assert not out.exists()
+    results.write_text(json.dumps({"models": {"a": {"gflops": 1.0}}, "results": {"a": {"sr": 55}, "b": {
+        "sr": 0.5, "gflops": 3.0}}}))
+    assert main(["viz", "tradeoff", "--results", str(results), "--out", str(out)]) == 0   # one real 0.5 % is fine
+
+
+def test_an_output_under_a_file_is_named_before_any_work(tiny_root, tmp_path, capsys):
+    preds = tmp_path / "p.json"
+    assert main(["baseline", "--agent", "stop", "--data-root", str(tiny_root), "--out", str(preds)]) == 0
+    capsys.readouterr()
+    kept = preds.read_bytes()
+    assert main(["viz", "trajectory", "--data-root", str(tiny_root), "--preds", str(preds), "--instr-id", "5_0",
+                 "--out", str(preds / "x.png")]) == 2
+    _one_line(capsys, f"{preds} is a file, not a directory")
+    assert main(["features", "build", "--data-root", str(tiny_root), "--out", str(preds)]) == 2
+    _one_line(capsys, f"--out {preds}: is a file, not a folder")
+    assert preds.read_bytes() == kept and sorted(p.name for p in tmp_path.iterdir()) == ["p.json", "qad_cache",
+                                                                                      "tiny_root"]

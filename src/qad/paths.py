@@ -72,12 +72,13 @@ def link_or_copy(src: str | os.PathLike, dst: str | os.PathLike) -> None:
 
 def read_json(path: str | os.PathLike, missing: str = "file not found"):
     """The JSON in ``path``; any failure to read it is a one-line DataError naming the file (``missing`` when it
-    does not exist): unreadable, not UTF-8, malformed, or nested too deeply to parse."""
+    does not exist): unreadable, not UTF-8, malformed, or nested too deeply to parse. A UTF-8 byte-order mark is
+    read past."""
     from .errors import DataError
 
     path = Path(path)
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        return json.loads(path.read_text(encoding="utf-8-sig"))  # a byte-order mark (Windows editors) is skipped
     except FileNotFoundError:
         raise DataError(path, missing) from None
     except IsADirectoryError:

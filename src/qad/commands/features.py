@@ -61,6 +61,8 @@ def build_handler(args) -> int:
     if args.out is not None:  # never among what it reads: the root's graphs and boxes, the encoder
         from ..train.rundir import check_folder_not_input
 
+        if Path(args.out).exists() and not Path(args.out).is_dir():
+            raise ConfigError(f"--out {args.out}: is a file, not a folder (the views.h5 and objects.h5 go in it)")
         if Path(args.out).resolve() == root.resolve():
             raise ConfigError(f"--out {args.out}: is the data root it reads; choose another folder")
         check_folder_not_input(args.out, inputs=[root / "connectivity", root / "REVERIE", args.encoder])

@@ -76,13 +76,14 @@ def trajectory_handler(args) -> int:
     from ..data.graph import GraphStore
     from ..eval.evaluator import check_trajectory, load_predictions
     from ..eval.metrics import GOAL_SET_DATASETS, SUCCESS_DISTANCE
-    from ..train.rundir import check_not_input
+    from ..train.rundir import check_not_input, check_out_file
     from ..viz import picture_format
     from ..viz.trajectory import plot_trajectory
 
     root = resolve_data_root(args.data_root)
     check_not_input(args.out, inputs=args.preds, roots=[root])  # never over a prediction file or the root's data
     picture_format(args.out)
+    check_out_file(args.out)
     labels = args.label or [Path(p).stem for p in args.preds]
     if len(labels) != len(args.preds):
         raise ConfigError(f"{len(labels)} --label for {len(args.preds)} --preds; give one per file or none")
@@ -137,18 +138,24 @@ def episode_handler(args) -> int:
 
 
 def curves_handler(args) -> int:
-    from ..train.rundir import check_not_input
+    from ..train.rundir import check_not_input, check_out_file
+    from ..viz import picture_format
     from ..viz.charts import plot_curves
 
     check_not_input(args.out, inputs=[args.log])
+    picture_format(args.out)
+    check_out_file(args.out)
     print(f"wrote {plot_curves(args.log, args.out, keys=args.keys)}")
     return 0
 
 
 def tradeoff_handler(args) -> int:
-    from ..train.rundir import check_not_input
+    from ..train.rundir import check_not_input, check_out_file
+    from ..viz import picture_format
     from ..viz.charts import load_rows, plot_tradeoff
 
     check_not_input(args.out, inputs=[args.results])
+    picture_format(args.out)
+    check_out_file(args.out)
     print(f"wrote {plot_tradeoff(load_rows(args.results), args.out, title=args.title)}")
     return 0

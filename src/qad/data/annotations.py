@@ -56,9 +56,13 @@ class Episode:
 def read_jsonl(path: Path) -> list:
     out = []
     try:
-        lines = path.read_text().splitlines()
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
     except FileNotFoundError:
         raise DataError(path, "file not found") from None
+    except IsADirectoryError:
+        raise DataError(path, "is a directory, not a JSON lines file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(path, f"cannot read: {exc}") from None
     for n, line in enumerate(lines, 1):
         if line.strip():
             try:
@@ -85,10 +89,15 @@ def _text(rec: dict, key: str, path: Path, name: str) -> str:
     return str(value)
 
 
+HEADING_LIMIT = 2 * math.pi + 0.01  # a start heading beyond a turn either way is not radians
+
+
 def _angle(rec: dict, key: str, path: Path, name: str, default: float | None = None) -> float:
     value = rec.get(key, default)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise DataError(path, f"field {key} must be a finite number (radians), got {value!r}", record=name)
+    if key == "heading" and abs(value) > HEADING_LIMIT:  # every release's headings lie in [0, 2 pi)
+        raise DataError(path, f"field heading {value!r} is not an angle in radians (degrees?)", record=name)
     return float(value)
 
 
@@ -103,6 +112,8 @@ def _texts(rec: dict, path: Path, name: str) -> list:
     texts = rec["instructions"]
     if not isinstance(texts, list):
         raise DataError(path, f"field instructions must be a list, got {type(texts).__name__}", record=name)
+    if not texts:  # the record would give no episode, and drop out of every count without a word
+        raise DataError(path, "field instructions is an empty list: the record gives no episode", record=name)
     return texts
 
 
@@ -113,7 +124,12 @@ def _instruction(text, k: int, path: Path, name: str) -> str:
 
 
 def _distance(rec: dict, path: Path, name: str) -> float | None:
-    return None if rec.get("distance") is None else _angle(rec, "distance", path, name)
+    if rec.get("distance") is None:
+        return None
+    value = rec["distance"]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise DataError(path, f"field distance must be a finite number of metres >= 0, got {value!r}", record=name)
+    return float(value)
 
 
 def parse_r2r(records: list, path: Path, dataset: str = "r2r") -> list[Episode]:
@@ -468,9 +484,11 @@ def load_episode_file(
 
 
 def require_goals(episodes: list[Episode], path: str | os.PathLike, split: str, why: str = "be scored") -> None:
-    """Refuse (DataError naming the split's file) a split none of whose episodes has a goal: a test split (its
-    goals are unreleased), or a validation split whose records lost their paths."""
-    if episodes and not any(ep.has_goal for ep in episodes):
+    """Refuse (DataError naming the split's file) a split without episodes, or none of whose episodes has a goal:
+    a test split (its goals are unreleased), or a validation split whose records lost their paths."""
+    if not episodes:
+        raise DataError(path, f"split {split} holds no episodes, so it cannot {why}")
+    if not any(ep.has_goal for ep in episodes):
         kind = "a test split's goals are unreleased" if split.startswith("test") else "its records lost their paths?"
         raise DataError(
             path,

@@ -39,14 +39,16 @@ def check_digests(directory: str | os.PathLike, names=(WEIGHTS_NAME, CONFIG_NAME
     from ..paths import read_json
 
     state = read_json(record)
-    digests = state.get("sha256") if isinstance(state, dict) else None
-    if not isinstance(digests, dict):
+    if not isinstance(state, dict) or "sha256" not in state:
         return
+    digests = state["sha256"]
     for name in names:
-        want = digests.get(name)
+        want = digests.get(name) if isinstance(digests, dict) else None
         path = directory / name
-        if not isinstance(want, str) or not path.is_file():
+        if not path.is_file():
             continue
+        if not isinstance(want, str):  # a damaged record must not pass as an older checkpoint's
+            raise DataError(record, f"sha256 records no digest of {name} (a damaged record): not loaded")
         try:
             got = file_sha256(path)
         except OSError as exc:

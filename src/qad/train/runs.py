@@ -410,7 +410,8 @@ def _run(
         msg = f"{stage}: {summary['iter']} iterations in {summary['seconds']:.0f} s; run in {out}"
         if best:
             m = best["metrics"]
-            msg += f"; best at iter {best['iter']}: SR {m.get('sr', 0):.2f} SPL {m.get('spl', 0):.2f} (val_unseen)"
+            chosen = "val_unseen" if "val_unseen" in cfg.val_splits else cfg.val_splits[0]  # as the trainer chooses
+            msg += f"; best at iter {best['iter']}: SR {m.get('sr', 0):.2f} SPL {m.get('spl', 0):.2f} ({chosen})"
         print(msg, flush=True)
     return summary
 

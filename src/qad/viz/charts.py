@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -11,6 +10,7 @@ import numpy as np
 
 from ..data.annotations import read_jsonl
 from ..errors import DataError
+from ..paths import read_json
 from . import figure, save_figure
 
 MAX_BUBBLE_AREA = 2500.0  # points^2 of the largest bubble
@@ -41,12 +41,7 @@ def load_rows(results_json: str | os.PathLike) -> list[dict]:
     a positive ``gflops`` raises DataError naming the file and the name.
     """
     path = Path(results_json)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataError(path, "file not found") from None
-    except json.JSONDecodeError as exc:
-        raise DataError(path, f"malformed JSON: {exc}") from None
+    data = read_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("results"), dict):
         raise DataError(path, 'expected an object with "results": {name: {"sr", ...}} (and "models")')
     models = data.get("models", {})
@@ -69,6 +64,12 @@ def load_rows(results_json: str | os.PathLike) -> list[dict]:
         rows.append({**row, "name": str(name), "sr": sr, "gflops": gflops})
     if not rows:
         raise DataError(path, '"results" is empty')
+    if all(r["sr"] <= 1.0 for r in rows) and any(r["sr"] > 0 for r in rows):  # 0.55 drawn as 0.55 %, not 55 %
+        shown = ", ".join(f"{r['name']} {r['sr']:g}" for r in rows[:3])
+        raise DataError(
+            path,
+            f"every sr is at most 1 ({shown}): fractions? sr is a percentage (55 for 55 %), as qad evaluate gives it",
+        )
     return rows
 
 
