@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -173,6 +173,199 @@ def _log(msg: str) -> None:
     print(msg, flush=True)
 
 
+LABELS = {"sr": "SR", "spl": "SPL", "ndtw": "nDTW", "ne": "NE", "rgs": "RGS", "rgspl": "RGSPL"}
+
+
+@dataclass
+class AdditionsResult:
+    """What ``qad bench additions`` measured, apart from its rendering (``additions_markdown``, ``to_dict``).
+
+    ``rows``: one per variant, baseline first, all last (``_variant_row``); ``keys``: the metrics of the rows;
+    ``num_groups``: the reference paths of the episodes; ``rerun_preds``: the predictions the rerun line compares
+    against the baseline's."""
+
+    data_root: Path
+    out: Path
+    dataset: str
+    split: str
+    num_episodes: int
+    max_episodes: int | None
+    iters: int
+    batch_size: int
+    seed: int
+    val_max_episodes: int | None
+    resamples: int
+    additions: list[str]
+    keys: list[str]
+    num_groups: int
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    written: str = field(default_factory=lambda: time.strftime("%Y-%m-%d %H:%M:%S"))
+
+    def to_dict(self) -> dict:
+        """What ``additions.json`` holds (and ``run_additions`` returns): the settings, ``header``, ``rows`` and
+        ``markdown``."""
+        return {
+            "data_root": str(self.data_root),
+            "dataset": self.dataset,
+            "split": self.split,
+            "num_episodes": self.num_episodes,
+            "max_episodes": self.max_episodes,
+            "iters": self.iters,
+            "batch_size": self.batch_size,
+            "seed": self.seed,
+            "recipe": RECIPE,
+            "val_max_episodes": self.val_max_episodes,
+            "protocol": _protocol(),
+            "resamples": self.resamples,
+            "baseline": BASELINE_PRESET,
+            "all": ALL_PRESET,
+            "additions": self.additions,
+            "header": additions_header(self),
+            "rows": self.rows,
+            "markdown": additions_table(self),
+            "written": self.written,
+        }
+
+
+def _protocol() -> str:
+    from .eval.metrics import DEFAULT_PROTOCOL
+
+    return DEFAULT_PROTOCOL
+
+
+def _title(name: str) -> str:
+    return {BASELINE: f"paper ({BASELINE_PRESET})", ALL: f"all additions ({ALL_PRESET})"}.get(name, f"+ {name}")
+
+
+def _table_cells(row: dict[str, Any], keys: list[str]) -> dict[str, Any]:
+    """One row of the markdown table: the variant's scores, its differences from the baseline with their
+    intervals and the sign test, its iterations and training seconds."""
+    cells: dict[str, Any] = {"variant": _title(row["name"])}
+    cells.update({LABELS[k]: _fmt(row[k]) for k in keys})
+    for k in ("sr", "spl"):
+        diff = row.get(f"{k}_diff")
+        cells[f"Δ{LABELS[k]}"] = _fmt(diff, signed=True)
+        cells[f"Δ{LABELS[k]} 95% CI"] = None if diff is None else f"[{row[f'{k}_lo']:+.2f}, {row[f'{k}_hi']:+.2f}]"
+        if k == "sr":
+            cells["sign p (SR)"] = (
+                None if diff is None else f"{row['sr_p']:.3g} ({row['sr_a_only']} vs {row['sr_b_only']})"
+            )
+    cells.update({"iters": row["iters"], "train s": f"{row['train_seconds']:.1f}"})
+    return cells
+
+
+def additions_table(result: AdditionsResult) -> str:
+    """The markdown table of ``result``'s rows."""
+    from .viz.report import markdown_table
+
+    return markdown_table([_table_cells(row, result.keys) for row in result.rows])
+
+
+def additions_header(result: AdditionsResult) -> str:
+    """The paragraph above the table: the data, the budgets, the protocol and what Δ means."""
+    r = result
+    return (
+        f"Data root {r.data_root}, dataset {r.dataset}, split {r.split} ({r.num_episodes} episodes"
+        f"{'' if r.max_episodes is None else f', the first {r.max_episodes}'}, {r.num_groups} reference paths); "
+        f"{BASELINE_PRESET} and one addition each, all = {ALL_PRESET}; {r.iters} iterations at batch "
+        f"{r.batch_size}, seed {r.seed}, recipe {RECIPE} (teacher forcing), validation on "
+        f"{r.val_max_episodes or 'all'} episodes at the end; greedy, best checkpoint, {_protocol()} protocol. Δ: the "
+        f"variant minus the paper baseline, 95% bootstrap interval over reference paths ({r.resamples} resamples), "
+        f"sign test on the discordant episodes (variant-only vs baseline-only successes)."
+    )
+
+
+def additions_markdown(result: AdditionsResult) -> str:
+    """``additions.md``: the header, the table and the ``qad evaluate`` command that reruns a comparison."""
+    r = result
+    rerun = (
+        f"Rerun a comparison: `qad evaluate --data-root {r.data_root} --dataset {r.dataset} --split {r.split} "
+        f"--preds {r.out / 'preds' / (r.additions[0] + '.json')} --against {r.out / 'preds' / (BASELINE + '.json')}"
+        f"{' --only-present' if r.max_episodes is not None else ''}`."
+    )
+    return f"# qad bench additions\n\n{additions_header(r)}\n\n{additions_table(r)}\n\n{rerun}\n"
+
+
+def _check_budgets(iters: int, batch_size: int, resamples: int, max_episodes: int | None) -> None:
+    for flag, value in (("iters", iters), ("batch_size", batch_size), ("resamples", resamples)):
+        if value < 1:
+            raise ConfigError(f"{flag} {value}: expected an integer >= 1")
+    if max_episodes is not None and max_episodes < 1:
+        raise ConfigError(f"max_episodes {max_episodes}: expected an integer >= 1")
+
+
+def _eval_episodes(root: Path, dataset: str, split: str, max_episodes: int | None, graphs) -> list:
+    """The first ``max_episodes`` of ``split`` (None: all); a ConfigError when they have no goals to score."""
+    from .data.annotations import load_episodes
+
+    episodes = load_episodes(root, dataset, split, graphs)
+    if max_episodes is not None:
+        episodes = episodes[:max_episodes]
+    if not episodes or not all(ep.has_goal for ep in episodes):
+        raise ConfigError(f"split {split} of {root}: no episodes with goals to score (a test split?)")
+    return episodes
+
+
+def _variants(names: list[str]) -> dict:
+    """The model config of every variant: the baseline, one per addition in ``names``, all."""
+    from .train.runs import model_config
+
+    base_cfg = model_config(BASELINE_PRESET)
+    variants = {BASELINE: base_cfg}
+    variants.update({name: base_cfg.replace(**{name: True}) for name in names})
+    variants[ALL] = model_config(ALL_PRESET)
+    return variants
+
+
+def _train_variants(variants: dict, train_cfg, root: Path, out: Path, progress: bool, log) -> dict[str, Path]:
+    """Train (or reuse, or resume) every variant's run under ``out``, writing ``out/configs/NAME.json``."""
+    (out / "configs").mkdir(parents=True, exist_ok=True)
+    runs: dict[str, Path] = {}
+    for i, (name, cfg) in enumerate(variants.items(), 1):
+        cfg_file = out / "configs" / f"{name}.json"
+        atomic_write_text(cfg_file, cfg.to_json())
+        run = out / name
+        _check_reuse(run, train_cfg, cfg, root)
+        log(f"[{i}/{len(variants)}] {name}")
+        runs[name] = train_stage(run, log, str(cfg_file), train_cfg, data_root=str(root), progress=progress)
+    return runs
+
+
+def _variant_row(name: str, result: dict, run: Path, cfg, preds: Path, keys: list[str], out: Path) -> dict:
+    """A variant's row without its comparison: the switches on, the scores of ``keys``, its budget and files."""
+    from .models.config import PAPER_SWITCHES
+    from .train.runs import checkpoint_dir
+
+    summary = result["summary"]
+    state = json.loads((run / "last" / "trainer_state.json").read_text())
+    switches = {k: bool(getattr(cfg, k)) for k in PAPER_SWITCHES}
+    return {
+        "name": name,
+        "on": [k for k, v in switches.items() if v],
+        **{k: summary.get(k) for k in keys},
+        "num_episodes": summary["num_episodes"],
+        "iters": int(state["iter"]),
+        "train_seconds": training_seconds(run),
+        "run": str(run),
+        "checkpoint": checkpoint_dir(run).name,
+        "config": str(out / "configs" / f"{name}.json"),
+        "preds": str(preds),
+    }
+
+
+def _add_comparison(row: dict, per_episode, base, groups, resamples: int) -> None:
+    """``row`` gains the paired difference of ``per_episode`` against the baseline's ``base``: ``sr_diff`` /
+    ``spl_diff`` with their 95% intervals, the sign test of SR and the whole ``comparison``."""
+    from .eval.compare import paired_comparison
+
+    comparison = paired_comparison(per_episode, base, groups, resamples=resamples)
+    for k in ("sr", "spl"):
+        c = comparison[k]
+        row.update({f"{k}_diff": c["diff"], f"{k}_lo": c["lo"], f"{k}_hi": c["hi"]})
+    row.update(sr_p=comparison["sr"]["p"], sr_a_only=comparison["sr"]["a_only"], sr_b_only=comparison["sr"]["b_only"])
+    row["comparison"] = comparison
+
+
 def run_additions(
     data_root: str | Path | None,
     out: str | Path,
@@ -195,38 +388,56 @@ def run_additions(
     ``sr_diff``/``spl_diff`` = the variant minus the baseline, their 95% bootstrap intervals over reference paths
     and the sign test of SR). ``data_root`` None: the built-in world; ``additions`` None: those that apply to the
     dataset (``default_additions``)."""
-    from .data.annotations import load_episodes
+    result = measure_additions(
+        data_root,
+        out,
+        iters,
+        batch_size,
+        seed,
+        dataset=dataset,
+        additions=additions,
+        eval_split=eval_split,
+        max_episodes=max_episodes,
+        val_max_episodes=val_max_episodes,
+        resamples=resamples,
+        progress=progress,
+        log=log,
+    )
+    return write_additions(result, log)
+
+
+def measure_additions(
+    data_root: str | Path | None,
+    out: str | Path,
+    iters: int,
+    batch_size: int,
+    seed: int,
+    *,
+    dataset: str = "r2r",
+    additions: Sequence[str] | None = None,
+    eval_split: str = "val_unseen",
+    max_episodes: int | None = None,
+    val_max_episodes: int | None = None,
+    resamples: int = 2000,
+    progress: bool = False,
+    log: Callable[[str], None] = _log,
+) -> AdditionsResult:
+    """``run_additions``'s training and scoring, nothing rendered nor written but the runs and the predictions:
+    the typed result that ``additions_markdown`` and ``AdditionsResult.to_dict`` render."""
     from .data.graph import GraphStore
     from .data.root import resolve_data_root
-    from .eval.compare import paired_comparison, path_groups
+    from .eval.compare import path_groups
     from .eval.evaluator import evaluate, load_predictions
-    from .eval.metrics import DEFAULT_PROTOCOL
-    from .models.config import PAPER_SWITCHES
-    from .train.runs import checkpoint_dir, model_config
     from .train.tasks import get_task
-    from .viz.report import markdown_table
 
-    task = get_task(dataset)
     names = check_additions(additions, dataset)
-    for flag, value in (("iters", iters), ("batch_size", batch_size), ("resamples", resamples)):
-        if value < 1:
-            raise ConfigError(f"{flag} {value}: expected an integer >= 1")
-    if max_episodes is not None and max_episodes < 1:
-        raise ConfigError(f"max_episodes {max_episodes}: expected an integer >= 1")
+    _check_budgets(iters, batch_size, resamples, max_episodes)
     root = resolve_data_root(None if data_root is None else str(data_root))
     out = Path(out)
     graphs = GraphStore(root)
-    episodes = load_episodes(root, dataset, eval_split, graphs)
-    if max_episodes is not None:
-        episodes = episodes[:max_episodes]
-    if not episodes or not all(ep.has_goal for ep in episodes):
-        raise ConfigError(f"split {eval_split} of {root}: no episodes with goals to score (a test split?)")
+    episodes = _eval_episodes(root, dataset, eval_split, max_episodes, graphs)
     ids = [ep.instr_id for ep in episodes]
-
-    base_cfg = model_config(BASELINE_PRESET)
-    variants = {BASELINE: base_cfg}
-    variants.update({name: base_cfg.replace(**{name: True}) for name in names})
-    variants[ALL] = model_config(ALL_PRESET)
+    variants = _variants(names)
     train_cfg = stage_config(
         RECIPE,
         dataset=dataset,
@@ -236,110 +447,46 @@ def run_additions(
         val_every=iters,  # one validation, at the end: best/ is the final weights, chosen on nothing
         val_max_episodes=val_max_episodes,
     )
-    (out / "configs").mkdir(parents=True, exist_ok=True)
-    runs: dict[str, Path] = {}
-    for i, (name, cfg) in enumerate(variants.items(), 1):
-        cfg_file = out / "configs" / f"{name}.json"
-        atomic_write_text(cfg_file, cfg.to_json())
-        run = out / name
-        _check_reuse(run, train_cfg, cfg, root)
-        log(f"[{i}/{len(variants)}] {name}")
-        runs[name] = train_stage(run, log, str(cfg_file), train_cfg, data_root=str(root), progress=progress)
-
+    runs = _train_variants(variants, train_cfg, root, out, progress, log)
     scored: dict[str, dict] = {}
     preds: dict[str, Path] = {}
     for name, run in runs.items():
         preds[name] = _predictions(run, name, root, dataset, eval_split, ids, out, log)
-        scored[name] = evaluate(graphs, episodes, load_predictions(preds[name]), protocol=DEFAULT_PROTOCOL)
+        scored[name] = evaluate(graphs, episodes, load_predictions(preds[name]), protocol=_protocol())
 
-    keys = ["sr", "spl", "ndtw", "ne"] + (["rgs", "rgspl"] if task.grounding else [])
-    labels = {"sr": "SR", "spl": "SPL", "ndtw": "nDTW", "ne": "NE", "rgs": "RGS", "rgspl": "RGSPL"}
+    keys = ["sr", "spl", "ndtw", "ne"] + (["rgs", "rgspl"] if get_task(dataset).grounding else [])
     base = scored[BASELINE]["per_episode"]
+    groups = path_groups(episodes, base)
     rows: list[dict[str, Any]] = []
-    for name, result in scored.items():
-        summary = result["summary"]
-        state = json.loads((runs[name] / "last" / "trainer_state.json").read_text())
-        switches = {k: bool(getattr(variants[name], k)) for k in PAPER_SWITCHES}
-        row: dict[str, Any] = {
-            "name": name,
-            "on": [k for k, v in switches.items() if v],
-            **{k: summary.get(k) for k in keys},
-            "num_episodes": summary["num_episodes"],
-            "iters": int(state["iter"]),
-            "train_seconds": training_seconds(runs[name]),
-            "run": str(runs[name]),
-            "checkpoint": checkpoint_dir(runs[name]).name,
-            "config": str(out / "configs" / f"{name}.json"),
-            "preds": str(preds[name]),
-        }
+    for name, scores in scored.items():
+        row = _variant_row(name, scores, runs[name], variants[name], preds[name], keys, out)
         if name != BASELINE:
-            comparison = paired_comparison(
-                result["per_episode"], base, path_groups(episodes, base), resamples=resamples
-            )
-            for k in ("sr", "spl"):
-                c = comparison[k]
-                row.update({f"{k}_diff": c["diff"], f"{k}_lo": c["lo"], f"{k}_hi": c["hi"]})
-            row.update(
-                sr_p=comparison["sr"]["p"], sr_a_only=comparison["sr"]["a_only"], sr_b_only=comparison["sr"]["b_only"]
-            )
-            row["comparison"] = comparison
+            _add_comparison(row, scores["per_episode"], base, groups, resamples)
         rows.append(row)
-
-    def title(name: str) -> str:
-        return {BASELINE: f"paper ({BASELINE_PRESET})", ALL: f"all additions ({ALL_PRESET})"}.get(name, f"+ {name}")
-
-    table = []
-    for row in rows:
-        cells: dict[str, Any] = {"variant": title(row["name"])}
-        cells.update({labels[k]: _fmt(row[k]) for k in keys})
-        for k in ("sr", "spl"):
-            diff = row.get(f"{k}_diff")
-            cells[f"Δ{labels[k]}"] = _fmt(diff, signed=True)
-            cells[f"Δ{labels[k]} 95% CI"] = None if diff is None else f"[{row[f'{k}_lo']:+.2f}, {row[f'{k}_hi']:+.2f}]"
-            if k == "sr":
-                cells["sign p (SR)"] = (
-                    None if diff is None else f"{row['sr_p']:.3g} ({row['sr_a_only']} vs {row['sr_b_only']})"
-                )
-        cells.update({"iters": row["iters"], "train s": f"{row['train_seconds']:.1f}"})
-        table.append(cells)
-    n_groups = len(set(path_groups(episodes, base)))
-    header = (
-        f"Data root {root}, dataset {dataset}, split {eval_split} ({len(ids)} episodes"
-        f"{'' if max_episodes is None else f', the first {max_episodes}'}, {n_groups} reference paths); "
-        f"{BASELINE_PRESET} and one addition each, all = {ALL_PRESET}; {iters} iterations at batch {batch_size}, "
-        f"seed {seed}, recipe {RECIPE} (teacher forcing), validation on {val_max_episodes or 'all'} episodes at the "
-        f"end; greedy, best checkpoint, {DEFAULT_PROTOCOL} protocol. Δ: the variant minus the paper baseline, "
-        f"95% bootstrap interval over reference paths ({resamples} resamples), sign test on the discordant episodes "
-        f"(variant-only vs baseline-only successes)."
+    return AdditionsResult(
+        data_root=root,
+        out=out,
+        dataset=dataset,
+        split=eval_split,
+        num_episodes=len(ids),
+        max_episodes=max_episodes,
+        iters=iters,
+        batch_size=batch_size,
+        seed=seed,
+        val_max_episodes=val_max_episodes,
+        resamples=resamples,
+        additions=names,
+        keys=keys,
+        num_groups=len(set(groups)),
+        rows=rows,
     )
-    rerun = (
-        f"Rerun a comparison: `qad evaluate --data-root {root} --dataset {dataset} --split {eval_split} "
-        f"--preds {out / 'preds' / (names[0] + '.json')} --against {out / 'preds' / (BASELINE + '.json')}"
-        f"{' --only-present' if max_episodes is not None else ''}`."
-    )
-    md = markdown_table(table)
-    atomic_write_text(out / "additions.md", f"# qad bench additions\n\n{header}\n\n{md}\n\n{rerun}\n")
-    result = {
-        "data_root": str(root),
-        "dataset": dataset,
-        "split": eval_split,
-        "num_episodes": len(ids),
-        "max_episodes": max_episodes,
-        "iters": iters,
-        "batch_size": batch_size,
-        "seed": seed,
-        "recipe": RECIPE,
-        "val_max_episodes": val_max_episodes,
-        "protocol": DEFAULT_PROTOCOL,
-        "resamples": resamples,
-        "baseline": BASELINE_PRESET,
-        "all": ALL_PRESET,
-        "additions": names,
-        "header": header,
-        "rows": rows,
-        "markdown": md,
-        "written": time.strftime("%Y-%m-%d %H:%M:%S"),
-    }
-    atomic_write_text(out / "additions.json", json.dumps(result, indent=1) + "\n")
+
+
+def write_additions(result: AdditionsResult, log: Callable[[str], None] = _log) -> dict:
+    """Write ``result`` as ``additions.md`` and ``additions.json`` under its ``out``; returns what the JSON holds."""
+    out = result.out
+    atomic_write_text(out / "additions.md", additions_markdown(result))
+    data = result.to_dict()
+    atomic_write_text(out / "additions.json", json.dumps(data, indent=1) + "\n")
     log(f"wrote {out / 'additions.md'} and {out / 'additions.json'}")
-    return result
+    return data
