@@ -449,3 +449,28 @@ def test_two_processes_train_the_same_model_as_one(tiny_root, tmp_path):
     assert moved > 1e-3
     for k, v in runs[1].items():
         torch.testing.assert_close(runs[2][k], v, rtol=1e-4, atol=1e-6, msg=lambda m, k=k: f"{k}: {m}")
+
+
+def test_patience_stops_at_the_plateau_and_a_resume_stops_there_too(data, tmp_path, monkeypatch):
+    import qad.train.trainer as trainer_module
+
+    scores = iter([30.0, 40.0, 35.0, 39.0, 20.0, 50.0, 60.0])   # best at the 2nd validation, then 2 without gain
+
+    def fake_evaluate_split(model, data, split, **kwargs):
+        sr = next(scores)
+        return {"sr": sr, "spl": sr}, None, []
+
+    monkeypatch.setattr(trainer_module, "evaluate_split", fake_evaluate_split)
+    cfg = _config(iters=40, val_every=2, patience=2, val_splits=("val_unseen",))
+    trainer = Trainer(tiny_model(), cfg, data, tmp_path / "run", progress=False)
+    out = trainer.train()
+    assert out["iter"] == 8 and out["best"]["iter"] == 4          # validations at 2, 4 (best), 6, 8: stop
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert log[-1] == {"iter": 8, "stopped": "plateau", "best_iter": 4}
+    resumed = Trainer(Navigator.from_pretrained(tmp_path / "run" / "last"), cfg, data, tmp_path / "run",
+                      progress=False, resume=True)
+    assert resumed.train()["iter"] == 8                             # no step taken, no validation drawn
+    assert next(scores) == 20.0
+    no_patience = Trainer(tiny_model(), _config(iters=4, val_every=2, val_splits=("val_unseen",)), data,
+                          tmp_path / "plain", progress=False)
+    assert no_patience.train()["iter"] == 4

@@ -65,6 +65,7 @@ class TrainConfig:
     log_every: int = 10
     max_nonfinite_steps: int = 5  # a NaN/inf loss or gradient norm skips the step; this many in a row stop the run
     time_budget_s: float | None = None  # stop (validate, checkpoint) once this much training time has passed
+    patience: int = 0  # > 0: stop once this many validations in a row have not beaten best/ (its plateau)
     fit_schedule: bool = False  # with time_budget_s: at every validation, refit iters to what the rest
     # of the budget buys at the recent pace (the learning rate ends at 0)
     seed: int = 0
@@ -138,6 +139,7 @@ TRAIN_RULES = {
     "dataset": one_of(*TASKS),
     "iters": at_least(1),
     "batch_size": at_least(1),
+    "patience": at_least(0),
     "lr": above(0),
     "optimizer": one_of(*OPTIMIZERS),
     "weight_decay": at_least(0),

@@ -216,6 +216,9 @@ class Trainer:
         t0, start_iter = time.time(), self.iter
         fit_mark = (t0, start_iter)  # the pace window of --fit-schedule
         while self.iter < self.total_iters:
+            if self.plateaued():
+                self.log({"iter": self.iter, "stopped": "plateau", "best_iter": self.best["iter"]})
+                break
             if cfg.time_budget_s is not None and time.time() - t0 > cfg.time_budget_s:
                 self.log({"iter": self.iter, "stopped": "time budget", "elapsed": round(time.time() - t0, 2)})
                 if self.nonfinite_run:
@@ -280,6 +283,14 @@ class Trainer:
         if bar is not None:
             bar.close()
         return {"iter": self.iter, "best": self.best}
+
+    def plateaued(self) -> bool:
+        """``patience`` validations in a row since best/ have not beaten it (from the iterations alone, so a
+        resumed run decides as the uninterrupted one would)."""
+        cfg = self.cfg
+        if not (cfg.patience and cfg.val_every and self.best):
+            return False
+        return self.iter - int(self.best["iter"]) >= cfg.patience * cfg.val_every
 
     def _step(self, batch: list[Episode]) -> dict | str:
         """One optimizer step on ``batch``: the step function's logs, or why the step was skipped (a string)."""

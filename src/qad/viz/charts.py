@@ -198,3 +198,39 @@ def plot_curves(jsonl_path: str | os.PathLike, out: str | os.PathLike, keys: lis
     axes[-1].set_xlabel("iteration")
     fig.suptitle(path.name, fontsize=10)
     return save_figure(fig, out)
+
+
+def plot_learning_curves(
+    curves: dict[str, list],
+    out: str | os.PathLike,
+    metric: str = "val_unseen/sr",
+    plateaus: dict | None = None,
+    title: str | None = None,
+) -> Path:
+    """One validation metric of several runs, against iterations (left) and training minutes (right).
+
+    ``curves``: label -> ``qad.train.curves.learning_curve`` points; ``plateaus``: label -> its ``Plateau``, drawn
+    as a star (filled where the plateau was reached, hollow where the run stopped before it)."""
+    fig = figure(10.0, 3.6)
+    by_iter, by_time = fig.subplots(1, 2, sharey=True)
+    for n, (label, curve) in enumerate(curves.items()):
+        points = [p for p in curve if metric in p.values]
+        if not points:
+            raise DataError(label, f"no validation logged {metric}")
+        colour = f"C{n}"
+        ys = [p.values[metric] for p in points]
+        by_iter.plot([p.iter for p in points], ys, marker="o", markersize=3, lw=1.4, color=colour, label=label)
+        by_time.plot([p.seconds / 60 for p in points], ys, marker="o", markersize=3, lw=1.4, color=colour, label=label)
+        top = (plateaus or {}).get(label)
+        if top is not None and metric in top.values:
+            face = colour if top.reached else "white"
+            for ax, x in ((by_iter, top.iter), (by_time, top.seconds / 60)):
+                ax.plot([x], [top.values[metric]], marker="*", markersize=13, color=colour, markerfacecolor=face)
+    by_iter.set_xlabel("iteration")
+    by_time.set_xlabel("training minutes")
+    by_iter.set_ylabel(metric)
+    for ax in (by_iter, by_time):
+        ax.grid(True, alpha=0.3)
+    by_iter.legend(fontsize=8, loc="lower right")
+    fig.suptitle(title or f"{metric} (star: best; filled where its plateau was reached)", fontsize=10)
+    return save_figure(fig, out)
