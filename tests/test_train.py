@@ -474,3 +474,16 @@ def test_patience_stops_at_the_plateau_and_a_resume_stops_there_too(data, tmp_pa
     no_patience = Trainer(tiny_model(), _config(iters=4, val_every=2, val_splits=("val_unseen",)), data,
                           tmp_path / "plain", progress=False)
     assert no_patience.train()["iter"] == 4
+
+
+def test_the_patience_flag_is_saved_and_a_resume_keeps_it(tiny_root, tmp_path):
+    from qad.cli import main
+
+    config = tmp_path / "model.json"
+    config.write_text(get_config("student", **TINY_MODEL).to_json())
+    out = tmp_path / "run"
+    common = ["--data-root", str(tiny_root), "--config", str(config), "--iters", "2", "--val-every", "1",
+              "--batch-size", "2", "--no-progress", "--out", str(out)]
+    assert main(["train", *common, "--patience", "3"]) == 0
+    assert json.loads((out / "train_config.json").read_text())["patience"] == 3
+    assert main(["train", "--resume", "--patience", "3", "--out", str(out), "--no-progress"]) == 0  # the saved value

@@ -117,6 +117,13 @@ def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
         help="stop after this many minutes of training (then validate and checkpoint)",
     )
     p.add_argument(
+        "--patience",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="stop at the plateau: once N validations in a row have not beaten best/ (--iters is then the most)",
+    )
+    p.add_argument(
         "--fit-schedule",
         action="store_true",
         help="with --time-budget: at every validation, refit the learning-rate schedule to the "
@@ -218,6 +225,7 @@ SAVED_AS = {
     "alg": "train_alg",
     "blind": "blind",
     "fit_schedule": "fit_schedule",
+    "patience": "patience",
 }
 
 
@@ -284,6 +292,8 @@ def train_config_from_args(args, iters: int | None = None, options: dict | None 
             fields[key] = getattr(args, flag)
     if getattr(args, "time_budget", None):
         fields["time_budget_s"] = args.time_budget * 60
+    if getattr(args, "patience", None):
+        fields["patience"] = args.patience
     if getattr(args, "fit_schedule", False):
         if not getattr(args, "time_budget", None):
             raise ConfigError("--fit-schedule fits the schedule to --time-budget: give both")

@@ -216,7 +216,7 @@ class Trainer:
         t0, start_iter = time.time(), self.iter
         fit_mark = (t0, start_iter)  # the pace window of --fit-schedule
         while self.iter < self.total_iters:
-            if self.plateaued():
+            if self.plateaued() and self.best is not None:
                 self.log({"iter": self.iter, "stopped": "plateau", "best_iter": self.best["iter"]})
                 break
             if cfg.time_budget_s is not None and time.time() - t0 > cfg.time_budget_s:
