@@ -59,6 +59,23 @@ def register(subparsers) -> None:
     c.add_argument("--out", required=True, metavar="FILE", help="picture to write")
     c.set_defaults(func=curves_handler)
 
+    g = sub.add_parser(
+        "learning",
+        help="validation curves of several runs against iterations and training minutes, with their plateaus",
+    )
+    g.add_argument("--run", action="append", required=True, metavar="LABEL=RUN", help="a run folder; repeat")
+    g.add_argument("--metric", default="val_unseen/sr", help="the metric drawn (default val_unseen/sr)")
+    g.add_argument(
+        "--select",
+        nargs="+",
+        default=["val_unseen/spl", "val_unseen/sr"],
+        metavar="KEY",
+        help="the keys that choose the best validation, compared in order (default: best/'s, SPL then SR)",
+    )
+    g.add_argument("--patience", type=int, default=3, help="validations without gain that make a plateau")
+    g.add_argument("--out", required=True, metavar="FILE", help="picture to write")
+    g.set_defaults(func=learning_handler)
+
     r = sub.add_parser(
         "tradeoff",
         help="SR vs GFLOPs bubble chart from merged efficiency + evaluation JSON",
@@ -146,6 +163,33 @@ def curves_handler(args) -> int:
     picture_format(args.out)
     check_out_file(args.out)
     print(f"wrote {plot_curves(args.log, args.out, keys=args.keys)}")
+    return 0
+
+
+def learning_handler(args) -> int:
+    from ..train.curves import learning_curve, plateau, run_logs
+    from ..train.rundir import check_not_input, check_out_file
+    from ..viz import picture_format
+    from ..viz.charts import plot_learning_curves
+
+    runs = {}
+    for item in args.run:
+        label, sep, run = item.partition("=")
+        if not sep or not label or not run:
+            raise ConfigError(f"--run {item!r}: give LABEL=RUN_DIR")
+        runs[label] = run
+    check_not_input(args.out, inputs=[log for run in runs.values() for log in run_logs(run)])
+    picture_format(args.out)
+    check_out_file(args.out)
+    curves = {label: learning_curve(run) for label, run in runs.items()}
+    tops = {label: plateau(curve, tuple(args.select), args.patience) for label, curve in curves.items()}
+    for label, top in tops.items():
+        state = "plateau" if top.reached else f"no plateau yet ({top.validations_after} validations after the best)"
+        print(
+            f"{label}: best {args.metric} {top.values.get(args.metric, float('nan')):.2f} at iteration {top.iter} "
+            f"({top.seconds / 60:.1f} training minutes); {state}"
+        )
+    print(f"wrote {plot_learning_curves(curves, args.out, args.metric, tops)}")
     return 0
 
 
