@@ -139,32 +139,9 @@ def plot_trajectory(
     return save_figure(fig, out)
 
 
-def trajectory_figure(
-    graph: ScanGraph,
-    paths: dict[str, list[str]],
-    reference: list[str] | None = None,
-    instruction: str | None = None,
-    goals: list[str] | None = None,
-    title: str | None = None,
-    all_floors: bool = False,
-    success_radius: float | None = SUCCESS_DISTANCE,
-):
-    """Top-down view of ``graph`` (x, y of ``graph.positions``) with routes drawn over it.
-
-    ``paths`` maps a name to a viewpoint route (consecutive repeats are dropped), ``reference`` is the
-    ground-truth route, ``goals`` default to the reference's end. Each floor (see
-    :func:`floor_assignment`) gets a panel; only floors a route or goal touches are shown unless
-    ``all_floors``. The start is a black triangle, each route's stop a square in its colour, goals gold
-    stars inside a dashed circle of ``success_radius`` metres (None: no circle, for goal-set tasks such
-    as REVERIE); the legend gives each route's length and its final distance to the nearest goal.
-    ``instruction`` is wrapped below the panels.
-    """
-    routes = {name: _dedup(list(p)) for name, p in paths.items()}
-    if reference is not None:
-        reference = _dedup(list(reference))
-    goals = list(goals) if goals is not None else ([reference[-1]] if reference else [])
-    named = [("ground truth", reference)] if reference else []
-    named += list(routes.items())
+def _check_routes(graph: ScanGraph, named: list, goals: list[str]) -> None:
+    """ValueError when a route of ``named`` (name, route) is empty or a viewpoint of it or of ``goals`` is not in
+    ``graph``."""
     for name, route in named + [("goals", goals)]:
         if name != "goals" and not route:
             raise ValueError(f"route {name!r} is empty")
@@ -172,83 +149,79 @@ def trajectory_figure(
             if vp not in graph:
                 raise ValueError(f"route {name!r}: viewpoint {vp} is not in scan {graph.scan}")
 
-    xy = graph.positions[:, :2]
-    floor_of = floor_assignment(graph.positions[:, 2])
-    touched = {int(floor_of[graph.idx(vp)]) for _, route in named + [("goals", goals)] for vp in route}
-    floors = sorted(set(floor_of.tolist())) if all_floors or not touched else sorted(touched)
 
-    goal_idx = [graph.idx(g) for g in goals]
-    ref_idx = [graph.idx(v) for v in reference] if reference else []
-    route_idx = {name: [graph.idx(v) for v in route] for name, route in routes.items()}
+def _panel_limits(xy, floor_of, floors, goal_idx, ridxs, success_radius) -> list:
+    """Each panel's (lo, hi) corners: its floor, the routes' segments touching it and its goal circles, 1 m
+    around."""
     limits = []
-    for f in floors:  # each panel shows its floor, the routes' segments touching it and its goal circles
+    for f in floors:
         pts = [xy[floor_of == f]]
         pts += [xy[g] + np.array([[-1, -1], [1, 1]]) * (success_radius or 0.0) for g in goal_idx if floor_of[g] == f]
-        for ridx in [ref_idx, *route_idx.values()]:
+        for ridx in ridxs:
             pts += [xy[[a, b]] for a, b in zip(ridx, ridx[1:]) if f in (floor_of[a], floor_of[b])]
         panel = np.concatenate(pts)
         limits.append((panel.min(axis=0) - 1.0, panel.max(axis=0) + 1.0))
-    ratios = [float(np.clip((hi[0] - lo[0]) / (hi[1] - lo[1]), 0.4, 2.5)) for lo, hi in limits]
-    panel_h = 5.0
-    n_handles = len(named) + 1 + bool(goal_idx)
-    width = max(6.0, panel_h * sum(ratios) + 0.8)
-    caption = textwrap.fill(instruction.strip(), int(12 * width)) if instruction else ""
-    info_h = _info_height(math.ceil(n_handles / 3), caption)
-    fig = figure(width, panel_h + 0.5 + info_h)
-    grid = fig.add_gridspec(2, len(floors), width_ratios=ratios, height_ratios=[panel_h, info_h])
-    axes = [fig.add_subplot(grid[0, k]) for k in range(len(floors))]
-    info = fig.add_subplot(grid[1, :])
-    info.axis("off")
+    return limits
 
-    shift = 0.08  # metres between overlapping routes, along the diagonal
-    offsets = {name: (k - (len(routes) - 1) / 2) * shift / math.sqrt(2) for k, name in enumerate(routes)}
-    starts = {route[0] for _, route in named}
-    for ax, f, (lo, hi) in zip(axes, floors, limits):
-        on = np.flatnonzero(floor_of == f)
-        on_set = set(on.tolist())
-        segs = [(xy[i], xy[j]) for i in on for j in graph.adjacency[i] if i < j or j not in on_set]
-        if segs:
-            from matplotlib.collections import LineCollection
 
-            ax.add_collection(LineCollection(segs, colors=GRAPH_COLOR, linewidths=0.8, zorder=1))
-        ax.scatter(xy[on, 0], xy[on, 1], s=9, color=GRAPH_COLOR, zorder=2, linewidths=0)
-        for g in goal_idx:
-            if floor_of[g] == f:
-                if success_radius:
-                    ax.add_patch(_circle(xy[g], success_radius))
-                ax.scatter(*xy[g], marker="*", s=260, color="gold", edgecolors="black", linewidths=0.8, zorder=9)
-        labelled: set[tuple[int, int]] = set()
-        if reference:
-            _draw_route(ax, xy, floor_of, ref_idx, f, REFERENCE_COLOR, 6.0, 0.35, False, 3, labelled)
-        for k, name in enumerate(routes):
-            color = PATH_COLORS[k % len(PATH_COLORS)]
-            ridx = route_idx[name]
-            _draw_route(ax, xy + offsets[name], floor_of, ridx, f, color, 1.8, 0.95, True, 5 + k, labelled)
-            if floor_of[ridx[-1]] == f:
-                ax.scatter(
-                    *(xy[ridx[-1]] + offsets[name]),
-                    marker="s",
-                    s=55,
-                    color=color,
-                    edgecolors="black",
-                    linewidths=0.6,
-                    zorder=8,
-                )
-        for vp in starts:
-            i = graph.idx(vp)
-            if floor_of[i] == f:
-                ax.scatter(*xy[i], marker="^", s=120, color="black", zorder=10)
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_aspect("equal", adjustable="box")
-        ax.set_title(f"floor {f + 1} (z ≈ {np.median(graph.positions[on, 2]):.1f} m)", fontsize=9)
-        ax.set_xlabel("x (m)", fontsize=8)
-        ax.set_ylabel("y (m)", fontsize=8)
-        ax.tick_params(labelsize=7)
+def _draw_floor_graph(ax, graph: ScanGraph, xy, floor_of, f: int, goal_idx, success_radius) -> np.ndarray:
+    """The graph's edges and viewpoints on floor ``f`` in grey, its goals as stars in their circles; returns the
+    floor's viewpoint indices."""
+    on = np.flatnonzero(floor_of == f)
+    on_set = set(on.tolist())
+    segs = [(xy[i], xy[j]) for i in on for j in graph.adjacency[i] if i < j or j not in on_set]
+    if segs:
+        from matplotlib.collections import LineCollection
 
+        ax.add_collection(LineCollection(segs, colors=GRAPH_COLOR, linewidths=0.8, zorder=1))
+    ax.scatter(xy[on, 0], xy[on, 1], s=9, color=GRAPH_COLOR, zorder=2, linewidths=0)
+    for g in goal_idx:
+        if floor_of[g] == f:
+            if success_radius:
+                ax.add_patch(_circle(xy[g], success_radius))
+            ax.scatter(*xy[g], marker="*", s=260, color="gold", edgecolors="black", linewidths=0.8, zorder=9)
+    return on
+
+
+def _draw_floor_routes(ax, xy, floor_of, f: int, ref_idx, route_idx: dict, offsets: dict, start_idx) -> None:
+    """The reference and every route on floor ``f`` (each route shifted by its offset, its stop a square), and the
+    starts as black triangles."""
+    labelled: set[tuple[int, int]] = set()
+    if ref_idx:
+        _draw_route(ax, xy, floor_of, ref_idx, f, REFERENCE_COLOR, 6.0, 0.35, False, 3, labelled)
+    for k, (name, ridx) in enumerate(route_idx.items()):
+        color = PATH_COLORS[k % len(PATH_COLORS)]
+        _draw_route(ax, xy + offsets[name], floor_of, ridx, f, color, 1.8, 0.95, True, 5 + k, labelled)
+        if floor_of[ridx[-1]] == f:
+            ax.scatter(
+                *(xy[ridx[-1]] + offsets[name]),
+                marker="s",
+                s=55,
+                color=color,
+                edgecolors="black",
+                linewidths=0.6,
+                zorder=8,
+            )
+    for i in start_idx:
+        if floor_of[i] == f:
+            ax.scatter(*xy[i], marker="^", s=120, color="black", zorder=10)
+
+
+def _style_panel(ax, graph: ScanGraph, f: int, on: np.ndarray, lo, hi) -> None:
+    """Limits, equal aspect, the floor's title (its median height) and the axis labels of one panel."""
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_title(f"floor {f + 1} (z ≈ {np.median(graph.positions[on, 2]):.1f} m)", fontsize=9)
+    ax.set_xlabel("x (m)", fontsize=8)
+    ax.set_ylabel("y (m)", fontsize=8)
+    ax.tick_params(labelsize=7)
+
+
+def _legend_handles(graph: ScanGraph, reference, routes: dict, goal_idx, success_radius) -> list:
+    """The legend: the reference and each route with its length and final distance to the nearest goal, the
+    start, the goal."""
     from matplotlib.lines import Line2D
-
-    handles = []
 
     def label(name, route):
         text = f"{name}: {path_length(graph, route):.1f} m"
@@ -257,6 +230,7 @@ def trajectory_figure(
             text += f", stops {ne:.1f} m from goal" if np.isfinite(ne) else ", goal unreachable"
         return text
 
+    handles = []
     if reference:
         handles.append(Line2D([], [], color=REFERENCE_COLOR, lw=6, alpha=0.35, label=label("ground truth", reference)))
     for k, (name, route) in enumerate(routes.items()):
@@ -285,6 +259,67 @@ def trajectory_figure(
                 label=f"goal ({success_radius:g} m circle)" if success_radius else "goal",
             )
         )
+    return handles
+
+
+def trajectory_figure(
+    graph: ScanGraph,
+    paths: dict[str, list[str]],
+    reference: list[str] | None = None,
+    instruction: str | None = None,
+    goals: list[str] | None = None,
+    title: str | None = None,
+    all_floors: bool = False,
+    success_radius: float | None = SUCCESS_DISTANCE,
+):
+    """Top-down view of ``graph`` (x, y of ``graph.positions``) with routes drawn over it.
+
+    ``paths`` maps a name to a viewpoint route (consecutive repeats are dropped), ``reference`` is the
+    ground-truth route, ``goals`` default to the reference's end. Each floor (see
+    :func:`floor_assignment`) gets a panel; only floors a route or goal touches are shown unless
+    ``all_floors``. The start is a black triangle, each route's stop a square in its colour, goals gold
+    stars inside a dashed circle of ``success_radius`` metres (None: no circle, for goal-set tasks such
+    as REVERIE); the legend gives each route's length and its final distance to the nearest goal.
+    ``instruction`` is wrapped below the panels.
+    """
+    routes = {name: _dedup(list(p)) for name, p in paths.items()}
+    if reference is not None:
+        reference = _dedup(list(reference))
+    goals = list(goals) if goals is not None else ([reference[-1]] if reference else [])
+    named = [("ground truth", reference)] if reference else []
+    named += list(routes.items())
+    _check_routes(graph, named, goals)
+
+    xy = graph.positions[:, :2]
+    floor_of = floor_assignment(graph.positions[:, 2])
+    touched = {int(floor_of[graph.idx(vp)]) for _, route in named + [("goals", goals)] for vp in route}
+    floors = sorted(set(floor_of.tolist())) if all_floors or not touched else sorted(touched)
+
+    goal_idx = [graph.idx(g) for g in goals]
+    ref_idx = [graph.idx(v) for v in reference] if reference else []
+    route_idx = {name: [graph.idx(v) for v in route] for name, route in routes.items()}
+    limits = _panel_limits(xy, floor_of, floors, goal_idx, [ref_idx, *route_idx.values()], success_radius)
+    ratios = [float(np.clip((hi[0] - lo[0]) / (hi[1] - lo[1]), 0.4, 2.5)) for lo, hi in limits]
+    panel_h = 5.0
+    n_handles = len(named) + 1 + bool(goal_idx)
+    width = max(6.0, panel_h * sum(ratios) + 0.8)
+    caption = textwrap.fill(instruction.strip(), int(12 * width)) if instruction else ""
+    info_h = _info_height(math.ceil(n_handles / 3), caption)
+    fig = figure(width, panel_h + 0.5 + info_h)
+    grid = fig.add_gridspec(2, len(floors), width_ratios=ratios, height_ratios=[panel_h, info_h])
+    axes = [fig.add_subplot(grid[0, k]) for k in range(len(floors))]
+    info = fig.add_subplot(grid[1, :])
+    info.axis("off")
+
+    shift = 0.08  # metres between overlapping routes, along the diagonal
+    offsets = {name: (k - (len(routes) - 1) / 2) * shift / math.sqrt(2) for k, name in enumerate(routes)}
+    start_idx = [graph.idx(vp) for vp in {route[0] for _, route in named}]
+    for ax, f, (lo, hi) in zip(axes, floors, limits):
+        on = _draw_floor_graph(ax, graph, xy, floor_of, f, goal_idx, success_radius)
+        _draw_floor_routes(ax, xy, floor_of, f, ref_idx, route_idx, offsets, start_idx)
+        _style_panel(ax, graph, f, on, lo, hi)
+
+    handles = _legend_handles(graph, reference, routes, goal_idx, success_radius)
     fig.suptitle(title or f"scan {graph.scan}", fontsize=11)
     _fit_legend_and_caption(fig, grid, info, handles, instruction.strip() if instruction else "", panel_h)
     return fig
