@@ -354,3 +354,22 @@ def test_an_output_under_a_file_is_named_before_any_work(tiny_root, tmp_path, ca
     _one_line(capsys, f"--out {preds}: is a file, not a folder")
     assert preds.read_bytes() == kept and sorted(p.name for p in tmp_path.iterdir()) == ["p.json", "qad_cache",
                                                                                       "tiny_root"]
+
+
+def test_a_best_checkpoint_without_its_weights_is_named_not_replaced_by_last(trained, tmp_path, capsys):  # noqa: F811
+    """best/ damaged (its weights gone, or best/ a link to a deleted folder): predict used last/ without a word."""
+    root, run = trained
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    (copy / "best" / "model.safetensors").unlink()
+    preds = tmp_path / "p.json"
+    assert main(["predict", "--run", str(copy), "--data-root", str(root), "--out", str(preds)]) == 2
+    _one_line(capsys, str(copy / "best" / "model.safetensors"), "remove best/ to use last/")
+    assert not preds.exists()
+    shutil.rmtree(copy / "best")
+    (copy / "best").symlink_to(tmp_path / "gone", target_is_directory=True)
+    assert main(["predict", "--run", str(copy), "--data-root", str(root), "--out", str(preds)]) == 2
+    _one_line(capsys, "broken link")
+    shutil.rmtree(copy / "last")
+    (copy / "best").unlink()
+    assert main(["predict", "--run", str(copy), "--data-root", str(root), "--out", str(preds)]) == 2   # no checkpoint

@@ -116,6 +116,12 @@ def _fresh_text_tensors(config: NavigatorConfig) -> dict:
 def run_checkpoint(directory: Path) -> Path:
     """A run folder's checkpoint: its best/, else its last/ (the first holding weights), else ``directory`` itself
     (a checkpoint folder)."""
+    best = directory / "best"
+    if (best.exists() or best.is_symlink()) and not (best / WEIGHTS_NAME).exists():
+        raise DataError(
+            best / WEIGHTS_NAME,
+            "missing (a broken link or a damaged checkpoint): restore it, or remove best/ to use last/",
+        )
     for name in ("best", "last"):
         if (directory / name / WEIGHTS_NAME).exists():
             return directory / name
