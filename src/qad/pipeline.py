@@ -370,112 +370,136 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return statistics.fmean(values), statistics.pstdev(values) if len(values) > 1 else 0.0
 
 
-def run_reproduce(
-    data_root,
-    out,
-    budget: str = "small",
-    seeds=(0,),
-    dataset: str = "r2r",
-    student_preset: str = "student-small",
-    log=_log,
-) -> dict:
-    """Teachers (QAD, dense, shared, ablations), students (distillation ablations and targets), evaluation
-    and efficiency, over seeds; writes ``tables.md`` and ``tables.json`` into ``out``."""
-    from .eval.efficiency import benchmark
-    from .models import NavigatorConfig
-    from .train.data import load_data
-    from .train.runs import model_config
+@dataclass
+class ReproduceResult:
+    """What ``qad reproduce`` measured, apart from its rendering (``reproduce_markdown``, ``to_dict``): ``tables``
+    maps each ``TABLES`` title to its rows (one per model: the metrics' mean and ``_std`` over seeds, params,
+    GFLOPs and steps/s)."""
+
+    data_root: Any
+    dataset: str
+    budget: str
+    seeds: list[int]
+    tables: dict[str, list[dict]]
+
+    def to_dict(self) -> dict:
+        """What ``tables.json`` holds."""
+        return {"budget": self.budget, "seeds": list(self.seeds), "dataset": self.dataset, "tables": self.tables}
+
+
+def reproduce_markdown(result: ReproduceResult) -> str:
+    """``tables.md``: a title, what the numbers are, one section and markdown table per ``TABLES`` title."""
+    from .viz.report import markdown_table
+
+    md = [
+        f"# qad reproduce ({result.dataset}, budget {result.budget}, seeds {' '.join(map(str, result.seeds))})",
+        "",
+        f"Data root: {result.data_root}. Metrics on val_unseen (mean and population std over seeds); Params without "
+        "the word-embedding table; GFLOPs (thop, batch 8) and steps/s (batch 1) under the paper's protocol.",
+        "",
+    ]
+    for title, table in result.tables.items():
+        md += [f"## {title}", "", markdown_table(table), ""]
+    return "\n".join(md)
+
+
+def write_reproduce(result: ReproduceResult, out: Path, log=_log) -> None:
+    """Write ``result`` as ``out/tables.md`` and ``out/tables.json``."""
+    atomic_write_text(out / "tables.md", reproduce_markdown(result))
+    atomic_write_text(out / "tables.json", json.dumps(result.to_dict(), indent=1))
+    log(f"[reproduce] wrote {out / 'tables.md'} and {out / 'tables.json'}")
+
+
+def _metric_keys(dataset: str) -> list[str]:
+    """The metrics ``qad reproduce`` reports on ``dataset``."""
     from .train.tasks import get_task
 
-    if budget not in BUDGETS:
-        from .errors import ConfigError
-
-        raise ConfigError(f"unknown budget {budget!r}: choose from {', '.join(BUDGETS)}")
-    b = BUDGETS[budget]
-    out = Path(out)
-    (out / "configs").mkdir(parents=True, exist_ok=True)
-    task = get_task(dataset)
-    keys = (
+    return (
         ["sr", "spl", "osr", "ne"]
         + (["ndtw", "sdtw"] if dataset == "rxr" else [])
-        + (["rgs", "rgspl"] if task.grounding else [])
+        + (["rgs", "rgspl"] if get_task(dataset).grounding else [])
     )
-    data = load_data(data_root, dataset, ["val_unseen"])
-    metrics: dict[str, list[dict]] = {}
-    configs: dict[str, NavigatorConfig] = {}
-    teacher_recipe, student_recipe = "demo-teacher", "demo-student"  # TRAIN_PRESETS
-    for seed in seeds:
-        fields: dict[str, Any] = dict(dataset=dataset, seed=seed, batch_size=b["batch"], val_max_episodes=b["val_max"])
-        where: dict[str, Any] = dict(data_root=str(data_root), progress=False)
-        runs: dict[str, Path] = {}
-        for name, (preset, overrides) in TEACHERS.items():
-            cfg_file = out / "configs" / f"{_slug(name)}.json"
-            cfg_file.write_text(model_config(preset).replace(**overrides).to_json())
-            run = out / f"seed{seed}" / _slug(name)
-            init = None
-            if b["pretrain"]:
-                from .train.runs import run as run_stage
-                from .train.stages import pretrain_modules, pretrain_step_factory
 
-                pre = run.parent / f"{run.name}-pretrain"
-                if not stage_done(pre):
-                    run_stage(
-                        pre,
-                        stage_config(None, iters=b["pretrain"], val_every=b["pretrain"], **fields),
-                        str(cfg_file),
-                        resume=(pre / "last").exists(),
-                        stage="pretrain",
-                        step_factory=pretrain_step_factory(),
-                        modules_fn=pretrain_modules,
-                        **where,
-                    )
-                init = str(pre)
+
+def _pretrain_teacher(run: Path, cfg_file: Path, b: dict, fields: dict, where: dict) -> str:
+    """Pretrain (or reuse) ``run``'s pretraining stage (``<run>-pretrain``) for ``b["pretrain"]`` iterations;
+    returns its folder, the teacher's init."""
+    from .train.runs import run as run_stage
+    from .train.stages import pretrain_modules, pretrain_step_factory
+
+    pre = run.parent / f"{run.name}-pretrain"
+    if not stage_done(pre):
+        run_stage(
+            pre,
+            stage_config(None, iters=b["pretrain"], val_every=b["pretrain"], **fields),
+            str(cfg_file),
+            resume=(pre / "last").exists(),
+            stage="pretrain",
+            step_factory=pretrain_step_factory(),
+            modules_fn=pretrain_modules,
+            **where,
+        )
+    return str(pre)
+
+
+def _train_teachers(out: Path, seed: int, b: dict, fields: dict, where: dict, log) -> dict[str, Path]:
+    """Every ``TEACHERS`` run of ``seed`` (pretrained first when the budget says so), trained or reused."""
+    from .train.runs import model_config
+
+    runs: dict[str, Path] = {}
+    for name, (preset, overrides) in TEACHERS.items():
+        cfg_file = out / "configs" / f"{_slug(name)}.json"
+        cfg_file.write_text(model_config(preset).replace(**overrides).to_json())
+        run = out / f"seed{seed}" / _slug(name)
+        init = _pretrain_teacher(run, cfg_file, b, fields, where) if b["pretrain"] else None
+        runs[name] = train_stage(
+            run,
+            log,
+            str(cfg_file),
+            stage_config("demo-teacher", iters=b["teacher"], val_every=b["teacher"], **fields),
+            init=init,
+            **where,
+        )
+    return runs
+
+
+def _train_students(
+    out: Path, seed: int, teacher: Path, student_preset: str, b: dict, fields: dict, where: dict, log
+) -> dict[str, Path]:
+    """Every ``STUDENTS`` run of ``seed``: distilled from ``teacher`` with its options, or trained alone."""
+    from .train.config import train_options
+
+    recipe = "demo-student"  # TRAIN_PRESETS
+    runs: dict[str, Path] = {}
+    for name, options in STUDENTS.items():
+        run = out / f"seed{seed}" / _slug(name)
+        if options is None:
             runs[name] = train_stage(
                 run,
                 log,
-                str(cfg_file),
-                stage_config(teacher_recipe, iters=b["teacher"], val_every=b["teacher"], **fields),
-                init=init,
+                student_preset,
+                stage_config(recipe, iters=b["student"], val_every=b["student"], **fields),
                 **where,
             )
-        for name, options in STUDENTS.items():
-            run = out / f"seed{seed}" / _slug(name)
-            if options is None:
-                runs[name] = train_stage(
-                    run,
-                    log,
-                    student_preset,
-                    stage_config(student_recipe, iters=b["student"], val_every=b["student"], **fields),
-                    **where,
-                )
-            else:
-                from .train.config import train_options
+            continue
+        recorded = {**train_options(recipe), **options}
+        runs[name] = distill_stage(
+            run,
+            teacher,
+            log,
+            student_preset,
+            stage_config(recorded, iters=b["student"], val_every=b["student"], **fields),
+            stage_config(recorded, iters=b["distill_pretrain"], val_every=b["student"], **fields)
+            if b["distill_pretrain"] > 0
+            else None,
+            recorded,
+            **where,
+        )
+    return runs
 
-                recorded = {**train_options(student_recipe), **options}
-                runs[name] = distill_stage(
-                    run,
-                    runs["teacher (QAD)"],
-                    log,
-                    student_preset,
-                    stage_config(recorded, iters=b["student"], val_every=b["student"], **fields),
-                    stage_config(recorded, iters=b["distill_pretrain"], val_every=b["student"], **fields)
-                    if b["distill_pretrain"] > 0
-                    else None,
-                    recorded,
-                    **where,
-                )
-        for name, run in runs.items():
-            ev = evaluate_run(run, data, "val_unseen", task.max_steps)
-            metrics.setdefault(name, []).append(ev.summary)
-            configs[name] = NavigatorConfig.from_json_file(run / "best" / "config.json")
-        log(f"[reproduce] seed {seed} done")
-    eff = benchmark(
-        list(configs),
-        threads=torch.get_num_threads(),
-        repeats=b["speed_repeats"],
-        warmup=min(5, b["speed_repeats"]),
-        configs=configs,
-    )["models"]
+
+def _table_rows(metrics: dict[str, list[dict]], eff: dict, keys: list[str]) -> dict[str, dict]:
+    """One row per model: each metric's mean and population std over the seeds' ``metrics``, and its cost."""
     rows: dict[str, dict] = {}
     for name, summaries in metrics.items():
         row = {"model": name, "seeds": len(summaries)}
@@ -488,22 +512,70 @@ def run_reproduce(
             steps_per_s=round(eff[name]["steps_per_s"], 1),
         )
         rows[name] = row
-    tables = {title: [rows[n] for n in names] for title, names in TABLES.items()}
-    from .viz.report import markdown_table
+    return rows
 
-    md = [
-        f"# qad reproduce ({dataset}, budget {budget}, seeds {' '.join(map(str, seeds))})",
-        "",
-        f"Data root: {data_root}. Metrics on val_unseen (mean and population std over seeds); Params without "
-        "the word-embedding table; GFLOPs (thop, batch 8) and steps/s (batch 1) under the paper's protocol.",
-        "",
-    ]
-    for title, table in tables.items():
-        md += [f"## {title}", "", markdown_table(table), ""]
-    atomic_write_text(out / "tables.md", "\n".join(md))
-    atomic_write_text(
-        out / "tables.json",
-        json.dumps({"budget": budget, "seeds": list(seeds), "dataset": dataset, "tables": tables}, indent=1),
-    )
-    log(f"[reproduce] wrote {out / 'tables.md'} and {out / 'tables.json'}")
-    return tables
+
+def run_reproduce(
+    data_root,
+    out,
+    budget: str = "small",
+    seeds=(0,),
+    dataset: str = "r2r",
+    student_preset: str = "student-small",
+    log=_log,
+) -> dict:
+    """Teachers (QAD, dense, shared, ablations), students (distillation ablations and targets), evaluation
+    and efficiency, over seeds; writes ``tables.md`` and ``tables.json`` into ``out``."""
+    result = measure_reproduce(data_root, out, budget, seeds, dataset, student_preset, log)
+    write_reproduce(result, Path(out), log)
+    return result.tables
+
+
+def measure_reproduce(
+    data_root,
+    out,
+    budget: str = "small",
+    seeds=(0,),
+    dataset: str = "r2r",
+    student_preset: str = "student-small",
+    log=_log,
+) -> ReproduceResult:
+    """``run_reproduce``'s training, evaluation and efficiency, its tables not rendered nor written (the runs and
+    their configs are, under ``out``)."""
+    from .eval.efficiency import benchmark
+    from .models import NavigatorConfig
+    from .train.data import load_data
+    from .train.tasks import get_task
+
+    if budget not in BUDGETS:
+        from .errors import ConfigError
+
+        raise ConfigError(f"unknown budget {budget!r}: choose from {', '.join(BUDGETS)}")
+    b = BUDGETS[budget]
+    out = Path(out)
+    (out / "configs").mkdir(parents=True, exist_ok=True)
+    task = get_task(dataset)
+    keys = _metric_keys(dataset)
+    data = load_data(data_root, dataset, ["val_unseen"])
+    metrics: dict[str, list[dict]] = {}
+    configs: dict[str, NavigatorConfig] = {}
+    for seed in seeds:
+        fields: dict[str, Any] = dict(dataset=dataset, seed=seed, batch_size=b["batch"], val_max_episodes=b["val_max"])
+        where: dict[str, Any] = dict(data_root=str(data_root), progress=False)
+        runs = _train_teachers(out, seed, b, fields, where, log)
+        runs.update(_train_students(out, seed, runs["teacher (QAD)"], student_preset, b, fields, where, log))
+        for name, run in runs.items():
+            ev = evaluate_run(run, data, "val_unseen", task.max_steps)
+            metrics.setdefault(name, []).append(ev.summary)
+            configs[name] = NavigatorConfig.from_json_file(run / "best" / "config.json")
+        log(f"[reproduce] seed {seed} done")
+    eff = benchmark(
+        list(configs),
+        threads=torch.get_num_threads(),
+        repeats=b["speed_repeats"],
+        warmup=min(5, b["speed_repeats"]),
+        configs=configs,
+    )["models"]
+    rows = _table_rows(metrics, eff, keys)
+    tables = {title: [rows[n] for n in names] for title, names in TABLES.items()}
+    return ReproduceResult(data_root=data_root, dataset=dataset, budget=budget, seeds=list(seeds), tables=tables)
