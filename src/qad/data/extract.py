@@ -269,11 +269,9 @@ def _viewpoints(cfg: ExtractConfig) -> list[tuple[str, str, np.ndarray]]:
     return out
 
 
-def extract_features(cfg: ExtractConfig) -> ExtractResult:
-    """Render, embed and write the view features of a data root (see the module docstring)."""
-    from tqdm import tqdm
-
-    out = Path(cfg.out)
+def _check_inputs(cfg: ExtractConfig, out: Path) -> BBoxIndex | None:
+    """Refuse outputs that exist (without ``force``), a missing skybox folder or box set, a bad batch size;
+    returns the REVERIE boxes when objects are asked for."""
     for path in (out, cfg.objects):
         if path is not None and Path(path).exists() and not cfg.force:
             raise ConfigError(f"{path} exists (--force rewrites it)")
@@ -284,6 +282,80 @@ def extract_features(cfg: ExtractConfig) -> ExtractResult:
         raise DataError(cfg.skyboxes, "skybox folder not found")
     if cfg.batch_size < 1:
         raise ConfigError("--batch-size must be >= 1")
+    return boxes
+
+
+def _open_partial(partial: Path, options: dict) -> set[str]:
+    """The partial folder, made (or resumed when it was made with the same ``options``: another is a
+    ConfigError) and stamped with ``options``; returns the keys already done there."""
+    stamp = partial / "options.json"
+    if partial.is_dir() and stamp.is_file():
+        before = read_json(stamp)
+        if before != options:
+            diff = sorted(k for k in options if before.get(k) != options[k])
+            raise ConfigError(
+                f"{partial} holds a partial extraction made with other options ({', '.join(diff)}): "
+                "run again with those, or remove the folder"
+            )
+    partial.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(stamp, json.dumps(options, indent=1).encode())
+    return {p.stem for p in partial.glob("*.npy")}
+
+
+def _extract_viewpoint(model, cfg: ExtractConfig, scan: str, vp: str, rot, width: int, boxes, partial: Path, bar):
+    """Render one viewpoint's 36 views, embed them (and its objects) and write them into ``partial``."""
+    key = feature_key(scan, vp)
+    faces = load_skybox(cfg.skyboxes, scan, vp, face_size=cfg.face_size)
+    views = render_36(faces, cfg.camera, rot, cfg.device, as_uint8=False)
+    assert isinstance(views, torch.Tensor)
+    views = views.round()  # the simulator's 8-bit frame
+    chunks = []
+    for k in range(0, NUM_VIEWS, cfg.batch_size):
+        chunks.append(model(views[k : k + cfg.batch_size], logits=cfg.logits).float().cpu())
+        bar.update(len(chunks[-1]))
+    feats = torch.cat(chunks).numpy().astype(np.float32)
+    if feats.shape != (NUM_VIEWS, width) or not np.isfinite(feats).all():
+        raise DataError(cfg.model, f"model gave non-finite or mis-shaped features {list(feats.shape)}", key)
+    if boxes is not None:  # written before the view file, which marks the key done
+        objs = boxes.scan_objects(scan).get(vp, [])
+        _save_objects(partial / f"{key}.objects.npz", *object_features(model, views, objs, cfg))
+    _save_npy(partial / f"{key}.npy", feats)
+
+
+def _write_views(out: Path, partial: Path, todo: list, width: int, attrs: dict) -> None:
+    """The view feature file ``out`` from the partial folder's per-viewpoint arrays."""
+    with _atomic_h5(out, attrs) as h5:
+        for scan, vp, _ in todo:
+            key = feature_key(scan, vp)
+            arr = np.load(partial / f"{key}.npy", allow_pickle=False)
+            if arr.shape != (NUM_VIEWS, width):
+                raise DataError(partial / f"{key}.npy", f"has shape {list(arr.shape)}, expected [36, {width}]")
+            h5.create_dataset(key, data=arr.astype(np.float32))
+
+
+def _write_objects(path: Path, partial: Path, todo: list, attrs: dict) -> int:
+    """The object feature file ``path`` from the partial folder's per-viewpoint records; returns the objects."""
+    n_objects = 0
+    with _atomic_h5(path, attrs) as h5:
+        for scan, vp, _ in todo:
+            key = feature_key(scan, vp)
+            with np.load(partial / f"{key}.objects.npz", allow_pickle=False) as rec:
+                if len(rec["feats"]) == 0:
+                    continue  # the layout: a missing key means no objects
+                ds = h5.create_dataset(key, data=rec["feats"].astype(np.float32))
+                ds.attrs["directions"] = rec["directions"].astype(np.float32)
+                ds.attrs["sizes"] = rec["sizes"].astype(np.float32)
+                ds.attrs["obj_ids"] = np.asarray([str(i) for i in rec["obj_ids"]], dtype="S")
+                n_objects += len(rec["feats"])
+    return n_objects
+
+
+def extract_features(cfg: ExtractConfig) -> ExtractResult:
+    """Render, embed and write the view features of a data root (see the module docstring)."""
+    from tqdm import tqdm
+
+    out = Path(cfg.out)
+    boxes = _check_inputs(cfg, out)
     model = ImageModel(cfg.model, cfg.device)
     if cfg.logits and not model.has_head:
         raise ConfigError(f"--logits: {cfg.model} ({model.arch}) has no classification head")
@@ -302,40 +374,14 @@ def extract_features(cfg: ExtractConfig) -> ExtractResult:
         "objects": cfg.objects is not None,
     }
     partial = _partial_dir(out)
-    stamp = partial / "options.json"
-    if partial.is_dir() and stamp.is_file():
-        before = read_json(stamp)
-        if before != options:
-            diff = sorted(k for k in options if before.get(k) != options[k])
-            raise ConfigError(
-                f"{partial} holds a partial extraction made with other options ({', '.join(diff)}): "
-                "run again with those, or remove the folder"
-            )
-    partial.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(stamp, json.dumps(options, indent=1).encode())
-    done = {p.stem for p in partial.glob("*.npy")}
+    done = _open_partial(partial, options)
     remaining = [t for t in todo if feature_key(t[0], t[1]) not in done]
     resumed = len(todo) - len(remaining)
     start = time.perf_counter()
     bar = tqdm(total=len(remaining) * NUM_VIEWS, desc="extracting", unit="img", disable=not cfg.progress)
     try:
         for scan, vp, rot in remaining:
-            key = feature_key(scan, vp)
-            faces = load_skybox(cfg.skyboxes, scan, vp, face_size=cfg.face_size)
-            views = render_36(faces, cfg.camera, rot, cfg.device, as_uint8=False)
-            assert isinstance(views, torch.Tensor)
-            views = views.round()  # the simulator's 8-bit frame
-            chunks = []
-            for k in range(0, NUM_VIEWS, cfg.batch_size):
-                chunks.append(model(views[k : k + cfg.batch_size], logits=cfg.logits).float().cpu())
-                bar.update(len(chunks[-1]))
-            feats = torch.cat(chunks).numpy().astype(np.float32)
-            if feats.shape != (NUM_VIEWS, width) or not np.isfinite(feats).all():
-                raise DataError(cfg.model, f"model gave non-finite or mis-shaped features {list(feats.shape)}", key)
-            if boxes is not None:  # written before the view file, which marks the key done
-                objs = boxes.scan_objects(scan).get(vp, [])
-                _save_objects(partial / f"{key}.objects.npz", *object_features(model, views, objs, cfg))
-            _save_npy(partial / f"{key}.npy", feats)
+            _extract_viewpoint(model, cfg, scan, vp, rot, width, boxes, partial, bar)
     except BaseException:
         if not any(partial.glob("*.npy")):  # nothing to resume from: leave nothing behind
             shutil.rmtree(partial, ignore_errors=True)
@@ -344,26 +390,8 @@ def extract_features(cfg: ExtractConfig) -> ExtractResult:
         bar.close()
     seconds = time.perf_counter() - start
     attrs = {"qad_extract": json.dumps(options)}
-    with _atomic_h5(out, attrs) as h5:
-        for scan, vp, _ in todo:
-            key = feature_key(scan, vp)
-            arr = np.load(partial / f"{key}.npy", allow_pickle=False)
-            if arr.shape != (NUM_VIEWS, width):
-                raise DataError(partial / f"{key}.npy", f"has shape {list(arr.shape)}, expected [36, {width}]")
-            h5.create_dataset(key, data=arr.astype(np.float32))
-    n_objects = 0
-    if cfg.objects is not None:
-        with _atomic_h5(Path(cfg.objects), attrs) as h5:
-            for scan, vp, _ in todo:
-                key = feature_key(scan, vp)
-                with np.load(partial / f"{key}.objects.npz", allow_pickle=False) as rec:
-                    if len(rec["feats"]) == 0:
-                        continue  # the layout: a missing key means no objects
-                    ds = h5.create_dataset(key, data=rec["feats"].astype(np.float32))
-                    ds.attrs["directions"] = rec["directions"].astype(np.float32)
-                    ds.attrs["sizes"] = rec["sizes"].astype(np.float32)
-                    ds.attrs["obj_ids"] = np.asarray([str(i) for i in rec["obj_ids"]], dtype="S")
-                    n_objects += len(rec["feats"])
+    _write_views(out, partial, todo, width, attrs)
+    n_objects = _write_objects(Path(cfg.objects), partial, todo, attrs) if cfg.objects is not None else 0
     shutil.rmtree(partial)
     rate = len(remaining) * NUM_VIEWS / seconds if remaining and seconds > 0 else 0.0
     return ExtractResult(
