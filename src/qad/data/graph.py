@@ -160,6 +160,44 @@ def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
+def _check_record(rec, n_all: int, seen: dict[str, int]) -> None:
+    """KeyError, TypeError or ValueError naming what is wrong with one viewpoint record of a file of ``n_all``:
+    its pose, id, flags, or an id ``seen`` already (id: record index)."""
+    pose = rec["pose"]
+    if not isinstance(pose, list) or len(pose) != 16 or not all(_is_number(x) for x in pose):
+        raise ValueError("pose must be a list of 16 finite numbers")
+    if not isinstance(rec["image_id"], str) or not rec["image_id"]:
+        raise ValueError(f"image_id must be a non-empty string, not {rec['image_id']!r}")
+    for key in ("unobstructed", "visible"):
+        flags = rec[key]
+        if not isinstance(flags, list) or len(flags) != n_all:
+            raise ValueError(f"{key} must be a list of one flag per viewpoint ({n_all})")
+        bad = next((f for f in flags if not _is_flag(f)), None)
+        if bad is not None:
+            raise ValueError(f"{key} holds {bad!r}: flags must be true/false")
+    if not _is_flag(rec["included"]):
+        raise ValueError(f"included must be true/false, not {rec['included']!r}")
+    if rec["image_id"] in seen:
+        raise ValueError(f"viewpoint id {rec['image_id']!r} is used again (first by record #{seen[rec['image_id']]})")
+
+
+def _links(records: list, keep: list[int]) -> tuple[list[tuple[int, int]], np.ndarray]:
+    """The edges (unobstructed pairs) and the visibility matrix among the ``keep`` records, in their indices."""
+    keep_set = {k: i for i, k in enumerate(keep)}
+    edges = []
+    visible = np.zeros((len(keep), len(keep)), dtype=bool)
+    for k in keep:
+        i = keep_set[k]
+        rec = records[k]
+        for j_all, flag in enumerate(rec["unobstructed"]):
+            if flag and j_all in keep_set and j_all != k:
+                edges.append((i, keep_set[j_all]))
+        for j_all, flag in enumerate(rec["visible"]):
+            if flag and j_all in keep_set:
+                visible[i, keep_set[j_all]] = True
+    return edges, visible
+
+
 def parse_connectivity(path: str | os.PathLike, scan: str | None = None):
     """Read a connectivity JSON into (viewpoints, positions, edges, visible) over included nodes."""
     path = Path(path)
@@ -173,46 +211,19 @@ def parse_connectivity(path: str | os.PathLike, scan: str | None = None):
     for k, rec in enumerate(records):
         name = rec.get("image_id", f"#{k}") if isinstance(rec, dict) else f"#{k}"
         try:
-            pose = rec["pose"]
-            if not isinstance(pose, list) or len(pose) != 16 or not all(_is_number(x) for x in pose):
-                raise ValueError("pose must be a list of 16 finite numbers")
-            if not isinstance(rec["image_id"], str) or not rec["image_id"]:
-                raise ValueError(f"image_id must be a non-empty string, not {rec['image_id']!r}")
-            for key in ("unobstructed", "visible"):
-                flags = rec[key]
-                if not isinstance(flags, list) or len(flags) != n_all:
-                    raise ValueError(f"{key} must be a list of one flag per viewpoint ({n_all})")
-                bad = next((f for f in flags if not _is_flag(f)), None)
-                if bad is not None:
-                    raise ValueError(f"{key} holds {bad!r}: flags must be true/false")
-            if not _is_flag(rec["included"]):
-                raise ValueError(f"included must be true/false, not {rec['included']!r}")
-            if rec["image_id"] in seen:
-                raise ValueError(
-                    f"viewpoint id {rec['image_id']!r} is used again (first by record #{seen[rec['image_id']]})"
-                )
-            seen[rec["image_id"]] = k
-            if rec["included"]:
-                keep.append(k)
-                viewpoints.append(rec["image_id"])
-                positions.append([float(pose[3]), float(pose[7]), float(pose[11])])
+            _check_record(rec, n_all, seen)
         except (KeyError, TypeError, ValueError) as exc:
             raise DataError(
                 path, f"malformed viewpoint record: {exc}", record=name if isinstance(name, str) else f"#{k}"
             ) from None
-    keep_set = {k: i for i, k in enumerate(keep)}
+        seen[rec["image_id"]] = k
+        if rec["included"]:
+            pose = rec["pose"]
+            keep.append(k)
+            viewpoints.append(rec["image_id"])
+            positions.append([float(pose[3]), float(pose[7]), float(pose[11])])
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    edges = []
-    visible = np.zeros((len(keep), len(keep)), dtype=bool)
-    for k in keep:
-        i = keep_set[k]
-        rec = records[k]
-        for j_all, flag in enumerate(rec["unobstructed"]):
-            if flag and j_all in keep_set and j_all != k:
-                edges.append((i, keep_set[j_all]))
-        for j_all, flag in enumerate(rec["visible"]):
-            if flag and j_all in keep_set:
-                visible[i, keep_set[j_all]] = True
+    edges, visible = _links(records, keep)
     return scan, viewpoints, pos, edges, visible
 
 
