@@ -94,6 +94,27 @@ def world_houses(seed: int, size: str):
         yield group, make_house(_rng(seed, house_no))
 
 
+def _soon_boxes(scene: Scene, path: list[int], oid: int) -> list[dict]:
+    """A SOON episode's ``bboxes``: the thing ``oid`` as seen from its goal viewpoints (the path's end and every
+    viewpoint that sees it within ``SOON_GOAL_RANGE``), in viewpoint order."""
+    vps = scene.graph.viewpoints
+    thing = scene.house.things[oid]
+    close = [
+        i
+        for i in scene.seen_from[oid]
+        if i == path[-1] or np.linalg.norm(thing.pos[:2] - scene.house.pos[i, :2]) <= SOON_GOAL_RANGE
+    ]
+    return [
+        {
+            "image_id": vps[i],
+            "obj_name": thing.name.replace("#", " "),
+            "target": soon_target(thing, scene.house.pos[i]),
+            "pseudo_label": {"obj_id": str(oid), "idx": j},
+        }
+        for j, i in enumerate(sorted(close, key=lambda i: vps[i]))
+    ]
+
+
 class _Episodes:
     """Episode records of all datasets and splits, numbered in the order they are made."""
 
@@ -107,90 +128,81 @@ class _Episodes:
         return self.next_path_id - 1
 
     def add(self, scene: Scene, split: str, seed: int, house_no: int, size: WorldSize, used: dict) -> None:
-        vps = scene.graph.viewpoints
-        scan = scene.house.scan
         k = SPLITS.index(split)
+        make = {"r2r": self._r2r, "reverie": self._reverie, "soon": self._soon}
         for d_no, dataset in enumerate(DATASETS):
             rng = _rng(seed, house_no, d_no, k)
             n = size.paths[dataset][k]
             pool = used.setdefault(dataset, set())
-            out = self.records[dataset, split]
-            if dataset == "r2r":
-                for path in scene.sample_r2r(rng, n, pool):
-                    heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
-                    texts = r2r_instructions(scene.route(path, heading), rng)
-                    out.append(
-                        {
-                            "distance": round(scene.path_metres(path), 2),
-                            "scan": scan,
-                            "path_id": self.path_id(),
-                            "path": [vps[i] for i in path],
-                            "heading": heading,
-                            "instructions": texts,
-                        }
-                    )
-            elif dataset == "reverie":
-                for path, oid in scene.sample_object_goals(rng, n, pool, R2R_HOPS, R2R_METRES):
-                    heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
-                    pid = self.path_id()
-                    out.append(
-                        {
-                            "distance": round(scene.path_metres(path), 2),
-                            "scan": scan,
-                            "id": f"{pid}_{oid}",
-                            "path_id": pid,
-                            "objId": oid,
-                            "path": [vps[i] for i in path],
-                            "heading": heading,
-                            "instructions": reverie_instructions(scene.target(oid), rng),
-                        }
-                    )
-            elif dataset == "soon":
-                for path, oid in scene.sample_object_goals(rng, n, pool, SOON_HOPS, SOON_METRES):
-                    heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
-                    target = scene.target(oid)
-                    thing = scene.house.things[oid]
-                    boxes = []
-                    close = [
-                        i
-                        for i in scene.seen_from[oid]
-                        if i == path[-1] or np.linalg.norm(thing.pos[:2] - scene.house.pos[i, :2]) <= SOON_GOAL_RANGE
-                    ]
-                    for j, i in enumerate(sorted(close, key=lambda i: vps[i])):
-                        boxes.append(
-                            {
-                                "image_id": vps[i],
-                                "obj_name": thing.name.replace("#", " "),
-                                "target": soon_target(thing, scene.house.pos[i]),
-                                "pseudo_label": {"obj_id": str(oid), "idx": j},
-                            }
-                        )
-                    out.append(
-                        {
-                            "path_id": self.path_id(),
-                            "scan": scan,
-                            "path": [vps[i] for i in path],
-                            "heading": heading,
-                            "distance": round(scene.path_metres(path), 2),
-                            "instructions": [{"full": soon_instruction(target, rng)}],
-                            "bboxes": boxes,
-                        }
-                    )
-            else:
-                for path in scene.sample_rxr(rng, n, pool):
-                    heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
-                    self.next_instruction_id += 1
-                    out.append(
-                        {
-                            "instruction_id": self.next_instruction_id - 1,
-                            "path_id": self.path_id(),
-                            "scan": scan,
-                            "path": [vps[i] for i in path],
-                            "heading": heading,
-                            "instruction": rxr_instruction(scene.route(path, heading), rng),
-                            "language": "en-US",
-                        }
-                    )
+            make.get(dataset, self._rxr)(scene, rng, n, pool, self.records[dataset, split])
+
+    def _r2r(self, scene: Scene, rng: np.random.Generator, n: int, pool: set, out: list) -> None:
+        vps = scene.graph.viewpoints
+        for path in scene.sample_r2r(rng, n, pool):
+            heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
+            texts = r2r_instructions(scene.route(path, heading), rng)
+            out.append(
+                {
+                    "distance": round(scene.path_metres(path), 2),
+                    "scan": scene.house.scan,
+                    "path_id": self.path_id(),
+                    "path": [vps[i] for i in path],
+                    "heading": heading,
+                    "instructions": texts,
+                }
+            )
+
+    def _reverie(self, scene: Scene, rng: np.random.Generator, n: int, pool: set, out: list) -> None:
+        vps = scene.graph.viewpoints
+        for path, oid in scene.sample_object_goals(rng, n, pool, R2R_HOPS, R2R_METRES):
+            heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
+            pid = self.path_id()
+            out.append(
+                {
+                    "distance": round(scene.path_metres(path), 2),
+                    "scan": scene.house.scan,
+                    "id": f"{pid}_{oid}",
+                    "path_id": pid,
+                    "objId": oid,
+                    "path": [vps[i] for i in path],
+                    "heading": heading,
+                    "instructions": reverie_instructions(scene.target(oid), rng),
+                }
+            )
+
+    def _soon(self, scene: Scene, rng: np.random.Generator, n: int, pool: set, out: list) -> None:
+        vps = scene.graph.viewpoints
+        for path, oid in scene.sample_object_goals(rng, n, pool, SOON_HOPS, SOON_METRES):
+            heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
+            target = scene.target(oid)
+            out.append(
+                {
+                    "path_id": self.path_id(),
+                    "scan": scene.house.scan,
+                    "path": [vps[i] for i in path],
+                    "heading": heading,
+                    "distance": round(scene.path_metres(path), 2),
+                    "instructions": [{"full": soon_instruction(target, rng)}],
+                    "bboxes": _soon_boxes(scene, path, oid),
+                }
+            )
+
+    def _rxr(self, scene: Scene, rng: np.random.Generator, n: int, pool: set, out: list) -> None:
+        vps = scene.graph.viewpoints
+        for path in scene.sample_rxr(rng, n, pool):
+            heading = round(float(rng.uniform(0, 2 * math.pi)), 3)
+            self.next_instruction_id += 1
+            out.append(
+                {
+                    "instruction_id": self.next_instruction_id - 1,
+                    "path_id": self.path_id(),
+                    "scan": scene.house.scan,
+                    "path": [vps[i] for i in path],
+                    "heading": heading,
+                    "instruction": rxr_instruction(scene.route(path, heading), rng),
+                    "language": "en-US",
+                }
+            )
 
     def write(self, root: Path) -> None:
         for split in SPLITS:
