@@ -136,28 +136,9 @@ def _onnx_navigators(models: dict, directory, threads: int) -> dict:
     return navigators
 
 
-def benchmark(
-    presets: list[str],
-    threads: int = 2,
-    repeats: int = 50,
-    warmup: int = 10,
-    configs=None,
-    backend: str = "torch",
-    clock: str = "wall",
-    device: str = "cpu",
-) -> dict:
-    """Measure each preset (or ``configs[name]``, a NavigatorConfig) with random weights.
-
-    Returns ``{"protocol": {...}, "models": {name: {params, params_no_embed, gflops, gflops_flopcounter,
-    latency_ms (median), steps_per_s, latency_min_ms, ...}}}`` (torch eager). With ``backend="onnxruntime"``
-    also ``"backends": {name: {"torch" | "onnxruntime" | "onnxruntime-int8": {latency_ms, latency_min_ms,
-    steps_per_s, speedup, speedup_min}}}``, speedups relative to torch eager (median and min latency).
-    ``clock="cpu"`` (threads must be 1) times the calling thread's CPU time instead of wall time.
-    """
-    import tempfile
-
-    from ..models.config import get_config
-
+def _check_options(threads: int, backend: str, clock: str, device: str) -> None:
+    """ConfigError for an unknown backend or clock, a CPU clock over threads, a missing CUDA device, or a device
+    other than the CPU with another backend or clock than torch and wall."""
     if backend not in BACKENDS:
         raise ConfigError(f"backend {backend!r}: choose from {', '.join(BACKENDS)}")
     if clock not in CLOCKS or (clock == "cpu" and threads != 1):
@@ -166,44 +147,58 @@ def benchmark(
         raise ConfigError(f"--device {device}: no CUDA device is available")
     if device != "cpu" and (backend != "torch" or clock != "wall"):
         raise ConfigError(f"--device {device}: the torch backend and the wall clock only")
-    torch.set_num_threads(threads)
-    result: dict[str, Any] = {
-        "protocol": {
-            "step": "panorama encoding + navigate (instruction encoded once per episode, excluded)",
-            "gflops_batch": 8,
-            "txt_len": 44,
-            "n_candidates": 3,
-            "n_visited": 6,
-            "panorama_tokens": PANO_VIEWS,
-            "map_nodes": 1 + 6 + 3,
-            "gflops_rule": "thop: 2 x MACs of hooked modules (no matmul); "
-            "flopcounter: FlopCounterMode total (every matmul, 2 x MACs)",
-            "latency_batch": 1,
-            "dtype": "float32",
-            "threads": threads,
-            "repeats": repeats,
-            "warmup": warmup,
-            "latency_order": "presets take turns (rounds of 1 untimed + 5 timed steps)",
-            "clock": clock,
-            "torch": torch.__version__,
-            "weights": "random (text_init=False)",
-            "backend": backend,
-            "device": device,
-            **({"gpu": torch.cuda.get_device_name(device)} if device.startswith("cuda") else {}),
-        },
-        "models": {},
+
+
+def _protocol(threads: int, repeats: int, warmup: int, backend: str, clock: str, device: str) -> dict[str, Any]:
+    """What ``benchmark`` measures and how: the step, the input sizes, the FLOP rules, the timing settings."""
+    return {
+        "step": "panorama encoding + navigate (instruction encoded once per episode, excluded)",
+        "gflops_batch": 8,
+        "txt_len": 44,
+        "n_candidates": 3,
+        "n_visited": 6,
+        "panorama_tokens": PANO_VIEWS,
+        "map_nodes": 1 + 6 + 3,
+        "gflops_rule": "thop: 2 x MACs of hooked modules (no matmul); "
+        "flopcounter: FlopCounterMode total (every matmul, 2 x MACs)",
+        "latency_batch": 1,
+        "dtype": "float32",
+        "threads": threads,
+        "repeats": repeats,
+        "warmup": warmup,
+        "latency_order": "presets take turns (rounds of 1 untimed + 5 timed steps)",
+        "clock": clock,
+        "torch": torch.__version__,
+        "weights": "random (text_init=False)",
+        "backend": backend,
+        "device": device,
+        **({"gpu": torch.cuda.get_device_name(device)} if device.startswith("cuda") else {}),
     }
+
+
+def _size_models(presets: list[str], configs, device: str, rows: dict) -> dict:
+    """Each preset's model (random weights, seed 0, eval mode on ``device``); ``rows`` gains its interaction,
+    parameter counts and GFLOPs."""
+    from ..models.config import get_config
+
     models = {}
     for name in presets:
         config = (configs or {}).get(name) or get_config(name)
         torch.manual_seed(0)
         models[name] = model = Navigator(config.replace(text_init=False)).to(device).eval()
-        result["models"][name] = {
+        rows[name] = {
             "interaction": config.interaction,
             **parameter_counts(model),
             "gflops": thop_gflops(model),
             "gflops_flopcounter": flopcounter_gflops(model),
         }
+    return models
+
+
+def _time_models(models: dict, result: dict, backend: str, threads: int, repeats: int, warmup: int, clock: str):
+    """Time every model (and with onnxruntime its FP32 and INT8 exports) into ``result``'s rows."""
+    import tempfile
+
     timed = {(name, "torch"): model for name, model in models.items()}
     with tempfile.TemporaryDirectory(prefix="qad-bench-onnx-") as directory:
         if backend == "onnxruntime":
@@ -223,6 +218,31 @@ def benchmark(
             eager = latencies[name, "torch"]
             row.update(speedup=eager[0] / median, speedup_min=eager[1] / fastest)
             result.setdefault("backends", {}).setdefault(name, {})[variant] = row
+
+
+def benchmark(
+    presets: list[str],
+    threads: int = 2,
+    repeats: int = 50,
+    warmup: int = 10,
+    configs=None,
+    backend: str = "torch",
+    clock: str = "wall",
+    device: str = "cpu",
+) -> dict:
+    """Measure each preset (or ``configs[name]``, a NavigatorConfig) with random weights.
+
+    Returns ``{"protocol": {...}, "models": {name: {params, params_no_embed, gflops, gflops_flopcounter,
+    latency_ms (median), steps_per_s, latency_min_ms, ...}}}`` (torch eager). With ``backend="onnxruntime"``
+    also ``"backends": {name: {"torch" | "onnxruntime" | "onnxruntime-int8": {latency_ms, latency_min_ms,
+    steps_per_s, speedup, speedup_min}}}``, speedups relative to torch eager (median and min latency).
+    ``clock="cpu"`` (threads must be 1) times the calling thread's CPU time instead of wall time.
+    """
+    _check_options(threads, backend, clock, device)
+    torch.set_num_threads(threads)
+    result: dict[str, Any] = {"protocol": _protocol(threads, repeats, warmup, backend, clock, device), "models": {}}
+    models = _size_models(presets, configs, device, result["models"])
+    _time_models(models, result, backend, threads, repeats, warmup, clock)
     return result
 
 
