@@ -98,21 +98,32 @@ class Evaluation:
     predictions: list
 
 
-def evaluate_run(run: Path, data, split: str, max_steps: int, bar=None, batch_size: int = 16) -> Evaluation:
+def evaluate_run(
+    run: Path, data, split: str, max_steps: int, bar=None, batch_size: int = 16, backend: str = "eager"
+) -> Evaluation:
     """Greedy rollouts of ``run``'s best weights on ``split``. ``bar`` (a tqdm-like ``update(n)``): fed batch by
-    batch; the batches, hence the numbers, are those of one ``evaluate_split`` call."""
+    batch; the batches, hence the numbers, are those of one ``evaluate_split`` call. ``backend``: ``eager`` (the
+    training loop's rollout) or one of the inference engine's (``agent.engine``: the same actions)."""
     from .eval.metrics import summarize
     from .eval.rollouts import evaluate_split
     from .train.runs import load_run_model
 
-    model = load_run_model(run)
+    model, runner = load_run_model(run), None
+    if backend != "eager":
+        from .agent.engine import Engine, greedy_rollout
+
+        model, runner = Engine(model, backend, threads=torch.get_num_threads()), greedy_rollout
     if bar is None:
-        summary, _, preds = evaluate_split(model, data, split, batch_size=batch_size, max_steps=max_steps)
+        summary, _, preds = evaluate_split(
+            model, data, split, batch_size=batch_size, max_steps=max_steps, runner=runner
+        )
         return Evaluation(run.name, summary, preds)
     episodes, scores, preds = data.splits[split], [], []
     for start in range(0, len(episodes), batch_size):
         part = replace(data, splits={**data.splits, split: episodes[start : start + batch_size]})
-        _, more_scores, more_preds = evaluate_split(model, part, split, batch_size=batch_size, max_steps=max_steps)
+        _, more_scores, more_preds = evaluate_split(
+            model, part, split, batch_size=batch_size, max_steps=max_steps, runner=runner
+        )
         scores += more_scores
         preds += more_preds
         bar.update(len(part.splits[split]))

@@ -5,6 +5,24 @@ SOON annotations that the ordinary readers load; ``default_world_root()`` is the
 command gets no ``--data-root``.
 """
 
-from .build import SIZES, WORLD_VERSION, build_world, default_world_root, read_manifest, world_houses
+from .build import (
+    SIZES,
+    WORLD_VERSION,
+    build_world,
+    default_world_root,
+    read_manifest,
+    world_houses,
+    world_name,
+    world_root,
+)
 
-__all__ = ["SIZES", "WORLD_VERSION", "build_world", "default_world_root", "read_manifest", "world_houses"]
+__all__ = [
+    "SIZES",
+    "WORLD_VERSION",
+    "build_world",
+    "default_world_root",
+    "read_manifest",
+    "world_houses",
+    "world_name",
+    "world_root",
+]

@@ -348,17 +348,28 @@ def _move_into_place(tmp: Path, out: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def default_world_root() -> Path:
-    """The built-in world used when no data root is given: size small, seed 0, built on first use
-    under ``cache_dir()/world``."""
-    root = cache_dir() / "world" / f"small-seed0-v{WORLD_VERSION}"
+def world_name(size: str = "small", seed: int = 0) -> str:
+    """The cache folder name of a built-in world: ``<size>-seed<seed>-v<WORLD_VERSION>``."""
+    return f"{size}-seed{seed}-v{WORLD_VERSION}"
+
+
+def world_root(size: str = "small", seed: int = 0) -> Path:
+    """The built-in world of ``size`` and ``seed`` under ``cache_dir()/world``, built (with its features) on first
+    use; ``default_world_root()`` is the small one, the demo evaluates on the full one."""
+    root = cache_dir() / "world" / world_name(size, seed)
     if not (root / MANIFEST).exists():
         start = time.time()
         print(f"qad: building the built-in world in {root} (once) ...", file=sys.stderr, flush=True)
-        build_world(root, seed=0, size="small", features=False)
+        build_world(root, seed=seed, size=size, features=False)
         try:
             build_features_for(root)
         except ConfigError as exc:  # e.g. no text encoder installed: commands that need features say so
             warnings.warn(f"built-in world has no features yet: {exc}", stacklevel=1)
         print(f"qad: built-in world ready ({time.time() - start:.0f} s)", file=sys.stderr, flush=True)
     return root
+
+
+def default_world_root() -> Path:
+    """The built-in world used when no data root is given: size small, seed 0, built on first use
+    under ``cache_dir()/world``."""
+    return world_root("small", 0)
