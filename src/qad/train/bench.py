@@ -63,6 +63,81 @@ def _widths(data) -> dict[str, Any]:
     return changes
 
 
+def _bench_data(data_root, dataset: str, batch_size: int, train_config, seed: int, max_steps, iters: int):
+    """The data root, the TrainConfig (``train_config``'s recipe over the benchmark's batch, seed and ``iters``; no
+    validation, no time budget) and the loaded training data of a training benchmark."""
+    from ..data.root import resolve_data_root
+    from .config import TrainConfig, train_options
+    from .data import load_data
+    from .tasks import get_task
+
+    root = resolve_data_root(data_root)
+    task = get_task(dataset)
+    options = {
+        **train_options(train_config),
+        "dataset": dataset,
+        "batch_size": batch_size,
+        "seed": seed,
+        "iters": iters,
+        "val_every": 0,
+        "log_every": 10**6,
+        "max_steps": max_steps or task.max_steps,
+    }
+    options.pop("time_budget_s", None)
+    cfg = TrainConfig.from_dict(options, "bench train")
+    data = load_data(root, dataset, list(cfg.train_splits), progress=False)
+    return root, cfg, data
+
+
+def _check_device(device: str) -> None:
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: no CUDA device is available")
+
+
+def _train_preset(name: str, cfg, data, device: str, seed: int, warmup: int, iters: int) -> dict:
+    """One preset's row: ``warmup`` untimed then ``iters`` timed optimiser steps of a fresh model, the peak memory."""
+    from ..models import Navigator, get_config
+    from .trainer import Trainer, seed_everything
+
+    seed_everything(seed)
+    model = Navigator(get_config(name, **_widths(data))).to(device)
+    with tempfile.TemporaryDirectory(prefix="qad-bench-train-") as out:
+        trainer = Trainer(model, cfg, data, out, device=device, progress=False)
+        model.train()
+        batches = [[trainer.train_eps[i] for i in trainer.sampler.next()] for _ in range(warmup + iters)]
+        skipped = 0
+        for batch in batches[:warmup]:
+            skipped += isinstance(trainer._step(batch), str)
+        _sync(device)
+        if device.startswith("cuda"):
+            torch.cuda.reset_peak_memory_stats(device)
+        start = time.perf_counter()
+        for batch in batches[warmup:]:
+            skipped += isinstance(trainer._step(batch), str)
+        _sync(device)
+        seconds = time.perf_counter() - start
+    if device.startswith("cuda"):
+        peak = torch.cuda.max_memory_allocated(device) / 2**20
+    else:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    row = {
+        "preset": name,
+        "device": device,
+        "params": sum(p.numel() for p in model.parameters()),
+        "batch_size": trainer.cfg.batch_size,
+        "timed_iters": iters,
+        "seconds": seconds,
+        "iters_per_s": iters / seconds,
+        "samples_per_s": iters * trainer.cfg.batch_size / seconds,
+        "peak_memory_mb": peak,
+        "skipped_steps": skipped,
+    }
+    del trainer, model
+    if device.startswith("cuda"):
+        torch.cuda.empty_cache()
+    return row
+
+
 def bench_train(
     presets,
     data_root=None,
@@ -76,30 +151,8 @@ def bench_train(
     max_steps: int | None = None,
 ) -> dict:
     """``{"protocol": {...}, "runs": [{preset, device, iters_per_s, samples_per_s, peak_memory_mb, ...}]}``."""
-    from ..data.root import resolve_data_root
-    from ..models import Navigator, get_config
-    from .config import TrainConfig, train_options
-    from .data import load_data
-    from .tasks import get_task
-    from .trainer import Trainer, seed_everything
-
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"--device {device}: no CUDA device is available")
-    root = resolve_data_root(data_root)
-    task = get_task(dataset)
-    options = {
-        **train_options(train_config),
-        "dataset": dataset,
-        "batch_size": batch_size,
-        "seed": seed,
-        "iters": warmup + iters,
-        "val_every": 0,
-        "log_every": 10**6,
-        "max_steps": max_steps or task.max_steps,
-    }
-    options.pop("time_budget_s", None)
-    cfg = TrainConfig.from_dict(options, "bench train")
-    data = load_data(root, dataset, list(cfg.train_splits), progress=False)
+    _check_device(device)
+    root, cfg, data = _bench_data(data_root, dataset, batch_size, train_config, seed, max_steps, warmup + iters)
     result: dict[str, Any] = {
         "protocol": {
             **_protocol(root, dataset, cfg, train_config, batch_size, warmup, iters, device),
@@ -109,44 +162,7 @@ def bench_train(
         "runs": [],
     }
     for name in presets:
-        seed_everything(seed)
-        model = Navigator(get_config(name, **_widths(data))).to(device)
-        with tempfile.TemporaryDirectory(prefix="qad-bench-train-") as out:
-            trainer = Trainer(model, cfg, data, out, device=device, progress=False)
-            model.train()
-            batches = [[trainer.train_eps[i] for i in trainer.sampler.next()] for _ in range(warmup + iters)]
-            skipped = 0
-            for batch in batches[:warmup]:
-                skipped += isinstance(trainer._step(batch), str)
-            _sync(device)
-            if device.startswith("cuda"):
-                torch.cuda.reset_peak_memory_stats(device)
-            start = time.perf_counter()
-            for batch in batches[warmup:]:
-                skipped += isinstance(trainer._step(batch), str)
-            _sync(device)
-            seconds = time.perf_counter() - start
-        if device.startswith("cuda"):
-            peak = torch.cuda.max_memory_allocated(device) / 2**20
-        else:
-            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        result["runs"].append(
-            {
-                "preset": name,
-                "device": device,
-                "params": sum(p.numel() for p in model.parameters()),
-                "batch_size": trainer.cfg.batch_size,
-                "timed_iters": iters,
-                "seconds": seconds,
-                "iters_per_s": iters / seconds,
-                "samples_per_s": iters * trainer.cfg.batch_size / seconds,
-                "peak_memory_mb": peak,
-                "skipped_steps": skipped,
-            }
-        )
-        del trainer, model
-        if device.startswith("cuda"):
-            torch.cuda.empty_cache()
+        result["runs"].append(_train_preset(name, cfg, data, device, seed, warmup, iters))
     return result
 
 
@@ -189,6 +205,82 @@ def _interleaved(trainers: dict, batches: list, device: str, stats: dict) -> dic
     return {kind: t / len(batches) for kind, t in total.items()}
 
 
+def _distill_trainers(student, frozen, cfg, data, out: str, device: str) -> dict:
+    """Three trainers of fresh copies of ``student()`` in ``out``: plain training, distillation from ``frozen``
+    with the teacher cache in memory (``cached``) and with it off (``online``); all in training mode."""
+    import dataclasses
+
+    from .stages import distill_step_factory, projection_for
+    from .trainer import Trainer
+
+    trainers = {"plain": Trainer(student(), cfg, data, f"{out}/plain", device=device, progress=False)}
+    for kind, mode in (("cached", "memory"), ("online", "off")):
+        model = student()
+        trainer = Trainer(
+            model,
+            dataclasses.replace(cfg, teacher_cache=mode),
+            data,
+            f"{out}/{kind}",
+            device=device,
+            progress=False,
+            extra_modules=projection_for(model, frozen),
+        )
+        trainer.step_fn = distill_step_factory(frozen)(trainer)
+        trainers[kind] = trainer
+    for trainer in trainers.values():
+        trainer.model.train()
+    return trainers
+
+
+def _distill_seconds(trainers: dict, warmup: int, iters: int, repeats: int, device: str):
+    """``(first, seconds, stats)``: seconds per iteration of each trainer over the cache's first epoch (``first``)
+    and over each of the ``repeats`` passes reading it (``seconds[kind]``), after ``warmup`` steps of each."""
+    plain = trainers["plain"]
+    batches = [[plain.train_eps[i] for i in plain.sampler.next()] for _ in range(warmup + iters)]
+    stats: dict[str, Any] = {"skipped_steps": 0}
+    for batch in batches[:warmup]:
+        for trainer in trainers.values():
+            _timed_step(trainer, batch, device, stats)
+    # the cached trainer's first epoch (every episode missing: the teacher online, its outputs stored), then
+    # the repeats reading the cache
+    first = _interleaved(trainers, batches[warmup:], device, stats)
+    seconds: dict[str, list[float]] = {kind: [] for kind in trainers}
+    for _ in range(repeats):
+        for kind, t in _interleaved(trainers, batches[warmup:], device, stats).items():
+            seconds[kind].append(t)
+    return first, seconds, stats
+
+
+def _distill_row(name: str, teacher: str, device: str, batch_size: int, first: dict, seconds: dict, stats: dict):
+    """One student's row of ``distill_cost``: medians of the seconds per iteration, the ratios over plain."""
+    import statistics
+
+    ratios = {kind: [d / p for d, p in zip(seconds[kind], seconds["plain"])] for kind in ("cached", "online")}
+    fill = first["cached"]
+    return {
+        "student": name,
+        "teacher": teacher,
+        "device": device,
+        "batch_size": batch_size,
+        "plain_s": statistics.median(seconds["plain"]),
+        "cached_s": statistics.median(seconds["cached"]),
+        "online_s": statistics.median(seconds["online"]),
+        "fill_s": fill,
+        "ratio_fill": fill / first["plain"],  # the first epoch's cost over plain training's, interleaved
+        "seconds": seconds,
+        **stats,  # skipped steps; the cache's misses fall in warm-up and fill only
+        **{
+            f"ratio_{kind}": {
+                "median": statistics.median(r),
+                "min": min(r),
+                "max": max(r),
+                "repeats": r,
+            }
+            for kind, r in ratios.items()
+        },
+    }
+
+
 def distill_cost(
     students,
     teacher: str,
@@ -205,36 +297,15 @@ def distill_cost(
 ) -> dict:
     """``{"protocol": {...}, "runs": [{student, teacher, plain_s, cached_s, online_s, fill_s (per iteration, medians
     over repeats), ratio_cached / ratio_online: {median, min, max, repeats}}]}`` (see the module docstring)."""
-    import dataclasses
-    import statistics
-
-    from ..data.root import resolve_data_root
     from ..models import Navigator, get_config
-    from .config import TrainConfig, train_options
-    from .data import load_data
-    from .stages import distill_step_factory, freeze, projection_for
-    from .tasks import get_task
-    from .trainer import Trainer, seed_everything
+    from .stages import freeze
+    from .trainer import seed_everything
 
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"--device {device}: no CUDA device is available")
+    _check_device(device)
     if repeats < 1:
         raise ConfigError(f"--repeats {repeats}: at least 1")
-    root = resolve_data_root(data_root)
-    task = get_task(dataset)
-    options = {
-        **train_options(train_config),
-        "dataset": dataset,
-        "batch_size": batch_size,
-        "seed": seed,
-        "iters": warmup + iters * (repeats + 1),
-        "val_every": 0,
-        "log_every": 10**6,
-        "max_steps": max_steps or task.max_steps,
-    }
-    options.pop("time_budget_s", None)
-    cfg = TrainConfig.from_dict(options, "bench train")
-    data = load_data(root, dataset, list(cfg.train_splits), progress=False)
+    total = warmup + iters * (repeats + 1)
+    root, cfg, data = _bench_data(data_root, dataset, batch_size, train_config, seed, max_steps, total)
     changes = _widths(data)
     result: dict[str, Any] = {
         "protocol": {
@@ -254,62 +325,11 @@ def distill_cost(
             return Navigator(get_config(name, **changes)).to(device)
 
         with tempfile.TemporaryDirectory(prefix="qad-bench-distill-") as out:
-            plain = Trainer(student(), cfg, data, f"{out}/plain", device=device, progress=False)
-            trainers = {"plain": plain}
-            for kind, mode in (("cached", "memory"), ("online", "off")):
-                model = student()
-                trainer = Trainer(
-                    model,
-                    dataclasses.replace(cfg, teacher_cache=mode),
-                    data,
-                    f"{out}/{kind}",
-                    device=device,
-                    progress=False,
-                    extra_modules=projection_for(model, frozen),
-                )
-                trainer.step_fn = distill_step_factory(frozen)(trainer)
-                trainers[kind] = trainer
-            for trainer in trainers.values():
-                trainer.model.train()
-            batches = [[plain.train_eps[i] for i in plain.sampler.next()] for _ in range(warmup + iters)]
-            stats: dict[str, Any] = {"skipped_steps": 0}
-            for batch in batches[:warmup]:
-                for trainer in trainers.values():
-                    _timed_step(trainer, batch, device, stats)
-            # the cached trainer's first epoch (every episode missing: the teacher online, its outputs stored), then
-            # the repeats reading the cache
-            first = _interleaved(trainers, batches[warmup:], device, stats)
-            seconds: dict[str, list[float]] = {kind: [] for kind in trainers}
-            for _ in range(repeats):
-                for kind, t in _interleaved(trainers, batches[warmup:], device, stats).items():
-                    seconds[kind].append(t)
-        ratios = {kind: [d / p for d, p in zip(seconds[kind], seconds["plain"])] for kind in ("cached", "online")}
-        fill = first["cached"]
-        result["runs"].append(
-            {
-                "student": name,
-                "teacher": teacher,
-                "device": device,
-                "batch_size": plain.cfg.batch_size,
-                "plain_s": statistics.median(seconds["plain"]),
-                "cached_s": statistics.median(seconds["cached"]),
-                "online_s": statistics.median(seconds["online"]),
-                "fill_s": fill,
-                "ratio_fill": fill / first["plain"],  # the first epoch's cost over plain training's, interleaved
-                "seconds": seconds,
-                **stats,  # skipped steps; the cache's misses fall in warm-up and fill only
-                **{
-                    f"ratio_{kind}": {
-                        "median": statistics.median(r),
-                        "min": min(r),
-                        "max": max(r),
-                        "repeats": r,
-                    }
-                    for kind, r in ratios.items()
-                },
-            }
-        )
-        del trainers, plain
+            trainers = _distill_trainers(student, frozen, cfg, data, out, device)
+            first, seconds, stats = _distill_seconds(trainers, warmup, iters, repeats, device)
+        batch = trainers["plain"].cfg.batch_size
+        result["runs"].append(_distill_row(name, teacher, device, batch, first, seconds, stats))
+        del trainers
     return result
 
 
