@@ -198,17 +198,15 @@ def _complete(folder: Path) -> bool:
     return (folder / "model.safetensors").is_file() and (folder / "config.json").is_file()
 
 
-def recover_checkpoints(run: str | os.PathLike) -> list[str]:
-    """Repair what a killed save left in ``run`` (see the module's docstring); returns one note per repair."""
-    run = Path(run)
-    notes: list[str] = []
-    if not run.is_dir():
-        return notes
-    for name in ("last", "best"):  # the pre-symlink scheme: .<name>.tmp<pid> / .<name>.old<pid>
+def _recover_old_scheme(run: Path, notes: list[str]) -> None:
+    """The pre-symlink scheme's leftovers (``.<name>.tmp<pid>`` / ``.<name>.old<pid>``): a missing ``last`` or
+    ``best`` taken from the new copy (complete once ``trainer_state.json`` is in), else the old, the rest removed;
+    a plain folder adopted into the store."""
+    for name in ("last", "best"):
         path = run / name
         leftovers = sorted(run.glob(f".{name}.tmp*")) + sorted(run.glob(f".{name}.old*"))
         if not path.exists() and not path.is_symlink():
-            for cand in leftovers:  # the new copy (complete once trainer_state.json is in), else the old
+            for cand in leftovers:
                 if cand.is_dir() and _complete(cand) and (cand / "trainer_state.json").is_file():
                     os.rename(cand, path)
                     notes.append(f"{path}: recovered from {cand.name}")
@@ -219,11 +217,10 @@ def recover_checkpoints(run: str | os.PathLike) -> list[str]:
                 notes.append(f"{run}: removed {cand.name} (an interrupted save)")
         if path.is_dir() and not path.is_symlink():
             _adopt(path)
-    for link in run.glob(".*.link*"):
-        _discard(link)
-    store = run / STORE
-    if not store.is_dir():
-        return notes
+
+
+def _store_versions(run: Path, store: Path, notes: list[str]) -> dict[str, list[tuple[int, Path]]]:
+    """The complete versions in ``store`` by checkpoint name; anything else there is removed."""
     versions: dict[str, list[tuple[int, Path]]] = {}
     for entry in store.iterdir():
         m = _VERSION.match(entry.name)
@@ -232,6 +229,22 @@ def recover_checkpoints(run: str | os.PathLike) -> list[str]:
         else:
             _discard(entry)
             notes.append(f"{run}: removed {STORE}/{entry.name} (an interrupted save)")
+    return versions
+
+
+def recover_checkpoints(run: str | os.PathLike) -> list[str]:
+    """Repair what a killed save left in ``run`` (see the module's docstring); returns one note per repair."""
+    run = Path(run)
+    notes: list[str] = []
+    if not run.is_dir():
+        return notes
+    _recover_old_scheme(run, notes)
+    for link in run.glob(".*.link*"):
+        _discard(link)
+    store = run / STORE
+    if not store.is_dir():
+        return notes
+    versions = _store_versions(run, store, notes)
     keep = set()
     for name, found in versions.items():
         path = run / name
