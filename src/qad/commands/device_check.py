@@ -35,14 +35,9 @@ TINY_PRESETS = ("student-small",)
 TRAIN_TAIL_S = 75  # paper-teacher: start-up, data, the final validation and checkpoint after its time budget
 
 
-def stages(args, remaining_s: float | None = None) -> list[tuple[str, list[str], float]]:
-    """``(name, command, timeout_s)`` of every stage, in order. ``remaining_s`` (the total budget left when the
-    training stage starts) shortens its time budget so that the whole check ends within ``--total-minutes``."""
-    qad = [sys.executable, "-m", "qad"]
-    out, device, tiny = Path(args.out), args.device, args.budget == "tiny"
-    presets = list(TINY_PRESETS if tiny else FULL_PRESETS)
-    root = ["--data-root", str(args.data_root)]
-    tests = [
+def _tests_command(args, out: Path) -> list[str]:
+    """The CUDA-marked tests, one process, their report in ``out/tests.xml``."""
+    return [
         sys.executable,
         "-m",
         "pytest",
@@ -58,77 +53,91 @@ def stages(args, remaining_s: float | None = None) -> list[tuple[str, list[str],
         "--junitxml",
         str(out / "tests.xml"),
     ]
-    minutes = args.train_minutes
-    if remaining_s is not None:
-        minutes = max(0.5, min(minutes, (remaining_s - TRAIN_TAIL_S) / 60))
+
+
+def _bench_train_command(qad: list[str], presets: list[str], device: str, root: list[str], out: Path, tiny: bool):
+    return [
+        *qad,
+        "bench",
+        "train",
+        "--presets",
+        *presets,
+        "--device",
+        device,
+        *root,
+        "--batch-size",
+        "2" if tiny else "12",
+        "--iters",
+        "1" if tiny else "5",
+        "--warmup",
+        "0" if tiny else "2",
+        "--out",
+        str(out / "bench_train.json"),
+    ]
+
+
+def _bench_efficiency_command(qad: list[str], presets: list[str], device: str, out: Path, tiny: bool) -> list[str]:
+    return [
+        *qad,
+        "bench",
+        "efficiency",
+        "--presets",
+        *presets,
+        "--device",
+        device,
+        "--repeats",
+        "1" if tiny else "20",
+        "--warmup",
+        "0" if tiny else "5",
+        "--map-sizes",
+        *(("6",) if tiny else ("6", "30", "90")),
+        "--out",
+        str(out / "efficiency.json"),
+    ]
+
+
+def _paper_teacher_command(qad: list[str], device: str, root: list[str], out: Path, tiny: bool, minutes: float):
+    """Paper-size teacher training for ``minutes`` (tiny: two iterations of the small paper preset)."""
     train_iters = (
         ["--iters", "2", "--val-every", "0", "--val-max-episodes", "2"]
         if tiny
         else ["--iters", "100000", "--time-budget", f"{minutes:.2f}", "--val-every", "0", "--val-max-episodes", "100"]
     )
     return [
-        ("tests", tests, 60 if tiny else 90),
+        *qad,
+        "train",
+        *root,
+        "--config",
+        "teacher-paper-small" if tiny else "teacher-paper",
+        "--train-config",
+        "paper-r2r",
+        "--device",
+        device,
+        *train_iters,
+        "--no-progress",
+        "--out",
+        str(out / "paper-teacher"),
+    ]
+
+
+def stages(args, remaining_s: float | None = None) -> list[tuple[str, list[str], float]]:
+    """``(name, command, timeout_s)`` of every stage, in order. ``remaining_s`` (the total budget left when the
+    training stage starts) shortens its time budget so that the whole check ends within ``--total-minutes``."""
+    qad = [sys.executable, "-m", "qad"]
+    out, device, tiny = Path(args.out), args.device, args.budget == "tiny"
+    presets = list(TINY_PRESETS if tiny else FULL_PRESETS)
+    root = ["--data-root", str(args.data_root)]
+    minutes = args.train_minutes
+    if remaining_s is not None:
+        minutes = max(0.5, min(minutes, (remaining_s - TRAIN_TAIL_S) / 60))
+    return [
+        ("tests", _tests_command(args, out), 60 if tiny else 90),
         ("features", [*qad, "features", "build", *root], 60 if tiny else 100),
-        (
-            "bench-train",
-            [
-                *qad,
-                "bench",
-                "train",
-                "--presets",
-                *presets,
-                "--device",
-                device,
-                *root,
-                "--batch-size",
-                "2" if tiny else "12",
-                "--iters",
-                "1" if tiny else "5",
-                "--warmup",
-                "0" if tiny else "2",
-                "--out",
-                str(out / "bench_train.json"),
-            ],
-            60 if tiny else 70,
-        ),
-        (
-            "bench-efficiency",
-            [
-                *qad,
-                "bench",
-                "efficiency",
-                "--presets",
-                *presets,
-                "--device",
-                device,
-                "--repeats",
-                "1" if tiny else "20",
-                "--warmup",
-                "0" if tiny else "5",
-                "--map-sizes",
-                *(("6",) if tiny else ("6", "30", "90")),
-                "--out",
-                str(out / "efficiency.json"),
-            ],
-            60 if tiny else 70,
-        ),
+        ("bench-train", _bench_train_command(qad, presets, device, root, out, tiny), 60 if tiny else 70),
+        ("bench-efficiency", _bench_efficiency_command(qad, presets, device, out, tiny), 60 if tiny else 70),
         (
             "paper-teacher",
-            [
-                *qad,
-                "train",
-                *root,
-                "--config",
-                "teacher-paper-small" if tiny else "teacher-paper",
-                "--train-config",
-                "paper-r2r",
-                "--device",
-                device,
-                *train_iters,
-                "--no-progress",
-                "--out",
-                str(out / "paper-teacher"),
-            ],
+            _paper_teacher_command(qad, device, root, out, tiny, minutes),
             120 if tiny else 60 * minutes + TRAIN_TAIL_S,
         ),
     ]
