@@ -40,8 +40,17 @@ class _Given(argparse.Action):
 
 
 def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
+    """The flags of `qad train` (and of the commands that train as it does), in their help order."""
     add_data_args(p, split=None)
     add_feature_args(p, several=True)
+    _add_episode_args(p)
+    add_run_args(p)
+    _add_model_args(p, default_iters)
+    _add_recipe_args(p)
+
+
+def _add_episode_args(p: argparse.ArgumentParser) -> None:
+    """Which episodes train the model."""
     p.add_argument(
         "--train-splits",
         nargs="+",
@@ -56,7 +65,10 @@ def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
         help="allow --train-splits to hold a validation split (the one best/ is chosen on): recorded as a warning "
         "in run.json; refused without this flag",
     )
-    add_run_args(p)
+
+
+def _add_model_args(p: argparse.ArgumentParser, default_iters: int) -> None:
+    """The model, its iterations, the run folder and where the weights start from."""
     p.add_argument(
         "--config",
         default=None,
@@ -91,6 +103,10 @@ def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
         help="continue RUN_DIR exactly where it stopped, with its saved configuration: no other flag "
         "but --device and --no-progress",
     )
+
+
+def _add_recipe_args(p: argparse.ArgumentParser) -> None:
+    """The training recipe and the flags over it: batch, learning rate, validation, budget, schedule."""
     p.add_argument("--batch-size", type=positive_int, default=None)
     p.add_argument("--lr", type=positive_float, default=None)
     p.add_argument("--val-every", type=nonnegative_int, default=None, help="validate every N iterations (0: never)")
