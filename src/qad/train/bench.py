@@ -63,6 +63,34 @@ def _widths(data) -> dict[str, Any]:
     return changes
 
 
+def bench_train(
+    presets,
+    data_root=None,
+    dataset: str = "r2r",
+    device: str = "cpu",
+    batch_size: int = 8,
+    iters: int = 5,
+    warmup: int = 2,
+    train_config: str | None = None,
+    seed: int = 0,
+    max_steps: int | None = None,
+) -> dict:
+    """``{"protocol": {...}, "runs": [{preset, device, iters_per_s, samples_per_s, peak_memory_mb, ...}]}``."""
+    _check_device(device)
+    root, cfg, data = _bench_data(data_root, dataset, batch_size, train_config, seed, max_steps, warmup + iters)
+    result: dict[str, Any] = {
+        "protocol": {
+            **_protocol(root, dataset, cfg, train_config, batch_size, warmup, iters, device),
+            "train_splits": list(cfg.train_splits),
+            "peak_memory": "cuda: max_memory_allocated over the timed steps; cpu: process max RSS (ru_maxrss)",
+        },
+        "runs": [],
+    }
+    for name in presets:
+        result["runs"].append(_train_preset(name, cfg, data, device, seed, warmup, iters))
+    return result
+
+
 def _bench_data(data_root, dataset: str, batch_size: int, train_config, seed: int, max_steps, iters: int):
     """The data root, the TrainConfig (``train_config``'s recipe over the benchmark's batch, seed and ``iters``; no
     validation, no time budget) and the loaded training data of a training benchmark."""
@@ -136,34 +164,6 @@ def _train_preset(name: str, cfg, data, device: str, seed: int, warmup: int, ite
     if device.startswith("cuda"):
         torch.cuda.empty_cache()
     return row
-
-
-def bench_train(
-    presets,
-    data_root=None,
-    dataset: str = "r2r",
-    device: str = "cpu",
-    batch_size: int = 8,
-    iters: int = 5,
-    warmup: int = 2,
-    train_config: str | None = None,
-    seed: int = 0,
-    max_steps: int | None = None,
-) -> dict:
-    """``{"protocol": {...}, "runs": [{preset, device, iters_per_s, samples_per_s, peak_memory_mb, ...}]}``."""
-    _check_device(device)
-    root, cfg, data = _bench_data(data_root, dataset, batch_size, train_config, seed, max_steps, warmup + iters)
-    result: dict[str, Any] = {
-        "protocol": {
-            **_protocol(root, dataset, cfg, train_config, batch_size, warmup, iters, device),
-            "train_splits": list(cfg.train_splits),
-            "peak_memory": "cuda: max_memory_allocated over the timed steps; cpu: process max RSS (ru_maxrss)",
-        },
-        "runs": [],
-    }
-    for name in presets:
-        result["runs"].append(_train_preset(name, cfg, data, device, seed, warmup, iters))
-    return result
 
 
 def markdown_table(result: dict) -> str:

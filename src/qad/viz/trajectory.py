@@ -139,6 +139,69 @@ def plot_trajectory(
     return save_figure(fig, out)
 
 
+def trajectory_figure(
+    graph: ScanGraph,
+    paths: dict[str, list[str]],
+    reference: list[str] | None = None,
+    instruction: str | None = None,
+    goals: list[str] | None = None,
+    title: str | None = None,
+    all_floors: bool = False,
+    success_radius: float | None = SUCCESS_DISTANCE,
+):
+    """Top-down view of ``graph`` (x, y of ``graph.positions``) with routes drawn over it.
+
+    ``paths`` maps a name to a viewpoint route (consecutive repeats are dropped), ``reference`` is the
+    ground-truth route, ``goals`` default to the reference's end. Each floor (see
+    :func:`floor_assignment`) gets a panel; only floors a route or goal touches are shown unless
+    ``all_floors``. The start is a black triangle, each route's stop a square in its colour, goals gold
+    stars inside a dashed circle of ``success_radius`` metres (None: no circle, for goal-set tasks such
+    as REVERIE); the legend gives each route's length and its final distance to the nearest goal.
+    ``instruction`` is wrapped below the panels.
+    """
+    routes = {name: _dedup(list(p)) for name, p in paths.items()}
+    if reference is not None:
+        reference = _dedup(list(reference))
+    goals = list(goals) if goals is not None else ([reference[-1]] if reference else [])
+    named = [("ground truth", reference)] if reference else []
+    named += list(routes.items())
+    _check_routes(graph, named, goals)
+
+    xy = graph.positions[:, :2]
+    floor_of = floor_assignment(graph.positions[:, 2])
+    touched = {int(floor_of[graph.idx(vp)]) for _, route in named + [("goals", goals)] for vp in route}
+    floors = sorted(set(floor_of.tolist())) if all_floors or not touched else sorted(touched)
+
+    goal_idx = [graph.idx(g) for g in goals]
+    ref_idx = [graph.idx(v) for v in reference] if reference else []
+    route_idx = {name: [graph.idx(v) for v in route] for name, route in routes.items()}
+    limits = _panel_limits(xy, floor_of, floors, goal_idx, [ref_idx, *route_idx.values()], success_radius)
+    ratios = [float(np.clip((hi[0] - lo[0]) / (hi[1] - lo[1]), 0.4, 2.5)) for lo, hi in limits]
+    panel_h = 5.0
+    n_handles = len(named) + 1 + bool(goal_idx)
+    width = max(6.0, panel_h * sum(ratios) + 0.8)
+    caption = textwrap.fill(instruction.strip(), int(12 * width)) if instruction else ""
+    info_h = _info_height(math.ceil(n_handles / 3), caption)
+    fig = figure(width, panel_h + 0.5 + info_h)
+    grid = fig.add_gridspec(2, len(floors), width_ratios=ratios, height_ratios=[panel_h, info_h])
+    axes = [fig.add_subplot(grid[0, k]) for k in range(len(floors))]
+    info = fig.add_subplot(grid[1, :])
+    info.axis("off")
+
+    shift = 0.08  # metres between overlapping routes, along the diagonal
+    offsets = {name: (k - (len(routes) - 1) / 2) * shift / math.sqrt(2) for k, name in enumerate(routes)}
+    start_idx = [graph.idx(vp) for vp in {route[0] for _, route in named}]
+    for ax, f, (lo, hi) in zip(axes, floors, limits):
+        on = _draw_floor_graph(ax, graph, xy, floor_of, f, goal_idx, success_radius)
+        _draw_floor_routes(ax, xy, floor_of, f, ref_idx, route_idx, offsets, start_idx)
+        _style_panel(ax, graph, f, on, lo, hi)
+
+    handles = _legend_handles(graph, reference, routes, goal_idx, success_radius)
+    fig.suptitle(title or f"scan {graph.scan}", fontsize=11)
+    _fit_legend_and_caption(fig, grid, info, handles, instruction.strip() if instruction else "", panel_h)
+    return fig
+
+
 def _check_routes(graph: ScanGraph, named: list, goals: list[str]) -> None:
     """ValueError when a route of ``named`` (name, route) is empty or a viewpoint of it or of ``goals`` is not in
     ``graph``."""
@@ -260,69 +323,6 @@ def _legend_handles(graph: ScanGraph, reference, routes: dict, goal_idx, success
             )
         )
     return handles
-
-
-def trajectory_figure(
-    graph: ScanGraph,
-    paths: dict[str, list[str]],
-    reference: list[str] | None = None,
-    instruction: str | None = None,
-    goals: list[str] | None = None,
-    title: str | None = None,
-    all_floors: bool = False,
-    success_radius: float | None = SUCCESS_DISTANCE,
-):
-    """Top-down view of ``graph`` (x, y of ``graph.positions``) with routes drawn over it.
-
-    ``paths`` maps a name to a viewpoint route (consecutive repeats are dropped), ``reference`` is the
-    ground-truth route, ``goals`` default to the reference's end. Each floor (see
-    :func:`floor_assignment`) gets a panel; only floors a route or goal touches are shown unless
-    ``all_floors``. The start is a black triangle, each route's stop a square in its colour, goals gold
-    stars inside a dashed circle of ``success_radius`` metres (None: no circle, for goal-set tasks such
-    as REVERIE); the legend gives each route's length and its final distance to the nearest goal.
-    ``instruction`` is wrapped below the panels.
-    """
-    routes = {name: _dedup(list(p)) for name, p in paths.items()}
-    if reference is not None:
-        reference = _dedup(list(reference))
-    goals = list(goals) if goals is not None else ([reference[-1]] if reference else [])
-    named = [("ground truth", reference)] if reference else []
-    named += list(routes.items())
-    _check_routes(graph, named, goals)
-
-    xy = graph.positions[:, :2]
-    floor_of = floor_assignment(graph.positions[:, 2])
-    touched = {int(floor_of[graph.idx(vp)]) for _, route in named + [("goals", goals)] for vp in route}
-    floors = sorted(set(floor_of.tolist())) if all_floors or not touched else sorted(touched)
-
-    goal_idx = [graph.idx(g) for g in goals]
-    ref_idx = [graph.idx(v) for v in reference] if reference else []
-    route_idx = {name: [graph.idx(v) for v in route] for name, route in routes.items()}
-    limits = _panel_limits(xy, floor_of, floors, goal_idx, [ref_idx, *route_idx.values()], success_radius)
-    ratios = [float(np.clip((hi[0] - lo[0]) / (hi[1] - lo[1]), 0.4, 2.5)) for lo, hi in limits]
-    panel_h = 5.0
-    n_handles = len(named) + 1 + bool(goal_idx)
-    width = max(6.0, panel_h * sum(ratios) + 0.8)
-    caption = textwrap.fill(instruction.strip(), int(12 * width)) if instruction else ""
-    info_h = _info_height(math.ceil(n_handles / 3), caption)
-    fig = figure(width, panel_h + 0.5 + info_h)
-    grid = fig.add_gridspec(2, len(floors), width_ratios=ratios, height_ratios=[panel_h, info_h])
-    axes = [fig.add_subplot(grid[0, k]) for k in range(len(floors))]
-    info = fig.add_subplot(grid[1, :])
-    info.axis("off")
-
-    shift = 0.08  # metres between overlapping routes, along the diagonal
-    offsets = {name: (k - (len(routes) - 1) / 2) * shift / math.sqrt(2) for k, name in enumerate(routes)}
-    start_idx = [graph.idx(vp) for vp in {route[0] for _, route in named}]
-    for ax, f, (lo, hi) in zip(axes, floors, limits):
-        on = _draw_floor_graph(ax, graph, xy, floor_of, f, goal_idx, success_radius)
-        _draw_floor_routes(ax, xy, floor_of, f, ref_idx, route_idx, offsets, start_idx)
-        _style_panel(ax, graph, f, on, lo, hi)
-
-    handles = _legend_handles(graph, reference, routes, goal_idx, success_radius)
-    fig.suptitle(title or f"scan {graph.scan}", fontsize=11)
-    _fit_legend_and_caption(fig, grid, info, handles, instruction.strip() if instruction else "", panel_h)
-    return fig
 
 
 def _info_height(rows: int, caption: str) -> float:
