@@ -176,50 +176,60 @@ def _log(msg: str) -> None:
 LABELS = {"sr": "SR", "spl": "SPL", "ndtw": "nDTW", "ne": "NE", "rgs": "RGS", "rgspl": "RGSPL"}
 
 
+@dataclass(frozen=True)
+class AdditionsSpec:
+    """What ``qad bench additions`` runs: the data, the variants' additions, the equal budget, the scoring.
+
+    ``data_root`` resolved (``resolve_data_root``); ``additions`` checked (``check_additions``); ``max_episodes``
+    None: the whole ``split``."""
+
+    data_root: Path
+    out: Path
+    iters: int
+    batch_size: int
+    seed: int
+    dataset: str
+    additions: list[str]
+    split: str = "val_unseen"
+    max_episodes: int | None = None
+    val_max_episodes: int | None = None
+    resamples: int = 2000
+
+
 @dataclass
 class AdditionsResult:
     """What ``qad bench additions`` measured, apart from its rendering (``additions_markdown``, ``to_dict``).
 
     ``rows``: one per variant, baseline first, all last (``_variant_row``); ``keys``: the metrics of the rows;
-    ``num_groups``: the reference paths of the episodes; ``rerun_preds``: the predictions the rerun line compares
-    against the baseline's."""
+    ``num_groups``: the reference paths of the ``num_episodes`` scored episodes."""
 
-    data_root: Path
-    out: Path
-    dataset: str
-    split: str
+    spec: AdditionsSpec
     num_episodes: int
-    max_episodes: int | None
-    iters: int
-    batch_size: int
-    seed: int
-    val_max_episodes: int | None
-    resamples: int
-    additions: list[str]
-    keys: list[str]
     num_groups: int
-    rows: list[dict[str, Any]] = field(default_factory=list)
+    keys: list[str]
+    rows: list[dict[str, Any]]
     written: str = field(default_factory=lambda: time.strftime("%Y-%m-%d %H:%M:%S"))
 
     def to_dict(self) -> dict:
         """What ``additions.json`` holds (and ``run_additions`` returns): the settings, ``header``, ``rows`` and
         ``markdown``."""
+        s = self.spec
         return {
-            "data_root": str(self.data_root),
-            "dataset": self.dataset,
-            "split": self.split,
+            "data_root": str(s.data_root),
+            "dataset": s.dataset,
+            "split": s.split,
             "num_episodes": self.num_episodes,
-            "max_episodes": self.max_episodes,
-            "iters": self.iters,
-            "batch_size": self.batch_size,
-            "seed": self.seed,
+            "max_episodes": s.max_episodes,
+            "iters": s.iters,
+            "batch_size": s.batch_size,
+            "seed": s.seed,
             "recipe": RECIPE,
-            "val_max_episodes": self.val_max_episodes,
+            "val_max_episodes": s.val_max_episodes,
             "protocol": _protocol(),
-            "resamples": self.resamples,
+            "resamples": s.resamples,
             "baseline": BASELINE_PRESET,
             "all": ALL_PRESET,
-            "additions": self.additions,
+            "additions": s.additions,
             "header": additions_header(self),
             "rows": self.rows,
             "markdown": additions_table(self),
@@ -263,27 +273,27 @@ def additions_table(result: AdditionsResult) -> str:
 
 def additions_header(result: AdditionsResult) -> str:
     """The paragraph above the table: the data, the budgets, the protocol and what Δ means."""
-    r = result
+    s = result.spec
     return (
-        f"Data root {r.data_root}, dataset {r.dataset}, split {r.split} ({r.num_episodes} episodes"
-        f"{'' if r.max_episodes is None else f', the first {r.max_episodes}'}, {r.num_groups} reference paths); "
-        f"{BASELINE_PRESET} and one addition each, all = {ALL_PRESET}; {r.iters} iterations at batch "
-        f"{r.batch_size}, seed {r.seed}, recipe {RECIPE} (teacher forcing), validation on "
-        f"{r.val_max_episodes or 'all'} episodes at the end; greedy, best checkpoint, {_protocol()} protocol. Δ: the "
-        f"variant minus the paper baseline, 95% bootstrap interval over reference paths ({r.resamples} resamples), "
+        f"Data root {s.data_root}, dataset {s.dataset}, split {s.split} ({result.num_episodes} episodes"
+        f"{'' if s.max_episodes is None else f', the first {s.max_episodes}'}, {result.num_groups} reference paths); "
+        f"{BASELINE_PRESET} and one addition each, all = {ALL_PRESET}; {s.iters} iterations at batch "
+        f"{s.batch_size}, seed {s.seed}, recipe {RECIPE} (teacher forcing), validation on "
+        f"{s.val_max_episodes or 'all'} episodes at the end; greedy, best checkpoint, {_protocol()} protocol. Δ: the "
+        f"variant minus the paper baseline, 95% bootstrap interval over reference paths ({s.resamples} resamples), "
         f"sign test on the discordant episodes (variant-only vs baseline-only successes)."
     )
 
 
 def additions_markdown(result: AdditionsResult) -> str:
     """``additions.md``: the header, the table and the ``qad evaluate`` command that reruns a comparison."""
-    r = result
+    s = result.spec
     rerun = (
-        f"Rerun a comparison: `qad evaluate --data-root {r.data_root} --dataset {r.dataset} --split {r.split} "
-        f"--preds {r.out / 'preds' / (r.additions[0] + '.json')} --against {r.out / 'preds' / (BASELINE + '.json')}"
-        f"{' --only-present' if r.max_episodes is not None else ''}`."
+        f"Rerun a comparison: `qad evaluate --data-root {s.data_root} --dataset {s.dataset} --split {s.split} "
+        f"--preds {s.out / 'preds' / (s.additions[0] + '.json')} --against {s.out / 'preds' / (BASELINE + '.json')}"
+        f"{' --only-present' if s.max_episodes is not None else ''}`."
     )
-    return f"# qad bench additions\n\n{additions_header(r)}\n\n{additions_table(r)}\n\n{rerun}\n"
+    return f"# qad bench additions\n\n{additions_header(result)}\n\n{additions_table(result)}\n\n{rerun}\n"
 
 
 def _check_budgets(iters: int, batch_size: int, resamples: int, max_episodes: int | None) -> None:
@@ -388,103 +398,73 @@ def run_additions(
     ``sr_diff``/``spl_diff`` = the variant minus the baseline, their 95% bootstrap intervals over reference paths
     and the sign test of SR). ``data_root`` None: the built-in world; ``additions`` None: those that apply to the
     dataset (``default_additions``)."""
-    result = measure_additions(
-        data_root,
-        out,
-        iters,
-        batch_size,
-        seed,
+    from .data.root import resolve_data_root
+
+    names = check_additions(additions, dataset)
+    _check_budgets(iters, batch_size, resamples, max_episodes)
+    spec = AdditionsSpec(
+        data_root=resolve_data_root(None if data_root is None else str(data_root)),
+        out=Path(out),
+        iters=iters,
+        batch_size=batch_size,
+        seed=seed,
         dataset=dataset,
-        additions=additions,
-        eval_split=eval_split,
+        additions=names,
+        split=eval_split,
         max_episodes=max_episodes,
         val_max_episodes=val_max_episodes,
         resamples=resamples,
-        progress=progress,
-        log=log,
     )
-    return write_additions(result, log)
+    return write_additions(measure_additions(spec, progress, log), log)
 
 
 def measure_additions(
-    data_root: str | Path | None,
-    out: str | Path,
-    iters: int,
-    batch_size: int,
-    seed: int,
-    *,
-    dataset: str = "r2r",
-    additions: Sequence[str] | None = None,
-    eval_split: str = "val_unseen",
-    max_episodes: int | None = None,
-    val_max_episodes: int | None = None,
-    resamples: int = 2000,
-    progress: bool = False,
-    log: Callable[[str], None] = _log,
+    spec: AdditionsSpec, progress: bool = False, log: Callable[[str], None] = _log
 ) -> AdditionsResult:
-    """``run_additions``'s training and scoring, nothing rendered nor written but the runs and the predictions:
-    the typed result that ``additions_markdown`` and ``AdditionsResult.to_dict`` render."""
+    """Train (or reuse) every variant's run of ``spec``, predict with it and score it against the baseline: the
+    typed result that ``additions_markdown`` and ``AdditionsResult.to_dict`` render (nothing rendered or written
+    here but the runs, their configs and predictions)."""
     from .data.graph import GraphStore
-    from .data.root import resolve_data_root
     from .eval.compare import path_groups
     from .eval.evaluator import evaluate, load_predictions
     from .train.tasks import get_task
 
-    names = check_additions(additions, dataset)
-    _check_budgets(iters, batch_size, resamples, max_episodes)
-    root = resolve_data_root(None if data_root is None else str(data_root))
-    out = Path(out)
+    root, out = spec.data_root, spec.out
     graphs = GraphStore(root)
-    episodes = _eval_episodes(root, dataset, eval_split, max_episodes, graphs)
+    episodes = _eval_episodes(root, spec.dataset, spec.split, spec.max_episodes, graphs)
     ids = [ep.instr_id for ep in episodes]
-    variants = _variants(names)
+    variants = _variants(spec.additions)
     train_cfg = stage_config(
         RECIPE,
-        dataset=dataset,
-        iters=iters,
-        seed=seed,
-        batch_size=batch_size,
-        val_every=iters,  # one validation, at the end: best/ is the final weights, chosen on nothing
-        val_max_episodes=val_max_episodes,
+        dataset=spec.dataset,
+        iters=spec.iters,
+        seed=spec.seed,
+        batch_size=spec.batch_size,
+        val_every=spec.iters,  # one validation, at the end: best/ is the final weights, chosen on nothing
+        val_max_episodes=spec.val_max_episodes,
     )
     runs = _train_variants(variants, train_cfg, root, out, progress, log)
     scored: dict[str, dict] = {}
     preds: dict[str, Path] = {}
     for name, run in runs.items():
-        preds[name] = _predictions(run, name, root, dataset, eval_split, ids, out, log)
+        preds[name] = _predictions(run, name, root, spec.dataset, spec.split, ids, out, log)
         scored[name] = evaluate(graphs, episodes, load_predictions(preds[name]), protocol=_protocol())
 
-    keys = ["sr", "spl", "ndtw", "ne"] + (["rgs", "rgspl"] if get_task(dataset).grounding else [])
+    keys = ["sr", "spl", "ndtw", "ne"] + (["rgs", "rgspl"] if get_task(spec.dataset).grounding else [])
     base = scored[BASELINE]["per_episode"]
     groups = path_groups(episodes, base)
     rows: list[dict[str, Any]] = []
     for name, scores in scored.items():
         row = _variant_row(name, scores, runs[name], variants[name], preds[name], keys, out)
         if name != BASELINE:
-            _add_comparison(row, scores["per_episode"], base, groups, resamples)
+            _add_comparison(row, scores["per_episode"], base, groups, spec.resamples)
         rows.append(row)
-    return AdditionsResult(
-        data_root=root,
-        out=out,
-        dataset=dataset,
-        split=eval_split,
-        num_episodes=len(ids),
-        max_episodes=max_episodes,
-        iters=iters,
-        batch_size=batch_size,
-        seed=seed,
-        val_max_episodes=val_max_episodes,
-        resamples=resamples,
-        additions=names,
-        keys=keys,
-        num_groups=len(set(groups)),
-        rows=rows,
-    )
+    return AdditionsResult(spec=spec, num_episodes=len(ids), num_groups=len(set(groups)), keys=keys, rows=rows)
 
 
 def write_additions(result: AdditionsResult, log: Callable[[str], None] = _log) -> dict:
     """Write ``result`` as ``additions.md`` and ``additions.json`` under its ``out``; returns what the JSON holds."""
-    out = result.out
+    out = result.spec.out
     atomic_write_text(out / "additions.md", additions_markdown(result))
     data = result.to_dict()
     atomic_write_text(out / "additions.json", json.dumps(data, indent=1) + "\n")

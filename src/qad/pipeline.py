@@ -381,31 +381,42 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return statistics.fmean(values), statistics.pstdev(values) if len(values) > 1 else 0.0
 
 
+@dataclass(frozen=True)
+class ReproduceSpec:
+    """What ``qad reproduce`` runs: the data, where, the budget (a ``BUDGETS`` name), the seeds, the student."""
+
+    data_root: Any
+    out: Path
+    budget: str = "small"
+    seeds: tuple[int, ...] = (0,)
+    dataset: str = "r2r"
+    student_preset: str = "student-small"
+
+
 @dataclass
 class ReproduceResult:
     """What ``qad reproduce`` measured, apart from its rendering (``reproduce_markdown``, ``to_dict``): ``tables``
     maps each ``TABLES`` title to its rows (one per model: the metrics' mean and ``_std`` over seeds, params,
     GFLOPs and steps/s)."""
 
-    data_root: Any
-    dataset: str
-    budget: str
-    seeds: list[int]
+    spec: ReproduceSpec
     tables: dict[str, list[dict]]
 
     def to_dict(self) -> dict:
         """What ``tables.json`` holds."""
-        return {"budget": self.budget, "seeds": list(self.seeds), "dataset": self.dataset, "tables": self.tables}
+        s = self.spec
+        return {"budget": s.budget, "seeds": list(s.seeds), "dataset": s.dataset, "tables": self.tables}
 
 
 def reproduce_markdown(result: ReproduceResult) -> str:
     """``tables.md``: a title, what the numbers are, one section and markdown table per ``TABLES`` title."""
     from .viz.report import markdown_table
 
+    s = result.spec
     md = [
-        f"# qad reproduce ({result.dataset}, budget {result.budget}, seeds {' '.join(map(str, result.seeds))})",
+        f"# qad reproduce ({s.dataset}, budget {s.budget}, seeds {' '.join(map(str, s.seeds))})",
         "",
-        f"Data root: {result.data_root}. Metrics on val_unseen (mean and population std over seeds); Params without "
+        f"Data root: {s.data_root}. Metrics on val_unseen (mean and population std over seeds); Params without "
         "the word-embedding table; GFLOPs (thop, batch 8) and steps/s (batch 1) under the paper's protocol.",
         "",
     ]
@@ -414,8 +425,9 @@ def reproduce_markdown(result: ReproduceResult) -> str:
     return "\n".join(md)
 
 
-def write_reproduce(result: ReproduceResult, out: Path, log=_log) -> None:
-    """Write ``result`` as ``out/tables.md`` and ``out/tables.json``."""
+def write_reproduce(result: ReproduceResult, log=_log) -> None:
+    """Write ``result`` as ``tables.md`` and ``tables.json`` into its ``out``."""
+    out = result.spec.out
     atomic_write_text(out / "tables.md", reproduce_markdown(result))
     atomic_write_text(out / "tables.json", json.dumps(result.to_dict(), indent=1))
     log(f"[reproduce] wrote {out / 'tables.md'} and {out / 'tables.json'}")
@@ -537,44 +549,36 @@ def run_reproduce(
 ) -> dict:
     """Teachers (QAD, dense, shared, ablations), students (distillation ablations and targets), evaluation
     and efficiency, over seeds; writes ``tables.md`` and ``tables.json`` into ``out``."""
-    result = measure_reproduce(data_root, out, budget, seeds, dataset, student_preset, log)
-    write_reproduce(result, Path(out), log)
+    spec = ReproduceSpec(data_root, Path(out), budget, tuple(seeds), dataset, student_preset)
+    result = measure_reproduce(spec, log)
+    write_reproduce(result, log)
     return result.tables
 
 
-def measure_reproduce(
-    data_root,
-    out,
-    budget: str = "small",
-    seeds=(0,),
-    dataset: str = "r2r",
-    student_preset: str = "student-small",
-    log=_log,
-) -> ReproduceResult:
+def measure_reproduce(spec: ReproduceSpec, log=_log) -> ReproduceResult:
     """``run_reproduce``'s training, evaluation and efficiency, its tables not rendered nor written (the runs and
-    their configs are, under ``out``)."""
+    their configs are, under ``spec.out``)."""
     from .eval.efficiency import benchmark
     from .models import NavigatorConfig
     from .train.data import load_data
     from .train.tasks import get_task
 
-    if budget not in BUDGETS:
+    if spec.budget not in BUDGETS:
         from .errors import ConfigError
 
-        raise ConfigError(f"unknown budget {budget!r}: choose from {', '.join(BUDGETS)}")
-    b = BUDGETS[budget]
-    out = Path(out)
+        raise ConfigError(f"unknown budget {spec.budget!r}: choose from {', '.join(BUDGETS)}")
+    b, out, dataset = BUDGETS[spec.budget], spec.out, spec.dataset
     (out / "configs").mkdir(parents=True, exist_ok=True)
     task = get_task(dataset)
     keys = _metric_keys(dataset)
-    data = load_data(data_root, dataset, ["val_unseen"])
+    data = load_data(spec.data_root, dataset, ["val_unseen"])
     metrics: dict[str, list[dict]] = {}
     configs: dict[str, NavigatorConfig] = {}
-    for seed in seeds:
+    for seed in spec.seeds:
         fields: dict[str, Any] = dict(dataset=dataset, seed=seed, batch_size=b["batch"], val_max_episodes=b["val_max"])
-        where: dict[str, Any] = dict(data_root=str(data_root), progress=False)
+        where: dict[str, Any] = dict(data_root=str(spec.data_root), progress=False)
         runs = _train_teachers(out, seed, b, fields, where, log)
-        runs.update(_train_students(out, seed, runs["teacher (QAD)"], student_preset, b, fields, where, log))
+        runs.update(_train_students(out, seed, runs["teacher (QAD)"], spec.student_preset, b, fields, where, log))
         for name, run in runs.items():
             ev = evaluate_run(run, data, "val_unseen", task.max_steps)
             metrics.setdefault(name, []).append(ev.summary)
@@ -588,5 +592,4 @@ def measure_reproduce(
         configs=configs,
     )["models"]
     rows = _table_rows(metrics, eff, keys)
-    tables = {title: [rows[n] for n in names] for title, names in TABLES.items()}
-    return ReproduceResult(data_root=data_root, dataset=dataset, budget=budget, seeds=list(seeds), tables=tables)
+    return ReproduceResult(spec, {title: [rows[n] for n in names] for title, names in TABLES.items()})
