@@ -206,83 +206,93 @@ class Trainer:
         cfg = self.cfg
         if self.iter < self.total_iters:  # a step that would not fit in memory is refused before it is allocated
             check_batch_memory(self, cfg.batch_size // self.world)
-        bar = None
-        if self.progress and self.rank == 0:
-            from tqdm import tqdm
-
-            bar = tqdm(
-                total=self.total_iters, initial=self.iter, desc=f"train {self.out.name}", unit="it", dynamic_ncols=True
-            )
+        bar = self._progress_bar()
         t0, start_iter = time.time(), self.iter
         fit_mark = (t0, start_iter)  # the pace window of --fit-schedule
         while self.iter < self.total_iters:
-            if self.plateaued() and self.best is not None:
-                self.log({"iter": self.iter, "stopped": "plateau", "best_iter": self.best["iter"]})
+            if self._stopping(t0):
                 break
-            if cfg.time_budget_s is not None and time.time() - t0 > cfg.time_budget_s:
-                self.log({"iter": self.iter, "stopped": "time budget", "elapsed": round(time.time() - t0, 2)})
-                if self.nonfinite_run:
-                    self._diverged(f"the time budget ran out after {self.nonfinite_run} non-finite step(s)")
-                self.validate()
-                self.save("last")
-                break
-            self.model.train()
-            idx = self.sampler.next()
-            batch = shard([self.train_eps[i] for i in idx], self.rank, self.world)
-            skipped = self._step(batch)
-            logs = skipped if isinstance(skipped, dict) else {}
-            if isinstance(skipped, str):
-                self.nonfinite, self.nonfinite_run = self.nonfinite + 1, self.nonfinite_run + 1
-                logs = {"loss": None, "skipped": skipped}
-            else:
-                self.nonfinite_run = 0
-            self.iter += 1
-            logs = dict(logs, lr=self.scheduler.get_last_lr()[0])
-            if self.nonfinite:
-                logs["nonfinite_steps"] = self.nonfinite
-            if self.nonfinite_run:
-                self.log(dict(logs, iter=self.iter, elapsed=round(time.time() - t0, 2)))
-                if self.nonfinite_run >= max(1, cfg.max_nonfinite_steps):
-                    self._diverged(
-                        f"{self.nonfinite_run} non-finite steps in a row (max_nonfinite_steps "
-                        f"{cfg.max_nonfinite_steps}; last: {skipped})"
-                    )
+            logs = self._train_step(t0)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss="skipped" if logs["loss"] is None else f"{logs['loss']:.3f}")
             if (self.iter % cfg.log_every == 0 or self.iter == self.total_iters) and not self.nonfinite_run:
                 self.log(dict(logs, iter=self.iter, elapsed=round(time.time() - t0, 2)))
-            due = (
-                (cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == self.total_iters))
-                or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0)
-                or self.iter == self.total_iters
+            validates = bool(cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == self.total_iters))
+            saves = (
+                bool(cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0) or self.iter == self.total_iters
             )
-            if due and self.nonfinite_run:  # weights that just gave a NaN: neither validated nor saved
+            if (validates or saves) and self.nonfinite_run:  # weights that just gave a NaN: neither validated nor saved
                 if self.iter >= self.total_iters:
                     self._diverged(f"its last {self.nonfinite_run} step(s) were non-finite")
                 self.log({"iter": self.iter, "not_validated_or_saved": "the step before was non-finite"})
                 continue
-            validated = False
-            if cfg.val_every and (self.iter % cfg.val_every == 0 or self.iter == self.total_iters):
+            if validates:
                 self.validate()
-                validated = True
             if (
                 cfg.fit_schedule
                 and self.iter < self.total_iters
-                and (validated if cfg.val_every else (self.iter - start_iter) % 20 == 0)
+                and (validates if cfg.val_every else (self.iter - start_iter) % 20 == 0)
             ):
                 now = time.time()
                 self._fit_schedule(now - t0, now - fit_mark[0], self.iter - fit_mark[1], bar)
                 fit_mark = (now, self.iter)
-            if (
-                validated
-                or (cfg.checkpoint_every and self.iter % cfg.checkpoint_every == 0)
-                or self.iter == self.total_iters
-            ):
+            if validates or saves:
                 self.save("last", resumable=self.iter < self.total_iters)
         if bar is not None:
             bar.close()
         return {"iter": self.iter, "best": self.best}
+
+    def _progress_bar(self):
+        if not (self.progress and self.rank == 0):
+            return None
+        from tqdm import tqdm
+
+        return tqdm(
+            total=self.total_iters, initial=self.iter, desc=f"train {self.out.name}", unit="it", dynamic_ncols=True
+        )
+
+    def _stopping(self, t0: float) -> bool:
+        """Whether the run stops before its next step: at its plateau, or past its time budget (then validated and
+        checkpointed)."""
+        cfg = self.cfg
+        if self.plateaued() and self.best is not None:
+            self.log({"iter": self.iter, "stopped": "plateau", "best_iter": self.best["iter"]})
+            return True
+        if cfg.time_budget_s is not None and time.time() - t0 > cfg.time_budget_s:
+            self.log({"iter": self.iter, "stopped": "time budget", "elapsed": round(time.time() - t0, 2)})
+            if self.nonfinite_run:
+                self._diverged(f"the time budget ran out after {self.nonfinite_run} non-finite step(s)")
+            self.validate()
+            self.save("last")
+            return True
+        return False
+
+    def _train_step(self, t0: float) -> dict:
+        """One iteration: a batch, a step (or a skipped non-finite one, counted), ``self.iter`` advanced; its logs."""
+        cfg = self.cfg
+        self.model.train()
+        idx = self.sampler.next()
+        batch = shard([self.train_eps[i] for i in idx], self.rank, self.world)
+        skipped = self._step(batch)
+        logs = skipped if isinstance(skipped, dict) else {}
+        if isinstance(skipped, str):
+            self.nonfinite, self.nonfinite_run = self.nonfinite + 1, self.nonfinite_run + 1
+            logs = {"loss": None, "skipped": skipped}
+        else:
+            self.nonfinite_run = 0
+        self.iter += 1
+        logs = dict(logs, lr=self.scheduler.get_last_lr()[0])
+        if self.nonfinite:
+            logs["nonfinite_steps"] = self.nonfinite
+        if self.nonfinite_run:
+            self.log(dict(logs, iter=self.iter, elapsed=round(time.time() - t0, 2)))
+            if self.nonfinite_run >= max(1, cfg.max_nonfinite_steps):
+                self._diverged(
+                    f"{self.nonfinite_run} non-finite steps in a row (max_nonfinite_steps "
+                    f"{cfg.max_nonfinite_steps}; last: {skipped})"
+                )
+        return logs
 
     def plateaued(self) -> bool:
         """``patience`` validations in a row since best/ have not beaten it (from the iterations alone, so a
