@@ -107,3 +107,15 @@ def test_flags_are_parsed_only_by_the_command_line():
                                                 else [node.module or ""])
                              for node in ast.walk(ast.parse(path.read_text()))))
     assert parsing == []
+
+
+def test_no_function_in_the_package_is_over_80_lines():
+    """One screen a function (issue 32); ruff's C901 keeps each at complexity 15 or less (pyproject.toml)."""
+    import ast
+
+    long = []
+    for path in sorted(SRC.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > 80:
+                long.append(f"{path.relative_to(SRC)}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1})")
+    assert not long, long

@@ -170,12 +170,7 @@ def rollout(
     attention maps (MAGIC-style distillation). ``logits_hook`` sees the driver's outputs of every step before it
     acts (``LogitsHook``).
     """
-    if mode not in ("teacher", "sample", "argmax"):
-        raise ValueError(f"unknown rollout mode {mode!r}")
-    if mode != "argmax" and expert is None:
-        expert = ExpertPolicy("path" if mode == "teacher" else "spl")
-    elif mode == "teacher" and expert is not None and expert.kind != "path":
-        raise ValueError("teacher forcing follows the reference path (expert 'path')")
+    expert = _expert_for(mode, expert)
     device = next(model.parameters()).device
     obs = env.reset(episodes)
     txt_ids, txt_mask = encode_instructions(episodes, tokenizer, device)
@@ -185,10 +180,7 @@ def rollout(
     with torch.no_grad():
         follower_tracks = [_Track(f, env, txt_mask, f.encode_text(txt_ids, txt_mask)) for f in followers]
     result = RolloutResult(trajectories=[])
-    result.goal_dists = [
-        a.graph.dist[:, [a.graph.index[g] for g in a.episode.goals]].min(1) if a.episode.goals else None
-        for a in env.agents
-    ]
+    result.goal_dists = _goal_dists(env)
     grounding = _Grounding(len(episodes), device) if env.objects is not None else None
     while not env.all_done:
         active = [not a.done for a in env.agents]
@@ -231,6 +223,25 @@ def rollout(
         obs = env.step(targets)
     _finish(result, env, track.maps, mode, grounding)
     return result
+
+
+def _expert_for(mode: str, expert: ExpertPolicy | None) -> ExpertPolicy | None:
+    """The expert a rollout of ``mode`` labels with: the given one, or the mode's default (none for argmax)."""
+    if mode not in ("teacher", "sample", "argmax"):
+        raise ValueError(f"unknown rollout mode {mode!r}")
+    if mode != "argmax" and expert is None:
+        return ExpertPolicy("path" if mode == "teacher" else "spl")
+    if mode == "teacher" and expert is not None and expert.kind != "path":
+        raise ValueError("teacher forcing follows the reference path (expert 'path')")
+    return expert
+
+
+def _goal_dists(env: NavEnv) -> list:
+    """Per agent: every node's distance to its nearest goal ``[N]`` (None without goals)."""
+    return [
+        a.graph.dist[:, [a.graph.index[g] for g in a.episode.goals]].min(1) if a.episode.goals else None
+        for a in env.agents
+    ]
 
 
 def _act(logits: torch.Tensor, mode: str, temperature: float, generator, expert_prob: float):

@@ -109,6 +109,23 @@ def _spread(values: list[float]) -> float:
     return (max(values) - min(values)) / med if med else 0.0
 
 
+def _check_options(backends, threads: int, clock: str) -> None:
+    """One line for a clock, thread count or backend list ``bench_rollout`` cannot measure."""
+    from ..agent.engine import BACKENDS, check_backend
+
+    if clock not in CLOCKS:
+        raise ConfigError(f"clock {clock!r}: one of {', '.join(CLOCKS)}")
+    if clock == "cpu" and threads != 1:
+        raise ConfigError(
+            f"--clock cpu with {threads} threads: CPU time sums the threads; use --clock cpu with 1 thread"
+        )
+    for backend in backends:
+        if backend != "eager":
+            check_backend(backend)
+    if not backends or len(set(backends)) != len(backends):
+        raise ConfigError(f"backends {list(backends)}: give each once, eager or one of {', '.join(BACKENDS)}")
+
+
 def bench_rollout(
     models: dict,
     data,
@@ -124,21 +141,11 @@ def bench_rollout(
     """Real-episode steps/s of each of ``models`` (name -> navigator) on each backend, ``batch_size`` agents a
     batch, on ``episodes`` of ``split`` (default all; else evenly spread); ``data`` a ``qad.train.data.Data``.
     Returns the protocol, one row per (model, backend) and the ratios between models and between backends."""
-    from ..agent.engine import BACKENDS, Engine, PhaseTimes, check_backend, greedy_rollout
+    from ..agent.engine import Engine, PhaseTimes, greedy_rollout
     from ..env.env import NavEnv
     from .rollouts import validation_episodes
 
-    if clock not in CLOCKS:
-        raise ConfigError(f"clock {clock!r}: one of {', '.join(CLOCKS)}")
-    if clock == "cpu" and threads != 1:
-        raise ConfigError(
-            f"--clock cpu with {threads} threads: CPU time sums the threads; use --clock cpu with 1 thread"
-        )
-    for backend in backends:
-        if backend != "eager":
-            check_backend(backend)
-    if not backends or len(set(backends)) != len(backends):
-        raise ConfigError(f"backends {list(backends)}: give each once, eager or one of {', '.join(BACKENDS)}")
+    _check_options(backends, threads, clock)
     torch.set_num_threads(threads)
     tick = CLOCKS[clock]
     eps = validation_episodes(data.splits[split], episodes, "spread")

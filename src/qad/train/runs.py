@@ -318,36 +318,10 @@ def _run(
     modules_fn,
     model,
 ) -> dict:
-    from ..data.root import resolve_data_root
-    from .checkpoint import recover_checkpoints
     from .data import load_data
-    from .rundir import launch_rank
     from .trainer import Trainer, seed_everything
 
-    for note in recover_checkpoints(out) if launch_rank() == 0 else ():  # what a killed save left behind
-        print(f"qad: note: {note}", file=sys.stderr, flush=True)
-    if resume:
-        if not (out / "train_config.json").exists():
-            raise ConfigError(f"--resume {out}: no train_config.json there")
-        cfg = TrainConfig.load(out / "train_config.json")
-    elif cfg is None:
-        raise ConfigError(f"{out}: a new run needs its training config")
-    info = {}
-    if resume:
-        if not (out / "last").exists():
-            raise ConfigError(f"--resume {out}: no last/ checkpoint there")
-        info = json.loads((out / "run.json").read_text())
-        data_root = Path(info["data_root"])
-    else:
-        data_root = resolve_data_root(None if data_root is None else str(data_root))
-        if (out / "last").exists():
-            raise ConfigError(f"{out} already holds a run: pass --resume to continue it or choose another --out")
-        if (out / "log.jsonl").exists() and launch_rank() == 0:  # a run killed before its first checkpoint
-            import shutil
-
-            (out / "log.jsonl").unlink()
-            shutil.rmtree(out / "tb", ignore_errors=True)
-            print(f"qad: note: {out}: a run stopped before its first checkpoint: its log is replaced", file=sys.stderr)
+    cfg, info, data_root = _run_start(out, cfg, data_root, resume)
     seed_everything(cfg.seed)
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("--device cuda: no CUDA device is available")
@@ -397,23 +371,64 @@ def _run(
     if step_factory is not None:
         trainer.step_fn = step_factory(trainer)
     if trainer.rank == 0 and not resume:
-        from ..data.annotations import split_problems
-
-        on_val = split_problems(data_root, cfg.dataset, cfg.train_splits, cfg.val_splits)[1]
-        warnings = [f"trains on {entry}: its scores are not held out" for entry in on_val]
-        write_run_info(out, stage, data_root, cfg.dataset, spec, init, data, warnings)
+        _write_new_run_info(out, stage, data_root, cfg, spec, init, data)
     t0 = time.time()
     summary = trainer.train()
     summary["seconds"] = round(time.time() - t0, 1)
     if trainer.rank == 0:
-        best = summary["best"]
-        msg = f"{stage}: {summary['iter']} iterations in {summary['seconds']:.0f} s; run in {out}"
-        if best:
-            m = best["metrics"]
-            chosen = "val_unseen" if "val_unseen" in cfg.val_splits else cfg.val_splits[0]  # as the trainer chooses
-            msg += f"; best at iter {best['iter']}: SR {m.get('sr', 0):.2f} SPL {m.get('spl', 0):.2f} ({chosen})"
-        print(msg, flush=True)
+        print(_run_line(stage, out, cfg, summary), flush=True)
     return summary
+
+
+def _write_new_run_info(out: Path, stage: str, data_root: Path, cfg, spec, init, data) -> None:
+    """A new run's run.json, warning when it trains on a split that validates it."""
+    from ..data.annotations import split_problems
+
+    on_val = split_problems(data_root, cfg.dataset, cfg.train_splits, cfg.val_splits)[1]
+    warnings = [f"trains on {entry}: its scores are not held out" for entry in on_val]
+    write_run_info(out, stage, data_root, cfg.dataset, spec, init, data, warnings)
+
+
+def _run_start(out: Path, cfg, data_root, resume: bool) -> tuple[TrainConfig, dict, Path]:
+    """A run's training config, its run.json (on resume) and data root: a resumed run's own, a new run's given;
+    what a killed save left behind repaired, a new run's leftovers of a run killed before its first checkpoint
+    cleared."""
+    from ..data.root import resolve_data_root
+    from .checkpoint import recover_checkpoints
+    from .rundir import launch_rank
+
+    for note in recover_checkpoints(out) if launch_rank() == 0 else ():  # what a killed save left behind
+        print(f"qad: note: {note}", file=sys.stderr, flush=True)
+    if resume:
+        if not (out / "train_config.json").exists():
+            raise ConfigError(f"--resume {out}: no train_config.json there")
+        if not (out / "last").exists():
+            raise ConfigError(f"--resume {out}: no last/ checkpoint there")
+        info = json.loads((out / "run.json").read_text())
+        return TrainConfig.load(out / "train_config.json"), info, Path(info["data_root"])
+    if cfg is None:
+        raise ConfigError(f"{out}: a new run needs its training config")
+    data_root = resolve_data_root(None if data_root is None else str(data_root))
+    if (out / "last").exists():
+        raise ConfigError(f"{out} already holds a run: pass --resume to continue it or choose another --out")
+    if (out / "log.jsonl").exists() and launch_rank() == 0:  # a run killed before its first checkpoint
+        import shutil
+
+        (out / "log.jsonl").unlink()
+        shutil.rmtree(out / "tb", ignore_errors=True)
+        print(f"qad: note: {out}: a run stopped before its first checkpoint: its log is replaced", file=sys.stderr)
+    return cfg, {}, data_root
+
+
+def _run_line(stage: str, out: Path, cfg, summary: dict) -> str:
+    """``train: 932 iterations in 6325 s; run in DIR; best at iter 750: SR 21.00 SPL 19.76 (val_unseen)``."""
+    best = summary["best"]
+    msg = f"{stage}: {summary['iter']} iterations in {summary['seconds']:.0f} s; run in {out}"
+    if best:
+        m = best["metrics"]
+        chosen = "val_unseen" if "val_unseen" in cfg.val_splits else cfg.val_splits[0]  # as the trainer chooses
+        msg += f"; best at iter {best['iter']}: SR {m.get('sr', 0):.2f} SPL {m.get('spl', 0):.2f} ({chosen})"
+    return msg
 
 
 def load_run_model(run: str | Path, prefer: str | None = None, device: str = "cpu"):
@@ -591,6 +606,24 @@ def _check_same_tokenizer(text_encoder, student_cfg, teachers) -> None:
             )
 
 
+def _record_distillation(out: Path, teacher_run, pre_spec, options: dict, stage_cfgs: dict) -> None:
+    """Write (or check) ``teachers.json`` and ``distill_config.json``: a distillation re-entered with other
+    settings is refused, never skipped with new records (issue 34)."""
+    from .rundir import TRAINED, same_record
+
+    teachers = {
+        "pretrain": str(checkpoint_dir(pre_spec or teacher_run, None if pre_spec else "best").absolute()),
+        "finetune": str(checkpoint_dir(teacher_run, "best").absolute()),
+    }
+    same_record(out / "teachers.json", teachers, "distillation")
+    same_record(out / "distill_config.json", options, "distillation")
+    for name, cfg in stage_cfgs.items():
+        if cfg is not None:
+            same_record(out / name / "train_config.json", cfg.to_dict(), f"distillation {name} stage", only=TRAINED)
+    atomic_write_text(out / "distill_config.json", json.dumps(options, indent=1))  # the options given
+    atomic_write_text(out / "teachers.json", json.dumps(teachers, indent=1))
+
+
 def _distill(
     out: Path,
     teacher_run,
@@ -607,9 +640,7 @@ def _distill(
     device,
     progress,
 ) -> dict:
-    import shutil
-
-    from .checkpoint import publish, recover_checkpoints
+    from .checkpoint import recover_checkpoints
     from .stages import distill_step_factory, freeze, pretrain_modules, pretrain_step_factory, projection_for
 
     for note in recover_checkpoints(out):
@@ -622,20 +653,7 @@ def _distill(
     TrainConfig.from_dict(options, "distill options")
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
-        from .rundir import TRAINED, same_record
-
-        teachers = {
-            "pretrain": str(checkpoint_dir(pre_spec or teacher_run, None if pre_spec else "best").absolute()),
-            "finetune": str(checkpoint_dir(teacher_run, "best").absolute()),
-        }
-        # a distillation re-entered with other settings is refused, never skipped with new records (issue 34)
-        same_record(out / "teachers.json", teachers, "distillation")
-        same_record(out / "distill_config.json", options, "distillation")
-        for name, cfg in (("pretrain", pretrain_cfg), ("finetune", train_cfg)):
-            if cfg is not None:
-                same_record(out / name / "train_config.json", cfg.to_dict(), f"distillation {name} stage", only=TRAINED)
-        atomic_write_text(out / "distill_config.json", json.dumps(options, indent=1))  # the options given
-        atomic_write_text(out / "teachers.json", json.dumps(teachers, indent=1))
+        _record_distillation(out, teacher_run, pre_spec, options, {"pretrain": pretrain_cfg, "finetune": train_cfg})
 
     def stage(name: str, cfg, init, **kw):
         return run(
@@ -677,6 +695,16 @@ def _distill(
             step_factory=distill_step_factory(teacher),
             modules_fn=lambda m: projection_for(m, teacher),
         )
+    _publish_student(out, fin)
+    return summaries
+
+
+def _publish_student(out: Path, fin: Path) -> None:
+    """The fine-tuned student's checkpoint as the distillation's ``best/``, its records beside it."""
+    import shutil
+
+    from .checkpoint import publish
+
     src = checkpoint_dir(fin)
     stale = out / ".best.tmp"  # the copy of the pre-symlink scheme
     if stale.exists():
@@ -685,4 +713,3 @@ def _distill(
     if (fin / "train_config.json").exists():
         shutil.copy(fin / "train_config.json", out / "train_config.json")
     shutil.copy(fin / "run.json", out / "run.json")
-    return summaries
