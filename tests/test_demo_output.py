@@ -32,8 +32,8 @@ def test_demo_prints_its_stages_estimates_times_and_what_to_open(tiny_root, tmp_
         assert re.fullmatch(r"done in \d+ (s|min \d+ s|min)", ended), ended   # its time as it ends
     assert "training demo-teacher for 2 iterations" in lines[1][2]
     assert "1 + 2 iterations" in lines[3][2]
-    assert "without the teacher for 6 iterations" in lines[5][2]     # as long as the distillation's 1 + 2 took
-    assert "9 episodes" in lines[7][2]
+    assert "without the teacher for 10 iterations" in lines[5][2]     # as long as the distillation's 1 + 2 took
+    assert "on val_unseen, 9 episodes in 1 house" in lines[7][2]
     assert "\r" not in first.err                                   # --no-progress: no bar
     summary = first.out[first.out.index("[demo] done in"):]
     named = [Path(p) for p in re.findall(r"(?<!\S)(/\S+)", summary)]
@@ -41,20 +41,40 @@ def test_demo_prints_its_stages_estimates_times_and_what_to_open(tiny_root, tmp_
     assert any(p.parent.name == "episodes" and p.suffix == ".html" for p in named)
     assert all(p.exists() for p in named), [p for p in named if not p.exists()]
     assert "report.md" in summary and (out / "report.md").exists()
-    sr = re.search(r"SR: teacher ([\d.]+), student ([\d.]+), student-alone ([\d.]+), random ([\d.]+)", summary)
+    sr = re.search(r"val_unseen SR \(9 episodes\): teacher ([\d.]+), student ([\d.]+), student-alone ([\d.]+), random ([\d.]+)", summary)
     import json
 
     results = json.loads((out / "results.json").read_text())
     assert [float(x) for x in sr.groups()] == [round(results["results"][k]["sr"], 1)
                                                for k in ("teacher", "student", "student-alone", "random")]
+    gain = results["comparisons"]["student - student-alone"]["sr"]
+    said = re.search(r"distilled minus alone: ([-+][\d.]+) SR \(95% interval \[([-+][\d.]+), ([-+][\d.]+)\]", summary)
+    assert [float(x) for x in said.groups()] == [round(gain[k], 2) for k in ("diff", "lo", "hi")]
+    assert gain["lo"] <= gain["diff"] <= gain["hi"] and results["comparisons"]["student - teacher"]["num_episodes"] == 9
     targets = re.findall(r"^  (met|NOT met): (.*): (.*)$", summary, re.M)
-    assert len(targets) == 4 and [t[0] == "met" for t in targets] == [r["met"] for r in results["targets"]]
+    assert len(targets) == 5 and [t[0] == "met" for t in targets] == [r["met"] for r in results["targets"]]
     models = results["models"]
     share = re.search(r"without the word table\): ([\d.]+)%", summary)
     assert float(share[1]) == round(100 * models["student"]["params_no_embed"] / models["teacher"]["params_no_embed"], 1)
     one = results["models_1_thread"]
     speed = re.search(r"one thread\): ([\d.]+)x at one thread", summary)
     assert float(speed[1]) == round(one["student"]["steps_per_s"] / one["teacher"]["steps_per_s"], 1)
+
+    # the predictions re-scored and re-rolled apart from the demo: the same SR, the same route per episode
+    from qad.eval.evaluator import evaluate, load_predictions
+    from qad.eval.rollouts import evaluate_split
+    from qad.train.data import load_data
+    from qad.train.runs import load_run_model
+
+    data = load_data(tiny_root, "r2r", ["val_unseen"])
+    episodes = data.splits["val_unseen"]
+    for name, run in (("teacher", out / "teacher"), ("student", out / "student" / "best"),
+                      ("student-alone", out / "student-alone")):
+        written = load_predictions(out / "preds" / f"{name}.json")
+        assert evaluate(data.graphs, episodes, written)["summary"]["sr"] == results["results"][name]["sr"]
+        _, _, again = evaluate_split(load_run_model(run), data, "val_unseen", batch_size=2, max_steps=15)
+        assert {p["instr_id"]: p["trajectory"] for p in again} == {
+            i: [list(t) for t in p.trajectory] for i, p in written.items()}, name
 
     assert main(argv) == 0                                         # the second run reuses the three runs
     lines = _stage_lines(capsys.readouterr().out)
@@ -87,8 +107,8 @@ def test_demo_refuses_training_flags_and_changed_weights_before_any_work(tmp_pat
 def test_demo_from_the_shipped_weights_trains_nothing_and_reports_what_they_score(tmp_path, capsys):
     import json
 
+    from qad import shipped
     from qad.cli import main
-    from qad.data.world import default_world_root
     from qad.eval.evaluator import evaluate
     from qad.train.data import load_data
 
@@ -102,10 +122,17 @@ def test_demo_from_the_shipped_weights_trains_nothing_and_reports_what_they_scor
                             r"sha256 checked \(0 s\)", line), (name, line)
     assert not any((out / name).exists() for name in ("teacher", "student", "student-alone"))   # nothing trained
     results = json.loads((out / "results.json").read_text())
-    data = load_data(default_world_root(), "r2r", ["val_unseen"])
+    data = load_data(shipped.demo_world_root(), "r2r", ["test"])           # built by the demo, in this test's cache
+    episodes = data.splits["test"]
+    assert results["split"] == "test" and results["num_episodes"] == len(episodes) >= 1500
+    assert len({ep.scan for ep in episodes}) >= 8
     for name in ("teacher", "student", "student-alone", "random"):
-        scored = evaluate(data.graphs, data.splits["val_unseen"], out / "preds" / f"{name}.json")["summary"]
+        scored = evaluate(data.graphs, episodes, out / "preds" / f"{name}.json")["summary"]
         assert scored["sr"] == pytest.approx(results["results"][name]["sr"], abs=1e-9), name
-        assert scored["num_episodes"] == 270
-    assert [r["target"] for r in results["targets"]][0].startswith("teacher SR >= 3x")
-    assert "Targets" in (out / "report.md").read_text()
+        assert scored["num_episodes"] == len(episodes)
+    gain = results["comparisons"]["student - student-alone"]["sr"]
+    assert gain["diff"] == pytest.approx(results["results"]["student"]["sr"] - results["results"]["student-alone"]["sr"])
+    assert [r["target"] for r in results["targets"]][0].startswith("teacher SR >= the student alone's + 8")
+    report = (out / "report.md").read_text()
+    assert report.index("Distillation against training alone") < report.index("Targets")   # the report leads with it
+    assert (out / "figures" / "learning_curves.png").exists()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -64,6 +65,7 @@ def runs(tiny_root, tmp_path, monkeypatch):
     )
     assert main(["train", *common, "--config", student, "--out", str(runs / "student-alone")]) == 0
     monkeypatch.setattr(shipped, "world_name", lambda: tiny_root.name)
+    monkeypatch.setattr(shipped, "is_demo_world", lambda root: Path(root).name == tiny_root.name)
     return runs
 
 
@@ -154,7 +156,10 @@ def test_the_shipped_set_is_the_from_scratch_recipe():
     assert models["teacher"]["preset"] == "demo-teacher" and models["teacher"]["iterations"] == demo.TEACHER_ITERS
     assert [s["iterations"] for s in models["student"]["stages"]] == [demo.DISTILL_PRETRAIN_ITERS, demo.DISTILL_ITERS]
     assert models["student-alone"]["iterations"] == demo.UNDISTILLED_ITERS
-    assert max(1, demo.DISTILL_ITERS // 5) == demo.DISTILL_PRETRAIN_ITERS  # what --from-scratch derives
+    cadence = {"teacher": "teacher", "student": "student", "student-alone": "undistilled"}
+    for name, stage in cadence.items():   # what --from-scratch validates on, and how often
+        command = models[name]["stages"][-1]["command"]
+        assert f"--val-every {demo.VAL_EVERY[stage]} " in command and f"--val-max-episodes {demo.VAL_EPISODES} " in command
     for name in shipped.MODELS:
         config = json.loads((shipped.SHIPPED / name / "config.json").read_text())
         preset = "demo-teacher" if name == "teacher" else "demo-student"

@@ -371,3 +371,26 @@ def test_features_build_on_the_world(tmp_path):
     scan = graphs.scans()[0]
     feats = [store.get(scan, vp) for vp in graphs[scan].viewpoints]
     assert all(f.shape[0] == 36 for f in feats) and any(np.abs(f).sum() > 0 for f in feats)
+
+
+def test_a_world_root_is_keyed_by_size_and_seed_and_the_demo_world_is_recognised_wherever_it_lies(tmp_path, monkeypatch):
+    from qad import shipped
+
+    calls = []
+    real = world_build.build_world
+
+    def tiny(out, seed=0, size="small", features=True):
+        calls.append((size, seed))
+        return real(out, seed=seed, size="tiny", features=False)
+
+    monkeypatch.setattr(world_build, "build_world", tiny)
+    monkeypatch.setattr(world_build, "build_features_for", lambda root: None)
+    full = world_pkg.world_root("full", 3)
+    assert full.name == f"full-seed3-v{world_pkg.WORLD_VERSION}" and calls == [("full", 3)]
+    assert world_pkg.world_root("full", 3) == full and len(calls) == 1          # built once
+    moved = tmp_path / "elsewhere"
+    real(moved, seed=0, size="tiny", features=False)
+    assert not shipped.is_demo_world(moved)                                     # a tiny world is not the demo's
+    monkeypatch.setattr(shipped, "DEMO_WORLD", ("tiny", 0))
+    assert shipped.is_demo_world(moved) and not shipped.is_demo_world(tmp_path)
+    assert shipped.world_name() == f"tiny-seed0-v{world_pkg.WORLD_VERSION}"

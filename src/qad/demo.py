@@ -63,10 +63,23 @@ STAGES = ["world", "teacher", "student", "undistilled", "evaluation", "efficienc
 
 # The from-scratch recipe: what the shipped weights were trained with (qad/demo_weights/MANIFEST.json; a test
 # keeps the two the same). Iterations at batch 16. The undistilled student trains as long as the distillation took:
-# on the packing machine its 100 + 500 iterations took 864 s, and 600 iterations without a teacher 390 s.
-TEACHER_ITERS, DISTILL_PRETRAIN_ITERS, DISTILL_ITERS, UNDISTILLED_ITERS = 600, 100, 500, 1300
-BATCH, VAL_EPISODES = 16, 60
-TARGETS = {"teacher_vs_random": 3.0, "student_sr_share": 0.9, "student_params_share": 0.1, "student_speedup": 5.0}
+# on the packing machine (docs/results.md, the full world) 100 + 744 iterations took 1986 s, 2878 without a teacher
+# 1977 s (the teacher 932 in 6297 s; each run a fitted schedule within its time budget, one core each).
+TEACHER_ITERS, DISTILL_PRETRAIN_ITERS, DISTILL_ITERS, UNDISTILLED_ITERS = 932, 100, 744, 2878
+BATCH, VAL_EPISODES = 16, 200
+VAL_EVERY = {"teacher": 150, "student": 200, "undistilled": 200}  # iterations between validations
+# The built-in world's test split: 2112 episodes in 8 houses that no model trained on and no validation chose a
+# checkpoint on; enough to tell a 3-SR difference (a --data-root demo evaluates on its val_unseen).
+EVAL_SPLIT, EVAL_BATCH = "test", 32
+SLOT_EPISODES = 64  # episodes whose decisions measure the slots' diversity
+PATIENCE = 3  # validations without gain after the best that make a plateau (the curves' stars)
+TARGETS = {
+    "teacher_lead": 8.0,
+    "student_sr_share": 0.9,
+    "distill_gain": 3.0,
+    "student_params_share": 0.1,
+    "student_speedup": 5.0,
+}
 
 
 def _say(msg: str) -> None:
@@ -91,6 +104,7 @@ class Models:
 
     checkpoints: dict[str, Path]
     logs: dict[str, Path]
+    runs: dict[str, Path]  # the run folders their learning curves are read from (qad.train.curves)
     made: str  # one sentence for the report
 
 
@@ -111,8 +125,7 @@ def run(
     (student fine-tuning) iterations; all three evaluated live on val_unseen beside a random walk, measured,
     reported. ``log``: the stage lines and the closing summary; ``progress``: bars on stderr (None: when stderr is a
     terminal)."""
-    from .data.world import default_world_root
-    from .data.world.build import MANIFEST, WORLD_VERSION
+    from .data.world.build import MANIFEST
     from .paths import cache_dir
 
     if progress is None:
@@ -132,18 +145,19 @@ def run(
     if data_root:
         root = Path(data_root)
         stages.reused("world", f"data root {root}, given")
-    elif (cache_dir() / "world" / f"small-seed0-v{WORLD_VERSION}" / MANIFEST).exists():
-        root = default_world_root()
+    elif (cache_dir() / "world" / shipped.world_name() / MANIFEST).exists():
+        root = shipped.demo_world_root()
         stages.reused("world", f"built-in world {root}, reused")
-    else:  # docs/results.md: the full world (about 10x the small one's houses) builds in 45 s with features
-        stages.start("world", "building the built-in world (size small, once)", 30, "from its size")
-        root = default_world_root()
+    else:
+        stages.start("world", f"building the built-in world {shipped.world_name()} (once)", 240, "from its size")
+        root = shipped.demo_world_root()
         stages.done()
     if manifest is not None:
         models = _shipped(weights, manifest, stages)
     else:
         models = _train(out, root, stages, iters or TEACHER_ITERS, distill_iters or DISTILL_ITERS, seed, progress)
-    _evaluate_and_report(out, root, models, stages, seed, progress, log, t0)
+    split = "val_unseen" if data_root is not None else EVAL_SPLIT
+    _evaluate_and_report(out, root, models, stages, seed, progress, log, t0, split)
     return out
 
 
@@ -159,6 +173,7 @@ def _shipped(root: Path, manifest: dict, stages: Stages) -> Models:
     return Models(
         checkpoints={name: root / name for name in names.values()},
         logs={name: root / name / "log.jsonl" for name in names.values()},
+        runs={name: root / name for name in names.values()},
         made=f"shipped weights ({root}), trained by the commands in its MANIFEST.json on {manifest['machine']}",
     )
 
@@ -166,14 +181,14 @@ def _shipped(root: Path, manifest: dict, stages: Stages) -> Models:
 def _train(out: Path, root: Path, stages: Stages, iters: int, distill_iters: int, seed: int, progress) -> Models:
     quiet = lambda msg: None  # noqa: E731  (the stage lines say it)
     fields: dict[str, Any] = dict(seed=seed, val_max_episodes=VAL_EPISODES, batch_size=BATCH)
-    pretrain_iters = max(1, distill_iters // 5)
+    pretrain_iters = max(1, round(distill_iters * DISTILL_PRETRAIN_ITERS / DISTILL_ITERS))
     alone_iters = max(
         1, round((pretrain_iters + distill_iters) * UNDISTILLED_ITERS / (DISTILL_PRETRAIN_ITERS + DISTILL_ITERS))
     )
     teacher, student, alone = out / "teacher", out / "student", out / "student-alone"
 
     def train_one(stage: str, run: Path, preset: str, n: int, what: str) -> None:
-        cfg = stage_config(preset, iters=n, val_every=max(1, n // 6), **fields)
+        cfg = stage_config(preset, iters=n, val_every=max(1, min(VAL_EVERY[stage], n)), **fields)
         same_run(run, cfg)  # a run of other iterations there is refused, never reused as this one
         if stage_done(run):
             return stages.reused(stage)
@@ -187,7 +202,7 @@ def _train(out: Path, root: Path, stages: Stages, iters: int, distill_iters: int
 
     train_one("teacher", teacher, "demo-teacher", iters, "demo-teacher")
     student_options = train_options("demo-student")  # recorded in distill_config.json
-    student_fields: dict[str, Any] = dict(val_every=max(1, distill_iters // 5), **fields)
+    student_fields: dict[str, Any] = dict(val_every=max(1, min(VAL_EVERY["student"], distill_iters)), **fields)
     student_cfg = stage_config(student_options, iters=distill_iters, **student_fields)
     pretrain_cfg = stage_config(student_options, iters=pretrain_iters, **student_fields)
     same_run(student / "finetune", student_cfg)
@@ -226,26 +241,46 @@ def _train(out: Path, root: Path, stages: Stages, iters: int, distill_iters: int
             "student": student / "finetune" / "log.jsonl",
             "student-alone": alone / "log.jsonl",
         },
+        runs={"teacher": teacher, "student": student, "student-alone": alone},
         made=f"trained here from scratch (teacher {iters} iterations, student {pretrain_iters} + {distill_iters}, "
         f"undistilled student {alone_iters}, batch {BATCH})",
     )
 
 
 def targets(results: dict) -> list[dict]:
-    """Issue 27's four targets against the measured numbers: ``[{target, measured, met}]``."""
+    """The demo's targets against the measured numbers: ``[{target, measured, met}]``. Each SR comparison is
+    paired over the same episodes (``results["comparisons"]``: the difference and its 95% interval)."""
     sr = {k: v["sr"] for k, v in results["results"].items() if "sr" in v}
+    pairs = results["comparisons"]
     models = results["models"]
     t, s = models["teacher"], models["student"]
     one_t, one_s = results["models_1_thread"]["teacher"], results["models_1_thread"]["student"]
     rows = []
 
     def add(target: str, value: float, goal: float, text: str, at_most: bool = False) -> None:
-        rows.append({"target": target, "measured": text, "met": value <= goal if at_most else value >= goal})
+        rows.append({"target": target, "measured": text, "met": bool(value <= goal if at_most else value >= goal)})
 
-    ratio = sr["teacher"] / max(sr["random"], 1e-9)
-    add("teacher SR >= 3x the random walk's", ratio, TARGETS["teacher_vs_random"], f"{ratio:.1f}x")
+    def interval(name: str) -> str:
+        d = pairs[name]
+        return f"{d['diff']:+.2f} [{d['lo']:+.2f}, {d['hi']:+.2f}]"
+
+    lead = pairs["teacher - student-alone"]["diff"]
+    add(
+        f"teacher SR >= the student alone's + {TARGETS['teacher_lead']:g}",
+        lead,
+        TARGETS["teacher_lead"],
+        interval("teacher - student-alone"),
+    )
     share = sr["student"] / max(sr["teacher"], 1e-9)
-    add("student SR >= 90% of the teacher's", share, TARGETS["student_sr_share"], f"{100 * share:.0f}%")
+    add("distilled student SR >= 90% of the teacher's", share, TARGETS["student_sr_share"], f"{100 * share:.0f}%")
+    gain = pairs["student - student-alone"]
+    rows.append(
+        {
+            "target": f"distilled minus alone >= +{TARGETS['distill_gain']:g} SR, its interval above 0",
+            "measured": interval("student - student-alone"),
+            "met": bool(gain["diff"] >= TARGETS["distill_gain"] and gain["lo"] > 0),
+        }
+    )
     params = s["params_no_embed"] / t["params_no_embed"]
     add(
         "student parameters <= 10% of the teacher's (without the word table)",
@@ -266,32 +301,49 @@ def targets(results: dict) -> list[dict]:
     return rows
 
 
-def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, seed, progress, log, t0) -> None:
-    from .eval.compare import paired_comparison, path_groups
-    from .eval.efficiency import benchmark
-    from .eval.evaluator import evaluate, load_predictions, write_predictions
-    from .train.data import load_data
-    from .viz import Section, write_report
-    from .viz.charts import plot_curves, plot_tradeoff
-    from .viz.queries import plot_query_pca, plot_query_similarity
-    from .viz.trajectory import plot_trajectory
+COMPARISONS = (("student", "student-alone"), ("teacher", "student-alone"), ("student", "teacher"))
 
-    data = load_data(root, "r2r", ["val_unseen"])
-    episodes = data.splits["val_unseen"]
+
+@dataclass
+class DemoEvaluation:
+    """The three models and a random walk on one split: their predictions, scores and pace, and the paired
+    comparisons ``"a - b"`` of COMPARISONS (``qad.eval.compare.paired_comparison``'s SR and SPL)."""
+
+    data: Any
+    split: str
+    evals: list
+    scored: dict
+    paces: dict
+    comparisons: dict
+    slots: dict  # slot_diversity_of
+
+
+def _evaluate(root: Path, models: Models, stages: Stages, seed: int, progress, split: str) -> DemoEvaluation:
+    from .eval.compare import paired_comparison, path_groups
+    from .eval.evaluator import evaluate, parse_predictions
+    from .train.data import load_data
+
+    data = load_data(root, "r2r", [split])
+    episodes = data.splits[split]
     n = len(episodes)
-    stages.start("evaluation", f"teacher, both students and a random walk on val_unseen, {n} episodes each")
+    houses = len({ep.scan for ep in episodes})
+    where = f"{n} episodes in {houses} house{'s' * (houses != 1)}"
+    stages.start("evaluation", f"teacher, both students and a random walk on {split}, {where}")
     bar = _bar(3 * n, "evaluate", progress)
     paces = {}
 
     def evaluate_model(name: str, left: int):
         t = time.time()
-        ev = evaluate_run(models.checkpoints[name], data, "val_unseen", 15, bar=bar or _Counted(), batch_size=16)
+        ev = evaluate_run(
+            models.checkpoints[name], data, split, 15, bar=bar or _Counted(), batch_size=EVAL_BATCH, backend="torch"
+        )
         took = time.time() - t
         stages.estimate(stages.elapsed() + left * took / n, f"{took / n:.2f} s an episode for the {name}")
         batch_steps = sum(
-            max(len(p["trajectory"]) for p in ev.predictions[i : i + 16]) - 1 for i in range(0, len(ev.predictions), 16)
+            max(len(p["trajectory"]) for p in ev.predictions[i : i + EVAL_BATCH]) - 1
+            for i in range(0, len(ev.predictions), EVAL_BATCH)
         )
-        paces[name] = took / max(1, batch_steps)  # seconds a step of a batch of 16
+        paces[name] = took / max(1, batch_steps)  # seconds a step of a batch
         ev.name = name
         return ev
 
@@ -300,28 +352,49 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
             evaluate_model("teacher", 2 * n),
             evaluate_model("student", n),
             evaluate_model("student-alone", 0),
-            evaluate_baseline("random", data, "val_unseen", seed),
+            evaluate_baseline("random", data, split, seed),
         ]
     finally:
         if bar is not None:
             bar.close()
-    (out / "preds").mkdir(exist_ok=True)
-    scored = {}
-    for ev in evals:
-        write_predictions(out / "preds" / f"{ev.name}.json", ev.predictions)
-        scored[ev.name] = evaluate(data.graphs, episodes, load_predictions(out / "preds" / f"{ev.name}.json"))
-    versus = paired_comparison(
-        scored["student"]["per_episode"],
-        scored["student-alone"]["per_episode"],
-        path_groups(episodes, scored["student"]["per_episode"]),
-    )
+    graphs = {scan: data.graphs[scan] for scan in {ep.scan for ep in episodes}}
+    scored = {ev.name: evaluate(graphs, episodes, parse_predictions(ev.predictions, ev.name)) for ev in evals}
+    groups = path_groups(episodes, scored["student"]["per_episode"])
+    comparisons = {
+        f"{a} - {b}": paired_comparison(scored[a]["per_episode"], scored[b]["per_episode"], groups)
+        for a, b in COMPARISONS
+    }
+    slots = slot_diversity_of(models, data, split)
     stages.done()
+    return DemoEvaluation(data, split, evals, scored, paces, comparisons, slots)
+
+
+def slot_diversity_of(models: Models, data, split: str, n_episodes: int = SLOT_EPISODES) -> dict:
+    """The teacher's and the distilled student's query slots over their own greedy rollouts of the first
+    ``n_episodes`` of ``split``: ``{model: {branch: {"mean_cos", "eff_rank", "k"}}}`` (qad.eval.slots)."""
+    from .env import NavEnv
+    from .eval.slots import measure_slots
+    from .train.runs import load_run_model
+
+    env = NavEnv(data.graphs, data.features, max_steps=15, objects=data.objects)
+    episodes = data.splits[split][:n_episodes]
+    return {
+        name: measure_slots(load_run_model(models.checkpoints[name]), env, episodes, data.tokenizer).overall
+        for name in ("teacher", "student")
+    }
+
+
+def _efficiency(models: Models, stages: Stages, paces: dict, progress) -> tuple[dict, dict, dict]:
+    """Params, GFLOPs and steps/s of the teacher and the students at this machine's threads and at one:
+    ``(configs, at N threads, at one thread)``."""
+    from .eval.efficiency import benchmark
+
     configs = {name: _config_of(models.checkpoints[name]) for name in ("teacher", "student", "student-alone")}
     if configs["student-alone"] == configs["student"]:
         del configs["student-alone"]  # the same architecture: the student's numbers are its numbers
     repeats, warmup = 20, 5
     steps = 2 * (warmup + repeats + math.ceil(repeats / 5)) + 2  # both thread counts; then GFLOPs
-    guess = steps * sum(paces.values()) / 10  # a batch-16 step of the evaluation: some 10 of batch 1
+    guess = steps * sum(paces.values()) / 10  # a batch step of the evaluation: some 10 of batch 1
     threads = torch.get_num_threads()
     stages.start(
         "efficiency",
@@ -337,33 +410,69 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
     finally:
         torch.set_num_threads(threads)
         timer.close()
-    stages.done()
-    stages.start("report", "figures, episode pages, report.md and report.html", 10, "a few pictures")
     for measured in (eff["models"], one["models"]):
         measured.setdefault("student-alone", measured["student"])
+    stages.done()
+    return configs, eff, one
+
+
+def _evaluate_and_report(
+    out: Path, root: Path, models: Models, stages: Stages, seed, progress, log, t0, split: str
+) -> None:
+    from .eval.evaluator import write_predictions
+
+    ev = _evaluate(root, models, stages, seed, progress, split)
+    configs, eff, one = _efficiency(models, stages, ev.paces, progress)
+    stages.start("report", "figures, episode pages, report.md and report.html", 10, "a few pictures")
+    (out / "preds").mkdir(exist_ok=True)
+    for e in ev.evals:
+        write_predictions(out / "preds" / f"{e.name}.json", e.predictions)
     results = {
+        "split": split,
+        "num_episodes": len(ev.data.splits[split]),
         "models": eff["models"],
         "models_1_thread": one["models"],
-        "threads": threads,
-        "results": {e.name: e.summary for e in evals},
-        "distilled_vs_undistilled": {k: versus[k] for k in ("sr", "spl") if k in versus},
+        "threads": torch.get_num_threads(),
+        "results": {e.name: e.summary for e in ev.evals},
+        "comparisons": {
+            name: {k: c[k] for k in ("sr", "spl") if k in c} | {"num_episodes": c["num_episodes"]}
+            for name, c in ev.comparisons.items()
+        },
+        "slots": ev.slots,
         "protocol": eff["protocol"],
         "made": models.made,
     }
-    results["targets"] = targets(results)
+    results["targets"] = targets({**results, "comparisons": {k: v["sr"] for k, v in results["comparisons"].items()}})
     atomic_write_text(out / "results.json", json.dumps(results, indent=1))
+    pictures = _figures(out, ev, eff, models)
+    md, html = _write_report(out, root, ev, results, configs, pictures, models, eff, one, t0)
+    stages.done()
+    summary(log, out, Path(md), Path(html), results, time.time() - t0)
+
+
+def _figures(out: Path, ev: DemoEvaluation, eff: dict, models: Models) -> dict:
+    """The report's pictures: the learning curves of the two students (and the teacher), a trajectory, the
+    trade-off chart, each model's training curves and the query alignment."""
+    from .train.curves import learning_curve, plateau
+    from .viz.charts import plot_curves, plot_learning_curves, plot_tradeoff
+    from .viz.queries import plot_query_pca, plot_query_similarity
+    from .viz.trajectory import plot_trajectory
 
     figs = out / "figures"
-    ep = episodes[0]
+    labels = {"student": "distilled student", "student-alone": "student alone", "teacher": "teacher"}
+    curves = {labels[name]: learning_curve(models.runs[name]) for name in ("student", "student-alone", "teacher")}
+    tops = {label: plateau(curve, ("val_unseen/spl", "val_unseen/sr"), PATIENCE) for label, curve in curves.items()}
+    ep = ev.data.splits[ev.split][0]
     paths = {
         e.name: [t[0] for t in p["trajectory"]]
-        for e in evals[:2]
+        for e in ev.evals[:2]
         for p in e.predictions
         if p["instr_id"] == ep.instr_id
     }
-    pictures = {
+    pictures: dict[str, Any] = {
+        "learning": plot_learning_curves(curves, figs / "learning_curves.png", plateaus=tops),
         "trajectory": plot_trajectory(
-            data.graphs[ep.scan],
+            ev.data.graphs[ep.scan],
             paths,
             figs / "trajectory.png",
             reference=ep.path,
@@ -382,22 +491,36 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
             "gflops": eff["models"][e.name]["gflops"],
             "params": eff["models"][e.name]["params_no_embed"],
         }
-        for e in evals[:2]
+        for e in ev.evals[:2]
     ]
     pictures["tradeoff"] = plot_tradeoff(rows, figs / "tradeoff.png")
-    pairs = query_pairs(models.checkpoints["teacher"], models.checkpoints["student"], data, "val_unseen")
+    pairs = query_pairs(models.checkpoints["teacher"], models.checkpoints["student"], ev.data, ev.split)
     if pairs:
         t = {k: v[0] for k, v in pairs.items()}
         s = {k: v[1] for k, v in pairs.items()}
         pictures["query_similarity"] = plot_query_similarity(t, s, figs / "query_similarity.png")
         pictures["query_pca"] = plot_query_pca(t, s, figs / "query_pca.png")
-    labels = {"student": "student (distilled)", "student-alone": "student without the teacher"}
+    pictures["plateaus"] = tops
+    return pictures
+
+
+def _say_pair(d: dict) -> str:
+    interval = f"95% interval [{d['lo']:+.2f}, {d['hi']:+.2f}] over reference paths"
+    return f"{d['diff']:+.2f} SR ({interval}, sign test p = {d['p']:.3g})"
+
+
+LABELS = {"student": "student (distilled)", "student-alone": "student without the teacher"}
+
+
+def _report_tables(ev: DemoEvaluation, results: dict, eff: dict, one: dict, plateaus: dict) -> dict[str, list]:
+    """The report's tables as rows: results, plateaus, targets, slots."""
+    threads = results["threads"]
     table = []
-    for e in evals:
+    for e in ev.evals:
         m, m1 = eff["models"].get(e.name), one["models"].get(e.name)
         table.append(
             {
-                "model": labels.get(e.name, e.name),
+                "model": LABELS.get(e.name, e.name),
                 **{k: round(e.summary.get(k, float("nan")), 2) for k in ("sr", "spl", "osr", "ne", "tl")},
                 "params_M": round(m["params_no_embed"] / 1e6, 2) if m else "",
                 "gflops": round(m["gflops"], 2) if m else "",
@@ -405,33 +528,90 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
                 "steps_per_s (1 thr.)": round(m1["steps_per_s"], 1) if m1 else "",
             }
         )
+    plateau_rows = [
+        {
+            "model": label,
+            "best val SR": round(top.values.get("val_unseen/sr", float("nan")), 2),
+            "at iteration": top.iter,
+            "training minutes": round(top.seconds / 60, 1),
+            "plateau": "reached" if top.reached else f"not yet ({top.validations_after} validations after it)",
+        }
+        for label, top in plateaus.items()
+    ]
+    slot_rows = [
+        {
+            "model": LABELS.get(name, name),
+            "branch": branch,
+            "mean pairwise cosine": round(o["mean_cos"], 3),
+            "effective rank": f"{o['eff_rank']:.1f} of {o['k']}",
+        }
+        for name, branches in ev.slots.items()
+        for branch, o in branches.items()
+    ]
     goal_rows = [{**r, "met": "yes" if r["met"] else "NO"} for r in results["targets"]]
-    d = versus["sr"]
+    return {"results": table, "plateaus": plateau_rows, "slots": slot_rows, "targets": goal_rows}
+
+
+def _verdict(gain: dict) -> str:
+    if gain["lo"] > 0:
+        return "distillation beats training the student alone here"
+    if gain["hi"] < 0:
+        return "training the student alone beats distillation here"
+    return "this evaluation cannot tell the two apart"
+
+
+def _write_report(out, root, ev: DemoEvaluation, results, configs, pictures, models, eff, one, t0):
+    from .viz import Section, write_report
+    from .viz.episode import episode_pages
+
+    rows = _report_tables(ev, results, eff, one, pictures["plateaus"])
+    table, plateau_rows, goal_rows, slot_rows = rows["results"], rows["plateaus"], rows["targets"], rows["slots"]
+    pair = {name: c["sr"] for name, c in ev.comparisons.items()}
+    n, split = results["num_episodes"], ev.split
+    gain = pair["student - student-alone"]
+    verdict = _verdict(gain)
+    unseen = (
+        "houses never trained on nor used to choose a checkpoint"
+        if split != "val_unseen"
+        else "the split that chose each `best/`"
+    )
     sections = [
+        Section(
+            "Distillation against training alone",
+            f"On {split} ({n} episodes, {unseen}): distilled student "
+            f"minus the same student trained without the teacher: {_say_pair(gain)}: **{verdict}**. Teacher minus "
+            f"the student alone: {_say_pair(pair['teacher - student-alone'])}; distilled student minus the teacher: "
+            f"{_say_pair(pair['student - teacher'])}. The curves: validation SR (val_unseen, the episodes that "
+            f"chose each `best/`) against iterations and training minutes; a star marks the best validation, filled "
+            f"once {PATIENCE} validations after it brought no gain.",
+            tables=[plateau_rows],
+            images=[pictures["learning"]],
+        ),
+        Section(
+            f"Results ({split})",
+            "SR/SPL/OSR in %, NE/TL in metres; Params in millions without the word-embedding table, GFLOPs "
+            "(batch 8, thop) and steps/s (batch 1, FP32) from `qad bench efficiency`'s protocol.",
+            tables=[table],
+        ),
+        Section("Targets", "What the demo sets out to show, against what this run measured.", tables=[goal_rows]),
+        Section(
+            "Query slots",
+            f"How many directions the K navigable query slots carry, over each model's own decisions on the first "
+            f"{SLOT_EPISODES} {split} episodes: the mean cosine between different slots (1: all one direction) and "
+            "the effective rank (K: as many directions as slots). `qad bench slots --run RUN` measures any run.",
+            tables=[slot_rows] if slot_rows else [],
+        ),
         Section(
             "What ran",
             f"The world {root}; a QAD teacher ({_describe(configs['teacher'])}), a student "
             f"({_describe(configs['student'])}) distilled from it in two stages (NTD in pretraining, NTD + "
             f"policy KL in fine-tuning), and the same student trained without the teacher: {models.made}. All "
-            f"evaluated live here, greedily, on val_unseen beside a random walk. Total time {time.time() - t0:.0f} s. "
+            f"evaluated live here, greedily, on {split} beside a random walk. Total time {time.time() - t0:.0f} s. "
             "`qad demo --from-scratch` retrains all three.",
         ),
         Section(
-            "Results (val_unseen)",
-            "SR/SPL/OSR in %, NE/TL in metres; Params in millions without the word-embedding table, GFLOPs "
-            "(batch 8, thop) and steps/s (batch 1, FP32) from `qad bench efficiency`'s protocol.",
-            tables=[table],
-        ),
-        Section(
-            "Targets",
-            "What the demo sets out to show, against what this run measured. Distillation against no teacher: "
-            f"SR {d['diff']:+.2f} (95% interval [{d['lo']:+.2f}, {d['hi']:+.2f}] over reference paths, sign test "
-            f"p = {d['p']:.3g}).",
-            tables=[goal_rows],
-        ),
-        Section(
             "A trajectory",
-            "Teacher and student on the first val_unseen episode; the green band is the reference path.",
+            f"Teacher and student on the first {split} episode; the green band is the reference path.",
             images=[pictures["trajectory"]],
         ),
         Section("Accuracy vs cost", "", images=[pictures["tradeoff"]]),
@@ -450,16 +630,13 @@ def _evaluate_and_report(out: Path, root: Path, models: Models, stages: Stages, 
                 images=[pictures["query_similarity"], pictures["query_pca"]],
             )
         )
-    from .viz.episode import episode_pages  # the shown episode, step by step (episodes/<id>.html)
-
+    ep = ev.data.splits[split][0]
     sections.append(
         episode_pages(
-            out, models.checkpoints["teacher"], data, "val_unseen", [ep], student_run=models.checkpoints["student"]
+            out, models.checkpoints["teacher"], ev.data, split, [ep], student_run=models.checkpoints["student"]
         )
     )
-    md, html = write_report(out, "qad demo", sections)
-    stages.done()
-    summary(log, out, Path(md), Path(html), results, time.time() - t0)
+    return write_report(out, "qad demo", sections)
 
 
 def _describe(config) -> str:
@@ -496,9 +673,11 @@ def summary(log, out: Path, md: Path, html: Path, results: dict, seconds: float)
         log(f"  episodes  {pages[0]}" + (f"  (+{len(pages) - 1} more)" if len(pages) > 1 else ""))
     log(f"  results   {out / 'results.json'}")
     log(f"  preds     {out / 'preds'}")
-    line = "  val_unseen SR: " + ", ".join(
+    line = f"  {results['split']} SR ({results['num_episodes']} episodes): " + ", ".join(
         f"{k} {sr[k]['sr']:.1f}" for k in ("teacher", "student", "student-alone", "random") if k in sr and "sr" in sr[k]
     )
     log(line)
+    gain = results["comparisons"]["student - student-alone"]["sr"]
+    log(f"  distilled minus alone: {_say_pair(gain)}")
     for row in results.get("targets", []):
         log(f"  {'met' if row['met'] else 'NOT met'}: {row['target']}: {row['measured']}")

@@ -35,11 +35,39 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+DEMO_WORLD = ("full", 0)  # size and seed of the built-in world the demo trains on and evaluates on
+
+
 def world_name() -> str:
-    """The built-in world the demo uses (``small-seed0-v<WORLD_VERSION>``)."""
+    """The built-in world the demo uses (``full-seed0-v<WORLD_VERSION>``: 40 training houses, 8 + 8 unseen)."""
+    from .data.world.build import world_name as name
+
+    return name(*DEMO_WORLD)
+
+
+def demo_world_root() -> Path:
+    """That world under qad's cache, built (with features) on first use."""
+    from .data.world.build import world_root
+
+    return world_root(*DEMO_WORLD)
+
+
+def is_demo_world(data_root: str | os.PathLike) -> bool:
+    """Whether ``data_root`` is a build of the demo's world (its WORLD.json's size, seed and version), wherever
+    it lies."""
+    from .data.world.build import MANIFEST as WORLD_MANIFEST
     from .data.world.build import WORLD_VERSION
 
-    return f"small-seed0-v{WORLD_VERSION}"
+    path = Path(data_root) / WORLD_MANIFEST
+    if not path.is_file():
+        return False
+    info = read_json(path)
+    size, seed = DEMO_WORLD
+    return isinstance(info, dict) and (info.get("size"), info.get("seed"), info.get("version")) == (
+        size,
+        seed,
+        WORLD_VERSION,
+    )
 
 
 def check(root: Path = SHIPPED) -> dict:
@@ -159,6 +187,9 @@ def pack(runs: Path, dest: Path = SHIPPED, note: str = "") -> dict:
         (tmp / name).mkdir(parents=True)
         model.save_pretrained(tmp / name, share_text=True)
         shutil.copyfile(stages[-1] / "log.jsonl", tmp / name / "log.jsonl")
+        if len(stages) > 1:  # the distillation's pretraining log too: the student's learning curve starts there
+            (tmp / name / "pretrain").mkdir()
+            shutil.copyfile(stages[0] / "log.jsonl", tmp / name / "pretrain" / "log.jsonl")
         if name == "student":
             projection = load_query_projection(ckpt)
             if projection is not None:
@@ -171,7 +202,7 @@ def pack(runs: Path, dest: Path = SHIPPED, note: str = "") -> dict:
         recorded = [_run_record(stage) for stage in stages if (stage / "run.json").exists()]
         info = read_json(stages[-1] / "run.json")
         data_root = info.get("data_root") or ""
-        if Path(data_root).name != world_name():
+        if not is_demo_world(data_root):
             raise ConfigError(f"{stages[-1]}: trained on {data_root}, not the built-in world {world_name()}")
         models[name] = {
             "preset": str(info.get("config") or ""),

@@ -11,11 +11,13 @@ def register(sub) -> None:
     p = sub.add_parser(
         "demo",
         help="a teacher, its distilled student and the same student without it: evaluated, measured, reported",
-        description="On the built-in world (built once and cached): a QAD teacher, a student distilled from it "
-        "(NTD + policy KL) and the same student trained without the teacher, from the shipped weights "
-        "(qad/demo_weights, checked by sha256) or, with --from-scratch, trained here; all three evaluated live on "
-        "val_unseen beside a random walk, Params/GFLOPs/steps-per-second measured, report.md and report.html "
-        "written with every picture and an episode viewer page. A second run reuses what the first built.",
+        description="On the built-in world (its full size: 40 training houses; built once and cached, about 2 "
+        "CPU minutes): a QAD teacher, a student distilled from it (NTD + policy KL) and the same student trained "
+        "without the teacher for as long, from the shipped weights (qad/demo_weights, checked by sha256) or, with "
+        "--from-scratch, trained here; all three evaluated live on the test split (2112 episodes in 8 houses no "
+        "model trained on or was chosen on) beside a random walk, each comparison paired with its 95 percent interval, "
+        "the learning curves drawn, Params/GFLOPs/steps-per-second measured, report.md and report.html written "
+        "with every picture and an episode viewer page. A second run reuses what the first built.",
     )
     p.add_argument("--out", default="runs/demo", metavar="RUN_DIR", help="run directory (default runs/demo)")
     p.add_argument(
