@@ -42,6 +42,27 @@ def test_a_resumed_run_counts_the_seconds_it_trained_and_a_distillation_adds_its
         learning_curve(tmp_path / "nothing")
 
 
+def test_a_run_started_from_another_continues_its_curve_from_the_checkpoint_it_took(tmp_path):
+    first = tmp_path / "first"
+    _log(first / "log.jsonl", [
+        {"iter": 10, "loss": 1.0, "elapsed": 5.0}, _val(10, 20.0),
+        {"iter": 20, "loss": 1.0, "elapsed": 10.0}, _val(20, 30.0),
+        {"iter": 30, "loss": 1.0, "elapsed": 15.0}, _val(30, 25.0),   # after best/: not in the second's weights
+    ])
+    (first / "run.json").write_text(json.dumps({"stage": "train", "init": None}))
+    (first / "best").mkdir()
+    (first / "best" / "trainer_state.json").write_text(json.dumps({"iter": 20}))
+    second = tmp_path / "second"
+    _log(second / "log.jsonl", [{"iter": 10, "loss": 1.0, "elapsed": 4.0}, _val(10, 35.0)])
+    (second / "run.json").write_text(json.dumps({"stage": "train", "init": str(first)}))
+    assert [(p.iter, p.seconds, p.values["val_unseen/sr"]) for p in learning_curve(second)] == [
+        (10, 5.0, 20.0), (20, 10.0, 30.0), (30, 14.0, 35.0)]
+    (second / "run.json").write_text(json.dumps({"stage": "train", "init": str(first / "best")}))
+    assert [p.iter for p in learning_curve(second)] == [10, 20, 30]   # the checkpoint folder named itself
+    (second / "run.json").write_text(json.dumps({"stage": "train", "init": None}))
+    assert [p.iter for p in learning_curve(second)] == [10]
+
+
 def test_the_plateau_is_the_first_best_by_the_keys_in_order_and_needs_patience_after_it(tmp_path):
     run = tmp_path / "run"
     _log(run / "log.jsonl", [_val(1, 10.0), _val(2, 30.0, 20.0), _val(3, 40.0, 20.0), _val(4, 35.0, 25.0),

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ..data.annotations import read_jsonl
 from ..errors import DataError
+from ..paths import read_json
 
 
 @dataclass(frozen=True)
@@ -45,19 +46,55 @@ def run_logs(run: str | os.PathLike) -> list[Path]:
     raise DataError(run, "no log.jsonl (nor pretrain/ and finetune/ logs): not a training run folder")
 
 
+def lineage(run: str | os.PathLike) -> list[tuple[Path, int | None]]:
+    """The logs a run's weights come from, oldest first, each with the last iteration that led to them (None:
+    all): a run started with ``--init`` from another run continues that run's curve up to the checkpoint it
+    took (``best/`` at its iteration, say), then its own logs."""
+    run = Path(run)
+    own: list[tuple[Path, int | None]] = [(log, None) for log in run_logs(run)]
+    info = run / "run.json"
+    init = read_json(info).get("init") if info.is_file() else None
+    if not isinstance(init, str) or not init:
+        return own
+    source = Path(init)
+    if source.resolve().is_relative_to(run.resolve()):  # a distillation's fine-tuning starts from its own pretraining
+        return own
+    state = _checkpoint_state(source)
+    parent = source if (source / "run.json").is_file() else source.parent
+    if state is None or not (parent / "run.json").is_file():
+        return own
+    ancestors = lineage(parent)
+    cap = state.get("iter")
+    if isinstance(cap, int) and ancestors:
+        ancestors[-1] = (ancestors[-1][0], cap)
+    return ancestors + own
+
+
+def _checkpoint_state(source: Path) -> dict | None:
+    """The trainer state of the checkpoint an ``--init`` took (a run folder's ``best/``, else ``last/``, or a
+    checkpoint folder itself); None when there is none to read."""
+    for folder in (source / "best", source / "last", source):
+        if (folder / "trainer_state.json").is_file():
+            return read_json(folder / "trainer_state.json")
+    return None
+
+
 def learning_curve(run: str | os.PathLike, prefix: str = "val_unseen/") -> list[CurvePoint]:
-    """The validations of a run (all its stages), each with the metrics whose names start with ``prefix``.
+    """The validations of a run (all its stages, and the runs it was ``--init`` from), each with the metrics
+    whose names start with ``prefix``.
 
     Seconds are the training records' ``elapsed``, which restart at 0 on a resume: each restart adds the time
     reached before it, so a resumed run counts what it trained (not the time it was stopped)."""
     points: list[CurvePoint] = []
     iter_offset, seconds_offset = 0, 0.0
-    for path in run_logs(run):
+    for path, cap in lineage(run):
         last_iter, last_elapsed, stage_seconds = 0, 0.0, 0.0
         for n, rec in enumerate(read_jsonl(path), 1):
             if not isinstance(rec, dict) or not isinstance(rec.get("iter"), int | float):
                 raise DataError(path, 'each line must be an object with a numeric "iter"', record=f"line {n}")
             it = int(rec["iter"])
+            if cap is not None and it > cap:
+                continue
             elapsed = rec.get("elapsed")
             if isinstance(elapsed, int | float) and math.isfinite(elapsed):
                 if elapsed < last_elapsed:  # a resume: its clock starts again
@@ -67,7 +104,7 @@ def learning_curve(run: str | os.PathLike, prefix: str = "val_unseen/") -> list[
             if values:
                 points.append(CurvePoint(iter_offset + it, seconds_offset + stage_seconds + last_elapsed, values))
             last_iter = max(last_iter, it)
-        iter_offset += last_iter
+        iter_offset += last_iter if cap is None else cap
         seconds_offset += stage_seconds + last_elapsed
     return points
 
