@@ -12,6 +12,10 @@ no optimizer, scheduler or average update, while the iteration and the sampler a
 ``max_nonfinite_steps`` in a row, or a run that ends on one, stop with ``RunFault`` and leave ``best/`` and
 ``last/`` as they were. On resume ``log.jsonl`` (and TensorBoard, ``purge_step``) drop the records past the
 checkpoint's iteration.
+
+A run that ends (its iterations done, its time budget spent, or its plateau reached) says so in ``last/``'s
+``trainer_state.json``, written with that checkpoint: ``"finished": true`` and ``"finished_by"`` (``FINISHED_BY``);
+nothing resumes from it (``runs.stage_done``).
 """
 
 from __future__ import annotations
@@ -98,8 +102,11 @@ StepFn = Callable[[list[Episode], int], tuple[torch.Tensor, dict]]
 # modules (qad.models.parts); a checkpoint of layout 1 (no "param_layout") holds moments in the old order.
 PARAM_LAYOUT = 2
 
+# Why a run ended: its iterations done, its time budget spent, its plateau reached (TrainConfig.patience).
+FINISHED_BY = ("iters", "time_budget", "plateau")
 
-def _check_param_layout(last: Path) -> None:
+
+def check_param_layout(last: Path) -> None:
     """ConfigError when ``last``'s optimizer moments were saved in another parameter order than this model's."""
     from ..paths import read_json
 
@@ -169,6 +176,7 @@ class Trainer:
         self.iter = 0
         self.best: dict | None = None
         self.nonfinite, self.nonfinite_run = 0, 0  # skipped steps: in all, and in a row now
+        self.finished_by: str | None = None  # why the run ended (FINISHED_BY), once last/ says so
         self.ema = WeightAverage(model, cfg.ema_decay) if cfg.ema_decay else None
         self._tb: Any = None  # a SummaryWriter once the first record is logged
         self._purge_step: int | None = None
@@ -238,10 +246,18 @@ class Trainer:
                 self._fit_schedule(now - t0, now - fit_mark[0], self.iter - fit_mark[1], bar)
                 fit_mark = (now, self.iter)
             if validates or saves:
-                self.save("last", resumable=self.iter < self.total_iters)
+                self.save("last", finished_by=self._finished_by())
         if bar is not None:
             bar.close()
-        return {"iter": self.iter, "best": self.best}
+        return {"iter": self.iter, "best": self.best, "finished_by": self.finished_by or self._finished_by()}
+
+    def _finished_by(self) -> str | None:
+        """Why the run ends here (its iterations done, its plateau reached), None while it goes on."""
+        if self.iter >= self.total_iters:
+            return "iters"
+        if self.plateaued() and self.best is not None:
+            return "plateau"
+        return None
 
     def _progress_bar(self):
         if not (self.progress and self.rank == 0):
@@ -258,13 +274,15 @@ class Trainer:
         cfg = self.cfg
         if self.plateaued() and self.best is not None:
             self.log({"iter": self.iter, "stopped": "plateau", "best_iter": self.best["iter"]})
+            if self.finished_by != "plateau" and not self.nonfinite_run:  # last/ saved before it was known
+                self.save("last", finished_by="plateau")
             return True
         if cfg.time_budget_s is not None and time.time() - t0 > cfg.time_budget_s:
             self.log({"iter": self.iter, "stopped": "time budget", "elapsed": round(time.time() - t0, 2)})
             if self.nonfinite_run:
                 self._diverged(f"the time budget ran out after {self.nonfinite_run} non-finite step(s)")
             self.validate()
-            self.save("last")
+            self.save("last", finished_by="time_budget")
             return True
         return False
 
@@ -428,11 +446,14 @@ class Trainer:
         except ImportError:
             pass
 
-    def save(self, name: str, resumable: bool = True) -> None:
-        """Write ``out/name``; a checkpoint that is not ``resumable`` (best/, a finished last/) leaves the
-        optimizer's moments out, and shares best/'s model file when it holds the same weights."""
+    def save(self, name: str, resumable: bool = True, finished_by: str | None = None) -> None:
+        """Write ``out/name``; a checkpoint that is not ``resumable`` (best/, a finished last/: ``finished_by`` one
+        of ``FINISHED_BY``) leaves the optimizer's moments out, and shares best/'s model file when it holds the same
+        weights. ``last/`` records whether the run has finished, and why."""
+        resumable = resumable and finished_by is None
         barrier()
         if self.rank == 0:
+            ended = {"finished": finished_by is not None, **({"finished_by": finished_by} if finished_by else {})}
             state = {
                 "iter": self.iter,
                 "sampler": self.sampler.state(),
@@ -441,6 +462,7 @@ class Trainer:
                 "train_config": self.cfg.to_dict(),
                 "nonfinite_steps": self.nonfinite,
                 "param_layout": PARAM_LAYOUT,
+                **(ended if name == "last" else {}),
             }
             extra = {"generator.sample": self.gen.get_state()}
             extra.update({f"module.{k}": v.detach().cpu().clone() for k, v in self.extra_modules.state_dict().items()})
@@ -454,11 +476,13 @@ class Trainer:
             save_checkpoint(
                 self.out / name, self.model, self.optimizer if resumable else None, state, extra, same_weights_as=same
             )
+        if name == "last":
+            self.finished_by = finished_by
         barrier()
 
     def _resume(self) -> None:
         last = self.out / "last"
-        _check_param_layout(last)
+        check_param_layout(last)
         state, extra = load_checkpoint(last, self.optimizer)  # the model itself was built from last/
         try:
             self.iter = int(state["iter"])
@@ -468,6 +492,7 @@ class Trainer:
             raise DataError(last / "trainer_state.json", f"bad trainer state: {exc!r}") from None
         self.best = state.get("best")
         self.nonfinite = int(state.get("nonfinite_steps", 0))
+        self.finished_by = state.get("finished_by")
         if self.rank == 0:
             self._trim_log()
         self._purge_step = self.iter + 1  # TensorBoard drops the steps >= this
