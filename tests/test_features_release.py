@@ -138,6 +138,7 @@ def test_narrower_file_is_refused_in_one_line(tiny_root, tmp_path, tiny_config, 
 
 
 def test_widths_of_a_fresh_model(tiny_root, tmp_path, tiny_config):
+    from qad.train.plan import ModelSource, model_config
     from qad.train.runs import feature_widths
 
     narrow, duet, wide = tmp_path / "n.h5", tmp_path / "d.h5", tmp_path / "w.h5"
@@ -145,7 +146,7 @@ def test_widths_of_a_fresh_model(tiny_root, tmp_path, tiny_config):
         write_duet_views(path, tiny_root, width)
 
     def widths(config, views):
-        return feature_widths(config, tmp_path / "out", FeaturePaths(views, None), grounding=False)
+        return feature_widths(ModelSource.fresh(config), model_config(config), FeaturePaths(views, None), False)
 
     assert widths("student-small", narrow) == (512, None, {"img_feat_dim": 512})   # a preset takes the file's
     assert widths("student-small", wide) == (1024, None, {"img_feat_dim": 1024})

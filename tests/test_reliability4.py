@@ -185,13 +185,13 @@ def test_the_library_refuses_validation_splits_that_are_paths(tiny_root, tmp_pat
 
 def test_a_library_run_writes_validation_predictions_inside_its_folder(tiny_root, tmp_path):
     from qad.train.config import TrainConfig
-    from qad.train.runs import run
+    from qad.train.runs import plan_run, run
 
     spec = tmp_path / "tiny.json"
     spec.write_text(get_config("student", **TINY).to_json())
     cfg = TrainConfig(iters=2, batch_size=3, val_every=2, train_alg="imitation", val_splits=("val_unseen",))
     out = tmp_path / "run"
-    run(out, cfg, str(spec), str(tiny_root), progress=False)
+    run(plan_run(out, cfg, str(spec), data_root=str(tiny_root)), progress=False)
     assert sorted(p.name for p in (out / "preds").iterdir()) == ["val_unseen_iter2.json"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["qad_cache", "run", "tiny.json", "tiny_root"]
 

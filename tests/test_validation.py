@@ -176,7 +176,8 @@ def subparser(name: str):
 
 
 def test_resume_refuses_every_flag_that_would_change_the_run(tiny_root, tmp_path, capsys):
-    from qad.commands.train import check_train_flags
+    from qad.commands.train import check_resume_flags
+    from qad.train.plan import RunPlan
 
     run = tmp_path / "run"
     line = refused(["train", "--out", str(run), "--resume", "--device", "cpu"], capsys)
@@ -204,11 +205,11 @@ def test_resume_refuses_every_flag_that_would_change_the_run(tiny_root, tmp_path
     parser = subparser("train")                       # --device, --no-progress and the saved values pass the check
     args = parser.parse_args(["--out", str(run), "--resume", "--device", "cuda", "--no-progress", "--iters", "5",
                               "--batch-size", "2", "--config", "teacher-small"])
-    check_train_flags(args, parser)
+    check_resume_flags(args, parser, RunPlan.from_run(run))
 
 
 def test_init_with_a_different_config_and_distill_config_are_refused(tmp_path, capsys):
-    from qad.commands.train import init_config_differences
+    from qad.train.plan import init_config_differences
 
     run, teacher = tmp_path / "run", tmp_path / "teacher"
     (teacher / "best").mkdir(parents=True)

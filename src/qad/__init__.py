@@ -5,7 +5,9 @@ The library in a few names (imported on first use)::
     from qad import Navigator, get_config, make_train_config, train, distill, load_run, predict, evaluate
 
 ``train(out, make_train_config("cpu", iters=...), "teacher-small", data_root=...)`` runs a training stage,
-``distill(out, teacher_run, "student-small", ...)`` distils, ``load_run(run)`` gives a run's model,
+``distill(out, teacher_run, "student-small", make_train_config("cpu-student", iters=...))`` distils (both return
+typed results: ``qad.train.runs.RunResult``, ``DistillResult``; ``qad.train.plan`` holds the plans they run),
+``load_run(run)`` gives a run's model,
 ``predict(run, split, out)`` writes its predictions, ``evaluate(predictions, split, data_root)`` scores them.
 ``Navigator.from_pretrained`` takes a checkpoint folder or a run folder (its best/, else last/).
 """
@@ -24,8 +26,8 @@ _FACADE = {
     "list_presets": ("qad.models", "list_presets"),
     "TrainConfig": ("qad.train.config", "TrainConfig"),
     "make_train_config": ("qad.train.config", "make_train_config"),
-    "train": ("qad", "train"),  # the package qad.train, callable: qad.train.runs.run
-    "distill": ("qad.train.runs", "distill"),
+    "train": ("qad", "train"),  # the package qad.train, callable: qad.train.runs.train
+    "distill": ("qad.train.runs", "distill_student"),
     "load_run": ("qad.train.runs", "load_run_model"),
     "predict": ("qad.train.runs", "predict"),
     "evaluate": ("qad.eval.scoring", "evaluate_split_predictions"),

@@ -43,7 +43,7 @@ def train_stage(
 ) -> Path:
     """Train (or resume, or reuse) one run of ``model_cfg`` with ``train_cfg``; returns its directory. A run there of
     other training options is refused (``same_run``), never reused or resumed as if it were this one."""
-    from .train.runs import run
+    from .train.runs import train
 
     same_run(out, train_cfg)
     if stage_done(out):
@@ -51,7 +51,7 @@ def train_stage(
         return out
     resume = (out / "last").exists()
     log(f"{'resuming' if resume else 'training'} {out.name} ({model_cfg}, {train_cfg.iters} iterations)")
-    run(out, train_cfg, model_cfg, data_root, init=init, resume=resume, progress=progress, **run_kw)
+    train(out, train_cfg, model_cfg, data_root, init=init, resume=resume, progress=progress, **run_kw)
     return out
 
 
@@ -68,7 +68,7 @@ def distill_stage(
 ) -> Path:
     """Distil (or resume, or reuse) ``teacher`` into a ``student_cfg`` student (``qad.train.runs.distill``); stages
     of other training options are refused (``same_run``)."""
-    from .train.runs import distill
+    from .train.runs import distill_student
 
     same_run(out / "finetune", train_cfg)
     if pretrain_cfg is not None:
@@ -77,7 +77,7 @@ def distill_stage(
         log(f"reusing {out}")
         return out
     log(f"distilling {teacher.name} into {student_cfg} at {out}")
-    distill(
+    distill_student(
         out,
         teacher,
         student_cfg,
@@ -447,12 +447,12 @@ def _metric_keys(dataset: str) -> list[str]:
 def _pretrain_teacher(run: Path, cfg_file: Path, b: dict, fields: dict, where: dict) -> str:
     """Pretrain (or reuse) ``run``'s pretraining stage (``<run>-pretrain``) for ``b["pretrain"]`` iterations;
     returns its folder, the teacher's init."""
-    from .train.runs import run as run_stage
+    from .train.runs import train
     from .train.stages import pretrain_modules, pretrain_step_factory
 
     pre = run.parent / f"{run.name}-pretrain"
     if not stage_done(pre):
-        run_stage(
+        train(
             pre,
             stage_config(None, iters=b["pretrain"], val_every=b["pretrain"], **fields),
             str(cfg_file),

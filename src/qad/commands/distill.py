@@ -63,9 +63,9 @@ def register(sub) -> None:
 
 def run(args, parser=None) -> int:
     from ..errors import ConfigError
-    from ..train.config import train_options
+    from ..train.plan import plan_distill
     from ..train.runs import distill
-    from .train import check_train_flags, train_config_from_args
+    from .train import check_resume_flags, train_config_from_args
 
     if args.config is not None:
         raise ConfigError(
@@ -77,15 +77,32 @@ def run(args, parser=None) -> int:
             "qad distill starts the student from its own pretraining stage: drop --init "
             "(--pretrain-iters 0 skips that stage)"
         )
-    if parser is not None:
-        check_train_flags(args, parser, single_run=False)
-    if args.text_encoder:  # before the run folder is made: a folder transformers refuses is one line
-        from ..data.text import check_encoder_dir
+    if args.resume:
+        check_resume_flags(args, parser)
+    options = distill_options(args)
+    plan = plan_distill(
+        args.out,
+        args.teacher,
+        args.student_config,
+        train_config_from_args(args, None, options),
+        None if args.pretrain_iters == 0 else train_config_from_args(args, args.pretrain_iters, options),
+        options=options,
+        pretrain_teacher=args.pretrain_teacher,
+        data_root=args.data_root,
+        resume=args.resume,
+        view_features=args.view_features,
+        object_features=args.object_features,
+        text_encoder=args.text_encoder,
+        train_on_val=args.train_on_val,
+    )
+    distill(plan, device=args.device, progress=not args.no_progress)
+    return 0
 
-        check_encoder_dir(args.text_encoder)
-    args.config = None  # each stage's model config is --student-config
 
-    # the options given (a recipe and the distillation flags), recorded in distill_config.json
+def distill_options(args) -> dict:
+    """The options given, recorded in distill_config.json: ``--train-config``'s recipe and the distillation flags."""
+    from ..train.config import train_options
+
     options = dict(train_options(args.train_config))
     for flag, key in (
         ("alpha", "distill_alpha"),
@@ -100,21 +117,4 @@ def run(args, parser=None) -> int:
         options["use_ntd"] = False
     if args.no_kl:
         options["use_kl"] = False
-    pre_iters = args.iters if args.pretrain_iters is None else args.pretrain_iters
-    distill(
-        args.out,
-        args.teacher,
-        args.student_config,
-        train_config_from_args(args, args.iters, options),
-        train_config_from_args(args, pre_iters, options) if pre_iters > 0 else None,
-        options=options,
-        pretrain_teacher=args.pretrain_teacher,
-        data_root=args.data_root,
-        resume=args.resume,
-        view_features=args.view_features,
-        object_features=args.object_features,
-        text_encoder=args.text_encoder,
-        device=args.device,
-        progress=not args.no_progress,
-    )
-    return 0
+    return options

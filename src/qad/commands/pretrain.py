@@ -23,10 +23,7 @@ def register(sub) -> None:
 
 def run(args, parser=None) -> int:
     from ..train.stages import pretrain_modules, pretrain_step_factory
-    from .train import check_train_flags, run_stage
+    from .train import run_stage
 
-    if parser is not None:
-        check_train_flags(args, parser)
-
-    run_stage(args, "pretrain", step_factory=pretrain_step_factory(), modules_fn=pretrain_modules)
+    run_stage(args, parser, "pretrain", step_factory=pretrain_step_factory(), modules_fn=pretrain_modules)
     return 0

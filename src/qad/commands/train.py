@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..errors import ConfigError
 from ..train.config import TRAIN_PRESETS
+from ..train.plan import DEFAULT_MODEL
 from .common import (
     add_data_args,
     add_feature_args,
@@ -16,7 +17,6 @@ from .common import (
     positive_int,
 )
 
-DEFAULT_MODEL = "teacher-small"
 # What --resume may change: where the run goes on and what it shows, not what it trains (the feature-file flags
 # may point a resumed run at its recorded files' new place).
 RESUME_MAY_CHANGE = {
@@ -29,14 +29,6 @@ RESUME_MAY_CHANGE = {
     "view_features",
     "object_features",
 }
-
-
-class _Given(argparse.Action):
-    """Stores the value and notes that the flag was given (``<dest>_given``)."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        setattr(namespace, self.dest, values)
-        setattr(namespace, f"{self.dest}_given", True)
 
 
 def add_train_args(p: argparse.ArgumentParser, default_iters: int) -> None:
@@ -86,11 +78,10 @@ def _add_model_args(p: argparse.ArgumentParser, default_iters: int) -> None:
     p.add_argument(
         "--iters",
         type=positive_int,
-        default=default_iters,
-        action=_Given,
+        default=None,
         help=f"training iterations (default {default_iters}, or the --train-config recipe's own)",
     )
-    p.set_defaults(iters_given=False)
+    p.set_defaults(default_iters=default_iters)  # the command's, where neither --iters nor a recipe says
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (config, logs, checkpoints)")
     p.add_argument(
         "--init",
@@ -160,77 +151,47 @@ def register(sub) -> None:
     p.set_defaults(func=lambda args: run_train(args, p))
 
 
-def check_train_flags(args, parser: argparse.ArgumentParser, single_run: bool = True) -> None:
-    """Refuse flags that a run would ignore (before any data is read), then fill in the default model config.
+def run_stage(args, parser: argparse.ArgumentParser | None, stage: str = "train", step_factory=None, modules_fn=None):
+    """One training stage of the flags (``qad train``, ``qad pretrain``): its plan (``train_plan``), run."""
+    from ..train.runs import run
 
-    ``--resume`` continues with the run's saved configuration: any other flag given a value other than its
-    default and other than the run saved (except ``RESUME_MAY_CHANGE``) is refused, all named in one line.
-    ``--init`` brings its model config: ``--config`` beside it is refused. The model config and the training
-    options are checked here too, and (``single_run``: RUN_DIR is one run, not distillation's two stages) that
-    ``--resume`` names a run."""
+    plan = train_plan(args, parser, stage)
+    return run(
+        plan,
+        device=args.device,
+        progress=not args.no_progress,
+        step_factory=step_factory,
+        modules_fn=modules_fn,
+    )
+
+
+def train_plan(args, parser: argparse.ArgumentParser | None = None, stage: str = "train"):
+    """The run the flags name: on ``--resume`` the saved run's plan (``RunPlan.from_run``; the feature-file flags
+    point it at its recorded files' new place), a flag that would change it refused (``check_resume_flags``);
+    else a new run's plan (``plan_run``, which checks the model, the text encoder and the splits)."""
+    from ..train.plan import FeatureFiles, RunPlan, plan_run
+
     if args.resume:
-        out = Path(args.out)
-        if single_run and not (out / "train_config.json").is_file():
-            raise ConfigError(f"--resume {args.out}: no train_config.json there (not a run to continue)")
-        saved = _saved_run(out) if single_run else None
-        given = given_flags(parser, args)
-        changed = [
-            action.option_strings[-1]
-            for action in parser._actions
-            if action.option_strings
-            and action.dest not in RESUME_MAY_CHANGE | {"help"}
-            and (
-                action.dest in given
-                if given is not None
-                else getattr(args, action.dest, action.default) != action.default
-            )
-            and not (saved and _same_as_saved(args, action.dest, *saved))
-        ]
-        if changed:
-            raise ConfigError(
-                f"--resume continues {args.out} with its saved configuration: drop "
-                f"{', '.join(changed)} (only --device and --no-progress may change)"
-            )
-    from ..train.config import train_options
-    from ..train.runs import model_config
-
-    if getattr(args, "init", None) and args.config is not None:
-        differ = init_config_differences(args.init, model_config(args.config))
-        if differ:
-            raise ConfigError(
-                f"--init {args.init} brings that run's model config, and --config {args.config} "
-                f"differs from it ({', '.join(differ)}): drop --config"
-            )
-    if args.config is None and not args.resume and not getattr(args, "init", None):
-        args.config = DEFAULT_MODEL
-
-    for spec in (args.config, getattr(args, "student_config", None)):
-        if spec is not None and not args.resume:
-            model_config(spec)  # a bad preset name or config file fails here, before data is read
-    if not args.resume:
-        train_options(args.train_config)  # likewise the training options
+        plan = RunPlan.from_run(args.out, FeatureFiles.of(args.view_features, args.object_features), stage)
+        check_resume_flags(args, parser, plan)
+        return plan
+    return plan_run(
+        args.out,
+        train_config_from_args(args),
+        args.config,
+        init=args.init,
+        data_root=args.data_root,
+        view_features=args.view_features,
+        object_features=args.object_features,
+        text_encoder=args.text_encoder,
+        train_on_val=args.train_on_val,
+        stage=stage,
+    )
 
 
-def given_flags(parser: argparse.ArgumentParser, args) -> set[str] | None:
-    """The destinations of the flags typed on the command line (``args.argv``, set by ``qad.cli.main``), a flag
-    given its default value included; None when the command line is not known (a call from Python)."""
-    argv = getattr(args, "argv", None)
-    name = parser.prog.split()[-1]
-    if argv is None or name not in argv:
-        return None
-    defaults = [(action, action.default) for action in parser._actions]
-    for action, _ in defaults:
-        action.default = argparse.SUPPRESS
-    try:
-        typed, _ = parser.parse_known_args(argv[argv.index(name) + 1 :], argparse.Namespace())
-    finally:
-        for action, default in defaults:
-            action.default = default
-    return set(vars(typed))
-
-
-# Flags whose value a run saves in its train_config.json: on --resume, a flag equal to the saved value is no change.
-SAVED_AS = {
+# The flags that set a field of a run's plan (a TrainConfig field, the model config run.json names, the data root):
+# on --resume, such a flag given the saved run's value is no change.
+PLAN_FIELDS = {
     "iters": "iters",
     "batch_size": "batch_size",
     "lr": "lr",
@@ -242,80 +203,90 @@ SAVED_AS = {
     "blind": "blind",
     "fit_schedule": "fit_schedule",
     "patience": "patience",
+    "time_budget": "time_budget_s",
+    "tasks": "pretrain_tasks",
+    "train_splits": "train_splits",
+    "config": "model",
+    "data_root": "data_root",
 }
 
 
-def _saved_run(out: Path) -> tuple[dict, dict]:
-    """A run's saved training options and its run.json (empty when absent)."""
-    from ..paths import read_json
-
-    info = read_json(out / "run.json") if (out / "run.json").is_file() else {}
-    return read_json(out / "train_config.json"), info if isinstance(info, dict) else {}
-
-
-def _same_as_saved(args, dest: str, saved: dict, info: dict) -> bool:
-    value = getattr(args, dest)
-    if dest in SAVED_AS:
-        return isinstance(saved, dict) and saved.get(SAVED_AS[dest]) == value
-    if dest == "time_budget":
-        return isinstance(saved, dict) and saved.get("time_budget_s") == value * 60
-    if dest == "config":
-        return info.get("config") == value
-    if dest == "data_root":
-        return info.get("data_root") == str(Path(value).resolve())
-    return False
+def check_resume_flags(args, parser: argparse.ArgumentParser | None, saved=None) -> None:
+    """``--resume`` continues a run with its saved configuration: a flag given (``given_flags``) that would change
+    it is refused, all named in one line, before any data is read. ``saved``: the run's plan (``RunPlan``), against
+    which a flag of ``PLAN_FIELDS`` given the saved value is no change; None (a distillation's two stages): every
+    flag but ``RESUME_MAY_CHANGE`` is a change."""
+    given = [dest for dest in given_flags(parser, args) if dest not in RESUME_MAY_CHANGE]
+    if saved is not None:
+        fields = _recipe_fields(args)
+        asked = {PLAN_FIELDS[d]: fields.get(PLAN_FIELDS[d], getattr(args, d)) for d in given if d in PLAN_FIELDS}
+        differ = set(saved.differences(asked))
+        given = [d for d in given if d not in PLAN_FIELDS or PLAN_FIELDS[d] in differ]
+    if given:
+        raise ConfigError(
+            f"--resume continues {args.out} with its saved configuration: drop "
+            f"{', '.join('--' + d.replace('_', '-') for d in given)} (only --device and --no-progress may change)"
+        )
 
 
-def init_config_differences(init: str, named) -> list[str]:
-    """The fields in which the model config ``named`` differs from the one the run ``init`` brings (the feature
-    widths, which a new model takes from the data, and ``text_init`` aside)."""
-    import dataclasses
-
-    from ..models import NavigatorConfig
-    from ..train.runs import checkpoint_dir
-
-    brought = NavigatorConfig.from_json_file(checkpoint_dir(init) / "config.json")
-    return [
-        f.name
-        for f in dataclasses.fields(brought)
-        if f.name not in ("img_feat_dim", "obj_feat_dim", "text_init")
-        and getattr(brought, f.name) != getattr(named, f.name)
-    ]
+def given_flags(parser: argparse.ArgumentParser | None, args) -> list[str]:
+    """The destinations of the flags typed on the command line, in the parser's order: ``args.argv`` (set by
+    ``qad.cli.main``) parsed again with nothing filled in for a flag not typed, so that a flag typed at its default
+    value counts. Where the command line is not known (a call from Python), the flags whose value is not their
+    default."""
+    argv, command = getattr(args, "argv", None), getattr(args, "command", None)
+    if parser is None:
+        return []
+    if argv is None or command not in argv:
+        return [dest for dest, value in vars(args).items() if value != parser.get_default(dest)]
+    unset = object()
+    typed, _ = parser.parse_known_args(
+        argv[argv.index(command) + 1 :], argparse.Namespace(**dict.fromkeys(vars(args), unset))
+    )
+    return [dest for dest, value in vars(typed).items() if value is not unset]
 
 
 def train_config_from_args(args, iters: int | None = None, options: dict | None = None):
     """The TrainConfig the flags give: ``options`` (default: ``--train-config``'s), the flags over them, the
-    dataset's defaults for the rest. ``iters``: the stage's iterations (default ``--iters``; a recipe's own iters
-    stand where ``--iters`` was left at its default)."""
-    from ..train.config import make_train_config, parse_task_mix, train_options
+    dataset's defaults for the rest. ``iters``: the stage's iterations (default ``--iters``, else the recipe's own,
+    else the command's default)."""
+    from ..train.config import make_train_config, train_options
 
     base = train_options(args.train_config) if options is None else dict(options)
     if base.get("dataset", args.dataset) != args.dataset:  # a recipe made for one dataset (the paper's)
         raise ConfigError(
             f"--train-config {args.train_config} is the {base['dataset']} recipe: pass --dataset {base['dataset']}"
         )
-    iters = args.iters if iters is None else iters
-    if "iters" in base and not getattr(args, "iters_given", True):
-        iters = base["iters"]
-    fields = dict(dataset=args.dataset, iters=iters, seed=args.seed)
-    for flag, key in (
-        ("batch_size", "batch_size"),
-        ("lr", "lr"),
-        ("val_every", "val_every"),
-        ("val_max_episodes", "val_max_episodes"),
-    ):
-        if getattr(args, flag, None) is not None:
-            fields[key] = getattr(args, flag)
+    if getattr(args, "fit_schedule", False) and not getattr(args, "time_budget", None):
+        raise ConfigError("--fit-schedule fits the schedule to --time-budget: give both")
+    for given in (iters, args.iters, base.get("iters"), getattr(args, "default_iters", None)):
+        if given is not None:
+            iters = given
+            break
+    fields = dict(dataset=args.dataset, iters=iters, seed=args.seed, **_recipe_fields(args))
+    return make_train_config(base, "command line", **fields)
+
+
+def _recipe_fields(args) -> dict:
+    """The TrainConfig fields that the recipe flags given set (their values as the config holds them)."""
+    from ..train.config import parse_task_mix
+
+    fields = {
+        key: getattr(args, flag)
+        for flag, key in (
+            ("batch_size", "batch_size"),
+            ("lr", "lr"),
+            ("val_every", "val_every"),
+            ("val_max_episodes", "val_max_episodes"),
+            ("patience", "patience"),
+            ("alg", "train_alg"),
+        )
+        if getattr(args, flag, None) is not None
+    }
     if getattr(args, "time_budget", None):
         fields["time_budget_s"] = args.time_budget * 60
-    if getattr(args, "patience", None):
-        fields["patience"] = args.patience
     if getattr(args, "fit_schedule", False):
-        if not getattr(args, "time_budget", None):
-            raise ConfigError("--fit-schedule fits the schedule to --time-budget: give both")
         fields["fit_schedule"] = True
-    if getattr(args, "alg", None):
-        fields["train_alg"] = args.alg
     if args.blind:
         fields["blind"] = True
     if getattr(args, "tasks", None):
@@ -324,65 +295,9 @@ def train_config_from_args(args, iters: int | None = None, options: dict | None 
         from ..train.data import is_split_file
 
         fields["train_splits"] = [str(Path(s).resolve()) if is_split_file(s) else s for s in args.train_splits]
-    cfg = make_train_config(base, "command line", **fields)
-    check_splits(cfg, args)
-    return cfg
-
-
-def check_splits(cfg, args) -> None:
-    """Validation splits have goals (split names, their predictions inside the run: TrainConfig's rule); no
-    training split is named twice (a split and its file's path count as one); a validation split among the
-    training splits only with --train-on-val (run.json then records it as a warning)."""
-    from ..data.annotations import annotation_file, load_episodes, require_goals, split_problems
-    from ..data.graph import GraphStore
-    from .common import resolve_data_root
-
-    root = resolve_data_root(getattr(args, "data_root", None))
-    if cfg.val_every:  # a validation split without goals would be left out of every validation without a word
-        graphs = GraphStore(root)
-        for name in cfg.val_splits:
-            episodes = load_episodes(root, cfg.dataset, name, graphs)
-            require_goals(episodes, annotation_file(root, cfg.dataset, name), name, "validate the run")
-    twice, on_val = split_problems(root, cfg.dataset, cfg.train_splits, cfg.val_splits)
-    if twice:
-        raise ConfigError(
-            f"--train-splits names {', '.join(twice)} twice: each episode would be trained on twice as often; "
-            "name each split once"
-        )
-    if on_val and not getattr(args, "train_on_val", False):
-        raise ConfigError(
-            f"--train-splits holds {', '.join(on_val)}, which chooses best/ and is reported as held out: drop "
-            "it, or pass --train-on-val (run.json then records the warning)"
-        )
-
-
-def run_stage(args, stage: str = "train", step_factory=None, modules_fn=None) -> dict:
-    """One training stage of the flags (``qad train``, ``qad pretrain``)."""
-    from ..data.text import check_encoder_dir
-    from ..train.runs import run
-
-    if args.text_encoder:  # before the run folder is made: a folder transformers refuses is one line
-        check_encoder_dir(args.text_encoder)
-    return run(
-        args.out,
-        None if args.resume else train_config_from_args(args),
-        args.config,
-        args.data_root,
-        init=args.init,
-        resume=args.resume,
-        view_features=args.view_features,
-        object_features=args.object_features,
-        text_encoder=args.text_encoder,
-        device=args.device,
-        progress=not args.no_progress,
-        stage=stage,
-        step_factory=step_factory,
-        modules_fn=modules_fn,
-    )
+    return fields
 
 
 def run_train(args, parser: argparse.ArgumentParser | None = None) -> int:
-    if parser is not None:
-        check_train_flags(args, parser)
-    run_stage(args, "train")
+    run_stage(args, parser, "train")
     return 0

@@ -1,15 +1,18 @@
 """Training: one loop for pretraining, fine-tuning and distillation, and the library API over it.
 
-``qad.train.run``, ``qad.train.distill`` and ``qad.train.predict`` (``qad.train.runs``) take typed configs;
-``qad.train.make_train_config`` builds a ``TrainConfig`` from a recipe of ``TRAIN_PRESETS``. They load on first use,
-so that importing the configs (as the command line does to list its choices) stays light. The package itself is
-callable: ``qad.train(...)`` (``from qad import train``) is ``qad.train.run(...)``.
+``qad.train.run`` and ``qad.train.distill`` (``qad.train.runs``) run a plan (``qad.train.plan``: ``plan_run``,
+``RunPlan.from_run``, ``plan_distill``) and return typed results; ``qad.train.train`` and
+``qad.train.distill_student`` build the plan from typed arguments first; ``qad.train.predict`` writes a run's
+predictions. ``qad.train.make_train_config`` builds a ``TrainConfig`` from a recipe of ``TRAIN_PRESETS``. They load
+on first use, so that importing the configs (as the command line does to list its choices) stays light. The package
+itself is callable: ``qad.train(...)`` (``from qad import train``) is ``qad.train.runs.train(...)``.
 """
 
 import sys
 import types
 
-_RUNS = ("run", "distill", "predict", "load_run_model", "checkpoint_dir")
+_RUNS = ("run", "train", "distill", "distill_student", "predict", "load_run_model", "RunResult", "DistillResult")
+_PLAN = ("RunPlan", "DistillPlan", "ModelSource", "FeatureFiles", "plan_run", "plan_distill", "checkpoint_dir")
 _CONFIG = ("TrainConfig", "TRAIN_PRESETS", "make_train_config", "train_options")
 
 
@@ -18,6 +21,10 @@ def __getattr__(name: str):
         from . import runs
 
         return getattr(runs, name)
+    if name in _PLAN:
+        from . import plan
+
+        return getattr(plan, name)
     if name in _CONFIG:
         from . import config
 
@@ -26,12 +33,13 @@ def __getattr__(name: str):
 
 
 class _CallablePackage(types.ModuleType):
-    """``qad.train`` as the façade's ``train``: calling the package runs one training stage (``runs.run``)."""
+    """``qad.train`` as the façade's ``train``: calling the package plans and runs one training stage
+    (``runs.train``)."""
 
     def __call__(self, *args, **kwargs):
-        from .runs import run
+        from .runs import train
 
-        return run(*args, **kwargs)
+        return train(*args, **kwargs)
 
 
 sys.modules[__name__].__class__ = _CallablePackage

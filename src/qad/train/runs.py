@@ -1,12 +1,13 @@
-"""Runs, the library's API under the command line: ``run`` (one training stage), ``distill`` (both distillation
-stages), ``predict`` (a run's predictions on a split). Typed configs in (``TrainConfig``, a model preset name,
-config file or ``NavigatorConfig``); ``qad.commands`` alone turns flags into them."""
+"""Runs, the library's API under the command line: ``run`` (one training stage of a ``plan.RunPlan``), ``distill``
+(both distillation stages of a ``plan.DistillPlan``), ``predict`` (a run's predictions on a split); ``train`` and
+``distill_student`` build the plan from typed arguments and run it. ``qad.commands`` alone turns flags into them."""
 
 from __future__ import annotations
 
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -14,72 +15,73 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
-from ..models.io import run_checkpoint
 from ..paths import atomic_write_text, link_or_copy, read_json
 from .config import TrainConfig
+from .plan import (
+    DEFAULT_MODEL,
+    DistillPlan,
+    FeatureFiles,
+    ModelSource,
+    RunPlan,
+    checkpoint_dir,
+    model_config,
+    plan_distill,
+    plan_run,
+)
 from .tasks import get_task
 
-
-def model_config(spec):
-    """A preset name, a model config JSON file, or a NavigatorConfig itself."""
-    from ..models import NavigatorConfig, get_config
-
-    if isinstance(spec, NavigatorConfig):
-        return spec
-    spec = str(spec)
-    if spec.endswith(".json") or Path(spec).is_file():
-        return NavigatorConfig.from_json_file(spec)
-    return get_config(spec)
-
-
-def checkpoint_dir(run: str | Path, prefer: str | None = None) -> Path:
-    """The checkpoint folder of a run: ``prefer`` (``best`` or ``last``) exactly when named — a missing one is
-    an error naming those that exist, never the other silently — else ``best/``, else ``last/``, else the
-    folder itself when it is a checkpoint."""
-    run = Path(run)
-    names = [name for name in ("best", "last") if (run / name / "model.safetensors").exists()]
-    if prefer is not None:
-        if prefer not in ("best", "last"):
-            raise ConfigError(f"checkpoint {prefer!r}: expected best or last")
-        if prefer in names:
-            return run / prefer
-        has = (
-            f"it has {names[0]}/"
-            if names
-            else (
-                "it is a checkpoint folder itself: name no checkpoint"
-                if (run / "model.safetensors").exists()
-                else "it has no checkpoint"
-            )
-        )
-        raise ConfigError(f"{run}: no {prefer}/ checkpoint ({prefer}/model.safetensors); {has}")
-    found = run_checkpoint(run)
-    if found != run or (run / "model.safetensors").exists():
-        return found
-    raise ConfigError(f"{run}: no checkpoint (best/ or last/ with model.safetensors)")
+__all__ = [
+    "DEFAULT_MODEL",
+    "DistillPlan",
+    "DistillResult",
+    "RunPlan",
+    "RunResult",
+    "checkpoint_dir",
+    "distill",
+    "distill_student",
+    "model_config",
+    "plan_distill",
+    "plan_run",
+    "predict",
+    "run",
+    "stage_done",
+    "train",
+]
 
 
-def run_feature_files(
-    view_features=None, object_features=None, info: dict | None = None
-) -> tuple[Path | None, Path | None]:
-    """The feature files given (a file, or an augmentation's list of them), else those a run recorded in its
-    run.json (``info``), else None (the data root's own)."""
-    info = info or {}
-    out = []
-    for value, key in ((view_features, "view_features"), (object_features, "object_features")):
-        value = value or info.get(key)
-        if isinstance(value, (list, tuple)):  # an augmentation's files: validation and prediction read the first
-            value = value[0]
-        out.append(Path(value) if value else None)
-    return out[0], out[1]
+@dataclass(frozen=True)
+class RunResult:
+    """What a training stage did: its folder and stage, the iteration it reached, its best validation (``{"iter",
+    "score", "metrics"}``; None before any), the seconds it trained in this call, why it ended (``finished_by``:
+    ``trainer.FINISHED_BY``) and whether it had already finished (``finished_before``: then nothing was done)."""
+
+    out: Path
+    stage: str
+    iter: int
+    best: dict | None
+    seconds: float
+    finished_by: str | None
+    finished_before: bool = False
+
+    @property
+    def summary(self) -> dict:
+        """The trainer's summary: ``{"iter", "best", "seconds"}``."""
+        return {"iter": self.iter, "best": self.best, "seconds": self.seconds}
 
 
-def feature_mix_files(view_features=None, info: dict | None = None) -> list[Path]:
-    """The view-feature files of an augmentation (two or more ``view_features``, else run.json's
-    ``view_feature_mix``); [] for none."""
-    given = view_features
-    files = given if isinstance(given, (list, tuple)) else (info or {}).get("view_feature_mix") or []
-    return [Path(f) for f in files] if len(files) > 1 else []
+@dataclass(frozen=True)
+class DistillResult:
+    """What a distillation did: the ``stages`` it trained in this call (``pretrain``, ``finetune``; a finished one
+    is left out) and the student's checkpoint ``best`` (``out/best``)."""
+
+    out: Path
+    stages: dict[str, RunResult]
+    best: Path
+
+    @property
+    def summary(self) -> dict:
+        """Each stage's trainer summary by its name."""
+        return {name: result.summary for name, result in self.stages.items()}
 
 
 def mix_features(data, files, cfg, img_dim) -> None:
@@ -96,101 +98,39 @@ def mix_features(data, files, cfg, img_dim) -> None:
     data.features = mix
 
 
-def _config_states(spec, name: str) -> bool:
-    """Whether a model config file (not a preset, not a NavigatorConfig) sets ``name`` itself."""
-    if not isinstance(spec, (str, Path)):
-        return False
-    spec = str(spec)
-    if not spec or not (spec.endswith(".json") or Path(spec).is_file()):
-        return False
-    try:
-        return name in json.loads(Path(spec).read_text())
-    except (OSError, ValueError):
-        return False
-
-
-def feature_widths(
-    spec, out: Path, paths, grounding: bool, model=None, init=None, resume: bool = False
-) -> tuple[int, int | None, dict]:
-    """The widths the run's model reads: (img_feat_dim, obj_feat_dim or None for the file's width, the
-    changes a fresh model's config (``spec``) takes). A trained model (``resume``, ``init``, ``model``) keeps its
-    widths; a fresh one takes the view file's width unless its config file states img_feat_dim, except
-    that a file ``img_feat_dim + 1000`` wide (DUET's features + logits) is read as ``img_feat_dim``."""
+def feature_widths(source: ModelSource | None, config, paths, grounding: bool) -> tuple[int, int | None, dict]:
+    """The widths the run's model reads: (img_feat_dim, obj_feat_dim or None for the file's width, the changes a
+    fresh model's ``config`` takes). A trained model (``source`` None: one built by the caller) keeps its widths;
+    a fresh one takes the view file's width unless its config file states img_feat_dim, except that a file
+    ``img_feat_dim + 1000`` wide (DUET's features + logits) is read as ``img_feat_dim``."""
     from ..data.features import LOGITS, first_width, note
-    from ..models import NavigatorConfig
 
-    if model is not None or resume or init:
-        cfg = (
-            model.config
-            if model is not None
-            else NavigatorConfig.from_json_file((out / "last" if resume else checkpoint_dir(init)) / "config.json")
-        )
-        return cfg.img_feat_dim, cfg.obj_feat_dim or cfg.img_feat_dim, {}
-    cfg, changes = model_config(spec), {}
-    img = cfg.img_feat_dim
+    if source is None or source.trained:
+        return config.img_feat_dim, config.obj_feat_dim or config.img_feat_dim, {}
+    img, changes = config.img_feat_dim, {}
     width = first_width(paths.views)
-    if not _config_states(spec, "img_feat_dim") and width not in (None, img, img + LOGITS):
+    if not source.states("img_feat_dim") and width not in (None, img, img + LOGITS):
         note(
             f"{paths.views}: view features {width} wide: the new model reads all {width} columns "
-            f"(img_feat_dim {width}; {_spec_name(spec)} has {img})"
+            f"(img_feat_dim {width}; {source.name} has {img})"
         )
         img = changes["img_feat_dim"] = width
-    obj = cfg.obj_feat_dim or None
+    obj = config.obj_feat_dim or None
     if obj is None and grounding and paths.objects is not None and first_width(paths.objects, True) == img + LOGITS:
         obj = img
     return img, obj, changes
 
 
-def _spec_name(spec) -> str | None:
-    """How run.json and messages name a model config: the preset name or file as given (None for an object)."""
-    return str(spec) if isinstance(spec, (str, Path)) else None
-
-
-def run_text_encoder(
-    text_encoder, spec, out: Path, model=None, changes: dict | None = None, init=None, resume: bool = False
-) -> str | None:
-    """The text encoder (and tokenizer) folder of a run: ``text_encoder`` (a folder) for a fresh model (recorded, as
-    an absolute path, in ``changes`` and so in its config.json, where ``from_pretrained`` finds it), else the
-    model's own config's (None: the packaged MiniLM)."""
-    from ..data.text import resolve_encoder_dir
-    from ..models import NavigatorConfig
-
-    given = text_encoder
-    if given:
-        if model is not None or resume or init:
-            raise ConfigError(
-                "--text-encoder builds a fresh model's text encoder: a run continued or started "
-                "from another (--resume, --init) keeps its own"
-            )
-        path = str(resolve_encoder_dir(given).resolve())
-        if changes is not None:
-            changes["text_encoder"] = path
-        return path
-    if model is not None:
-        return model.config.text_encoder
-    if resume or init:
-        folder = out / "last" if resume else checkpoint_dir(init)
-        return NavigatorConfig.from_json_file(folder / "config.json").text_encoder
-    return model_config(spec).text_encoder
-
-
-def build_model(
-    spec, out: Path, device: str, obj_feat_dim: int = 0, changes: dict | None = None, init=None, resume: bool = False
-):
-    """The model a run starts from: ``out/last`` (``resume``), ``init``'s weights, or a fresh one of ``spec``
-    (with ``changes``, and an object projection of width ``obj_feat_dim`` for goal-oriented data)."""
+def build_model(source: ModelSource, config, device: str, obj_feat_dim: int = 0):
+    """The model a run starts from: its ``source``'s checkpoint (resume, init), or a fresh one of ``config`` (with an
+    object projection of width ``obj_feat_dim`` for goal-oriented data)."""
     from ..models import Navigator
 
-    if resume:
-        return Navigator.from_pretrained(out / "last").to(device)
-    if init:
-        src = checkpoint_dir(init)
-        model = Navigator.from_pretrained(src)
-        return model.to(device)
-    cfg = model_config(spec).replace(**(changes or {}))
-    if obj_feat_dim and not cfg.obj_feat_dim:
-        cfg = cfg.replace(obj_feat_dim=obj_feat_dim)
-    return Navigator(cfg).to(device)
+    if source.checkpoint is not None:
+        return Navigator.from_pretrained(source.checkpoint).to(device)
+    if obj_feat_dim and not config.obj_feat_dim:
+        config = config.replace(obj_feat_dim=obj_feat_dim)
+    return Navigator(config).to(device)
 
 
 def used_feature_files(data) -> dict:
@@ -213,9 +153,9 @@ def used_feature_files(data) -> dict:
     }
 
 
-def write_run_info(
-    out: Path, stage: str, data_root: Path, dataset: str, config=None, init=None, data=None, warnings=()
-) -> None:
+def write_run_info(plan: RunPlan, data=None) -> None:
+    """A new run's run.json: its stage, data root, dataset, model config and init as the plan names them, the
+    feature files it read (``used_feature_files``; an augmentation's mix), its warnings, the command, the time."""
     mix: Any = getattr(data, "features", None) if data is not None else None
     mix = (
         {
@@ -227,27 +167,48 @@ def write_run_info(
         else {}
     )
     info = {
-        "stage": stage,
-        "data_root": str(data_root.resolve()),
-        "dataset": dataset,
-        "config": _spec_name(config),
-        "init": None if init is None else str(init),
+        "stage": plan.stage,
+        "data_root": str(plan.data_root.resolve()),
+        "dataset": plan.recipe.dataset,
+        "config": plan.model.name,
+        "init": plan.model.init,
         **(used_feature_files(data) if data is not None else {}),
         **mix,
-        **({"warnings": list(warnings)} if warnings else {}),
+        **({"warnings": list(plan.warnings)} if plan.warnings else {}),
         "command": " ".join(sys.argv),
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
-    atomic_write_text(out / "run.json", json.dumps(info, indent=1))
-
-
-DEFAULT_MODEL = "teacher-small"
+    atomic_write_text(plan.out / "run.json", json.dumps(info, indent=1))
 
 
 def run(
+    plan: RunPlan,
+    *,
+    device: str = "cpu",
+    progress: bool = True,
+    step_factory=None,
+    modules_fn=None,
+    model=None,
+) -> RunResult:
+    """Run the training stage ``plan`` (``plan.plan_run`` for a new run, ``RunPlan.from_run`` to resume one) into
+    ``plan.out``: a resumed run goes on exactly where it stopped; one that had finished (its iterations, time budget
+    or plateau) says so in one line and trains nothing.
+
+    ``step_factory(trainer) -> step_fn`` selects the stage's losses, ``modules_fn(model) -> {name: module}`` adds
+    trained modules (heads, projections); ``model``: a built model to train instead of the plan's. The directory is
+    checked writable and locked first (``rundir.run_directory``); SIGTERM ends the run like SIGINT."""
+    from .rundir import run_directory
+
+    if plan.resume and not plan.out.is_dir():
+        raise ConfigError(f"--resume {plan.out}: no such run directory")
+    with run_directory(plan.out, kind="train"):
+        return _run(plan, device, progress, step_factory, modules_fn, model)
+
+
+def train(
     out,
-    train_cfg: TrainConfig | None = None,
-    model_cfg=None,
+    recipe: TrainConfig | None = None,
+    model=None,
     data_root=None,
     *,
     init=None,
@@ -255,84 +216,85 @@ def run(
     view_features=None,
     object_features=None,
     text_encoder=None,
+    train_on_val: bool = False,
     device: str = "cpu",
     progress: bool = True,
     stage: str = "train",
     step_factory=None,
     modules_fn=None,
-    model=None,
-) -> dict:
-    """Run one training stage into ``out`` and return the trainer's summary.
-
-    ``train_cfg``: the stage's ``TrainConfig`` (``qad.train.config.make_train_config`` builds one from a recipe; on
-    ``resume`` the run's saved one continues and this is not read). ``model_cfg``: a model preset name, a model config
-    JSON file or a ``NavigatorConfig`` for a fresh model (default ``teacher-small``); ``init``: a run whose weights
-    and model config the run starts from instead; ``model``: a built model to train instead of either.
-    ``data_root``: a dataset root (None: the built-in world; on ``resume`` the recorded one). ``view_features``: a
-    file, or several (an augmentation: each training episode reads one); ``object_features``: a file (default: the
-    root's own, or those the run recorded). ``text_encoder``: a local BERT-family folder for a fresh model.
-    ``step_factory(trainer) -> step_fn`` selects the stage's losses, ``modules_fn(model) -> {name: module}`` adds
-    trained modules (heads, projections). The directory is checked writable and locked first
-    (``rundir.run_directory``); SIGTERM ends the run like SIGINT."""
-    from .rundir import run_directory
-
-    if resume and not Path(out).is_dir():
-        raise ConfigError(f"--resume {out}: no such run directory")
-    if model_cfg is None and init is None and not resume and model is None:
-        model_cfg = DEFAULT_MODEL
-    with run_directory(out, kind="train"):
-        return _run(
-            Path(out),
-            train_cfg,
-            model_cfg,
-            data_root,
+) -> RunResult:
+    """``run`` of the plan these arguments give (``plan.plan_run``'s; on ``resume`` the run's saved one, the
+    feature files given replacing those recorded): ``qad.train(...)``, ``from qad import train``."""
+    if resume:
+        plan = RunPlan.from_run(out, FeatureFiles.of(view_features, object_features), stage)
+    else:
+        if recipe is None:
+            raise ConfigError(f"{out}: a new run needs its training config")
+        plan = plan_run(
+            out,
+            recipe,
+            model,
             init=init,
-            resume=resume,
+            data_root=data_root,
             view_features=view_features,
             object_features=object_features,
             text_encoder=text_encoder,
-            device=device,
-            progress=progress,
+            train_on_val=train_on_val,
             stage=stage,
-            step_factory=step_factory,
-            modules_fn=modules_fn,
-            model=model,
         )
+    return run(plan, device=device, progress=progress, step_factory=step_factory, modules_fn=modules_fn)
 
 
-def _run(
-    out: Path,
-    cfg,
-    spec,
-    data_root,
-    *,
-    init,
-    resume,
-    view_features,
-    object_features,
-    text_encoder,
-    device,
-    progress,
-    stage,
-    step_factory,
-    modules_fn,
-    model,
-) -> dict:
-    from .data import load_data
+def _run(plan: RunPlan, device: str, progress: bool, step_factory, modules_fn, model) -> RunResult:
     from .trainer import Trainer, seed_everything
 
-    cfg, info, data_root = _run_start(out, cfg, data_root, resume)
+    _prepare(plan)
+    if plan.resume and stage_done(plan.out):
+        return _finished_before(plan)
+    cfg = plan.recipe
     seed_everything(cfg.seed)
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("--device cuda: no CUDA device is available")
-    from ..data.feature_builder import resolve_features
+    model, data = _model_and_data(plan, device, progress, model)
+    trainer = Trainer(
+        model,
+        cfg,
+        data,
+        plan.out,
+        device=device,
+        resume=plan.resume,
+        progress=progress,
+        extra_modules=modules_fn(model) if modules_fn else None,
+    )
+    if step_factory is not None:
+        trainer.step_fn = step_factory(trainer)
+    if trainer.rank == 0 and not plan.resume:
+        write_run_info(plan, data)
+    t0 = time.time()
+    summary = trainer.train()
+    result = RunResult(
+        plan.out, plan.stage, summary["iter"], summary["best"], round(time.time() - t0, 1), summary["finished_by"]
+    )
+    if trainer.rank == 0:
+        print(_run_line(result, cfg), flush=True)
+    return result
 
-    views, objects = run_feature_files(view_features, object_features, info)
-    paths = resolve_features(data_root, views, objects, progress=progress)
-    img_dim, obj_dim, changes = feature_widths(spec, out, paths, get_task(cfg.dataset).grounding, model, init, resume)
-    encoder = run_text_encoder(text_encoder, spec, out, model, changes, init, resume)
+
+def _model_and_data(plan: RunPlan, device: str, progress: bool, model=None):
+    """The model the run trains (``model``, else the plan's) and the data it reads, with the widths that model
+    reads (``feature_widths``) and its tokenizer."""
+    from ..data.feature_builder import resolve_features
+    from .data import load_data
+
+    cfg = plan.recipe
+    paths = resolve_features(plan.data_root, plan.features.views, plan.features.objects, progress=progress)
+    declared = model.config if model is not None else plan.model.config()
+    source = None if model is not None else plan.model
+    img_dim, obj_dim, changes = feature_widths(source, declared, paths, get_task(cfg.dataset).grounding)
+    if plan.text_encoder:
+        changes["text_encoder"] = plan.text_encoder  # recorded in its config.json, where from_pretrained finds it
     data = load_data(
-        data_root,
+        plan.data_root,
         cfg.dataset,
         [*cfg.train_splits, *cfg.val_splits],
         blind=cfg.blind,
@@ -340,75 +302,29 @@ def _run(
         object_features=paths.objects,
         img_feat_dim=img_dim,
         obj_feat_dim=obj_dim,
-        tokenizer_path=encoder,
+        tokenizer_path=plan.text_encoder or declared.text_encoder,
     )
-    mix = feature_mix_files(view_features, info)
-    if mix:
-        mix_features(data, mix, cfg, img_dim)
-    if resume:
-        from ..models import Navigator
-
-        model = Navigator.from_pretrained(out / "last").to(device)
-    elif model is None:
-        model = build_model(
-            spec,
-            out,
-            device,
-            obj_feat_dim=data.objects.dim if data.objects is not None else 0,
-            changes=changes,
-            init=init,
-        )
-    trainer = Trainer(
-        model,
-        cfg,
-        data,
-        out,
-        device=device,
-        resume=resume,
-        progress=progress,
-        extra_modules=modules_fn(model) if modules_fn else None,
-    )
-    if step_factory is not None:
-        trainer.step_fn = step_factory(trainer)
-    if trainer.rank == 0 and not resume:
-        _write_new_run_info(out, stage, data_root, cfg, spec, init, data)
-    t0 = time.time()
-    summary = trainer.train()
-    summary["seconds"] = round(time.time() - t0, 1)
-    if trainer.rank == 0:
-        print(_run_line(stage, out, cfg, summary), flush=True)
-    return summary
+    if plan.features.mix:
+        mix_features(data, plan.features.mix, cfg, img_dim)
+    if model is None:
+        objects = data.objects.dim if data.objects is not None else 0
+        model = build_model(plan.model, declared.replace(**changes), device, obj_feat_dim=objects)
+    return model, data
 
 
-def _write_new_run_info(out: Path, stage: str, data_root: Path, cfg, spec, init, data) -> None:
-    """A new run's run.json, warning when it trains on a split that validates it."""
-    from ..data.annotations import split_problems
-
-    on_val = split_problems(data_root, cfg.dataset, cfg.train_splits, cfg.val_splits)[1]
-    warnings = [f"trains on {entry}: its scores are not held out" for entry in on_val]
-    write_run_info(out, stage, data_root, cfg.dataset, spec, init, data, warnings)
-
-
-def _run_start(out: Path, cfg, data_root, resume: bool) -> tuple[TrainConfig, dict, Path]:
-    """A run's training config, its run.json (on resume) and data root: a resumed run's own, a new run's given;
-    what a killed save left behind repaired, a new run's leftovers of a run killed before its first checkpoint
-    cleared."""
-    from ..data.root import resolve_data_root
+def _prepare(plan: RunPlan) -> None:
+    """The run folder made ready: what a killed save left behind repaired; a resumed run's checkpoint there, a new
+    run's folder free of another run (the leftovers of a run killed before its first checkpoint cleared)."""
     from .checkpoint import recover_checkpoints
     from .rundir import launch_rank
 
+    out = plan.out
     for note in recover_checkpoints(out) if launch_rank() == 0 else ():  # what a killed save left behind
         print(f"qad: note: {note}", file=sys.stderr, flush=True)
-    if resume:
-        if not (out / "train_config.json").exists():
-            raise ConfigError(f"--resume {out}: no train_config.json there")
+    if plan.resume:
         if not (out / "last").exists():
             raise ConfigError(f"--resume {out}: no last/ checkpoint there")
-        info = json.loads((out / "run.json").read_text())
-        return TrainConfig.load(out / "train_config.json"), info, Path(info["data_root"])
-    if cfg is None:
-        raise ConfigError(f"{out}: a new run needs its training config")
-    data_root = resolve_data_root(None if data_root is None else str(data_root))
+        return
     if (out / "last").exists():
         raise ConfigError(f"{out} already holds a run: pass --resume to continue it or choose another --out")
     if (out / "log.jsonl").exists() and launch_rank() == 0:  # a run killed before its first checkpoint
@@ -417,17 +333,37 @@ def _run_start(out: Path, cfg, data_root, resume: bool) -> tuple[TrainConfig, di
         (out / "log.jsonl").unlink()
         shutil.rmtree(out / "tb", ignore_errors=True)
         print(f"qad: note: {out}: a run stopped before its first checkpoint: its log is replaced", file=sys.stderr)
-    return cfg, {}, data_root
 
 
-def _run_line(stage: str, out: Path, cfg, summary: dict) -> str:
-    """``train: 932 iterations in 6325 s; run in DIR; best at iter 750: SR 21.00 SPL 19.76 (val_unseen)``."""
-    best = summary["best"]
-    msg = f"{stage}: {summary['iter']} iterations in {summary['seconds']:.0f} s; run in {out}"
-    if best:
-        m = best["metrics"]
+def _finished_before(plan: RunPlan) -> RunResult:
+    """A resumed run that had finished: its result as its last/ records it (the checkpoint checked as a resume checks
+    it: a damaged file, or one of an older parameter layout, is named), said in one line."""
+    from .checkpoint import load_checkpoint
+    from .rundir import launch_rank
+    from .trainer import check_param_layout
+
+    check_param_layout(plan.out / "last")
+    state, _ = load_checkpoint(plan.out / "last", restore_rng=False)
+    why = state.get("finished_by", "iters")  # a run older than the record: finished by its iterations
+    result = RunResult(plan.out, plan.stage, int(state["iter"]), state.get("best"), 0.0, why, finished_before=True)
+    if launch_rank() == 0:
+        print(_run_line(result, plan.recipe), flush=True)
+    return result
+
+
+def _run_line(result: RunResult, cfg) -> str:
+    """``train: 932 iterations in 6325 s; run in DIR; best at iter 750: SR 21.00 SPL 19.76 (val_unseen)``; a run
+    found finished: ``train: 932 iterations, finished before (time_budget): nothing to train; run in DIR; ...``."""
+    done = (
+        f", finished before ({result.finished_by}): nothing to train"
+        if result.finished_before
+        else f" in {result.seconds:.0f} s"
+    )
+    msg = f"{result.stage}: {result.iter} iterations{done}; run in {result.out}"
+    if result.best:
+        m = result.best["metrics"]
         chosen = "val_unseen" if "val_unseen" in cfg.val_splits else cfg.val_splits[0]  # as the trainer chooses
-        msg += f"; best at iter {best['iter']}: SR {m.get('sr', 0):.2f} SPL {m.get('spl', 0):.2f} ({chosen})"
+        msg += f"; best at iter {result.best['iter']}: SR {m.get('sr', 0):.2f} SPL {m.get('spl', 0):.2f} ({chosen})"
     return msg
 
 
@@ -455,15 +391,15 @@ def run_model_and_data(
     cfg = TrainConfig.load(run / "train_config.json") if (run / "train_config.json").exists() else TrainConfig()
     if model is None:
         model = load_run_model(run, checkpoint, device)
-    views, objects = run_feature_files(view_features, object_features, info)
+    files = FeatureFiles.of(view_features, object_features).over(FeatureFiles.recorded(info))
     mcfg = model.config
     data = load_data(
         data_root,
         cfg.dataset,
         [split],
         blind=cfg.blind,
-        view_features=views,
-        object_features=objects,
+        view_features=files.views,
+        object_features=files.objects,
         img_feat_dim=mcfg.img_feat_dim,
         obj_feat_dim=mcfg.obj_feat_dim or mcfg.img_feat_dim,
         tokenizer_path=getattr(mcfg, "text_encoder", None),
@@ -533,12 +469,15 @@ def predict(
 
 
 def stage_done(run: Path) -> bool:
-    """Whether a run's last/ checkpoint has reached its configured iterations."""
+    """Whether the run in ``run`` has finished: its last/ says so (``"finished"``: its iterations done, its time
+    budget spent or its plateau reached); a last/ older than that record, when it reached its configured iterations."""
     state = run / "last" / "trainer_state.json"
     if not state.exists():
         return False
     data = read_json(state)
     try:
+        if "finished" in data:
+            return bool(data["finished"])
         return data["iter"] >= data["train_config"]["iters"]
     except (KeyError, TypeError) as exc:
         from ..errors import DataError
@@ -546,7 +485,20 @@ def stage_done(run: Path) -> bool:
         raise DataError(state, f"not a trainer state ({exc!r} missing)") from None
 
 
-def distill(
+def distill(plan: DistillPlan, *, device: str = "cpu", progress: bool = True) -> DistillResult:
+    """Both distillation stages of ``plan`` (``plan.plan_distill``) into ``out/pretrain`` (``plan.pretrain``; None
+    skips it) and ``out/finetune`` (``plan.finetune``: its ``distill_*``/``ntd_*``/``use_ntd``/``use_kl`` fields
+    choose the losses), the student a fresh model of ``plan.student``; ``best/`` at the top. The teacher's best/
+    teaches fine-tuning, the pretraining teacher's (default: the same) pretraining. A stage that has finished is
+    left as it is; one with a ``last/`` resumes. The whole of ``out`` is locked for both (each stage locks its own
+    folder too)."""
+    from .rundir import run_directory
+
+    with run_directory(plan.out, kind="distill"):
+        return _distill(plan, device, progress)
+
+
+def distill_student(
     out,
     teacher_run,
     student_cfg="student-small",
@@ -560,43 +512,36 @@ def distill(
     view_features=None,
     object_features=None,
     text_encoder=None,
+    train_on_val: bool = False,
     device: str = "cpu",
     progress: bool = True,
-) -> dict:
-    """Both distillation stages into ``out/pretrain`` (``pretrain_cfg``; None skips it) and ``out/finetune``
-    (``train_cfg``: its ``distill_*``/``ntd_*``/``use_ntd``/``use_kl`` fields choose the losses), the student a fresh
-    ``student_cfg`` model; ``best/`` at the top. ``teacher_run``'s best/ teaches fine-tuning, ``pretrain_teacher``
-    (default: the same) pretraining. ``options``: the training options as given (a recipe and the distillation
-    options), recorded in ``distill_config.json``. ``resume``: go on with a stopped distillation (its records stay);
-    each stage resumes where its ``last/`` exists. The whole of ``out`` is locked for both (each stage locks its own
-    folder too); the other arguments are ``run``'s."""
-    from .rundir import run_directory
-
-    with run_directory(out, kind="distill"):
-        return _distill(
-            Path(out),
-            teacher_run,
-            student_cfg,
-            train_cfg,
-            pretrain_cfg,
-            options or {},
-            pretrain_teacher,
-            data_root,
-            resume,
-            view_features,
-            object_features,
-            text_encoder,
-            device,
-            progress,
-        )
+) -> DistillResult:
+    """``distill`` of the plan these arguments give (``plan.plan_distill``'s): ``from qad import distill``."""
+    if train_cfg is None:
+        raise ConfigError(f"{out}: a distillation needs its fine-tuning stage's training config")
+    plan = plan_distill(
+        out,
+        teacher_run,
+        student_cfg,
+        train_cfg,
+        pretrain_cfg,
+        options=options,
+        pretrain_teacher=pretrain_teacher,
+        data_root=data_root,
+        resume=resume,
+        view_features=view_features,
+        object_features=object_features,
+        text_encoder=text_encoder,
+        train_on_val=train_on_val,
+    )
+    return distill(plan, device=device, progress=progress)
 
 
-def _check_same_tokenizer(text_encoder, student_cfg, teachers) -> None:
+def _check_same_tokenizer(plan: DistillPlan, teachers) -> None:
     """Teacher and student read the same token ids: their text encoders must share one tokenizer folder."""
     from ..data.text import resolve_encoder_dir
 
-    student = text_encoder or model_config(student_cfg).text_encoder
-    mine = resolve_encoder_dir(student).resolve()
+    mine = resolve_encoder_dir(plan.text_encoder or plan.student.config().text_encoder).resolve()
     for teacher in teachers:
         theirs = resolve_encoder_dir(teacher.config.text_encoder).resolve()
         if theirs != mine:
@@ -606,97 +551,59 @@ def _check_same_tokenizer(text_encoder, student_cfg, teachers) -> None:
             )
 
 
-def _record_distillation(out: Path, teacher_run, pre_spec, options: dict, stage_cfgs: dict) -> None:
+def _record_distillation(plan: DistillPlan) -> None:
     """Write (or check) ``teachers.json`` and ``distill_config.json``: a distillation re-entered with other
-    settings is refused, never skipped with new records (issue 34)."""
+    settings is refused, never skipped with new records."""
     from .rundir import TRAINED, same_record
 
+    out, pre = plan.out, plan.pretrain_teacher
     teachers = {
-        "pretrain": str(checkpoint_dir(pre_spec or teacher_run, None if pre_spec else "best").absolute()),
-        "finetune": str(checkpoint_dir(teacher_run, "best").absolute()),
+        "pretrain": str(checkpoint_dir(pre or plan.teacher, None if pre else "best").absolute()),
+        "finetune": str(checkpoint_dir(plan.teacher, "best").absolute()),
     }
     same_record(out / "teachers.json", teachers, "distillation")
-    same_record(out / "distill_config.json", options, "distillation")
-    for name, cfg in stage_cfgs.items():
+    same_record(out / "distill_config.json", plan.options, "distillation")
+    for name, cfg in (("pretrain", plan.pretrain), ("finetune", plan.finetune)):
         if cfg is not None:
             same_record(out / name / "train_config.json", cfg.to_dict(), f"distillation {name} stage", only=TRAINED)
-    atomic_write_text(out / "distill_config.json", json.dumps(options, indent=1))  # the options given
+    atomic_write_text(out / "distill_config.json", json.dumps(plan.options, indent=1))  # the options given
     atomic_write_text(out / "teachers.json", json.dumps(teachers, indent=1))
 
 
-def _distill(
-    out: Path,
-    teacher_run,
-    student_cfg,
-    train_cfg,
-    pretrain_cfg,
-    options,
-    pre_spec,
-    data_root,
-    resume,
-    view_features,
-    object_features,
-    text_encoder,
-    device,
-    progress,
-) -> dict:
+def _distill(plan: DistillPlan, device: str, progress: bool) -> DistillResult:
     from .checkpoint import recover_checkpoints
     from .stages import distill_step_factory, freeze, pretrain_modules, pretrain_step_factory, projection_for
 
+    out = plan.out
     for note in recover_checkpoints(out):
         print(f"qad: note: {note}", file=sys.stderr, flush=True)
-    teacher = freeze(load_run_model(teacher_run, "best", device))
+    teacher = freeze(load_run_model(plan.teacher, "best", device))
     # the paper distils pretraining from the pretrained teacher and fine-tuning from the fine-tuned one
-    pre_teacher = freeze(load_run_model(pre_spec, None, device)) if pre_spec else teacher
-    if not resume:
-        _check_same_tokenizer(text_encoder, student_cfg, [teacher, pre_teacher])
-    TrainConfig.from_dict(options, "distill options")
+    pre_teacher = freeze(load_run_model(plan.pretrain_teacher, None, device)) if plan.pretrain_teacher else teacher
+    if not plan.resume:
+        _check_same_tokenizer(plan, [teacher, pre_teacher])
     out.mkdir(parents=True, exist_ok=True)
-    if not resume:
-        _record_distillation(out, teacher_run, pre_spec, options, {"pretrain": pretrain_cfg, "finetune": train_cfg})
-
-    def stage(name: str, cfg, init, **kw):
-        return run(
-            out / name,
-            cfg,
-            student_cfg,
-            data_root,
-            init=init,
-            resume=(out / name / "last").exists(),
-            view_features=view_features,
-            object_features=object_features,
-            text_encoder=text_encoder,
+    if not plan.resume:
+        _record_distillation(plan)
+    results = {}
+    if plan.pretrain is not None and not stage_done(out / "pretrain"):
+        results["pretrain"] = run(
+            plan.stage("pretrain"),
             device=device,
             progress=progress,
-            **kw,
+            step_factory=pretrain_step_factory(pre_teacher),
+            modules_fn=lambda m: pretrain_modules(m, pre_teacher),
         )
-
-    summaries = {}
-    init = None
-    if pretrain_cfg is not None:
-        pre = out / "pretrain"
-        if not stage_done(pre):
-            summaries["pretrain"] = stage(
-                "pretrain",
-                pretrain_cfg,
-                None,
-                stage="distill-pretrain",
-                step_factory=pretrain_step_factory(pre_teacher),
-                modules_fn=lambda m: pretrain_modules(m, pre_teacher),
-            )
-        init = str(pre)
-    fin = out / "finetune"
-    if not stage_done(fin):
-        summaries["finetune"] = stage(
-            "finetune",
-            train_cfg,
-            init,
-            stage="distill",
+    if not stage_done(out / "finetune"):
+        results["finetune"] = run(
+            plan.stage("finetune"),
+            device=device,
+            progress=progress,
             step_factory=distill_step_factory(teacher),
             modules_fn=lambda m: projection_for(m, teacher),
         )
-    _publish_student(out, fin)
-    return summaries
+    _publish_student(out, out / "finetune")
+    return DistillResult(out, results, out / "best")
 
 
 def _publish_student(out: Path, fin: Path) -> None:
