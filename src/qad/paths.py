@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
 
 
@@ -40,6 +41,15 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path = Path(path)
     if path.is_dir():
         raise OutputError(path, "is a directory, not a file")
+    if path.exists() and not path.is_file():  # a device or a pipe (/dev/null, /dev/stdout): written to, not replaced
+        try:
+            with open(path, "wb") as fh:
+                fh.write(data)
+        except OSError as exc:
+            raise OutputError(path, exc.strerror or str(exc), exc.errno) from None
+        return
+    if path.is_symlink():  # the link stays (/dev/stdout into a file, a link of the user's): its target is replaced
+        path = path.resolve()
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     if len(os.fsencode(tmp.name)) > 255:  # a long final name is refused by the OS itself, in its own words
         tmp = path.with_name(f".qad-tmp{os.getpid()}-{hashlib.sha1(os.fsencode(path.name)).hexdigest()[:12]}")
@@ -70,6 +80,20 @@ def link_or_copy(src: str | os.PathLike, dst: str | os.PathLike) -> None:
         shutil.copy2(src, dst)
 
 
+def _json_int(text: str) -> int | float:
+    """A JSON integer; one too large for any float (a damaged or hostile file) is read as an infinity, which every
+    reader's finiteness check names, instead of failing a float conversion later (or Python's digit limit)."""
+    value = int(text) if len(text) <= 310 else None  # a sign and 309 digits at most: no float holds a longer one
+    if value is not None and abs(value) <= sys.float_info.max:
+        return value
+    return float("-inf") if text.startswith("-") else float("inf")
+
+
+def loads_json(text: str):
+    """``json.loads`` as qad's readers use it: integers beyond a float's range read as infinities."""
+    return json.loads(text, parse_int=_json_int)
+
+
 def read_json(path: str | os.PathLike, missing: str = "file not found"):
     """The JSON in ``path``; any failure to read it is a one-line DataError naming the file (``missing`` when it
     does not exist): unreadable, not UTF-8, malformed, or nested too deeply to parse. A UTF-8 byte-order mark is
@@ -78,7 +102,7 @@ def read_json(path: str | os.PathLike, missing: str = "file not found"):
 
     path = Path(path)
     try:
-        return json.loads(path.read_text(encoding="utf-8-sig"))  # a byte-order mark (Windows editors) is skipped
+        return loads_json(path.read_text(encoding="utf-8-sig"))  # a byte-order mark (Windows editors) is skipped
     except FileNotFoundError:
         raise DataError(path, missing) from None
     except IsADirectoryError:

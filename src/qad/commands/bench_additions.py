@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .common import DATASET_CHOICES, positive_int, seed_int
+from .common import DATASET_CHOICES, MAX_RESAMPLES, int_between, positive_int, seed_int
 
 
 def register_bench(bench) -> None:
@@ -42,15 +42,28 @@ def register_bench(bench) -> None:
         help="episodes of the one validation at the end of each run (default: all of val_unseen)",
     )
     p.add_argument(
-        "--resamples", type=positive_int, default=2000, help="bootstrap resamples of the intervals (default 2000)"
+        "--resamples",
+        type=int_between(1, MAX_RESAMPLES),
+        default=2000,
+        help=f"bootstrap resamples of the intervals (default 2000, at most {MAX_RESAMPLES})",
     )
     p.add_argument("--progress", action="store_true", help="show the training progress bars")
     p.set_defaults(func=run)
 
 
+def own_entry(name: str) -> bool:
+    """Whether ``name`` is an entry ``qad bench additions`` writes at the top of its ``--out``."""
+    from ..additions import ALL, BASELINE, addition_names
+
+    return name in ("configs", "preds", "additions.md", "additions.json", BASELINE, ALL, *addition_names())
+
+
 def run(args) -> int:
     from ..additions import run_additions
+    from ..train.rundir import check_folder_not_input, check_out_folder
 
+    check_folder_not_input(args.out, inputs=[args.data_root])  # before the world is built or any run starts
+    check_out_folder(args.out, "additions", layout=own_entry)
     result = run_additions(
         args.data_root,
         args.out,

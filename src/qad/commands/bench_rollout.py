@@ -89,11 +89,13 @@ def run(args) -> int:
     from ..paths import atomic_write_text
     from ..train.runs import load_run_model, run_model_and_data
 
-    if args.out:  # before the benchmark: a bad --out fails first, in one line
-        from ..train.rundir import check_out_file
-
-        check_out_file(args.out)
     runs = _named_runs(args.runs)
+    if args.out:  # before the benchmark: a bad --out fails first, in one line, and never over what it reads
+        from ..train.rundir import check_not_input, check_not_run_input, check_out_file
+
+        check_not_input(args.out, inputs=[args.view_features, args.object_features], roots=[args.data_root])
+        check_not_run_input(args.out, runs=runs.values())
+        check_out_file(args.out)
     data_root = args.data_root
     if data_root is None and args.runs is None:
         data_root = _shipped_world()

@@ -29,6 +29,11 @@ def _run(args) -> int:
     from ..paths import atomic_write_text
     from ..train.runs import slot_report
 
+    if args.out:  # before the rollouts: a bad --out fails first, in one line, and never over what it reads
+        from ..train.rundir import check_not_run_input, check_out_file
+
+        check_not_run_input(args.out, runs=args.run, roots=[args.data_root])
+        check_out_file(args.out)
     reports = {}
     for run in args.run:
         report = slot_report(run, args.split, args.episodes, args.data_root, args.checkpoint)

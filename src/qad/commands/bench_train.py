@@ -57,6 +57,11 @@ def run(args) -> int:
     ]
     if unknown:
         raise ConfigError(f"unknown preset(s) {', '.join(unknown)}: choose from {', '.join(list_presets())}")
+    if args.out:  # before the benchmark: a bad --out fails first, in one line, and never over what it reads
+        from ..train.rundir import check_not_input, check_out_file
+
+        check_not_input(args.out, inputs=[args.train_config], roots=[args.data_root])
+        check_out_file(args.out)
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.teacher:

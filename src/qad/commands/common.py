@@ -40,6 +40,21 @@ def int_at_least(lo: int):
     return parse
 
 
+def int_between(lo: int, hi: int):
+    """The ``type=`` of an integer flag in [``lo``, ``hi``]."""
+
+    def parse(text: str) -> int:
+        value = _int(text)
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{value}: expected an integer in [{lo}, {hi}]")
+        return value
+
+    return parse
+
+
+MAX_RESAMPLES = 1_000_000  # bootstrap resamples of a paired comparison: beyond, hours of work for no better interval
+
+
 def positive_int(text: str) -> int:
     """An integer >= 1."""
     return int_at_least(1)(text)

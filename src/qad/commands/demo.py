@@ -84,7 +84,10 @@ def run(args) -> int:
         print(f"wrote {dest} ({manifest['bytes'] / 1e6:.1f} MB): " + ", ".join(manifest["models"]))
         return 0
     from ..demo import run as run_demo
+    from ..train.rundir import check_folder_not_input, check_out_folder
 
+    check_folder_not_input(args.out, inputs=[args.data_root, args.weights])  # before the weights are checked
+    check_out_folder(args.out, "demo")
     run_demo(
         args.out,
         iters=args.iters,

@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 import sys
 
-from .common import add_data_args, positive_int, resolve_data_root
+from ..errors import ConfigError
+from .common import MAX_RESAMPLES, add_data_args, int_between, resolve_data_root
 
 
 def register(subparsers) -> None:
@@ -41,7 +42,10 @@ def register(subparsers) -> None:
         "minus it, with 95%% bootstrap intervals over reference paths and sign tests",
     )
     p.add_argument(
-        "--resamples", type=positive_int, default=2000, help="bootstrap resamples for --against (default 2000)"
+        "--resamples",
+        type=int_between(1, MAX_RESAMPLES),
+        default=2000,
+        help=f"bootstrap resamples for --against (default 2000, at most {MAX_RESAMPLES})",
     )
     p.set_defaults(func=handler)
 
@@ -70,12 +74,23 @@ def format_outcomes(outcomes: dict) -> str:
     )
 
 
+def _steps(predictions: dict) -> dict:
+    """What a prediction file says per episode, without the file it came from."""
+    return {k: (p.trajectory, p.pred_objid, p.obj_direction) for k, p in predictions.items()}
+
+
 def handler(args) -> int:
     from ..data.annotations import annotation_file, load_episodes, require_goals
     from ..data.graph import GraphStore
     from ..eval.evaluator import evaluate, load_predictions
     from ..paths import atomic_write_text
+    from ..train.rundir import same_path
 
+    if args.against and same_path(args.preds, args.against):
+        raise ConfigError(
+            f"--against {args.against}: is the --preds file {args.preds} itself; a paired comparison of one "
+            "file with itself is no comparison: give another agent's predictions"
+        )
     root = resolve_data_root(args.data_root)
     if args.out:  # before any work: never over its own inputs, and writable
         from ..train.rundir import check_not_input, check_out_file
@@ -84,6 +99,13 @@ def handler(args) -> int:
         check_out_file(args.out)
     graphs = GraphStore(root)
     predictions = load_predictions(args.preds)
+    against = load_predictions(args.against) if args.against else None  # read before any score is printed
+    if against is not None and _steps(against) == _steps(predictions):
+        print(
+            f"qad: warning: --against {args.against} holds the same predictions as --preds {args.preds}: every "
+            "paired difference is 0",
+            file=sys.stderr,
+        )
     episodes = load_episodes(root, args.dataset, args.split, graphs)
     require_goals(episodes, annotation_file(root, args.dataset, args.split), args.split)
     result = evaluate(graphs, episodes, predictions, only_present=args.only_present, protocol=args.protocol)
@@ -92,12 +114,10 @@ def handler(args) -> int:
     print(f"{args.dataset} {args.split}: {result['summary']['num_episodes']} episodes, {args.protocol} protocol")
     print(format_table(result["summary"]))
     print(format_outcomes(result["outcomes"]))
-    if args.against:
+    if against is not None:
         from ..eval.compare import format_comparison, paired_comparison, path_groups
 
-        other = evaluate(
-            graphs, episodes, load_predictions(args.against), only_present=args.only_present, protocol=args.protocol
-        )
+        other = evaluate(graphs, episodes, against, only_present=args.only_present, protocol=args.protocol)
         result["against"] = {
             "preds": args.against,
             "summary": other["summary"],

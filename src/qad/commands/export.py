@@ -56,12 +56,16 @@ def handler(args) -> int:
     import onnx  # noqa: F401  (the [export] extra: missing, it is one line naming it, before any work)
     import onnxruntime  # noqa: F401
 
-    from ..export.onnx import OPSET, export_onnx, quantize_int8
+    from ..export.onnx import OPSET, default_int8_dir, export_onnx, quantize_int8
+    from ..train.rundir import check_out_place
     from ..train.runs import checkpoint_dir, load_run_model
 
     run = Path(args.run)
     if not run.is_dir():
         raise ConfigError(f"--run {run}: not a directory")
+    check_out_place(args.out)  # before the model is loaded: a file or an unwritable place fails first, in one line
+    if args.int8:
+        check_out_place(default_int8_dir(Path(args.out)), flag="--int8's folder")
     source = checkpoint_dir(run, args.checkpoint)
     model = load_run_model(run, args.checkpoint)
     out = export_onnx(model, args.out, opset=args.opset or OPSET, source=str(source))

@@ -59,13 +59,14 @@ def build_handler(args) -> int:
 
     root = resolve_data_root(args.data_root)
     if args.out is not None:  # never among what it reads: the root's graphs and boxes, the encoder
-        from ..train.rundir import check_folder_not_input
+        from ..train.rundir import check_folder_not_input, check_out_place
 
         if Path(args.out).exists() and not Path(args.out).is_dir():
             raise ConfigError(f"--out {args.out}: is a file, not a folder (the views.h5 and objects.h5 go in it)")
         if Path(args.out).resolve() == root.resolve():
             raise ConfigError(f"--out {args.out}: is the data root it reads; choose another folder")
         check_folder_not_input(args.out, inputs=[root / "connectivity", root / "REVERIE", args.encoder])
+        check_out_place(args.out)  # under a file, a name too long, not writable: one line before any work
     start = time.perf_counter()
     paths = build_features(
         root, out_dir=args.out, encoder=args.encoder, dim=args.dim, force=args.force, strict=not args.skip_bad

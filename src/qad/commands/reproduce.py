@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 
 def register(sub) -> None:
     from .common import DATASET_CHOICES, seed_int
@@ -52,9 +54,15 @@ def plan(budget: str, seeds) -> tuple[str, float]:
     return text, iters * SECONDS_PER_ITER
 
 
+def own_entry(name: str) -> bool:
+    """Whether ``name`` is an entry ``qad reproduce`` writes at the top of its ``--out``."""
+    return name in ("configs", "tables.md", "tables.json") or re.fullmatch(r"seed\d+", name) is not None
+
+
 def run(args) -> int:
     from ..errors import ConfigError
     from ..pipeline import run_reproduce
+    from ..train.rundir import check_folder_not_input, check_out_folder
     from .common import resolve_data_root
 
     if args.budget is None:
@@ -63,6 +71,8 @@ def run(args) -> int:
                 print(plan(budget, args.seeds)[0])
             raise ConfigError("qad reproduce trains for a long time: give --budget tiny|small|full, or --yes for small")
         args.budget = "small"
+    check_folder_not_input(args.out, inputs=[args.data_root])  # before the world is built or any run starts
+    check_out_folder(args.out, "reproduce", layout=own_entry)
     run_reproduce(
         resolve_data_root(args.data_root), args.out, args.budget, args.seeds, args.dataset, args.student_config
     )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 from .common import add_data_args, resolve_data_root, seed_int
@@ -42,7 +43,10 @@ def register(subparsers) -> None:
 
 def _build(args: argparse.Namespace) -> int:
     from ..data.world import build_world, read_manifest
+    from ..train.rundir import check_out_place
 
+    if not os.path.lexists(args.out):  # under a file, or a name too long: one line before any work
+        check_out_place(args.out)
     start = time.time()
     root = build_world(args.out, seed=args.seed, size=args.size, features=not args.no_features)
     manifest = read_manifest(root)

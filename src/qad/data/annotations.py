@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from ..errors import DataError
-from ..paths import read_json
+from ..paths import loads_json, read_json
 from .graph import GraphStore
 
 DATASETS = ("r2r", "r4r", "reverie", "soon", "rxr")
@@ -66,7 +66,7 @@ def read_jsonl(path: Path) -> list:
     for n, line in enumerate(lines, 1):
         if line.strip():
             try:
-                out.append(json.loads(line))
+                out.append(loads_json(line))
             except json.JSONDecodeError as exc:
                 raise DataError(path, f"malformed JSON: {exc}", record=f"line {n}") from None
             except RecursionError:
@@ -120,6 +120,8 @@ def _texts(rec: dict, path: Path, name: str) -> list:
 def _instruction(text, k: int, path: Path, name: str) -> str:
     if not isinstance(text, str):
         raise DataError(path, f"instruction {k} must be a string, got {type(text).__name__}", record=name)
+    if not text.strip():  # an episode of no words: a model would be trained or scored on following nothing
+        raise DataError(path, f"instruction {k} is empty: the record gives no instruction to follow", record=name)
     return text
 
 
@@ -306,7 +308,7 @@ def parse_soon(records: list, path: Path, instr_type: str = "full") -> list[Epis
                     scan=_text(rec, "scan", path, name),
                     path=vps,
                     heading=_angle(rec, "heading", path, name, default=1.52),
-                    instruction=text,
+                    instruction=_instruction(text, k, path, name),
                     path_id=path_id,
                     goals=goals,
                     obj_id=next(iter(objs.values()), None),

@@ -209,12 +209,15 @@ def parse_connectivity(path: str | os.PathLike, scan: str | None = None):
     keep, viewpoints, positions = [], [], []
     seen: dict[str, int] = {}
     for k, rec in enumerate(records):
-        name = rec.get("image_id", f"#{k}") if isinstance(rec, dict) else f"#{k}"
+        if not isinstance(rec, dict):
+            raise DataError(path, f"a viewpoint record must be an object, got {type(rec).__name__}", record=f"#{k}")
+        name = rec.get("image_id", f"#{k}")
         try:
             _check_record(rec, n_all, seen)
         except (KeyError, TypeError, ValueError) as exc:
+            why = f"no field {exc.args[0]!r}" if isinstance(exc, KeyError) else str(exc)
             raise DataError(
-                path, f"malformed viewpoint record: {exc}", record=name if isinstance(name, str) else f"#{k}"
+                path, f"malformed viewpoint record: {why}", record=name if isinstance(name, str) else f"#{k}"
             ) from None
         seen[rec["image_id"]] = k
         if rec["included"]:

@@ -55,20 +55,16 @@ def paired_comparison(
     groups = list(ids_a) if groups is None else list(groups)
     names, group_of = np.unique(np.asarray(groups), return_inverse=True)
     counts = np.bincount(group_of, minlength=len(names)).astype(float)
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, len(names), size=(resamples, len(names)))
-    draw_counts = counts[draws].sum(1)
+    keys = [k for k in NAV_KEYS + GROUNDING_KEYS if all(k in e for e in a) and all(k in e for e in b)]
+    values = {k: (np.array([e[k] for e in a], dtype=float), np.array([e[k] for e in b], dtype=float)) for k in keys}
+    sums = {k: np.bincount(group_of, weights=va - vb, minlength=len(names)) for k, (va, vb) in values.items()}
+    boots = _bootstrap(sums, counts, resamples, np.random.default_rng(seed))
     tail = (1.0 - level) / 2.0
     result: dict = {"num_episodes": len(a), "num_groups": len(names), "resamples": resamples}
-    for key in NAV_KEYS + GROUNDING_KEYS:
-        if not all(key in e for e in a) or not all(key in e for e in b):
-            continue
+    for key in keys:
         scale = 100.0 if key in RATE_KEYS else 1.0
-        va = np.array([e[key] for e in a], dtype=float)
-        vb = np.array([e[key] for e in b], dtype=float)
-        sums = np.bincount(group_of, weights=va - vb, minlength=len(names))
-        boot = sums[draws].sum(1) / draw_counts
-        lo, hi = np.quantile(boot, [tail, 1.0 - tail])
+        va, vb = values[key]
+        lo, hi = np.quantile(boots[key], [tail, 1.0 - tail])
         row = {
             "a": scale * va.mean(),
             "b": scale * vb.mean(),
@@ -85,6 +81,22 @@ def paired_comparison(
             )
         result[key] = row
     return result
+
+
+DRAWS_AT_ONCE = 1 << 24  # resampled group indices held in memory at a time (128 MB)
+
+
+def _bootstrap(sums: dict, counts: np.ndarray, resamples: int, rng) -> dict:
+    """Per key, the mean difference in each of ``resamples`` resamples of the groups (``sums``: a key's difference
+    summed per group; ``counts``: episodes per group), drawn in blocks of at most ``DRAWS_AT_ONCE`` indices."""
+    rows = max(1, DRAWS_AT_ONCE // len(counts))
+    parts: dict = {k: [] for k in sums}
+    for start in range(0, resamples, rows):
+        draws = rng.integers(0, len(counts), size=(min(rows, resamples - start), len(counts)))
+        draw_counts = counts[draws].sum(1)
+        for k, s in sums.items():
+            parts[k].append(s[draws].sum(1) / draw_counts)
+    return {k: np.concatenate(p) for k, p in parts.items()}
 
 
 def format_comparison(result: dict, name_a: str = "A", name_b: str = "B") -> str:

@@ -51,6 +51,11 @@ def check_out_file(path: str | os.PathLike, flag: str = "--out") -> Path:
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{flag} {path}: is a directory, not a file")
+    if path.exists() and not path.is_file():  # a device or a pipe (/dev/null): written to, not replaced
+        if not os.access(path, os.W_OK):
+            raise ConfigError(f"{flag} {path}: not writable")
+        return path
+    check_not_a_record(path, flag)
     parent = path.parent
     if parent.exists() and not parent.is_dir():
         raise ConfigError(f"{flag} {path}: {parent} is a file, not a directory")
@@ -101,11 +106,13 @@ def output_kind(folder: str | os.PathLike) -> str | None:
     return None
 
 
-def _same_file(a: Path, b: Path) -> bool:
-    try:
-        return a.exists() and b.exists() and os.path.samefile(a, b)
-    except OSError:
-        return False
+def same_path(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether ``a`` and ``b`` name one file or folder (links, ``..`` and hard links resolved)."""
+    a, b = Path(a), Path(b)
+    with contextlib.suppress(OSError):
+        if a.exists() and b.exists() and os.path.samefile(a, b):
+            return True
+    return a.resolve() == b.resolve()
 
 
 def check_not_input(out: str | os.PathLike, inputs=(), roots=(), flag: str = "--out") -> None:
@@ -113,7 +120,7 @@ def check_not_input(out: str | os.PathLike, inputs=(), roots=(), flag: str = "--
     existing file inside one of its input folders ``roots`` (a data root, a run), or a folder holding an input."""
     out = Path(out)
     for given in inputs:
-        if given is not None and (_same_file(out, Path(given)) or out.resolve() == Path(given).resolve()):
+        if given is not None and same_path(out, given):
             raise ConfigError(f"{flag} {out}: is an input of this command ({given}); choose another output")
     resolved = out.resolve()
     for root in roots:
@@ -161,9 +168,25 @@ def check_not_run_input(out: str | os.PathLike, runs=(), roots=(), flag: str = "
     check_not_input(out, inputs=inputs, roots=folders, flag=flag)
 
 
-def check_out_kind(out: str | os.PathLike, kind: str, flag: str = "--out") -> Path:
+def check_not_a_record(path: str | os.PathLike, flag: str = "--out") -> None:
+    """Refuse (ConfigError) an output file that would replace a record of a qad output folder (its ``run.json``,
+    ``results.json``...) or a file of a checkpoint: another command's output is never written over."""
+    path = Path(path)
+    if not path.is_file():
+        return
+    folder = path.parent
+    kind = output_kind(folder) if path.name in RUN_RECORDS else None
+    if kind is not None:
+        raise ConfigError(f"{flag} {path}: is a record of the qad {kind} output {folder}; choose another output")
+    if (folder / "trainer_state.json").is_file() or (folder / "model.safetensors").is_file():
+        raise ConfigError(f"{flag} {path}: is a file of the checkpoint {folder}; choose another output")
+
+
+def check_out_kind(out: str | os.PathLike, kind: str, flag: str = "--out", layout=None) -> Path:
     """The output-folder rule, before any work: ``out`` is new, empty, or the ``kind`` command's own previous
-    output; a run of another kind or a folder of the user's (anything else, not empty) is refused (ConfigError)."""
+    output; a run of another kind or a folder of the user's (anything else, not empty) is refused (ConfigError).
+    ``layout`` (a command whose folder holds no record of its own, such as ``qad reproduce``): whether an entry's
+    name is one that command writes; a folder of such entries only is its previous output, stopped or finished."""
     out = Path(out)
     if not out.is_dir():
         return out
@@ -178,6 +201,8 @@ def check_out_kind(out: str | os.PathLike, kind: str, flag: str = "--out") -> Pa
             entries = [e.name for e in out.iterdir() if not _empty(e)]
         except OSError as exc:
             raise ConfigError(f"{flag} {out}: cannot read the folder ({exc.strerror or exc})") from None
+        if layout is not None and all(layout(name) for name in entries):
+            return out
         if entries:
             raise ConfigError(
                 f"{flag} {out}: is a folder that is not empty and not a qad {kind} output (it holds "
@@ -185,6 +210,25 @@ def check_out_kind(out: str | os.PathLike, kind: str, flag: str = "--out") -> Pa
                 "choose a new or empty folder"
             )
     return out
+
+
+def check_out_place(out: str | os.PathLike, flag: str = "--out") -> Path:
+    """Before any work, and without making it: an output folder ``out`` is not a file and can be made and written
+    (``check_out_file``'s checks of its name and parent); ConfigError otherwise."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{flag} {out}: is a file, not a directory")
+    if out.is_dir():
+        _probe(out, flag, out)
+        return out
+    return check_out_file(out, flag)
+
+
+def check_out_folder(out: str | os.PathLike, kind: str, flag: str = "--out", layout=None) -> Path:
+    """``check_out_place`` for the output folder of a ``kind`` command, after the output rule (``check_out_kind``:
+    ``layout`` as there)."""
+    check_out_kind(out, kind, flag, layout)
+    return check_out_place(out, flag)
 
 
 def _empty(entry: Path) -> bool:
