@@ -116,6 +116,20 @@ def test_a_conflict_on_resume_is_refused_in_one_line_before_anything_is_read(tin
     assert len(err) == 1 and "--seed" in err[0] and "--time-budget" in err[0], err
     assert "--batch-size" not in err[0] and "--config" not in err[0]
     assert sorted(p.name for p in run_dir.iterdir()) == ["run.json", "train_config.json"]
+    from qad.commands.train import train_plan                # the saved values typed again: the saved plan
+
+    argv = ["train", "--resume", "--out", str(run_dir), "--seed", "5", "--batch-size", "2", "--device", "cuda"]
+    args = _subparser("train").parse_args(argv[1:])
+    args.argv, args.command = argv, "train"
+    assert train_plan(args, _subparser("train")) == RunPlan.from_run(run_dir, stage="train")
+
+
+def test_a_resumed_distillation_trains_on_the_data_root_its_stages_recorded(tiny_root, tmp_path):
+    out = tmp_path / "d"
+    (out / "pretrain").mkdir(parents=True)
+    (out / "pretrain" / "run.json").write_text(json.dumps({"data_root": str(tiny_root)}))
+    plan = plan_distill(out, tmp_path / "teacher", "student-small", _recipe(), resume=True)
+    assert plan.resume and plan.data_root == tiny_root
 
 
 def test_init_brings_its_model_and_keeps_its_text_encoder(tiny_root, tmp_path):
