@@ -10,6 +10,7 @@ from qad.data.annotations import Episode
 from qad.data.geometry import view_index, heading_elevation, angle_feature, wrap_angle
 from qad.data.graph import GraphStore
 from qad.env import NavEnv
+from qad.errors import ConfigError
 from qad.env.expert import spl_expert_action, teacher_path_action
 
 
@@ -127,3 +128,40 @@ def test_ndtw_expert_follows_a_non_shortest_reference(graphs):
     assert ndtw_expert_action(g, ep, i("b"), [i("c"), i("e")], [i("a"), i("b")]) == i("e")
     assert ndtw_expert_action(g, ep, i("e"), [i("c")], [i("a"), i("b"), i("e")]) == i("c")
     assert ndtw_expert_action(g, ep, i("c"), [i("d")], [i("a"), i("b"), i("e"), i("b"), i("c")]) is None
+
+
+def _stairs(tmp_path):
+    """a; b 40 degrees east of north of a; c up a flight of stairs north of b (elevation 36.9 degrees)."""
+    coords = {"a": (0.0, 0.0, 1.5), "b": (2 * math.sin(math.radians(40)), 2 * math.cos(math.radians(40)), 1.5)}
+    coords["c"] = (coords["b"][0], coords["b"][1] + 2.0, 3.0)
+    names, edges = list(coords), {("a", "b"), ("b", "c")}
+    recs = [{"image_id": n, "pose": _pose(*coords[n]), "included": True, "height": 1.5,
+             "unobstructed": [(n, m) in edges or (m, n) in edges for m in names],
+             "visible": [m != n for m in names]} for n in names]
+    (tmp_path / "root" / "connectivity").mkdir(parents=True)
+    (tmp_path / "root" / "connectivity" / "scanA_connectivity.json").write_text(json.dumps(recs))
+    return GraphStore(tmp_path / "root", cache=None)
+
+
+def test_the_simulator_heading_rule_snaps_the_start_and_looks_along_the_candidates_view(tmp_path):
+    graphs = _stairs(tmp_path)
+    sim = NavEnv(graphs, None, max_steps=5, heading_rule="simulator")
+    for start, snapped in ((0.2, 0.0), (0.3, 30.0), (math.pi / 12, 30.0), (-0.2, 0.0), (2 * math.pi - 0.3, 330.0)):
+        assert math.degrees(sim.reset([episode(["a", "b"], heading=start)])[0].heading) == pytest.approx(snapped)
+    obs = sim.step(["b"])[0]                                    # b's view from a: heading 30, elevation 0
+    assert (math.degrees(obs.heading), obs.elevation) == (pytest.approx(30.0), 0.0)
+    rel = {c.viewpoint: c for c in obs.candidates}
+    assert math.degrees(rel["c"].rel_heading) == pytest.approx(-30.0)
+    obs = sim.step(["c"])[0]                                    # up the stairs: the +30 row, heading 0
+    assert (math.degrees(obs.heading), math.degrees(obs.elevation)) == (pytest.approx(0.0), pytest.approx(30.0))
+    assert math.degrees(obs.candidates[0].rel_elevation) == pytest.approx(-36.87 - 30.0, abs=0.01)
+    assert [t[2] for t in sim.trajectories()[0]["trajectory"]] == pytest.approx([0, 0, math.radians(30)])
+    sim.reset([episode(["a", "c"], heading=0.3)])
+    sim.step(["c"])                                             # two hops: the last hop's view
+    assert math.degrees(sim.agents[0].elevation) == pytest.approx(30.0)
+    exact = NavEnv(graphs, None, max_steps=5)
+    assert exact.reset([episode(["a", "b"], heading=0.3)])[0].heading == 0.3
+    obs = exact.step(["b"])[0]
+    assert (math.degrees(obs.heading), obs.elevation) == (pytest.approx(40.0), 0.0)
+    with pytest.raises(ConfigError, match="heading rule 'duet': choose from exact, simulator"):
+        NavEnv(graphs, heading_rule="duet")

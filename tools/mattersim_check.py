@@ -370,6 +370,54 @@ def qad_candidates(args) -> int:
     return 0
 
 
+def qad_headings(args) -> int:
+    """NavEnv's ``simulator`` heading rule against qad's MatterSim driven as DUET drives it: at every viewpoint, the
+    start (``newEpisode`` at several headings, discretised views) and the move to every candidate (``newEpisode``
+    at the candidate's view); the agent's heading and elevation, start and after each move."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+    import MatterSim as ours
+    from qad.data.annotations import Episode
+    from qad.data.graph import GraphStore
+    from qad.env.env import NavEnv
+
+    connectivity = os.path.join(args.data, "connectivity")
+    with open(os.path.join(connectivity, "scans.txt")) as f:
+        scans = args.scans.split(",") if args.scans else f.read().split()
+    sim, env = new_sim(ours, connectivity, "duet"), NavEnv(GraphStore(args.data, cache=None), heading_rule="simulator")
+    starts = (0.0, 1.3, 3.2, 5.1, -0.7, 7.5, math.pi / 12, 11 * math.pi / 12)
+    out: dict = {"scans": len(scans), "viewpoints": 0, "starts": 0, "moves": 0, "differ": 0, "max_abs_diff": 0.0}
+
+    def compare() -> None:
+        state = sim.getState()[0]
+        agent = env.agents[0]
+        diff = max(abs((agent.heading - state.heading + math.pi) % (2 * math.pi) - math.pi),
+                   abs(agent.elevation - state.elevation))  # fmt: skip
+        out["max_abs_diff"] = max(out["max_abs_diff"], diff)
+        out["differ"] += int(diff > 1e-6)
+
+    for scan in scans:
+        for vp in included_viewpoints(connectivity, scan):
+            out["viewpoints"] += 1
+            for h in starts:
+                sim.newEpisode([scan], [vp], [h], [0.0])
+                env.reset([Episode("start", "r2r", scan, [vp], h, "")])
+                compare()
+                out["starts"] += 1
+            _, duet = duet_candidates(sim, scan, vp)
+            for cand in duet:
+                point = cand[1]
+                sim.newEpisode([scan], [cand[0]], [(point % 12) * math.radians(30)], [(point // 12 - 1) * math.radians(30)])
+                env.reset([Episode("move", "r2r", scan, [vp], 0.0, "")])
+                env.step([cand[0]])
+                compare()
+                out["moves"] += 1
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd")
@@ -379,6 +427,7 @@ def main(argv=None) -> int:
     r.add_argument("--out", help="file (.gz: gzip); default stdout")
     r.add_argument("--light", action="store_true", help="fewer starts (the test fixture)")
     sub.add_parser("qad-candidates", help="qad's graph candidates against DUET-style ones from qad's MatterSim")
+    sub.add_parser("qad-headings", help="NavEnv's simulator heading rule against qad's MatterSim moved as DUET does")
     p.add_argument("--data", default="../shared/data", help="data root with connectivity/ (default ../shared/data)")
     p.add_argument("--scans", help="comma-separated scan ids (default: all in connectivity/scans.txt)")
     p.add_argument("--build", help="folder of the real MatterSim*.so (default: qad's cache, mattersim/build)")
@@ -388,6 +437,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.cmd == "qad-candidates":
         return qad_candidates(args)
+    if args.cmd == "qad-headings":
+        return qad_headings(args)
     return record(args) if args.cmd == "record" else check(args)
 
 

@@ -36,14 +36,14 @@ from .train.config import train_options
 def query_pairs(teacher_run: Path, student_run: Path, data, split: str, n_episodes: int = 8) -> dict:
     """Teacher and student navigable queries at the first step of the student's greedy rollout on the same
     states: ``{"local": (T [K,d], S [K,d]), "global": ...}`` (student queries through its NTD projection)."""
+    from .agent.envs import env_for
     from .agent.rollout import rollout
-    from .env import NavEnv
     from .train.distill import load_query_projection
     from .train.runs import load_run_model
 
     teacher, student = load_run_model(teacher_run), load_run_model(student_run)
     projection = load_query_projection(student_run)
-    env = NavEnv(data.graphs, data.features, max_steps=15, objects=data.objects)
+    env = env_for(data, 15, student, teacher)
     with torch.no_grad():
         res = rollout(student, env, data.splits[split][:n_episodes], data.tokenizer, "argmax", followers=[teacher])
         step = res.steps[0]
@@ -372,16 +372,16 @@ def _evaluate(root: Path, models: Models, stages: Stages, seed: int, progress, s
 def slot_diversity_of(models: Models, data, split: str, n_episodes: int = SLOT_EPISODES) -> dict:
     """The teacher's and the distilled student's query slots over their own greedy rollouts of the first
     ``n_episodes`` of ``split``: ``{model: {branch: {"mean_cos", "eff_rank", "k"}}}`` (qad.eval.slots)."""
-    from .env import NavEnv
+    from .agent.envs import env_for
     from .eval.slots import measure_slots
     from .train.runs import load_run_model
 
-    env = NavEnv(data.graphs, data.features, max_steps=15, objects=data.objects)
     episodes = data.splits[split][:n_episodes]
-    return {
-        name: measure_slots(load_run_model(models.checkpoints[name]), env, episodes, data.tokenizer).overall
-        for name in ("teacher", "student")
-    }
+    out = {}
+    for name in ("teacher", "student"):
+        model = load_run_model(models.checkpoints[name])
+        out[name] = measure_slots(model, env_for(data, 15, model), episodes, data.tokenizer).overall
+    return out
 
 
 def _efficiency(models: Models, stages: Stages, paces: dict, progress) -> tuple[dict, dict, dict]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 
 def register_bench(bench) -> None:
+    from ..data.geometry import HEADING_RULES
     from .common import add_data_args, add_feature_args, positive_int, seed_int
 
     p = bench.add_parser(
@@ -17,6 +18,12 @@ def register_bench(bench) -> None:
     p.add_argument("--batch-size", type=positive_int, default=64)
     p.add_argument("--batches", type=positive_int, default=40, help="batches to run (default 40)")
     p.add_argument("--max-steps", type=positive_int, default=15)
+    p.add_argument(
+        "--heading-rule",
+        choices=HEADING_RULES,
+        default="simulator",
+        help="where the agent looks after a start and a move (docs/mattersim.md; default simulator)",
+    )
     p.add_argument("--seed", type=seed_int, default=0)
     p.set_defaults(func=run)
 
@@ -43,7 +50,7 @@ def run(args) -> int:
     if not episodes:
         raise ConfigError(f"{args.split}: no episodes")
     features = FeatureStore(resolve_features(root, args.view_features, args.object_features).views)
-    env = NavEnv(graphs, features, max_steps=args.max_steps)
+    env = NavEnv(graphs, features, max_steps=args.max_steps, heading_rule=args.heading_rule)
     rng = random.Random(args.seed)
     steps, t0 = 0, time.perf_counter()
     for k in range(args.batches):

@@ -15,6 +15,7 @@ NUM_VIEWS = 36
 HEADINGS_PER_ELEVATION = 12
 VIEW_STEP = math.radians(30.0)
 TWO_PI = 2.0 * math.pi
+HEADING_RULES = ("exact", "simulator")  # where an environment turns the agent: qad.env.env's docstring
 
 
 def wrap_angle(angle):
@@ -38,6 +39,13 @@ def view_angles(view_index):
     heading = (idx % HEADINGS_PER_ELEVATION) * VIEW_STEP
     elevation = (idx // HEADINGS_PER_ELEVATION - 1) * VIEW_STEP
     return heading, elevation
+
+
+def snap_heading(heading: float) -> float:
+    """The simulator's discretised heading: the nearest 30-degree step in [0, 2pi), a half step rounding up (C's
+    ``lround`` on a non-negative angle), so 345 degrees and above become 0."""
+    step = math.floor(math.fmod(heading, TWO_PI) % TWO_PI / VIEW_STEP + 0.5) % HEADINGS_PER_ELEVATION
+    return step * VIEW_STEP
 
 
 def view_index(heading, elevation):

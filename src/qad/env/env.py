@@ -1,8 +1,15 @@
 """NavEnv: batched navigation on connectivity graphs with per-viewpoint features (no simulator).
 
 An action is ``None`` (STOP) or a target viewpoint: a neighbour, or any viewpoint the agent has
-observed, reached along the graph's shortest path; every hop is recorded in the trajectory, with
-the heading set to the direction of travel. Each action counts one decision step.
+observed, reached along the graph's shortest path; every hop is recorded in the trajectory. Each action
+counts one decision step.
+
+Where the agent looks (``HEADING_RULES``), which every relative angle the model reads depends on:
+- ``exact``: the episode's heading at the start, elevation 0; after each hop the exact direction of travel,
+  elevation 0;
+- ``simulator``: as the Matterport3D simulator with discretised views puts it and DUET-style code moves it: the
+  start heading snapped to the 30-degree grid (``geometry.snap_heading``), elevation 0; after each hop the heading
+  and elevation of the view the hop's viewpoint was a candidate in (its ``view_index`` from the node before).
 """
 
 from __future__ import annotations
@@ -16,7 +23,9 @@ import numpy as np
 from ..data.annotations import Episode
 from ..data.augment import store_for
 from ..data.features import ObjectFeatures
+from ..data.geometry import HEADING_RULES, snap_heading, view_angles
 from ..data.graph import GraphStore, ScanGraph
+from ..errors import ConfigError
 
 _TWO_PI = 2.0 * math.pi
 
@@ -76,10 +85,16 @@ class NavEnv:
     """Batched environment: ``reset(episodes)``, ``observe()``, ``step(targets)``.
 
     ``features`` is anything with ``get(scan, viewpoint) -> [36, D]`` (a FeatureStore) or None;
-    ``objects`` an ObjectFeatureStore for goal-oriented tasks (objects join the observation).
+    ``objects`` an ObjectFeatureStore for goal-oriented tasks (objects join the observation); ``heading_rule``
+    one of ``HEADING_RULES`` (the module's docstring).
     """
 
-    def __init__(self, graphs: GraphStore, features=None, max_steps: int = 15, objects=None):
+    def __init__(
+        self, graphs: GraphStore, features=None, max_steps: int = 15, objects=None, heading_rule: str = "exact"
+    ):
+        if heading_rule not in HEADING_RULES:
+            raise ConfigError(f"heading rule {heading_rule!r}: choose from {', '.join(HEADING_RULES)}")
+        self.heading_rule = heading_rule
         self.graphs = graphs
         self.features = features
         self.objects = objects
@@ -94,11 +109,12 @@ class NavEnv:
         for ep in episodes:
             graph = self.graphs[ep.scan]
             node = graph.idx(ep.start)
+            heading = float(ep.heading) % _TWO_PI
             agent = AgentState(
                 ep,
                 graph,
                 node,
-                float(ep.heading) % (2 * math.pi),
+                snap_heading(heading) if self.heading_rule == "simulator" else heading,
                 features=store_for(self.features, ep) if self.features is not None else None,
             )
             agent.trajectory.append([ep.start, agent.heading, 0.0])
@@ -164,9 +180,14 @@ class NavEnv:
         g = a.graph
         path = g.path_idx(a.node, dest)
         for prev, nxt in zip(path, path[1:]):
-            dx, dy = g.positions[nxt, 0] - g.positions[prev, 0], g.positions[nxt, 1] - g.positions[prev, 1]
-            a.heading = math.atan2(dx, dy) % _TWO_PI
-            a.trajectory.append([g.viewpoints[nxt], a.heading, 0.0])
+            if self.heading_rule == "simulator":
+                view = next(c.view_index for c in g.candidates_idx(prev) if g.index[c.viewpoint] == nxt)
+                heading, elevation = view_angles(view)
+                a.heading, a.elevation = float(heading), float(elevation)
+            else:
+                dx, dy = g.positions[nxt, 0] - g.positions[prev, 0], g.positions[nxt, 1] - g.positions[prev, 1]
+                a.heading = math.atan2(dx, dy) % _TWO_PI
+            a.trajectory.append([g.viewpoints[nxt], a.heading, a.elevation])
         a.node = dest
         a.visited.append(dest)
 

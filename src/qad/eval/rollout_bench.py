@@ -142,7 +142,7 @@ def bench_rollout(
     batch, on ``episodes`` of ``split`` (default all; else evenly spread); ``data`` a ``qad.train.data.Data``.
     Returns the protocol, one row per (model, backend) and the ratios between models and between backends."""
     from ..agent.engine import Engine, PhaseTimes, greedy_rollout
-    from ..env.env import NavEnv
+    from ..agent.envs import env_for
     from .rollouts import validation_episodes
 
     _check_options(backends, threads, clock)
@@ -151,7 +151,7 @@ def bench_rollout(
     eps = validation_episodes(data.splits[split], episodes, "spread")
     if not eps:
         raise ConfigError(f"split {split}: no episodes")
-    env = NavEnv(data.graphs, data.features, max_steps=max_steps, objects=data.objects)
+    envs = {name: env_for(data, max_steps, model) for name, model in models.items()}  # each its heading rule
     configs = []
     for name, model in models.items():
         model.eval()
@@ -163,8 +163,8 @@ def bench_rollout(
 
     def run(cfg: _Config, batch, times):
         if cfg.backend == "eager":
-            return _eager_rollout(_TimedModel(cfg.engine, times), env, batch, data.tokenizer)
-        return greedy_rollout(cfg.engine, env, batch, data.tokenizer, times=times)
+            return _eager_rollout(_TimedModel(cfg.engine, times), envs[cfg.model], batch, data.tokenizer)
+        return greedy_rollout(cfg.engine, envs[cfg.model], batch, data.tokenizer, times=times)
 
     for cfg in configs:  # warm-up: one batch each, untimed
         run(cfg, batches[0], PhaseTimes(clock=tick))

@@ -45,9 +45,9 @@ def evaluate_split(
     signature; e.g. ``agent.engine.greedy_rollout`` with an ``Engine`` as ``model``)."""
     import torch
 
+    from ..agent.envs import env_for
     from ..agent.rollout import rollout
     from ..distributed import gather_lists, shard
-    from ..env.env import NavEnv
     from .metrics import score_episode, summarize
 
     run = rollout if runner is None else runner
@@ -56,7 +56,7 @@ def evaluate_split(
     mine = shard(episodes, rank, world)
     was_training = model.training
     model.eval()
-    env = NavEnv(data.graphs, data.features, max_steps=max_steps, objects=data.objects)
+    env = env_for(data, max_steps, model)
     preds, scores = [], []
     with torch.no_grad():
         for start in range(0, len(mine), batch_size):

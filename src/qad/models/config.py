@@ -33,6 +33,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..data.geometry import HEADING_RULES
 from ..errors import ConfigError
 from ..schema import above, at_least, between, check_dict, check_fields, one_of
 
@@ -42,6 +43,7 @@ STATE_POOLINGS = ("mean", "slots")
 # Ranges and choices of NavigatorConfig's fields (the types come from its annotations): qad.schema.
 CONFIG_RULES = {
     "interaction": one_of(*INTERACTIONS),
+    "heading_rule": one_of(*HEADING_RULES),
     "state_pooling": one_of(*STATE_POOLINGS),
     **{
         name: at_least(1)
@@ -104,6 +106,10 @@ class NavigatorConfig:
     max_steps: int = 100  # size of the step-id embedding table
     dropout: float = 0.1
     feat_dropout: float = 0.4  # on raw view/object features, training only
+    # where the environment turns the agent (qad.data.geometry.HEADING_RULES), which every relative angle the weights
+    # learnt depends on: "simulator" (DUET's substrate) in the paper's presets; "exact" for the demo's pair and any
+    # config saved before the field existed
+    heading_rule: str = "exact"
 
     def __post_init__(self):
         self.validate()
@@ -165,6 +171,7 @@ PAPER_SWITCHES = dict(
 )
 
 _TEACHER = dict(
+    heading_rule="simulator",
     hidden_size=768,
     num_heads=12,
     text_layers=6,
@@ -180,13 +187,27 @@ _SMALL = dict(hidden_size=384, num_heads=6, num_local_queries=16, num_global_que
 PRESETS: dict[str, dict] = {
     "teacher": dict(_TEACHER),
     "student": dict(_STUDENT),
-    "dense": dict(interaction="dense", hidden_size=768, num_heads=12, text_layers=6, pano_layers=2, cross_layers=4),
+    "dense": dict(
+        interaction="dense",
+        heading_rule="simulator",
+        hidden_size=768,
+        num_heads=12,
+        text_layers=6,
+        pano_layers=2,
+        cross_layers=4,
+    ),
     "shared": dict(_TEACHER, interaction="shared"),
     "teacher-small": dict(_TEACHER, **_SMALL, nqg_layers=2, iqa_layers=2),
     "student-small": {**_STUDENT, **_SMALL, "hidden_size": 128, "num_heads": 4},
     "student-narrow": dict(_STUDENT, hidden_size=384, num_heads=6),
     "dense-small": dict(
-        interaction="dense", hidden_size=384, num_heads=6, text_layers=6, pano_layers=2, cross_layers=2
+        interaction="dense",
+        heading_rule="simulator",
+        hidden_size=384,
+        num_heads=6,
+        text_layers=6,
+        pano_layers=2,
+        cross_layers=2,
     ),
     "shared-small": dict(_TEACHER, **_SMALL, interaction="shared", nqg_layers=2, iqa_layers=2),
     # paper mode: the formulas as written (PAPER_SWITCHES); teacher-paper at the paper's stated sizes,
@@ -196,8 +217,8 @@ PRESETS: dict[str, dict] = {
     "teacher-paper-small": dict(_TEACHER, **_SMALL, nqg_layers=2, iqa_layers=2, **PAPER_SWITCHES),
     # ``qad demo``'s pair (shipped weights, qad/demo_weights): a frozen MiniLM teacher with a narrow navigator,
     # and a student that reads the frozen word embeddings without any text layer
-    "demo-teacher": dict(_TEACHER, hidden_size=152, num_heads=4, text_frozen=True),
-    "demo-student": dict(_STUDENT, hidden_size=64, num_heads=2, text_layers=0, text_frozen=True),
+    "demo-teacher": dict(_TEACHER, hidden_size=152, num_heads=4, text_frozen=True, heading_rule="exact"),
+    "demo-student": dict(_STUDENT, hidden_size=64, num_heads=2, text_layers=0, text_frozen=True, heading_rule="exact"),
     "student-paper-small": {**_STUDENT, **_SMALL, "hidden_size": 128, "num_heads": 4, **PAPER_SWITCHES},
 }
 

@@ -153,9 +153,10 @@ def used_feature_files(data) -> dict:
     }
 
 
-def write_run_info(plan: RunPlan, data=None) -> None:
+def write_run_info(plan: RunPlan, data=None, heading_rule: str | None = None) -> None:
     """A new run's run.json: its stage, data root, dataset, model config and init as the plan names them, the
-    feature files it read (``used_feature_files``; an augmentation's mix), its warnings, the command, the time."""
+    heading rule its episodes ran under (its model's), the feature files it read (``used_feature_files``; an
+    augmentation's mix), its warnings, the command, the time."""
     mix: Any = getattr(data, "features", None) if data is not None else None
     mix = (
         {
@@ -172,6 +173,7 @@ def write_run_info(plan: RunPlan, data=None) -> None:
         "dataset": plan.recipe.dataset,
         "config": plan.model.name,
         "init": plan.model.init,
+        **({"heading_rule": heading_rule} if heading_rule else {}),
         **(used_feature_files(data) if data is not None else {}),
         **mix,
         **({"warnings": list(plan.warnings)} if plan.warnings else {}),
@@ -269,7 +271,7 @@ def _run(plan: RunPlan, device: str, progress: bool, step_factory, modules_fn, m
     if step_factory is not None:
         trainer.step_fn = step_factory(trainer)
     if trainer.rank == 0 and not plan.resume:
-        write_run_info(plan, data)
+        write_run_info(plan, data, trainer.env.heading_rule)
     t0 = time.time()
     summary = trainer.train()
     result = RunResult(
@@ -409,11 +411,11 @@ def run_model_and_data(
 
 def slot_report(run, split: str = "val_unseen", episodes: int = 16, data_root=None, checkpoint=None, device="cpu"):
     """``qad.eval.slots.measure_slots`` of a run's checkpoint on the first ``episodes`` episodes of ``split``."""
-    from ..env.env import NavEnv
+    from ..agent.envs import env_for
     from ..eval.slots import measure_slots
 
     model, data, cfg = run_model_and_data(run, split, data_root, checkpoint, device)
-    env = NavEnv(data.graphs, data.features, max_steps=cfg.max_steps, objects=data.objects)
+    env = env_for(data, cfg.max_steps, model)
     return measure_slots(model, env, data.splits[split][:episodes], data.tokenizer)
 
 
@@ -537,11 +539,20 @@ def distill_student(
     return distill(plan, device=device, progress=progress)
 
 
-def _check_same_tokenizer(plan: DistillPlan, teachers) -> None:
-    """Teacher and student read the same token ids: their text encoders must share one tokenizer folder."""
+def _check_teachers(plan: DistillPlan, teachers) -> None:
+    """Teacher and student read the same token ids (their text encoders share one tokenizer folder) and the same
+    states (one heading rule: the teacher scores the student's)."""
     from ..data.text import resolve_encoder_dir
 
-    mine = resolve_encoder_dir(plan.text_encoder or plan.student.config().text_encoder).resolve()
+    student = plan.student.config()
+    for teacher in teachers:
+        if teacher.config.heading_rule != student.heading_rule:
+            raise ConfigError(
+                f"the teacher learnt under the {teacher.config.heading_rule!r} heading rule and the student's config "
+                f"has {student.heading_rule!r}: give the student a config with heading_rule "
+                f"{teacher.config.heading_rule!r} (it follows the teacher's states)"
+            )
+    mine = resolve_encoder_dir(plan.text_encoder or student.text_encoder).resolve()
     for teacher in teachers:
         theirs = resolve_encoder_dir(teacher.config.text_encoder).resolve()
         if theirs != mine:
@@ -581,7 +592,7 @@ def _distill(plan: DistillPlan, device: str, progress: bool) -> DistillResult:
     # the paper distils pretraining from the pretrained teacher and fine-tuning from the fine-tuned one
     pre_teacher = freeze(load_run_model(plan.pretrain_teacher, None, device)) if plan.pretrain_teacher else teacher
     if not plan.resume:
-        _check_same_tokenizer(plan, [teacher, pre_teacher])
+        _check_teachers(plan, [teacher, pre_teacher])
     out.mkdir(parents=True, exist_ok=True)
     if not plan.resume:
         _record_distillation(plan)

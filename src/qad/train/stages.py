@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import torch
 
+from ..agent.envs import env_for
 from ..agent.rollout import encode_instructions
-from ..env.env import NavEnv
 from .distill import QueryProjection, distillation_terms, magic_terms
 from .losses import finetune_rollouts, own_loss
 from .pretrain import PrefixStates, Pretrainer, build_heads
@@ -51,9 +51,7 @@ def pretrain_step_factory(teacher=None, cache_dtype=torch.float16):
         )
         extra = None
         if teacher is not None:
-            states = PrefixStates(
-                NavEnv(trainer.data.graphs, trainer.data.features, trainer.cfg.max_steps, objects=trainer.data.objects)
-            )
+            states = PrefixStates(env_for(trainer.data, trainer.cfg.max_steps, trainer.model, teacher))
             proj = trainer.extra_modules["query_projection"] if "query_projection" in trainer.extra_modules else None
             branches = trainer.cfg.ntd_branches
             cache = for_trainer(trainer, teacher, "distill-pretrain", cache_dtype)

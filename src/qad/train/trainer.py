@@ -33,10 +33,10 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ..agent.envs import env_for
 from ..agent.rollout import encode_instructions
 from ..data.annotations import Episode
 from ..distributed import average_gradients, barrier, init_from_env, shard
-from ..env.env import NavEnv
 from ..errors import ConfigError, DataError, RunFault
 from ..eval.rollouts import evaluate_split
 from .checkpoint import STATE_KEYS, load_checkpoint, recover_checkpoints, save_checkpoint
@@ -156,7 +156,7 @@ class Trainer:
         self.task = get_task(cfg.dataset)
         self.step_fn = step_fn or self.finetune_step
         self.progress = progress
-        self.env = NavEnv(data.graphs, data.features, max_steps=cfg.max_steps, objects=data.objects)
+        self.env = env_for(data, cfg.max_steps, model)
         self.train_eps = [ep for split in cfg.train_splits for ep in data.splits[split]]
         if cfg.batch_size > len(self.train_eps) >= self.world:  # larger batches only repeat episodes
             capped = len(self.train_eps) - len(self.train_eps) % self.world

@@ -134,10 +134,10 @@ def _scores(graph, outputs, nodes: list[int], current: int) -> list[dict]:
 def _greedy(model, student, data, episode, max_steps: int):
     """The rollout of ``model`` (``student`` following its states) on ``episode``, greedy, attentions kept, both
     models in eval mode meanwhile."""
-    from ..env import NavEnv
+    from ..agent.envs import env_for
 
-    env = NavEnv(data.graphs, data.features, max_steps=max_steps, objects=data.objects)
     models = [model] + ([student] if student is not None else [])
+    env = env_for(data, max_steps, *models)
     was = [m.training for m in models]
     for m in models:
         m.eval()
