@@ -46,6 +46,15 @@ def test_soon_boxes_without_target_corners_are_refused(tiny_root):
         load_episodes(tiny_root, "soon", "val_unseen")
 
 
+def test_a_soon_pseudo_label_that_is_not_an_object_is_refused(tiny_root):
+    """A list (or string) pseudo_label would leave the target object unknown without a word: refused, named."""
+    for label in (["3"], "3"):
+        odd = dict(SOON, bboxes=[{"image_id": "b1", "pseudo_label": label, "target": CORNERS}])
+        _jsonl(tiny_root / "SOON" / "val_unseen.jsonl", [odd])
+        with pytest.raises(DataError, match=r"\[path_id 3, bboxes\[0\]\]: pseudo_label must be an object with obj_id"):
+            load_episodes(tiny_root, "soon", "val_unseen")
+
+
 @pytest.mark.parametrize("dataset,folder,name,bad,record", [
     ("rxr", "RxR", "rxr_val_unseen_guide.jsonl", {k: v for k, v in RXR.items() if k != "path"}, "instruction_id 17"),
     ("rxr", "RxR", "rxr_val_unseen_guide.jsonl", dict(RXR, path=["a0", "zz"]), "17"),

@@ -272,8 +272,10 @@ def _soon_box(box, k: int, path: Path, name: str) -> tuple[str, tuple[tuple[floa
         raise DataError(path, "target corners must carry numeric heading and elevation", record=where) from None
     if not all(math.isfinite(v) for corner in polygon for v in corner):
         raise DataError(path, "target corners must be finite", record=where)
-    label = box.get("pseudo_label") or {}
-    obj = str(label["obj_id"]) if isinstance(label, dict) and label.get("obj_id") is not None else None
+    label = box.get("pseudo_label")
+    if label is not None and not isinstance(label, dict):
+        raise DataError(path, f"pseudo_label must be an object with obj_id, not {type(label).__name__}", record=where)
+    obj = str(label["obj_id"]) if label and label.get("obj_id") is not None else None
     return box["image_id"], polygon, obj
 
 
