@@ -37,7 +37,8 @@ def version2_bounds(scene) -> np.ndarray:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("world_root", help="a `qad world build` root, e.g. data/world-full")
     parser.add_argument("split_group", nargs="?", default="val_unseen", choices=("train", "val_unseen", "test"),
                         help="the houses of this split group (default val_unseen)")

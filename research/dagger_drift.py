@@ -11,12 +11,14 @@ import torch
 
 from qad.models import Navigator
 from qad.train.config import TrainConfig
+
 try:   # the rollout in qad.agent, its losses in train/losses.py (after the train/ split)
     from qad.agent.rollout import rollout
     from qad.train.losses import imitation_loss
 except ImportError:   # before it
     from qad.train.rollout import imitation_loss, rollout
 from qad.train.trainer import Trainer
+
 try:   # train/data.py after the train/ split, trainer.py before it
     from qad.train.data import load_data
 except ImportError:
@@ -28,7 +30,8 @@ def main(argv=None):
     parser.add_argument("mode", choices=("dagger", "imitation"), help="the updates' training algorithm")
     parser.add_argument("temperature", nargs="?", type=float, default=1.0, help="sample_temperature (default 1)")
     parser.add_argument("data_root", nargs="?", default="data/world-full", help="default data/world-full")
-    parser.add_argument("--run", required=True, help="run directory whose best/ is loaded, e.g. runs/world-full-teacher")
+    parser.add_argument("--run", required=True,
+                        help="run directory whose best/ is loaded, e.g. runs/world-full-teacher")
     args = parser.parse_args(argv)
     mode, temp, root, run = args.mode, args.temperature, args.data_root, args.run
     torch.manual_seed(0)
@@ -62,7 +65,8 @@ def main(argv=None):
         norm = torch.nn.utils.clip_grad_norm_(trainer.trained.parameters(), cfg.grad_clip)
         trainer.optimizer.step()
         trainer.scheduler.step()
-        print(it, {k: round(v, 2) for k, v in logs.items()}, "grad norm", round(float(norm), 2), "probe", probe(), flush=True)
+        print(it, {k: round(v, 2) for k, v in logs.items()}, "grad norm", round(float(norm), 2), "probe", probe(),
+              flush=True)
 
 
 if __name__ == "__main__":

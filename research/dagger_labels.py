@@ -12,6 +12,7 @@ import torch
 from qad.env import NavEnv
 from qad.env.expert import ExpertPolicy
 from qad.models import Navigator
+
 try:   # qad.agent after the train/ split, train/rollout.py before it
     from qad.agent.rollout import IGNORE, rollout
 except ImportError:
@@ -25,7 +26,8 @@ except ImportError:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("data_root", nargs="?", default="data/world-full", help="default data/world-full")
-    parser.add_argument("--run", required=True, help="run directory whose best/ is loaded, e.g. runs/world-full-teacher")
+    parser.add_argument("--run", required=True,
+                        help="run directory whose best/ is loaded, e.g. runs/world-full-teacher")
     args = parser.parse_args(argv)
     root, run = args.data_root, args.run
     torch.manual_seed(0)
@@ -52,7 +54,8 @@ def main(argv=None):
                     else:
                         graph = data.graphs[episodes[s + b].scan]
                         stats["move_label"] += 1
-                        stats["move_label_not_adjacent"] += int(step.nodes[b][label - 1] not in graph.adjacency[step.current[b]])
+                        chosen = step.nodes[b][label - 1]
+                        stats["move_label_not_adjacent"] += int(chosen not in graph.adjacency[step.current[b]])
     print(dict(stats))
 
 

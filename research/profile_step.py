@@ -1,4 +1,5 @@
-"""Where one teacher-small training iteration spends its time (teacher forcing, batch 16, bf16 autocast where the CPU has it).
+"""Where one teacher-small training iteration spends its time (teacher forcing, batch 16, bf16 autocast where the
+CPU has it).
 
 Usage: python research/profile_step.py [DATA_ROOT]   (default data/world-full; threads from OMP_NUM_THREADS)
 Prints seconds per iteration (3 timed after 2 warm-up), torch.profiler's top operators of one iteration, and
@@ -16,6 +17,7 @@ from qad.data.text import load_text_encoder
 from qad.models import Navigator, get_config
 from qad.train.config import TrainConfig
 from qad.train.trainer import Trainer
+
 try:   # train/data.py after the train/ split, trainer.py before it
     from qad.train.data import load_data
 except ImportError:
@@ -56,18 +58,18 @@ def main(argv=None):
     ids = torch.randint(1000, 20000, (16, 40))
     mask = torch.ones(16, 40, dtype=torch.long)
     mask[:, 30:] = 0
+
+    def text_step(encoder):
+        with trainer._autocast():   # the training iteration's precision: bf16 where the CPU has it
+            out = encoder(input_ids=ids, attention_mask=mask).last_hidden_state
+        out.float().sum().backward()
+
     for impl in ("sdpa", "eager"):
         encoder = load_text_encoder(None, attn_implementation=impl)
-
-        def text_step():
-            with trainer._autocast():   # the training iteration's precision: bf16 where the CPU has it
-                out = encoder(input_ids=ids, attention_mask=mask).last_hidden_state
-            out.float().sum().backward()
-
-        text_step()
+        text_step(encoder)
         start = time.perf_counter()
         for _ in range(5):
-            text_step()
+            text_step(encoder)
         print(f"text encoder forward + backward, {impl}: {(time.perf_counter() - start) / 5:.3f} s")
 
 

@@ -62,7 +62,8 @@ def main(argv=None):
             pred_tr, pred_va = linear(x_tr).argmax(-1), linear(x_va).argmax(-1)
         majority = float((y_va == torch.bincount(y_tr).argmax()).float().mean())
         print(f"{name}: {len(kinds)} room types; train {len(y_tr)} acc {float((pred_tr == y_tr).float().mean()):.3f}; "
-              f"val_unseen {len(y_va)} acc {float((pred_va == y_va).float().mean()):.3f} (majority class {majority:.3f})")
+              f"val_unseen {len(y_va)} acc {float((pred_va == y_va).float().mean()):.3f} "
+              f"(majority class {majority:.3f})")
         return [(kinds[a], kinds[b]) for a, b in zip(y_va.tolist(), pred_va.tolist()) if a != b]
 
 

@@ -11,8 +11,8 @@ not a floor.
 
 Usage: python research/route_ambiguity.py WORLD_ROOT [SPLIT]   (default val_unseen; a `qad world build` root)
 """
-import collections
 import argparse
+import collections
 import json
 from pathlib import Path
 
@@ -46,7 +46,8 @@ def main(argv=None):
         for ep in by_scan.get(scene.house.scan, []):
             path = [graph.idx(v) for v in ep["path"]]
             start, goal = path[0], path[-1]
-            routes = {g: scene.route(graph.path_idx(start, g), ep["heading"]) for g in np.flatnonzero(ok[start]).tolist()}
+            routes = {g: scene.route(graph.path_idx(start, g), ep["heading"])
+                      for g in np.flatnonzero(ok[start]).tolist()}
             reference = scene.route(path, ep["heading"])
             for landmarks in (False, True):
                 want = description(reference, landmarks)
@@ -58,7 +59,8 @@ def main(argv=None):
     for landmarks in (False, True):
         what = "rooms, turns, stairs, stop and landmarks" if landmarks else "rooms, turns, stairs and stop"
         print(f"  description = {what}: SR ceiling {100 * np.mean(scores[landmarks]):.1f}; paths alike per reference: "
-              f"mean {np.mean(matches[landmarks]):.2f}, only itself {100 * np.mean(np.array(matches[landmarks]) == 1):.1f}%")
+              f"mean {np.mean(matches[landmarks]):.2f}, "
+              f"only itself {100 * np.mean(np.array(matches[landmarks]) == 1):.1f}%")
 
 
 if __name__ == "__main__":

@@ -6,8 +6,8 @@ viewpoints at random: a rough ceiling that the stop clauses alone put on a world
 
 Usage: python research/world_stop_ambiguity.py WORLD_ROOT [SPLIT]   (a `qad world build` root; default val_unseen)
 """
-import collections
 import argparse
+import collections
 import json
 from pathlib import Path
 

@@ -11,10 +11,9 @@ from qad.cli import main
 @pytest.fixture
 def tiny_presets(monkeypatch):
     """The presets shrunk to tiny widths (the plumbing is the same, the runs cost a fraction)."""
-    from test_train import TINY_MODEL
-
     from qad.models import get_config
     from qad.train import runs
+    from test_train import TINY_MODEL
 
     real = runs.model_config
     monkeypatch.setattr(

@@ -18,7 +18,8 @@ def _jsonl(path, records):
 RXR = {"instruction_id": 17, "path_id": 5, "scan": "scanA", "path": ["a0", "a1", "a4", "a3"], "heading": 0.5,
        "instruction": "walk forward, turn right at the corner and stop by the window", "language": "en-US"}
 CORNERS = {c: {"heading": h, "elevation": e} for c, (h, e) in
-           zip(("left_top", "right_top", "right_bottom", "left_bottom"), ((0.2, 0.6), (0.3, 0.6), (0.3, 0.4), (0.2, 0.4)))}
+           zip(("left_top", "right_top", "right_bottom", "left_bottom"),
+               ((0.2, 0.6), (0.3, 0.6), (0.3, 0.4), (0.2, 0.4)))}
 SOON = {"path_id": 3, "scan": "scanB", "path": ["b0", "b1"], "heading": 1.0,
         "instructions": [{"full": "find the kitchen cabinet in the kitchen next to the fridge", "short": "cabinet"}],
         "bboxes": [{"image_id": "b1", "pseudo_label": {"obj_id": "3"}, "target": CORNERS},

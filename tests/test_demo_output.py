@@ -41,7 +41,8 @@ def test_demo_prints_its_stages_estimates_times_and_what_to_open(tiny_root, tmp_
     assert any(p.parent.name == "episodes" and p.suffix == ".html" for p in named)
     assert all(p.exists() for p in named), [p for p in named if not p.exists()]
     assert "report.md" in summary and (out / "report.md").exists()
-    sr = re.search(r"val_unseen SR \(9 episodes\): teacher ([\d.]+), student ([\d.]+), student-alone ([\d.]+), random ([\d.]+)", summary)
+    sr = re.search(r"val_unseen SR \(9 episodes\): teacher ([\d.]+), student ([\d.]+), "
+                   r"student-alone ([\d.]+), random ([\d.]+)", summary)
     import json
 
     results = json.loads((out / "results.json").read_text())
@@ -55,7 +56,8 @@ def test_demo_prints_its_stages_estimates_times_and_what_to_open(tiny_root, tmp_
     assert len(targets) == 5 and [t[0] == "met" for t in targets] == [r["met"] for r in results["targets"]]
     models = results["models"]
     share = re.search(r"without the word table\): ([\d.]+)%", summary)
-    assert float(share[1]) == round(100 * models["student"]["params_no_embed"] / models["teacher"]["params_no_embed"], 1)
+    params = {name: models[name]["params_no_embed"] for name in ("student", "teacher")}
+    assert float(share[1]) == round(100 * params["student"] / params["teacher"], 1)
     one = results["models_1_thread"]
     speed = re.search(r"one thread\): ([\d.]+)x at one thread", summary)
     assert float(speed[1]) == round(one["student"]["steps_per_s"] / one["teacher"]["steps_per_s"], 1)
@@ -131,7 +133,8 @@ def test_demo_from_the_shipped_weights_trains_nothing_and_reports_what_they_scor
         assert scored["sr"] == pytest.approx(results["results"][name]["sr"], abs=1e-9), name
         assert scored["num_episodes"] == len(episodes)
     gain = results["comparisons"]["student - student-alone"]["sr"]
-    assert gain["diff"] == pytest.approx(results["results"]["student"]["sr"] - results["results"]["student-alone"]["sr"])
+    sr = {name: results["results"][name]["sr"] for name in ("student", "student-alone")}
+    assert gain["diff"] == pytest.approx(sr["student"] - sr["student-alone"])
     assert [r["target"] for r in results["targets"]][0].startswith("teacher SR >= the student alone's + 8")
     report = (out / "report.md").read_text()
     assert report.index("Distillation against training alone") < report.index("Targets")   # the report leads with it

@@ -9,9 +9,9 @@ import torch
 
 from qad.models import Navigator, get_config
 from qad.train.config import TrainConfig
+from qad.train.data import load_data
 from qad.train.distill import QueryProjection, ntd_loss, ntd_weights, policy_kl
 from qad.train.stages import distill_step_factory, freeze, projection_for
-from qad.train.data import load_data
 from qad.train.trainer import Trainer, seed_everything
 from test_train import TINY_MODEL
 
@@ -20,7 +20,10 @@ def test_ntd_matches_a_hand_computed_example():
     # two slots, d = 2: slot 0 aligned with the teacher, slot 1 orthogonal to it
     q_t = torch.tensor([[[1.0, 0.0], [0.0, 2.0]]])
     q_s = torch.tensor([[[2.0, 0.0], [1.0, 0.0]]])
-    sig = lambda x: 1 / (1 + math.exp(-x))
+
+    def sig(x):
+        return 1 / (1 + math.exp(-x))
+
     s0, s1 = 1 - sig(1.0), 1 - sig(0.0)            # cosines 1 and 0
     w = ntd_weights(q_t, q_s)
     assert w[0].tolist() == pytest.approx([s0 / (s0 + s1), s1 / (s0 + s1)], rel=1e-5)

@@ -9,7 +9,6 @@ import sys
 
 import pytest
 import torch
-from test_train import TINY_MODEL, data  # noqa: F401  (``data`` is a fixture)
 
 from qad import cli
 from qad.agent import engine as engine_module
@@ -17,8 +16,9 @@ from qad.agent.engine import BACKENDS, Engine, PhaseTimes, greedy_rollout
 from qad.agent.rollout import rollout
 from qad.env import NavEnv
 from qad.eval.rollouts import evaluate_split
-from qad.models import NavInputs, Navigator, get_config
+from qad.models import Navigator, NavInputs, get_config
 from qad.train.data import load_data
+from test_train import TINY_MODEL, data  # noqa: F401  (``data`` is a fixture)
 
 EXACT = [b for b in BACKENDS if b != "onnxruntime-int8"]
 
@@ -95,11 +95,11 @@ def test_every_backend_takes_the_eager_actions_per_episode(data, backend, tmp_pa
 
 
 def test_goal_tasks_ground_the_same_objects(tiny_root):
-    data = load_data(tiny_root, "reverie", ["val_unseen"])
-    episodes = data.splits["val_unseen"]
-    model = walking_model(data, episodes, obj_feat_dim=data.objects.dim)
-    ref = evaluate_split(model, data, "val_unseen", max_steps=6)
-    got = evaluate_split(Engine(model, "torch"), data, "val_unseen", max_steps=6, runner=greedy_rollout)
+    reverie = load_data(tiny_root, "reverie", ["val_unseen"])
+    episodes = reverie.splits["val_unseen"]
+    model = walking_model(reverie, episodes, obj_feat_dim=reverie.objects.dim)
+    ref = evaluate_split(model, reverie, "val_unseen", max_steps=6)
+    got = evaluate_split(Engine(model, "torch"), reverie, "val_unseen", max_steps=6, runner=greedy_rollout)
     assert got[2] == ref[2] and got[0] == ref[0]
     assert all(p["pred_objid"] is not None for p in got[2]) and "rgs" in got[0]
 
@@ -122,8 +122,8 @@ def test_phase_times_add_up_and_count_the_decisions(data):  # noqa: F811
 
 
 def _run(tmp_path, tiny_root):
-    data = load_data(tiny_root, "r2r", ["val_unseen"])
-    model = walking_model(data, data.splits["val_unseen"], max_steps=15)
+    val = load_data(tiny_root, "r2r", ["val_unseen"])
+    model = walking_model(val, val.splits["val_unseen"], max_steps=15)
     run = tmp_path / "run"
     model.save_pretrained(run / "best")
     return run

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from qad.data.annotations import Episode
-from qad.data.geometry import view_index, heading_elevation, angle_feature, wrap_angle
+from qad.data.geometry import angle_feature, heading_elevation, view_index, wrap_angle
 from qad.data.graph import GraphStore
 from qad.env import NavEnv
-from qad.errors import ConfigError
 from qad.env.expert import spl_expert_action, teacher_path_action
+from qad.errors import ConfigError
 
 
 def _pose(x, y, z=1.5):

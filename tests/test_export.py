@@ -8,17 +8,17 @@ import json
 import onnx
 import pytest
 import torch
-from test_train import TINY_MODEL, data, tiny_model  # noqa: F401  (``data`` is a fixture)
 
 from qad import cli
+from qad.agent.rollout import rollout
 from qad.env import NavEnv
 from qad.errors import DataError
-from qad.models.protocol import make_protocol_inputs
+from qad.eval.rollouts import evaluate_split
 from qad.export.onnx import SIDECAR, OnnxNavigator, export_onnx, quantize_int8
 from qad.models import Navigator, NavOutputs, get_config
 from qad.models import config as config_module
-from qad.agent.rollout import rollout
-from qad.eval.rollouts import evaluate_split
+from qad.models.protocol import make_protocol_inputs
+from test_train import TINY_MODEL, data, tiny_model  # noqa: F401  (``data`` is a fixture)
 
 TOL = 1e-4
 
@@ -182,7 +182,7 @@ def test_export_command_exports_a_run_directory(tmp_path, capsys):
     assert meta["graphs"]["text"]["inputs"] == ["txt_ids", "txt_mask"]
     assert meta["graphs"]["panorama"]["outputs"] == ["view_embeds"]
     assert meta["graphs"]["navigate"]["dynamic_axes"]["gmap_dists"] == {"0": "batch", "1": "nodes", "2": "nodes"}
-    for name, graph in meta["graphs"].items():
+    for graph in meta["graphs"].values():
         proto = onnx.load(str(out / graph["file"])).graph
         assert [i.name for i in proto.input] == graph["inputs"]
         assert [o.name for o in proto.output] == graph["outputs"]
@@ -240,13 +240,13 @@ def test_bench_cpu_clock_needs_one_thread(capsys):
 def test_predict_with_an_onnx_export_writes_the_pytorch_agents_predictions(tiny_root, tmp_path, capsys):
     from qad.train.data import load_data
 
-    data = load_data(tiny_root, "r2r", ["val_unseen"])
-    env = NavEnv(data.graphs, data.features, max_steps=15)
+    val = load_data(tiny_root, "r2r", ["val_unseen"])
+    env = NavEnv(val.graphs, val.features, max_steps=15)
     for seed in range(50):          # an untrained agent that walks (most random ones stop at once)
         torch.manual_seed(seed)
         model = Navigator(get_config("student", **TINY_MODEL)).eval()
         with torch.no_grad():
-            walks = rollout(model, env, data.splits["val_unseen"], data.tokenizer, mode="argmax").trajectories
+            walks = rollout(model, env, val.splits["val_unseen"], val.tokenizer, mode="argmax").trajectories
         if max(len(t["trajectory"]) for t in walks) >= 3:
             break
     run = tmp_path / "run"

@@ -28,8 +28,8 @@ from qad.models import Navigator, get_config
 from qad.train import checkpoint
 from qad.train.checkpoint import load_checkpoint, recover_checkpoints, save_checkpoint
 from qad.train.config import TrainConfig
-from qad.train.rundir import RunLock
 from qad.train.data import load_data
+from qad.train.rundir import RunLock
 from qad.train.trainer import Trainer, seed_everything
 
 TINY = dict(hidden_size=32, num_heads=2, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1,

@@ -11,8 +11,15 @@ import numpy as np
 import pytest
 
 from qad.cli import main
-from qad.data.feature_builder import (FOCAL_PX, box_direction, build_features, ensure_features, feature_paths,
-                                      name_embeddings, orthogonal_projection)
+from qad.data.feature_builder import (
+    FOCAL_PX,
+    box_direction,
+    build_features,
+    ensure_features,
+    feature_paths,
+    name_embeddings,
+    orthogonal_projection,
+)
 from qad.data.features import FeatureStore, ObjectFeatureStore
 from qad.data.geometry import view_angles
 from qad.errors import ConfigError, DataError

@@ -12,7 +12,8 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 LAYERS = [
     ["qad.errors"], ["qad.paths"], ["qad.schema"], ["qad.distributed"],
     ["qad.data"], ["qad.env"], ["qad.models"], ["qad.export"], ["qad.agent"], ["qad.eval"], ["qad.train"],
-    ["qad.viz"], ["qad.pipeline", "qad.additions", "qad.shipped"], ["qad.demo"], ["qad.commands"], ["qad.cli"], ["qad.__main__"],
+    ["qad.viz"], ["qad.pipeline", "qad.additions", "qad.shipped"], ["qad.demo"], ["qad.commands"], ["qad.cli"],
+    ["qad.__main__"],
 ]
 
 

@@ -305,7 +305,7 @@ def test_the_c_librarys_atan2f_gives_the_same_states(shared_data, monkeypatch):
     assert max(tally.max_diff.values()) <= 2e-6  # 0 here (Debian 12, glibc 2.36)
 
 
-# ------------------------------------------------------------------ the simulator v0.1's calls (R2R-EnvDrop and its heirs)
+# ------------------------------------------------------------ the simulator v0.1's calls (R2R-EnvDrop and its heirs)
 
 
 def test_v01_scalar_calls_give_one_snapshot_state(tiny_root):

@@ -14,12 +14,12 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from test_models import ragged_batch, tiny_config
 
 from qad.env.expert import spl_expert_action
 from qad.models import Navigator
 from qad.train.config import TrainConfig
 from qad.train.stages import distill_objective
+from test_models import ragged_batch, tiny_config
 
 
 # ---- L_D = alpha NTD + (1 - alpha) KL -----------------------------------------------------------------------
@@ -131,9 +131,8 @@ def test_expert_ties_go_to_the_first_frontier_node(make_graph):
 def test_resume_refuses_optimizer_moments_of_the_old_parameter_order(tiny_root, tmp_path, capsys):
     import json
 
-    from test_faults import _tiny_config_files
-
     from qad.cli import main
+    from test_faults import _tiny_config_files
 
     model_cfg, train_cfg = _tiny_config_files(tmp_path, checkpoint_every=2)
     run = tmp_path / "run"

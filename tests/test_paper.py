@@ -129,7 +129,8 @@ def test_paper_mode_emits_the_queries_and_aligner_as_written(paper):
     model = _navigator(paper)
     inputs = make_protocol_inputs(model.config, 2)
     seen = {}
-    model.interaction.aligner.self_layers[0].register_forward_hook(lambda m, args, out: seen.update(inp=args[0], out=out[0]))
+    model.interaction.aligner.self_layers[0].register_forward_hook(
+        lambda m, args, out: seen.update(inp=args[0], out=out[0]))
     with torch.no_grad():
         txt = model.encode_text(inputs.txt_ids, inputs.txt_mask)
         view = model.encode_panorama(inputs.view_feats, inputs.view_loc, inputs.nav_types, inputs.view_mask)

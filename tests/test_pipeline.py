@@ -10,11 +10,11 @@ from qad.pipeline import TABLES, _slug, run_reproduce
 
 def _greedy_scores(run, root, max_steps: int) -> dict:
     """SR and SPL (%) of a run's best weights on val_unseen, rolled out and scored here, not by the pipeline."""
+    from qad.agent.rollout import rollout
     from qad.env import NavEnv
     from qad.eval.metrics import score_episode
-    from qad.agent.rollout import rollout
-    from qad.train.runs import load_run_model
     from qad.train.data import load_data
+    from qad.train.runs import load_run_model
 
     data = load_data(root, "r2r", ["val_unseen"])
     episodes = data.splits["val_unseen"]
@@ -101,7 +101,8 @@ def test_demo_runs_end_to_end_and_reuses_its_steps(tiny_root, tmp_path, capsys):
         assert pixels.size[0] > 200 and pixels.getextrema()[0] < pixels.getextrema()[1]   # not blank
     results = json.loads((out / "results.json").read_text())["results"]
     assert set(results) == {"teacher", "student", "student-alone", "random"}
-    for name, run in (("teacher", out / "teacher"), ("student", out / "student"), ("student-alone", out / "student-alone")):
+    for name in ("teacher", "student", "student-alone"):
+        run = out / name
         mine = _greedy_scores(run, tiny_root, 15)       # the reported numbers, recomputed from the weights
         assert results[name]["sr"] == pytest.approx(mine["sr"], abs=1e-6), name
         assert results[name]["spl"] == pytest.approx(mine["spl"], abs=1e-6), name

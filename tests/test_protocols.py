@@ -252,7 +252,7 @@ def _official_reverie(root: Path, split: str, trajectories: dict[str, list[str]]
         if scan not in dists:
             conn = json.loads((root / "connectivity" / f"{scan}_connectivity.json").read_text())
             graph = nx.Graph()
-            for i, item in enumerate(conn):
+            for item in conn:
                 if item["included"]:
                     for j, linked in enumerate(item["unobstructed"]):
                         if linked and conn[j]["included"]:

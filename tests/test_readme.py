@@ -32,7 +32,8 @@ def shrink(argv: list[str], root: Path, instr_id: str) -> list[str]:
     """Point a README command at the tiny root and give it a tiny budget."""
     out, i = [], 0
     while i < len(argv):
-        arg = {"../shared/data": str(root), "data/world-full": "data/world-small", "4332_0": instr_id}.get(argv[i], argv[i])
+        substitutes = {"../shared/data": str(root), "data/world-full": "data/world-small", "4332_0": instr_id}
+        arg = substitutes.get(argv[i], argv[i])
         i += 1
         if arg in TINY_BUDGET:                      # replace the flag's values by the tiny budget
             out += [arg, TINY_BUDGET[arg]]
@@ -83,7 +84,8 @@ def _scores(root, dataset: str, split: str, preds: Path, protocol: str = "offici
         walk = [t[0] for t in records[ep.instr_id]["trajectory"]]
         graph = graphs[ep.scan]
         assert walk[0] == ep.start and all(a == b or graph.is_edge(a, b) for a, b in zip(walk, walk[1:]))
-        rows.append(score_episode(graph, ep, walk, pred_objid=records[ep.instr_id].get("pred_objid"), protocol=protocol))
+        pred_objid = records[ep.instr_id].get("pred_objid")
+        rows.append(score_episode(graph, ep, walk, pred_objid=pred_objid, protocol=protocol))
     return {k: 100.0 * sum(r[k] for r in rows) / len(rows) for k in rows[0] if k in ("sr", "spl", "osr", "rgs")} | {
         "ne": sum(r["ne"] for r in rows) / len(rows), "num_episodes": len(rows)}
 

@@ -50,7 +50,8 @@ def test_nothing_is_loaded_with_pickle():
                 if node.func.attr == "load" and owner == "torch":
                     offences.append(f"{path}:{node.lineno} torch.load")
                 for kw in node.keywords:
-                    if kw.arg == "allow_pickle" and not (isinstance(kw.value, ast.Constant) and kw.value.value is False):
+                    pickle_off = isinstance(kw.value, ast.Constant) and kw.value.value is False
+                    if kw.arg == "allow_pickle" and not pickle_off:
                         offences.append(f"{path}:{node.lineno} allow_pickle")
                 if node.func.attr == "load" and owner in ("np", "numpy") and \
                         not any(kw.arg == "allow_pickle" for kw in node.keywords):

@@ -267,9 +267,8 @@ def test_report_links_only_of_safe_schemes(tmp_path):
 def test_hostile_ids_and_instructions_in_the_browser(tmp_path):
     """The report and the episode viewer with a hostile path_id and instruction, in headless Chromium: no script
     runs (nothing on the console, the page's text unchanged) and no link has a script scheme."""
-    from test_viewer import browse
-
     from qad.viz import Section, write_report
+    from test_viewer import browse
 
     text = f"- [{HOSTILE}](episodes/p0.html)\n- <script>document.title='pwned'</script><img src=x onerror=alert(1)>"
     _, page = write_report(tmp_path, "<script>document.title='pwned'</script>", [Section("Episodes", text)])

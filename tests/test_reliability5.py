@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_reliability3 import _one_line, _snapshot
 
 from qad.cli import main
+from test_reliability3 import _one_line, _snapshot
 
 
 def _must_not_run(*args, **kwargs):

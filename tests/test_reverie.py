@@ -6,12 +6,12 @@ import math
 import pytest
 import torch
 
-from qad.env import NavEnv
-from qad.models import Navigator, get_config
 from qad.agent.rollout import IGNORE, rollout
-from qad.train.losses import grounding_loss
+from qad.env import NavEnv
 from qad.eval.rollouts import evaluate_split
+from qad.models import Navigator, get_config
 from qad.train.data import load_data
+from qad.train.losses import grounding_loss
 from test_train import TINY_MODEL
 
 

@@ -116,7 +116,7 @@ def test_a_conflict_on_resume_is_refused_in_one_line_before_anything_is_read(tin
     assert len(err) == 1 and "--seed" in err[0] and "--time-budget" in err[0], err
     assert "--batch-size" not in err[0] and "--config" not in err[0]
     assert sorted(p.name for p in run_dir.iterdir()) == ["run.json", "train_config.json"]
-    from qad.commands.train import train_plan                # the saved values typed again: the saved plan
+    from qad.commands.train import train_plan  # the saved values typed again: the saved plan
 
     argv = ["train", "--resume", "--out", str(run_dir), "--seed", "5", "--batch-size", "2", "--device", "cuda"]
     args = _subparser("train").parse_args(argv[1:])

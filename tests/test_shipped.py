@@ -159,7 +159,8 @@ def test_the_shipped_set_is_the_from_scratch_recipe():
     cadence = {"teacher": "teacher", "student": "student", "student-alone": "undistilled"}
     for name, stage in cadence.items():   # what --from-scratch validates on, and how often
         command = models[name]["stages"][-1]["command"]
-        assert f"--val-every {demo.VAL_EVERY[stage]} " in command and f"--val-max-episodes {demo.VAL_EPISODES} " in command
+        assert f"--val-every {demo.VAL_EVERY[stage]} " in command
+        assert f"--val-max-episodes {demo.VAL_EPISODES} " in command
     for name in shipped.MODELS:
         config = json.loads((shipped.SHIPPED / name / "config.json").read_text())
         preset = "demo-teacher" if name == "teacher" else "demo-student"

@@ -84,8 +84,8 @@ def test_dagger_labels_follow_the_shortest_path_rule(data):
                 continue
             assert label > 0 and bool(step.outputs.fused_mask[b, label])
             frontier = [n for k, n in enumerate(step.nodes[b], 1) if bool(step.outputs.fused_mask[b, k])]
-            cost = lambda n: g.dist[cur, n] + g.dist[n, goal]   # the evaluator's shortest-path distances
-            assert cost(step.nodes[b][label - 1]) == pytest.approx(min(cost(n) for n in frontier))
+            cost = {n: g.dist[cur, n] + g.dist[n, goal] for n in frontier}   # the evaluator's shortest-path distances
+            assert cost[step.nodes[b][label - 1]] == pytest.approx(min(cost.values()))
             checked += 1
     assert checked >= len(episodes)
 
@@ -210,8 +210,8 @@ def test_a_few_iterations_lower_the_loss(data, tmp_path):
 def test_train_config_names_a_recipe_or_a_file_and_keeps_the_task_defaults(tmp_path):
     import argparse
 
-    from qad.train.config import TRAIN_PRESETS, train_options
     from qad.commands.train import train_config_from_args
+    from qad.train.config import TRAIN_PRESETS, train_options
 
     for name, options in TRAIN_PRESETS.items():
         assert TrainConfig.from_dict(options, name).to_dict().items() >= {

@@ -106,8 +106,8 @@ def test_a_bad_model_config_field_is_refused_naming_the_file(tiny_root, tmp_path
     ("val_max_episodes", 0), ("time_budget_s", -1), ("optimizer", "adam"), ("ntd_weighting", "softmax"),
     ("distill_method", "kd"), ("val_subset", "random"), ("ntd_branches", ["local", "up"]),
     ("pretrain_tasks", {"mlm": 1, "xyz": 1}), ("pretrain_tasks", {"mlm": -1}), ("amp_cpu", "yes"), ("seed", -1),
-    ("blind", 1), ("max_nonfinite_steps", 0), ("ema_decay", 1.0), ("dagger_expert_prob", 2), ("mask_prob", 0), ("log_every", 0),
-    ("dataset", "xyz"),
+    ("blind", 1), ("max_nonfinite_steps", 0), ("ema_decay", 1.0), ("dagger_expert_prob", 2), ("mask_prob", 0),
+    ("log_every", 0), ("dataset", "xyz"),
 ])
 def test_a_bad_training_option_is_refused_naming_the_file(tiny_root, tmp_path, capsys, field, value):
     options = tmp_path / "train.json"

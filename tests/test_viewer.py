@@ -15,7 +15,8 @@ import torch
 
 from conftest import running_in_ci
 from qad.cli import main
-from qad.models import MASK_VALUE, Navigator, get_config
+from qad.models import Navigator, get_config
+
 try:
     from qad.train.data import load_data
 except ImportError:   # before train/trainer.py was split
@@ -257,7 +258,8 @@ def test_episode_pages_for_the_demo_report(data, tmp_path):
     tiny(0, cls=Navigator).save_pretrained(tmp_path / "teacher" / "best")
     tiny(1, cls=Navigator).save_pretrained(tmp_path / "student" / "best")
     eps = data.splits["val_seen"][:2]
-    section = episode_pages(tmp_path, tmp_path / "teacher", data, "val_seen", eps, student_run=tmp_path / "student" / "best")
+    section = episode_pages(tmp_path, tmp_path / "teacher", data, "val_seen", eps,
+                            student_run=tmp_path / "student" / "best")
     for ep in eps:
         page = tmp_path / "episodes" / f"{ep.instr_id}.html"
         assert page.is_file() and f'href="episodes/{ep.instr_id}.html"' in markdown_to_html(section.text)

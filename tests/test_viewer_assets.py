@@ -6,11 +6,11 @@ from __future__ import annotations
 import hashlib
 import shutil
 import subprocess
-import tomllib
 from fnmatch import fnmatch
 from pathlib import Path
 
 import pytest
+import tomllib
 
 from qad.viz.episode import episode_html
 

@@ -13,8 +13,17 @@ from conftest import write_connectivity
 from qad.cli import main
 from qad.data.graph import GraphStore, parse_connectivity
 from qad.errors import ConfigError, DataError
-from qad.viz import (Section, floor_assignment, load_rows, plot_curves, plot_query_pca, plot_query_similarity,
-                     plot_tradeoff, plot_trajectory, write_report)
+from qad.viz import (
+    Section,
+    floor_assignment,
+    load_rows,
+    plot_curves,
+    plot_query_pca,
+    plot_query_similarity,
+    plot_tradeoff,
+    plot_trajectory,
+    write_report,
+)
 from qad.viz.queries import cosine_matrix
 from qad.viz.trajectory import PATH_COLORS, REFERENCE_COLOR
 

@@ -18,13 +18,13 @@ from qad.data.graph import GraphStore
 from qad.data.objects import BBoxIndex
 from qad.data.world import build as world_build
 from qad.data.world import vocab
-from qad.env.expert import spl_expert_action
-from qad.eval.metrics import score_episode
 from qad.data.world.episodes import R2R_HOPS, R2R_METRES
 from qad.data.world.language import turn_word
 from qad.data.world.layout import STAIRS, project_boxes
 from qad.data.world.stats import blind_bound, blind_success, world_statistics
+from qad.env.expert import spl_expert_action
 from qad.errors import ConfigError
+from qad.eval.metrics import score_episode
 
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 DATASETS = ("r2r", "reverie", "rxr", "soon")
@@ -148,14 +148,16 @@ def test_room_entries_are_named_by_the_step_in(small_world):
         pos = scene.house.pos[path]
         h = np.arctan2(pos[1:, 0] - pos[:-1, 0], pos[1:, 1] - pos[:-1, 1])   # heading: 0 = +y, clockwise
         turn_at = {k: float(np.angle(np.exp(1j * (h[k] - h[k - 1])))) for k in range(1, len(h))}
-        starts = [0] + [k for k in range(1, len(path)) if scene.house.region[path[k]] != scene.house.region[path[k - 1]]]
+        region = scene.house.region
+        starts = [0] + [k for k in range(1, len(path)) if region[path[k]] != region[path[k - 1]]]
         route = scene.route(path, e.heading)
         assert len(route.legs) == len(starts), e.instr_id
         for leg, k, nxt in zip(route.legs, starts, starts[1:] + [len(path)]):
             expected = turn_word(turn_at[k - 1]) if k > 1 else None
             assert leg.enter_turn == expected, (e.instr_id, k)
             entries += expected is not None
-            inside = [turn_word(turn_at[p]) for p in range(max(k, 1), nxt if nxt == len(path) else nxt - 1) if p in turn_at]
+            last = nxt if nxt == len(path) else nxt - 1
+            inside = [turn_word(turn_at[p]) for p in range(max(k, 1), last) if p in turn_at]
             assert leg.turn is None or leg.turn in inside, (e.instr_id, k)
     assert entries > 50
 
@@ -373,7 +375,8 @@ def test_features_build_on_the_world(tmp_path):
     assert all(f.shape[0] == 36 for f in feats) and any(np.abs(f).sum() > 0 for f in feats)
 
 
-def test_a_world_root_is_keyed_by_size_and_seed_and_the_demo_world_is_recognised_wherever_it_lies(tmp_path, monkeypatch):
+def test_a_world_root_is_keyed_by_size_and_seed_and_the_demo_world_is_recognised_wherever_it_lies(
+        tmp_path, monkeypatch):
     from qad import shipped
 
     calls = []
