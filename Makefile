@@ -33,9 +33,12 @@ browser:
 test: setup $(if $(shell command -v apt-get),browser)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n auto --dist worksteal
 
-# lint, format and type checks of the package (configured in pyproject.toml; the same as .pre-commit-config.yaml)
+# lint, format and type checks (configured in pyproject.toml; the same as .pre-commit-config.yaml). The lint covers
+# the tests and research scripts too; the formatter only the package: the tests align their comments in columns
+# beside the asserts and write worked values as compact tables, which `ruff format` would reflow (49 files) for no
+# check it adds
 check: setup
-	$(BIN)/ruff check src
+	$(BIN)/ruff check src tests research
 	$(BIN)/ruff format --check src
 	$(BIN)/mypy src
 
