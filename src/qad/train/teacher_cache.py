@@ -1,4 +1,4 @@
-"""The frozen teacher's outputs in teacher-forced distillation, computed once and reused every epoch (issue 37).
+"""The frozen teacher's outputs in teacher-forced distillation, computed once and reused every epoch.
 
 In a teacher-forced rollout the expert's actions drive every agent along its reference path, so the teacher (in
 eval mode, no dropout) scores states that depend only on the episode and the step: its outputs at step k of an
