@@ -1,7 +1,8 @@
 """Training: one loop for pretraining, fine-tuning and distillation, and the library API over it.
 
-``qad.train.run`` and ``qad.train.distill`` (``qad.train.runs``) run a plan (``qad.train.plan``: ``plan_run``,
-``RunPlan.from_run``, ``plan_distill``) and return typed results; ``qad.train.train`` and
+``qad.train.run`` and ``qad.train.runs.distill`` run a plan (``qad.train.plan``: ``plan_run``,
+``RunPlan.from_run``, ``plan_distill``) and return typed results (``qad.train.distill`` is the module of the
+distillation losses, NTD and KL, so the plan's runner keeps its module's name); ``qad.train.train`` and
 ``qad.train.distill_student`` build the plan from typed arguments first; ``qad.train.predict`` writes a run's
 predictions. ``qad.train.make_train_config`` builds a ``TrainConfig`` from a recipe of ``TRAIN_PRESETS``. They load
 on first use, so that importing the configs (as the command line does to list its choices) stays light. The package
@@ -11,7 +12,7 @@ itself is callable: ``qad.train(...)`` (``from qad import train``) is ``qad.trai
 import sys
 import types
 
-_RUNS = ("run", "train", "distill", "distill_student", "predict", "load_run_model", "RunResult", "DistillResult")
+_RUNS = ("run", "train", "distill_student", "predict", "load_run_model", "RunResult", "DistillResult")
 _PLAN = ("RunPlan", "DistillPlan", "ModelSource", "FeatureFiles", "plan_run", "plan_distill", "checkpoint_dir")
 _CONFIG = ("TrainConfig", "TRAIN_PRESETS", "make_train_config", "train_options")
 
