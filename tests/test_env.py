@@ -145,7 +145,7 @@ def _stairs(tmp_path):
 
 def test_the_simulator_heading_rule_snaps_the_start_and_looks_along_the_candidates_view(tmp_path):
     graphs = _stairs(tmp_path)
-    sim = NavEnv(graphs, None, max_steps=5, heading_rule="simulator")
+    sim = NavEnv(graphs, None, max_steps=5)                     # the simulator's rule by default
     for start, snapped in ((0.2, 0.0), (0.3, 30.0), (math.pi / 12, 30.0), (-0.2, 0.0), (2 * math.pi - 0.3, 330.0)):
         assert math.degrees(sim.reset([episode(["a", "b"], heading=start)])[0].heading) == pytest.approx(snapped)
     obs = sim.step(["b"])[0]                                    # b's view from a: heading 30, elevation 0
@@ -159,7 +159,7 @@ def test_the_simulator_heading_rule_snaps_the_start_and_looks_along_the_candidat
     sim.reset([episode(["a", "c"], heading=0.3)])
     sim.step(["c"])                                             # two hops: the last hop's view
     assert math.degrees(sim.agents[0].elevation) == pytest.approx(30.0)
-    exact = NavEnv(graphs, None, max_steps=5)
+    exact = NavEnv(graphs, None, max_steps=5, heading_rule="exact")
     assert exact.reset([episode(["a", "b"], heading=0.3)])[0].heading == 0.3
     obs = exact.step(["b"])[0]
     assert (math.degrees(obs.heading), obs.elevation) == (pytest.approx(40.0), 0.0)

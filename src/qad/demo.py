@@ -140,7 +140,7 @@ def run(
     stages = Stages(STAGES, log)
     from .train.rundir import check_out_dir, check_out_kind
 
-    check_out_kind(out, "demo")  # never over a folder of the user's or a run of another kind (issue 34)
+    check_out_kind(out, "demo")  # never over a folder of the user's or a run of another kind
     out = check_out_dir(Path(out).resolve())  # the report links its pictures relative to this folder
     if data_root:
         root = Path(data_root)

@@ -86,11 +86,12 @@ class NavEnv:
 
     ``features`` is anything with ``get(scan, viewpoint) -> [36, D]`` (a FeatureStore) or None;
     ``objects`` an ObjectFeatureStore for goal-oriented tasks (objects join the observation); ``heading_rule``
-    one of ``HEADING_RULES`` (the module's docstring).
+    one of ``HEADING_RULES`` (the module's docstring; default the simulator's, a model's own through
+    ``agent.envs.env_for``).
     """
 
     def __init__(
-        self, graphs: GraphStore, features=None, max_steps: int = 15, objects=None, heading_rule: str = "exact"
+        self, graphs: GraphStore, features=None, max_steps: int = 15, objects=None, heading_rule: str = "simulator"
     ):
         if heading_rule not in HEADING_RULES:
             raise ConfigError(f"heading rule {heading_rule!r}: choose from {', '.join(HEADING_RULES)}")
