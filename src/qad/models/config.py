@@ -182,33 +182,18 @@ _TEACHER = dict(
     num_global_queries=32,
 )
 _STUDENT = dict(_TEACHER, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1)
+_DENSE = dict(interaction="dense", heading_rule="simulator", text_layers=6, pano_layers=2)
 _SMALL = dict(hidden_size=384, num_heads=6, num_local_queries=16, num_global_queries=16)
 
 PRESETS: dict[str, dict] = {
     "teacher": dict(_TEACHER),
     "student": dict(_STUDENT),
-    "dense": dict(
-        interaction="dense",
-        heading_rule="simulator",
-        hidden_size=768,
-        num_heads=12,
-        text_layers=6,
-        pano_layers=2,
-        cross_layers=4,
-    ),
+    "dense": dict(_DENSE, hidden_size=768, num_heads=12, cross_layers=4),
     "shared": dict(_TEACHER, interaction="shared"),
     "teacher-small": dict(_TEACHER, **_SMALL, nqg_layers=2, iqa_layers=2),
     "student-small": {**_STUDENT, **_SMALL, "hidden_size": 128, "num_heads": 4},
     "student-narrow": dict(_STUDENT, hidden_size=384, num_heads=6),
-    "dense-small": dict(
-        interaction="dense",
-        heading_rule="simulator",
-        hidden_size=384,
-        num_heads=6,
-        text_layers=6,
-        pano_layers=2,
-        cross_layers=2,
-    ),
+    "dense-small": dict(_DENSE, hidden_size=384, num_heads=6, cross_layers=2),
     "shared-small": dict(_TEACHER, **_SMALL, interaction="shared", nqg_layers=2, iqa_layers=2),
     # paper mode: the formulas as written (PAPER_SWITCHES); teacher-paper at the paper's stated sizes,
     # student-paper the paper's depths at the width nearest its 9.56 M / 1.92 GFLOPs (docs/results-efficiency.md)
