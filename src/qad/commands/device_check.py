@@ -199,8 +199,14 @@ def main(argv=None) -> int:
     parser.add_argument("--only", nargs="+", default=None, metavar="STAGE", help="run only these stages")
     args = parser.parse_args(argv)
     args.budget = args.budget or ("full" if args.device.startswith("cuda") else "tiny")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    from qad.errors import QadError
+    from qad.train.rundir import check_out_dir
+
+    try:  # a file in the folder's place, or one under a file: one line, exit 2 (not a FileExistsError traceback)
+        out = check_out_dir(args.out)
+    except QadError as exc:
+        print(f"device-check: error: {exc}", file=sys.stderr)
+        return 2
 
     import torch
 

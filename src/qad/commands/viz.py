@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import ConfigError, DataError
-from .common import add_data_args, resolve_data_root
+from .common import add_data_args, positive_int, resolve_data_root
 
 
 def register(subparsers) -> None:
@@ -72,7 +72,7 @@ def register(subparsers) -> None:
         metavar="KEY",
         help="the keys that choose the best validation, compared in order (default: best/'s, SPL then SR)",
     )
-    g.add_argument("--patience", type=int, default=3, help="validations without gain that make a plateau")
+    g.add_argument("--patience", type=positive_int, default=3, help="validations without gain that make a plateau")
     g.add_argument("--out", required=True, metavar="FILE", help="picture to write")
     g.set_defaults(func=learning_handler)
 
@@ -172,11 +172,13 @@ def learning_handler(args) -> int:
     from ..viz import picture_format
     from ..viz.charts import plot_learning_curves
 
-    runs = {}
+    runs: dict[str, str] = {}
     for item in args.run:
         label, sep, run = item.partition("=")
         if not sep or not label or not run:
             raise ConfigError(f"--run {item!r}: give LABEL=RUN_DIR")
+        if label in runs:  # before, the later run replaced the earlier one without a word
+            raise ConfigError(f"--run {item!r}: the label {label!r} is given twice (to {runs[label]} too); one each")
         runs[label] = run
     check_not_input(args.out, inputs=[log for run in runs.values() for log in run_logs(run)])
     picture_format(args.out)

@@ -267,9 +267,16 @@ def _soon_box(box, k: int, path: Path, name: str) -> tuple[str, tuple[tuple[floa
             record=where,
         )
     try:
-        polygon = tuple((float(target[c]["heading"]), float(target[c]["elevation"])) for c in SOON_CORNERS)
-    except (KeyError, TypeError, ValueError):
+        raw = [(target[c]["heading"], target[c]["elevation"]) for c in SOON_CORNERS]
+    except (KeyError, TypeError):
         raise DataError(path, "target corners must carry numeric heading and elevation", record=where) from None
+    for corner, pair in zip(SOON_CORNERS, raw):  # "0.2" or true is no angle: never read as 0.2 or 1.0 radians
+        for what, v in zip(("heading", "elevation"), pair):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise DataError(
+                    path, f"target corner {corner} {what} must be a number (radians), got {v!r}", record=where
+                )
+    polygon = tuple((float(h), float(e)) for h, e in raw)
     if not all(math.isfinite(v) for corner in polygon for v in corner):
         raise DataError(path, "target corners must be finite", record=where)
     label = box.get("pseudo_label")

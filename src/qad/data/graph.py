@@ -168,6 +168,8 @@ def _check_record(rec, n_all: int, seen: dict[str, int]) -> None:
         raise ValueError("pose must be a list of 16 finite numbers")
     if not isinstance(rec["image_id"], str) or not rec["image_id"]:
         raise ValueError(f"image_id must be a non-empty string, not {rec['image_id']!r}")
+    if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in rec["image_id"]):  # "b0\x00" printed as b0
+        raise ValueError(f"image_id holds a control character: {rec['image_id']!r}")
     for key in ("unobstructed", "visible"):
         flags = rec[key]
         if not isinstance(flags, list) or len(flags) != n_all:
@@ -217,7 +219,9 @@ def parse_connectivity(path: str | os.PathLike, scan: str | None = None):
         except (KeyError, TypeError, ValueError) as exc:
             why = f"no field {exc.args[0]!r}" if isinstance(exc, KeyError) else str(exc)
             raise DataError(
-                path, f"malformed viewpoint record: {why}", record=name if isinstance(name, str) else f"#{k}"
+                path,
+                f"malformed viewpoint record: {why}",
+                record=name if isinstance(name, str) and name.isprintable() else f"#{k}",
             ) from None
         seen[rec["image_id"]] = k
         if rec["included"]:
@@ -227,6 +231,15 @@ def parse_connectivity(path: str | os.PathLike, scan: str | None = None):
             positions.append([float(pose[3]), float(pose[7]), float(pose[11])])
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
     edges, visible = _links(records, keep)
+    for i, j in edges:  # poses of 1e300: each finite, their distance not (before: "goal is unreachable")
+        with np.errstate(over="ignore", invalid="ignore"):
+            length = float(np.linalg.norm(pos[i] - pos[j]))
+        if not math.isfinite(length):
+            raise DataError(
+                path,
+                f"the edge {viewpoints[i]} - {viewpoints[j]} has no finite length (poses beyond any distance)",
+                record=viewpoints[i],
+            )
     return scan, viewpoints, pos, edges, visible
 
 

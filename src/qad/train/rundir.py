@@ -180,6 +180,9 @@ def check_not_a_record(path: str | os.PathLike, flag: str = "--out") -> None:
         raise ConfigError(f"{flag} {path}: is a record of the qad {kind} output {folder}; choose another output")
     if (folder / "trainer_state.json").is_file() or (folder / "model.safetensors").is_file():
         raise ConfigError(f"{flag} {path}: is a file of the checkpoint {folder}; choose another output")
+    outer = output_kind(folder.parent) if folder.parent != folder else None
+    if outer is not None:  # a run's validation predictions (RUN/preds/val_unseen.json), a demo's episodes...
+        raise ConfigError(f"{flag} {path}: is a file of the qad {outer} output {folder.parent}; choose another output")
 
 
 def check_out_kind(out: str | os.PathLike, kind: str, flag: str = "--out", layout=None) -> Path:

@@ -61,6 +61,9 @@ def load_rows(results_json: str | os.PathLike) -> list[dict]:
             raise DataError(path, f"sr must be a percentage in [0, 100], got {row.get('sr')!r}", record=name)
         if gflops is None or gflops <= 0:
             raise DataError(path, "no positive gflops (in models or results)", record=name)
+        params = row.get("params")
+        if params is not None and not (_number(params) or 0) > 0:  # -2 was labelled "-2M", "lots" left out
+            raise DataError(path, f"params must be a positive count, got {params!r}", record=name)
         rows.append({**row, "name": str(name), "sr": sr, "gflops": gflops})
     if not rows:
         raise DataError(path, '"results" is empty')
