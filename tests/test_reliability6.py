@@ -13,15 +13,7 @@ import pytest
 
 from qad.cli import main
 from test_reliability3 import _one_line, _snapshot
-
-
-def _preds(tmp_path: Path) -> Path:
-    """Predictions that stop at the start of every val_unseen episode of the tiny root."""
-    path = tmp_path / "p.json"
-    starts = {5: "b0", 6: "b1", 7: "b0"}
-    path.write_text(json.dumps([{"instr_id": f"{p}_{k}", "trajectory": [[vp, 0.0, 0.0]]}
-                                for p, vp in starts.items() for k in range(3)]))
-    return path
+from test_reliability5 import _preds
 
 
 def _a_run(tmp_path: Path) -> Path:
