@@ -163,7 +163,7 @@ def run_stage(name: str, command: list[str], timeout: float, out: Path) -> dict:
     }
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m qad.commands.device_check", description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--out",
@@ -197,7 +197,11 @@ def main(argv=None) -> int:
         help="where the CUDA-marked tests are (default tests/test_paper.py)",
     )
     parser.add_argument("--only", nargs="+", default=None, metavar="STAGE", help="run only these stages")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
     args.budget = args.budget or ("full" if args.device.startswith("cuda") else "tiny")
     from qad.errors import QadError
     from qad.train.rundir import check_out_dir
