@@ -42,7 +42,7 @@ def test_a_resumed_run_counts_the_seconds_it_trained_and_a_distillation_adds_its
         learning_curve(tmp_path / "nothing")
 
 
-def test_a_run_started_from_another_continues_its_curve_from_the_checkpoint_it_took(tmp_path):
+def test_a_run_started_from_another_continues_its_curve_from_the_checkpoint_it_took(tmp_path, capsys):
     first = tmp_path / "first"
     _log(first / "log.jsonl", [
         {"iter": 10, "loss": 1.0, "elapsed": 5.0}, _val(10, 20.0),
@@ -61,6 +61,12 @@ def test_a_run_started_from_another_continues_its_curve_from_the_checkpoint_it_t
     assert [p.iter for p in learning_curve(second)] == [10, 20, 30]   # the checkpoint folder named itself
     (second / "run.json").write_text(json.dumps({"stage": "train", "init": None}))
     assert [p.iter for p in learning_curve(second)] == [10]
+    capsys.readouterr()
+    (first / "run.json").unlink()                                      # the source's record gone: said, not hidden
+    (second / "run.json").write_text(json.dumps({"stage": "train", "init": str(first)}))
+    assert [p.iter for p in learning_curve(second)] == [10]
+    err = capsys.readouterr().err
+    assert f"started from {first}" in err and "starts at its own first iteration" in err
 
 
 def test_the_plateau_is_the_first_best_by_the_keys_in_order_and_needs_patience_after_it(tmp_path):

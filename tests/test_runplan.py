@@ -235,6 +235,15 @@ def test_a_last_checkpoint_older_than_the_flag_keeps_the_iterations_rule(tmp_pat
 
 
 # ---------------------------------------------------------------------------------------- an old run, resumed
+def _dying(trainer):
+    """A step that kills the run at its iteration 2 (after the checkpoint of ``checkpoint_every=2``)."""
+    def step(batch, it):
+        if it == 2:
+            raise _Killed
+        return trainer.finetune_step(batch, it)
+    return step
+
+
 class _Killed(Exception):
     pass
 
@@ -246,16 +255,9 @@ def test_an_old_run_folder_resumes_exactly_through_its_plan(tiny_root, tmp_path,
     full = train(tmp_path / "full", recipe, spec, tiny_root, progress=False)
     assert full.finished_by == "iters" and _state(tmp_path / "full")["finished"] is True
 
-    def dying(trainer):
-        def step(batch, it):
-            if it == 2:
-                raise _Killed
-            return trainer.finetune_step(batch, it)
-        return step
-
     part = tmp_path / "part"
     with pytest.raises(_Killed):
-        run(plan_run(part, recipe, spec, data_root=tiny_root), progress=False, step_factory=dying)
+        run(plan_run(part, recipe, spec, data_root=tiny_root), progress=False, step_factory=_dying)
     state = _state(part)
     assert state["iter"] == 2 and state.pop("finished") is False
     (part / "last" / "trainer_state.json").write_text(json.dumps(state))     # as an older qad wrote it
@@ -265,3 +267,38 @@ def test_an_old_run_folder_resumes_exactly_through_its_plan(tiny_root, tmp_path,
     a, b = (load_file(str(tmp_path / name / "last" / "model.safetensors")) for name in ("full", "part"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert stage_done(part) and resumed.summary == {"iter": 4, "best": resumed.best, "seconds": resumed.seconds}
+
+
+# ------------------------------------------------------------------------------------ the features of a resume
+def test_a_resume_reads_the_feature_bytes_the_run_trained_on(tiny_root, tmp_path, spec, capsys):
+    """run.json records each feature file's size and sha256; a resume given another file (other bytes) is refused
+    in one line before anything is written, the same bytes moved elsewhere resume."""
+    import h5py
+
+    part = tmp_path / "part"
+    with pytest.raises(_Killed):
+        run(plan_run(part, _recipe(checkpoint_every=2), spec, data_root=tiny_root), progress=False,
+            step_factory=_dying)
+    info = json.loads((part / "run.json").read_text())
+    views = Path(info["features_read"]["views"])
+    digest = info["feature_digests"]["views"]
+    assert digest["bytes"] == views.stat().st_size and len(digest["sha256"]) == 64
+    assert info["feature_digests"]["objects"] is None and info["feature_digests"]["mix"] == []
+
+    other = tmp_path / "other.h5"
+    other.write_bytes(views.read_bytes())
+    with h5py.File(other, "r+") as f:
+        key = next(iter(f.keys()))
+        f[key][0] = f[key][0] + 1.0
+    before = (part / "last" / "trainer_state.json").read_bytes(), (part / "log.jsonl").read_bytes()
+    capsys.readouterr()
+    assert main(["train", "--resume", "--out", str(part), "--view-features", str(other), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "is not the file this run trained on" in err
+    assert str(other.resolve()) in err and str(views) in err and digest["sha256"][:12] in err
+    assert ((part / "last" / "trainer_state.json").read_bytes(), (part / "log.jsonl").read_bytes()) == before
+
+    moved = tmp_path / "moved.h5"
+    moved.write_bytes(views.read_bytes())
+    resumed = train(part, resume=True, view_features=moved, progress=False)
+    assert resumed.iter == 4 and resumed.finished_by == "iters"

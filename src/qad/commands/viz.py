@@ -138,10 +138,12 @@ def trajectory_handler(args) -> int:
 
 
 def episode_handler(args) -> int:
-    from ..train.rundir import check_not_run_input, check_out_file
+    from ..train.rundir import check_not_run_input, check_out_file, same_path
     from ..viz.episode import episode_record_from_runs, write_episode_html
 
     root = resolve_data_root(args.data_root)
+    if args.student is not None and same_path(args.student, args.run):
+        raise ConfigError(f"--student {args.student}: is the --run itself; name the student run to compare with")
     check_not_run_input(args.out, runs=[args.run, args.student], roots=[root])  # never over what it reads
     if Path(args.out).suffix.lower() not in (".html", ".htm"):
         raise ConfigError(f"--out {args.out}: the episode viewer is an HTML page; name a .html file")

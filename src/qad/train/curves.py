@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,6 +63,12 @@ def lineage(run: str | os.PathLike) -> list[tuple[Path, int | None]]:
     state = _checkpoint_state(source)
     parent = source if (source / "run.json").is_file() else source.parent
     if state is None or not (parent / "run.json").is_file():
+        print(
+            f"qad: note: {run} started from {init}, whose run record or checkpoint state is not there to read: "
+            "its curve starts at its own first iteration",
+            file=sys.stderr,
+            flush=True,
+        )
         return own
     ancestors = lineage(parent)
     cap = state.get("iter")

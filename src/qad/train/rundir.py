@@ -89,7 +89,8 @@ def _json_keys(path: Path) -> set:
 def output_kind(folder: str | os.PathLike) -> str | None:
     """The kind of qad output ``folder`` holds, read from its records (older folders too): ``distill``
     (teachers.json), ``demo`` (its results.json, or its teacher run), ``export`` (onnx_export.json), ``train``
-    (train_config.json, a checkpoint, or a run.json naming its stage), None for none of these."""
+    (train_config.json, a ``last``/``best`` checkpoint, or a run.json naming its stage), None for none of these
+    (a user's folder that merely holds an entry named ``best``)."""
     folder = Path(folder)
     if (folder / "teachers.json").is_file() or (folder / "distill_config.json").is_file():
         return "distill"
@@ -99,11 +100,19 @@ def output_kind(folder: str | os.PathLike) -> str | None:
         return "demo"
     if (folder / "onnx_export.json").is_file():
         return "export"
-    if any((folder / name).exists() for name in ("train_config.json", "last", "best")):
+    if (folder / "train_config.json").is_file() or any(_is_checkpoint(folder / name) for name in ("last", "best")):
         return "train"
     if "stage" in _json_keys(folder / "run.json"):
         return "train"
     return None
+
+
+def _is_checkpoint(path: Path) -> bool:
+    """``path`` (a run's ``last``/``best``) is a checkpoint: a folder with a checkpoint's files, or qad's link into
+    the run's ``.ckpt/`` (dangling too: a damaged run is still a run); a user's file or folder of that name is not."""
+    if path.is_symlink():
+        return os.readlink(path).startswith(".ckpt")
+    return path.is_dir() and any((path / name).is_file() for name in ("trainer_state.json", "model.safetensors"))
 
 
 def same_path(a: str | os.PathLike, b: str | os.PathLike) -> bool:

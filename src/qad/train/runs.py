@@ -153,6 +153,53 @@ def used_feature_files(data) -> dict:
     }
 
 
+FEATURE_ROLES = {"views": "--view-features", "objects": "--object-features", "mix": "--view-features (an augmentation)"}
+
+
+def feature_digests(views, objects=None, mix=()) -> dict:
+    """run.json's ``feature_digests``: each feature file a run reads (``views``, ``objects``, an augmentation's
+    ``mix``) as ``{"file", "bytes", "sha256"}``, None where there is none; a resume reads the same bytes."""
+    from ..models.io import file_sha256
+
+    def one(path):
+        if path is None:
+            return None
+        path = Path(path).resolve()
+        return {"file": str(path), "bytes": path.stat().st_size, "sha256": file_sha256(path)}
+
+    return {"views": one(views), "objects": one(objects), "mix": [one(p) for p in mix]}
+
+
+def check_same_features(plan: RunPlan, data) -> None:
+    """A resumed run reads the feature files it trained on: each recorded digest (run.json ``feature_digests``)
+    against the file ``data`` reads now (a moved file is fine, other bytes are not). ConfigError naming the file;
+    a run recorded before the digests is not checked."""
+    info = read_json(plan.out / "run.json")
+    recorded = info.get("feature_digests") if isinstance(info, dict) else None
+    if not isinstance(recorded, dict):
+        return
+    now = _digests_of(data)
+    for role, flag in FEATURE_ROLES.items():
+        was, given = recorded.get(role), now[role]
+        if role == "mix":
+            was = list(was or []) + [None] * (len(given) - len(was or []))
+            pairs = list(zip(was, given + [None] * (len(was) - len(given))))
+        else:
+            pairs = [(was, given)]
+        for old, new in pairs:
+            if (old or {}).get("sha256") != (new or {}).get("sha256"):
+                raise ConfigError(
+                    f"--resume {plan.out}: {_named(new)} is not the file this run trained on ({_named(old)}); "
+                    f"pass that one with {flag}, or start a new run in another --out"
+                )
+
+
+def _named(digest: dict | None) -> str:
+    if not digest:
+        return "no file"
+    return f"{digest['file']} ({digest['bytes']} bytes, sha256 {digest['sha256'][:12]})"
+
+
 def write_run_info(plan: RunPlan, data=None, heading_rule: str | None = None) -> None:
     """A new run's run.json: its stage, data root, dataset, model config and init as the plan names them, the
     heading rule its episodes ran under (its model's), the feature files it read (``used_feature_files``; an
@@ -176,11 +223,19 @@ def write_run_info(plan: RunPlan, data=None, heading_rule: str | None = None) ->
         **({"heading_rule": heading_rule} if heading_rule else {}),
         **(used_feature_files(data) if data is not None else {}),
         **mix,
+        **({"feature_digests": _digests_of(data)} if data is not None else {}),
         **({"warnings": list(plan.warnings)} if plan.warnings else {}),
         "command": " ".join(sys.argv),
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
     atomic_write_text(plan.out / "run.json", json.dumps(info, indent=1))
+
+
+def _digests_of(data) -> dict:
+    store = data.features
+    mix = [Path(p) for p in store.paths] if hasattr(store, "for_episode") else []
+    objects = data.objects.path if data.objects is not None else None
+    return feature_digests(mix[0] if mix else store.path, objects, mix)
 
 
 def run(
@@ -308,6 +363,8 @@ def _model_and_data(plan: RunPlan, device: str, progress: bool, model=None):
     )
     if plan.features.mix:
         mix_features(data, plan.features.mix, cfg, img_dim)
+    if plan.resume:
+        check_same_features(plan, data)
     if model is None:
         objects = data.objects.dim if data.objects is not None else 0
         model = build_model(plan.model, declared.replace(**changes), device, obj_feat_dim=objects)

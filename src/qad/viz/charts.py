@@ -159,19 +159,25 @@ def plot_curves(jsonl_path: str | os.PathLike, out: str | os.PathLike, keys: lis
 
     Numeric fields are grouped into one subplot each: losses (names containing ``loss``), rates
     (``sr``, ``spl``, ``ndtw``, ... after the last ``/``), learning rate (``lr``, log axis) and other;
-    non-numeric fields are skipped and metrics logged only on some lines (validation) get markers.
-    ``keys`` restricts the metrics drawn.
+    non-numeric fields are skipped, non-finite values (a diverged loss) left out and counted in the legend, and
+    metrics logged only on some lines (validation) get markers. ``keys`` restricts the metrics drawn.
     """
     path = Path(jsonl_path)
     records = read_jsonl(path)
     series: dict[str, tuple[list[float], list[float]]] = {}
+    non_finite: dict[str, int] = {}  # per metric, the NaN/inf values left out (said in its legend)
     for n, rec in enumerate(records, 1):
         if not isinstance(rec, dict) or _number(rec.get("iter")) is None:
             raise DataError(path, 'each line must be an object with a numeric "iter"', record=f"record {n}")
         it = float(rec["iter"])
-        for key, value in rec.items():
-            value = _number(value)
-            if key != "iter" and value is not None and (keys is None or key in keys):
+        for key, raw in rec.items():
+            value = _number(raw)
+            if key == "iter" or (keys is not None and key not in keys):
+                continue
+            if value is None and isinstance(raw, float):
+                non_finite[key] = non_finite.get(key, 0) + 1
+                series.setdefault(key, ([], []))
+            elif value is not None:
                 xs, ys = series.setdefault(key, ([], []))
                 xs.append(it)
                 ys.append(value)
@@ -192,7 +198,8 @@ def plot_curves(jsonl_path: str | os.PathLike, out: str | os.PathLike, keys: lis
         for key in groups[name]:
             xs, ys = series[key]
             sparse = len(xs) < 0.5 * len(records)
-            ax.plot(xs, ys, label=key, lw=1.4, marker="o" if sparse else None, markersize=3.5)
+            label = f"{key} ({non_finite[key]} non-finite left out)" if key in non_finite else key
+            ax.plot(xs, ys, label=label, lw=1.4, marker="o" if sparse else None, markersize=3.5)
         if name == "learning rate" and all(v > 0 for key in groups[name] for v in series[key][1]):
             ax.set_yscale("log")
         ax.set_ylabel(name)
