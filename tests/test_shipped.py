@@ -91,6 +91,28 @@ def test_pack_leaves_the_frozen_backbone_out_and_loads_back_the_same_models(runs
     assert (dest / "student" / "query_projection.safetensors").is_file()  # the student is narrower: NTD projects
 
 
+def test_a_teacher_continued_from_another_run_ships_its_whole_lineage(runs, tiny_root, tmp_path):
+    """A teacher trained on with ``--init`` from the first one: the manifest names both runs as stages (each the
+    iterations it added), and the shipped log is the whole curve, the first run's up to the checkpoint taken."""
+    from qad.cli import main
+    from qad.train.curves import learning_curve
+
+    first = runs / "teacher"
+    (first / "log.jsonl").write_text((first / "log.jsonl").read_text() + json.dumps({"iter": 3, "loss": 1.0}) + "\n")
+    moved = tmp_path / "first-teacher"
+    shutil.move(str(first), moved)                                     # the continued run takes its place
+    assert main(["train", "--init", str(moved), "--data-root", str(tiny_root), "--iters", "2", "--batch-size", "2",
+                 "--val-every", "2", "--val-max-episodes", "2", "--no-progress", "--out", str(first)]) == 0
+    manifest = shipped.pack(runs, tmp_path / "weights")
+    stages = manifest["models"]["teacher"]["stages"]
+    commands = [json.loads((run / "run.json").read_text())["command"] for run in (moved, first)]
+    assert [stage["command"] for stage in stages] == commands and [s["iterations"] for s in stages] == [2, 2]
+    assert manifest["models"]["teacher"]["iterations"] == 4    # the first run's record after its best/ left out
+    shipped_curve = learning_curve(tmp_path / "weights" / "teacher")
+    assert [(p.iter, p.seconds, p.values) for p in shipped_curve] == [
+        (p.iter, p.seconds, p.values) for p in learning_curve(first)] and [p.iter for p in shipped_curve] == [2, 4]
+
+
 def test_check_refuses_a_changed_a_missing_file_and_another_world(runs, tmp_path, monkeypatch):
     dest = tmp_path / "weights"
     shipped.pack(runs, dest)

@@ -115,19 +115,27 @@ def machine() -> str:
     return f"{name}, {os.cpu_count()} cores, {'native' if bf16 else 'no native'} bfloat16"
 
 
-def _run_record(run: Path) -> dict:
-    """What a finished run says of itself: command, date, iterations, training seconds."""
-    info = read_json(run / "run.json", missing="not a qad run (no run.json)")
-    records = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
-    trained = [r for r in records if "elapsed" in r and "iter" in r]
-    if not trained:
-        raise DataError(run / "log.jsonl", "no training iterations logged")
-    return {
-        "command": info.get("command"),
-        "started": info.get("started"),
-        "iterations": int(trained[-1]["iter"]),
-        "train_seconds": round(float(trained[-1]["elapsed"]), 1),
-    }
+def _stage_records(records: list) -> list[dict]:
+    """What each run of a lineage says of itself (``curves.lineage_records``' records, grouped by their log):
+    command, date, the iterations and training seconds it added."""
+    stages: list[dict] = []
+    done_iter, done_seconds = 0, 0.0
+    for log in dict.fromkeys(path for path, _ in records):
+        trained = [rec for path, rec in records if path == log and "elapsed" in rec]
+        if not trained:
+            raise DataError(log, "no training iterations logged")
+        info = read_json(log.parent / "run.json", missing="not a qad run (no run.json)")
+        last_iter, last_seconds = int(trained[-1]["iter"]), float(trained[-1]["elapsed"])
+        stages.append(
+            {
+                "command": info.get("command"),
+                "started": info.get("started"),
+                "iterations": last_iter - done_iter,
+                "train_seconds": round(last_seconds - done_seconds, 1),
+            }
+        )
+        done_iter, done_seconds = last_iter, last_seconds
+    return stages
 
 
 def describe(manifest: dict) -> str:
@@ -166,30 +174,31 @@ def describe(manifest: dict) -> str:
 
 def pack(runs: Path, dest: Path = SHIPPED, note: str = "") -> dict:
     """Write the shipped weights from ``runs``/{teacher, student, student-alone} (finished ``qad train`` /
-    ``qad distill`` runs on the built-in world) into ``dest``, replacing what is there only when all is written.
-    Returns the manifest."""
+    ``qad distill`` runs on the built-in world; a run continued with ``--init`` brings the runs before it, each a
+    stage of the manifest) into ``dest``, replacing what is there only when all is written. Returns the manifest."""
     from .models import Navigator
+    from .train.curves import lineage_records, run_logs
     from .train.distill import QUERY_PROJECTION_FILE, load_query_projection
     from .train.runs import checkpoint_dir
 
     runs, dest = Path(runs), Path(dest)
-    parts = {
-        "teacher": (runs / "teacher", [runs / "teacher"]),
-        "student": (runs / "student", [runs / "student" / "pretrain", runs / "student" / "finetune"]),
-        "student-alone": (runs / "student-alone", [runs / "student-alone"]),
-    }
     tmp = dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     models: dict[str, dict] = {}
-    for name, (run, stages) in parts.items():
+    for name in MODELS:
+        run = runs / name
         ckpt = checkpoint_dir(run, "best")
         model = Navigator.from_pretrained(ckpt)
         (tmp / name).mkdir(parents=True)
         model.save_pretrained(tmp / name, share_text=True)
-        shutil.copyfile(stages[-1] / "log.jsonl", tmp / name / "log.jsonl")
-        if len(stages) > 1:  # the distillation's pretraining log too: the student's learning curve starts there
-            (tmp / name / "pretrain").mkdir()
-            shutil.copyfile(stages[0] / "log.jsonl", tmp / name / "pretrain" / "log.jsonl")
+        logs, records = run_logs(run), list(lineage_records(run))
+        if all(path in logs for path, _ in records):  # its own logs: copied as they are
+            shutil.copyfile(logs[-1], tmp / name / "log.jsonl")
+            if len(logs) > 1:  # the distillation's pretraining log too: the student's learning curve starts there
+                (tmp / name / "pretrain").mkdir()
+                shutil.copyfile(logs[0], tmp / name / "pretrain" / "log.jsonl")
+        else:  # continued from another run (--init): the whole lineage as one log, up to the checkpoint taken
+            atomic_write_text(tmp / name / "log.jsonl", "".join(json.dumps(rec) + "\n" for _, rec in records))
         if name == "student":
             projection = load_query_projection(ckpt)
             if projection is not None:
@@ -199,11 +208,12 @@ def pack(runs: Path, dest: Path = SHIPPED, note: str = "") -> dict:
                     {k: v.contiguous() for k, v in projection.state_dict().items()},
                     str(tmp / name / QUERY_PROJECTION_FILE),
                 )
-        recorded = [_run_record(stage) for stage in stages if (stage / "run.json").exists()]
-        info = read_json(stages[-1] / "run.json")
-        data_root = info.get("data_root") or ""
-        if not is_demo_world(data_root):
-            raise ConfigError(f"{stages[-1]}: trained on {data_root}, not the built-in world {world_name()}")
+        recorded = _stage_records(records)
+        for log in dict.fromkeys(path for path, _ in records):
+            info = read_json(log.parent / "run.json")
+            data_root = info.get("data_root") or ""
+            if not is_demo_world(data_root):
+                raise ConfigError(f"{log.parent}: trained on {data_root}, not the built-in world {world_name()}")
         models[name] = {
             "preset": str(info.get("config") or ""),
             "checkpoint": "best",

@@ -86,13 +86,10 @@ def _checkpoint_state(source: Path) -> dict | None:
     return None
 
 
-def learning_curve(run: str | os.PathLike, prefix: str = "val_unseen/") -> list[CurvePoint]:
-    """The validations of a run (all its stages, and the runs it was ``--init`` from), each with the metrics
-    whose names start with ``prefix``.
-
-    Seconds are the training records' ``elapsed``, which restart at 0 on a resume: each restart adds the time
-    reached before it, so a resumed run counts what it trained (not the time it was stopped)."""
-    points: list[CurvePoint] = []
+def lineage_records(run: str | os.PathLike):
+    """The records of the logs a run's weights come from (``lineage``: oldest first, each up to the checkpoint
+    taken), as one log: ``iter`` counted from the first run's start, ``elapsed`` the training seconds since then
+    (each resume's restarted clock and each earlier run's time added). Yields ``(log, record)``."""
     iter_offset, seconds_offset = 0, 0.0
     for path, cap in lineage(run):
         last_iter, last_elapsed, stage_seconds = 0, 0.0, 0.0
@@ -102,17 +99,32 @@ def learning_curve(run: str | os.PathLike, prefix: str = "val_unseen/") -> list[
             it = int(rec["iter"])
             if cap is not None and it > cap:
                 continue
+            rec = {**rec, "iter": iter_offset + it}
             elapsed = rec.get("elapsed")
             if isinstance(elapsed, int | float) and math.isfinite(elapsed):
                 if elapsed < last_elapsed:  # a resume: its clock starts again
                     stage_seconds += last_elapsed
                 last_elapsed = float(elapsed)
-            values = {k: float(v) for k, v in rec.items() if k.startswith(prefix) and isinstance(v, int | float)}
-            if values:
-                points.append(CurvePoint(iter_offset + it, seconds_offset + stage_seconds + last_elapsed, values))
+                rec["elapsed"] = seconds_offset + stage_seconds + last_elapsed
+            yield path, rec
             last_iter = max(last_iter, it)
         iter_offset += last_iter if cap is None else cap
         seconds_offset += stage_seconds + last_elapsed
+
+
+def learning_curve(run: str | os.PathLike, prefix: str = "val_unseen/") -> list[CurvePoint]:
+    """The validations of a run (all its stages, and the runs it was ``--init`` from: ``lineage_records``), each
+    with the metrics whose names start with ``prefix`` and the training seconds before it (``elapsed`` restarts at
+    0 on a resume: a resumed run counts what it trained, not the time it was stopped)."""
+    points: list[CurvePoint] = []
+    seconds = 0.0
+    for _, rec in lineage_records(run):
+        elapsed = rec.get("elapsed")
+        if isinstance(elapsed, int | float) and math.isfinite(elapsed):
+            seconds = float(elapsed)
+        values = {k: float(v) for k, v in rec.items() if k.startswith(prefix) and isinstance(v, int | float)}
+        if values:
+            points.append(CurvePoint(rec["iter"], seconds, values))
     return points
 
 
