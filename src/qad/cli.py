@@ -11,6 +11,7 @@ import argparse
 import importlib
 import os
 import pkgutil
+import re
 import sys
 
 from .errors import QadError, Terminated
@@ -18,7 +19,7 @@ from .errors import QadError, Terminated
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line and exit 2, as argparse does, but without the usage dump
-        self.exit(2, f"qad: error: {message} (see `{self.prog} --help`)\n")
+        self.exit(2, f"qad: error: {one_line(message)} (see `{self.prog} --help`)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,19 +53,31 @@ def main(argv=None) -> int:
     except BrokenPipeError:
         return _closed_pipe()
     except QadError as exc:
-        print(f"qad: error: {exc}", file=sys.stderr)
+        print(f"qad: error: {one_line(str(exc))}", file=sys.stderr)
         return exc.exit_code
     except Terminated:
         print("qad: terminated (SIGTERM)", file=sys.stderr)
         return 143
-    except (OSError, ModuleNotFoundError) as exc:  # what no qad check names: still one line, never a traceback
+    except (OSError, ModuleNotFoundError, MemoryError, RuntimeError) as exc:  # what no qad check names: one line
+        if isinstance(exc, RuntimeError) and not MACHINE_LIMITS.search(str(exc)):
+            raise
         message, code = environment_error(exc)
-        print(f"qad: error: {message}", file=sys.stderr)
+        print(f"qad: error: {one_line(message)}", file=sys.stderr)
         return code
     except KeyboardInterrupt:
         print("qad: interrupted", file=sys.stderr)
         return 130
 
+
+def one_line(message: str) -> str:
+    """``message`` as one line: a newline or other control character in a name it quotes (an ``--out`` typed with
+    one) is shown escaped, as Python writes it in a string (``\\n``), never as a second line."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in message)
+
+
+# RuntimeErrors of the machine, not of qad: a link loop (Python < 3.13; 3.13 raises an OSError), an allocation that
+# does not fit (torch's allocators)
+MACHINE_LIMITS = re.compile(r"^Symlink loop|can't allocate memory|out of memory")
 
 # optional packages and the extra of pyproject.toml that brings them
 EXTRAS = {"onnx": "export", "onnxruntime": "export", "onnxscript": "export"}
@@ -72,8 +85,9 @@ EXTRAS = {"onnx": "export", "onnxruntime": "export", "onnxscript": "export"}
 
 def environment_error(exc: BaseException) -> tuple[str, int]:
     """The one line and exit code of an error of the machine rather than of qad's input: a file the OS refuses
-    (named, with the OS's reason: exit 2; a full disk or quota: exit 1, a fault met while working) or an optional
-    package that is not installed (exit 2, with the command that installs it)."""
+    (named, with the OS's reason: exit 2; a full disk or quota: exit 1, a fault met while working), a link loop
+    (exit 2), memory that an allocation does not find (exit 1) or an optional package that is not installed (exit
+    2, with the command that installs it)."""
     import errno
 
     if isinstance(exc, ModuleNotFoundError):
@@ -81,6 +95,11 @@ def environment_error(exc: BaseException) -> tuple[str, int]:
         extra = EXTRAS.get(name)
         hint = f"pip install 'qad[{extra}]'" if extra else f"pip install {name}"
         return f"this needs the Python package {name}, which is not installed ({hint})", 2
+    if isinstance(exc, (MemoryError, RuntimeError)):
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if first.startswith("Symlink loop"):
+            return f"{first} (a link that leads back to itself)", 2
+        return f"not enough memory: {first}", 1  # a fault met while working, like a full disk
     assert isinstance(exc, OSError)
     where = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
     reason = exc.strerror or str(exc) or type(exc).__name__

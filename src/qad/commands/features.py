@@ -7,7 +7,9 @@ import time
 from pathlib import Path
 
 from ..errors import ConfigError
-from .common import add_data_args, positive_int, resolve_data_root
+from .common import add_data_args, int_between, positive_int, resolve_data_root
+
+MAX_WIDTH = 16384  # a feature width: wider than any image model's (1768 with DUET's logits); 10**9 asked for TiBs
 
 
 def register(subparsers) -> None:
@@ -38,7 +40,7 @@ def register(subparsers) -> None:
     )
     b.add_argument(
         "--dim",
-        type=positive_int,
+        type=int_between(1, MAX_WIDTH),
         metavar="D",
         default=None,
         help="feature width D via a fixed random orthogonal projection (default 2 x encoder width)",
@@ -59,13 +61,14 @@ def build_handler(args) -> int:
 
     root = resolve_data_root(args.data_root)
     if args.out is not None:  # never among what it reads: the root's graphs and boxes, the encoder
-        from ..train.rundir import check_folder_not_input, check_out_place
+        from ..train.rundir import check_folder_not_input, check_out_kind, check_out_place
 
         if Path(args.out).exists() and not Path(args.out).is_dir():
             raise ConfigError(f"--out {args.out}: is a file, not a folder (the views.h5 and objects.h5 go in it)")
         if Path(args.out).resolve() == root.resolve():
             raise ConfigError(f"--out {args.out}: is the data root it reads; choose another folder")
         check_folder_not_input(args.out, inputs=[root / "connectivity", root / "REVERIE", args.encoder])
+        check_out_kind(args.out, "features", layout=lambda name: True)  # not into a run, a demo, an export
         check_out_place(args.out)  # under a file, a name too long, not writable: one line before any work
     start = time.perf_counter()
     paths = build_features(

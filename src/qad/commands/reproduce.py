@@ -71,6 +71,9 @@ def run(args) -> int:
                 print(plan(budget, args.seeds)[0])
             raise ConfigError("qad reproduce trains for a long time: give --budget tiny|small|full, or --yes for small")
         args.budget = "small"
+    twice = sorted({seed for seed in args.seeds if args.seeds.count(seed) > 1})
+    if twice:  # before, `--seeds 1 1` reused seed 1's runs and reported a mean and std of 2 seeds, std 0
+        raise ConfigError(f"--seeds: {', '.join(map(str, twice))} given twice; each seed is one sample of the mean")
     check_folder_not_input(args.out, inputs=[args.data_root])  # before the world is built or any run starts
     check_out_folder(args.out, "reproduce", layout=own_entry)
     run_reproduce(

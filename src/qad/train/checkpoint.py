@@ -321,6 +321,8 @@ def load_checkpoint(path: str | os.PathLike, optimizer=None, restore_rng: bool =
     state = read_json(state_file)
     if not isinstance(state, dict) or any(k not in state for k in STATE_KEYS):
         raise DataError(state_file, f"not a trainer state (needs {', '.join(STATE_KEYS)})")
+    if type(state["iter"]) is not int or state["iter"] < 0:  # before, iter -1 trained 3 iterations of 2 silently
+        raise DataError(state_file, f"iter {state['iter']!r}: expected the count of iterations done, an integer >= 0")
     try:
         with open(tensor_file, "rb") as fh:
             tensors = load_bytes(fh.read())

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..errors import ConfigError
+from ..errors import ConfigError, DataError
 from ..paths import read_json
+from ..schema import Rule, check_value, each
 from .config import TrainConfig
 
 if TYPE_CHECKING:
@@ -125,6 +127,28 @@ class ModelSource:
             return False
 
 
+_A_PATH = Rule(lambda v: v.isprintable(), "a path without control characters")
+# The fields of a run.json a run is read back from (resumed, predicted with), each typed: a damaged or hand-edited
+# record is one line naming its file and field, never a traceback nor a run that reads other files than it recorded.
+RECORD_FIELDS = {
+    **{name: (str | None, _A_PATH) for name in ("data_root", "config", "init", "view_features", "object_features")},
+    "view_feature_mix": (list[str] | None, each(_A_PATH)),
+    "stage": (str | None, None),
+    "feature_digests": (dict | None, None),
+}
+
+
+def read_run_record(path: str | os.PathLike) -> dict:
+    """A run's ``run.json``: a JSON object whose ``RECORD_FIELDS`` are of their types (DataError / ConfigError
+    naming the file and the field otherwise)."""
+    info = read_json(path)
+    if not isinstance(info, dict):
+        raise DataError(path, f"not a run record (a JSON object), got {type(info).__name__}")
+    for name, (tp, rule) in RECORD_FIELDS.items():
+        check_value(name, info.get(name), tp, rule, source=str(path))
+    return info
+
+
 @dataclass(frozen=True)
 class FeatureFiles:
     """The feature files a run reads: ``views`` / ``objects`` given or recorded (None: the data root's own, or
@@ -184,9 +208,14 @@ class RunPlan:
         if not (out / "train_config.json").is_file():
             raise ConfigError(f"--resume {out}: no train_config.json there (not a run to continue)")
         recipe = TrainConfig.load(out / "train_config.json")
-        info = read_json(out / "run.json") if (out / "run.json").is_file() else None
+        info = read_run_record(out / "run.json") if (out / "run.json").is_file() else None
         if not isinstance(info, dict) or not info.get("data_root"):
             raise ConfigError(f"--resume {out}: its run.json (the data root it trained on) is missing or unreadable")
+        if not Path(info["data_root"]).is_dir():  # before, "no view features and no object boxes" in a root not there
+            raise ConfigError(
+                f"--resume {out}: the data root it trained on, {info['data_root']}, is not a folder (moved or "
+                "removed?); put it back there to resume, or start a new run in another --out"
+            )
         model = ModelSource(spec=info.get("config"), init=info.get("init"), checkpoint=out / "last", resume=True)
         return cls(
             out,

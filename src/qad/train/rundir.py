@@ -181,6 +181,12 @@ def check_not_a_record(path: str | os.PathLike, flag: str = "--out") -> None:
     """Refuse (ConfigError) an output file that would replace a record of a qad output folder (its ``run.json``,
     ``results.json``...) or a file of a checkpoint: another command's output is never written over."""
     path = Path(path)
+    store = next((p for p in Path(os.path.realpath(path)).parents if p.name == ".ckpt"), None)
+    if store is not None and output_kind(store.parent) is not None:  # RUN/best/x.json: gone at best's next save
+        raise ConfigError(
+            f"{flag} {path}: lies in {store}, the checkpoints of the qad {output_kind(store.parent)} output "
+            f"{store.parent}, each replaced whole at its next save; choose another output"
+        )
     if not path.is_file():
         return
     folder = path.parent

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..errors import ConfigError
+from ..errors import ConfigError, DataError
 from ..paths import atomic_write_text, link_or_copy, read_json
 from .config import TrainConfig
 from .plan import (
@@ -27,6 +27,7 @@ from .plan import (
     model_config,
     plan_distill,
     plan_run,
+    read_run_record,
 )
 from .tasks import get_task
 
@@ -181,6 +182,9 @@ def check_same_features(plan: RunPlan, data) -> None:
     now = _digests_of(data)
     for role, flag in FEATURE_ROLES.items():
         was, given = recorded.get(role), now[role]
+        entries = was if role == "mix" and isinstance(was, list) else [was]
+        if not all(e is None or _a_digest(e) for e in entries):  # damaged: refused, never a check skipped
+            raise DataError(plan.out / "run.json", f"feature_digests {role}: not a digest record ({was!r:.60})")
         if role == "mix":
             was = list(was or []) + [None] * (len(given) - len(was or []))
             pairs = list(zip(was, given + [None] * (len(was) - len(given))))
@@ -192,6 +196,16 @@ def check_same_features(plan: RunPlan, data) -> None:
                     f"--resume {plan.out}: {_named(new)} is not the file this run trained on ({_named(old)}); "
                     f"pass that one with {flag}, or start a new run in another --out"
                 )
+
+
+def _a_digest(entry) -> bool:
+    """``entry`` is what ``feature_digests`` writes for one file: ``{"file": str, "bytes": int, "sha256": str}``."""
+    return (
+        isinstance(entry, dict)
+        and isinstance(entry.get("file"), str)
+        and isinstance(entry.get("sha256"), str)
+        and type(entry.get("bytes")) is int
+    )
 
 
 def _named(digest: dict | None) -> str:
@@ -442,8 +456,7 @@ def run_model_and_data(
 
     run = Path(run)
     info_file = run / "run.json"
-    info = read_json(info_file) if info_file.exists() else {}
-    info = info if isinstance(info, dict) else {}
+    info = read_run_record(info_file) if info_file.exists() else {}  # a damaged one refused, never read as {}
     data_root = (
         resolve_data_root(str(data_root)) if data_root else Path(info.get("data_root") or resolve_data_root(None))
     )
