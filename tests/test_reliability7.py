@@ -227,3 +227,16 @@ def test_reproduce_refuses_a_seed_given_twice(tiny_root, tmp_path, capsys, monke
                  str(out)]) == 2
     _one_line(capsys, "--seeds: 1 given twice")
     assert not out.exists()
+
+
+def test_a_file_output_that_ends_with_a_slash_is_refused(tmp_path, capsys):
+    from qad.errors import ConfigError
+    from qad.train.rundir import check_out_file
+
+    with pytest.raises(ConfigError, match="names a folder"):
+        check_out_file(f"{tmp_path}/figures/")
+    assert not (tmp_path / "figures").exists()
+    (tmp_path / "log.jsonl").write_text('{"iter": 1, "loss": 2.0}\n')
+    code = main(["viz", "curves", "--log", str(tmp_path / "log.jsonl"), "--out", f"{tmp_path}/c.png/"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "names a folder" in err and not (tmp_path / "c.png").exists()

@@ -48,6 +48,8 @@ def check_out_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
 
 def check_out_file(path: str | os.PathLike, flag: str = "--out") -> Path:
     """Check that the output file ``path`` can be written (its folder is created if needed; ConfigError)."""
+    if str(path).endswith(("/", os.sep)):  # Path() drops the slash: DIR/ would be written as a file DIR
+        raise ConfigError(f"{flag} {path}: names a folder (it ends with /); name the file to write")
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{flag} {path}: is a directory, not a file")
