@@ -32,7 +32,10 @@ def test_demo_prints_its_stages_estimates_times_and_what_to_open(tiny_root, tmp_
         assert re.fullmatch(r"done in \d+ (s|min \d+ s|min)", ended), ended   # its time as it ends
     assert "training demo-teacher for 2 iterations" in lines[1][2]
     assert "1 + 2 iterations" in lines[3][2]
-    assert "without the teacher for 10 iterations" in lines[5][2]     # as long as the distillation's 1 + 2 took
+    from qad.demo import DISTILL_ITERS, DISTILL_PRETRAIN_ITERS, UNDISTILLED_ITERS
+
+    alone = round(3 * UNDISTILLED_ITERS / (DISTILL_PRETRAIN_ITERS + DISTILL_ITERS))  # the shipped ratio, to 1 + 2
+    assert f"without the teacher for {alone} iterations" in lines[5][2]
     assert "on val_unseen, 9 episodes in 1 house" in lines[7][2]
     assert "\r" not in first.err                                   # --no-progress: no bar
     summary = first.out[first.out.index("[demo] done in"):]

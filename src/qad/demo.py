@@ -62,12 +62,12 @@ def query_pairs(teacher_run: Path, student_run: Path, data, split: str, n_episod
 STAGES = ["world", "teacher", "student", "undistilled", "evaluation", "efficiency", "report"]
 
 # The from-scratch recipe: what the shipped weights were trained with (qad/demo_weights/MANIFEST.json; a test
-# keeps the two the same). Iterations at batch 16. The undistilled student trains as long as the distillation took:
-# on the packing machine (docs/results.md, the full world) 100 + 744 iterations took 1986 s, 2878 without a teacher
-# 1977 s (the teacher 932 in 6297 s; each run a fitted schedule within its time budget, one core each).
-TEACHER_ITERS, DISTILL_PRETRAIN_ITERS, DISTILL_ITERS, UNDISTILLED_ITERS = 932, 100, 744, 2878
+# keeps the two the same). Iterations at batch 16, each model to its plateau (docs/results.md, the full world): the
+# teacher 2250 (a 105-minute fitted schedule to 750, then continued with --init to its plateau rule), the distilled
+# student 100 + 2800 (stopped by --patience 4, best/ at 100 + 1200), the student alone 4110 (best/ at 2400).
+TEACHER_ITERS, DISTILL_PRETRAIN_ITERS, DISTILL_ITERS, UNDISTILLED_ITERS = 2250, 100, 2800, 4110
 BATCH, VAL_EPISODES = 16, 200
-VAL_EVERY = {"teacher": 150, "student": 200, "undistilled": 200}  # iterations between validations
+VAL_EVERY = {"teacher": 150, "student": 400, "undistilled": 400}  # iterations between validations
 # The built-in world's test split: 2112 episodes in 8 houses that no model trained on and no validation chose a
 # checkpoint on; enough to tell a 3-SR difference (a --data-root demo evaluates on its val_unseen).
 EVAL_SPLIT, EVAL_BATCH = "test", 32

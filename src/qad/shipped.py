@@ -214,8 +214,9 @@ def pack(runs: Path, dest: Path = SHIPPED, note: str = "") -> dict:
             data_root = info.get("data_root") or ""
             if not is_demo_world(data_root):
                 raise ConfigError(f"{log.parent}: trained on {data_root}, not the built-in world {world_name()}")
+        presets = [read_json(log.parent / "run.json").get("config") for log in dict.fromkeys(p for p, _ in records)]
         models[name] = {
-            "preset": str(info.get("config") or ""),
+            "preset": str(next((p for p in reversed(presets) if p), "")),  # a run from --init names none: its source's
             "checkpoint": "best",
             "stages": recorded,
             "iterations": sum(r["iterations"] for r in recorded),

@@ -37,8 +37,8 @@ def register(sub) -> None:
         type=positive_int,
         default=None,
         help=f"with --from-scratch: student fine-tuning iterations (default {DISTILL_ITERS}); distillation "
-        "pretraining runs a fifth of them first, and the student without the teacher trains as long (in time, on "
-        "the machine that made the shipped weights) as both together",
+        "pretraining and the student without the teacher scale with it as in the shipped recipe (each shipped model "
+        "trained to its plateau)",
     )
     p.add_argument(
         "--data-root",
