@@ -174,10 +174,16 @@ def feature_digests(views, objects=None, mix=()) -> dict:
 def check_same_features(plan: RunPlan, data) -> None:
     """A resumed run reads the feature files it trained on: each recorded digest (run.json ``feature_digests``)
     against the file ``data`` reads now (a moved file is fine, other bytes are not). ConfigError naming the file;
-    a run recorded before the digests is not checked."""
+    a run recorded before the digests is not checked, and says so on stderr."""
     info = read_json(plan.out / "run.json")
     recorded = info.get("feature_digests") if isinstance(info, dict) else None
-    if not isinstance(recorded, dict):
+    if recorded is None:  # a run recorded before the digests: said, never passed over silently
+        print(
+            f"qad: note: {plan.out}: its run.json records no feature digests (older qad); the feature files "
+            "cannot be checked against those it trained on",
+            file=sys.stderr,
+            flush=True,
+        )
         return
     now = _digests_of(data)
     for role, flag in FEATURE_ROLES.items():
