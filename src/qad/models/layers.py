@@ -71,7 +71,9 @@ class MultiHeadAttention(nn.Module):
         if bias is not None:
             scores = scores + bias
         probs = scores.softmax(dim=-1)
-        mixed = torch.matmul(self.dropout(probs), v).transpose(1, 2).reshape(x.shape)
+        mixed = torch.matmul(self.dropout(probs), v).transpose(1, 2)  # [B, Lq, H, d/H]
+        # the merged shape read from the tensor itself, so an ONNX export folds it into one Reshape
+        mixed = mixed.reshape(mixed.shape[0], mixed.shape[1], -1)
         return self.out(mixed), probs
 
 
