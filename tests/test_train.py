@@ -271,14 +271,51 @@ def test_cpu_bfloat16_autocast_trains(data, tmp_path):
     assert all(torch.isfinite(p).all() for p in trainer.model.parameters())
 
 
-def test_auto_cpu_autocast_follows_the_cpu_and_is_saved_resolved(data, tmp_path):
-    from qad.train.trainer import cpu_has_bf16
+def test_auto_cpu_autocast_without_native_bfloat16_is_fp32_unprobed_and_saved_resolved(data, tmp_path, monkeypatch):
+    import qad.train.trainer as trainer_module
 
+    monkeypatch.setattr(trainer_module, "cpu_has_bf16", lambda: False)
     trainer = Trainer(tiny_model(), _config(amp_cpu="auto"), data, tmp_path / "run", progress=False)
-    assert trainer.cfg.amp_cpu is cpu_has_bf16()
-    assert json.loads((tmp_path / "run" / "train_config.json").read_text())["amp_cpu"] is cpu_has_bf16()
+    assert trainer.cfg.amp_cpu is False and trainer.amp_probe is None
+    assert json.loads((tmp_path / "run" / "train_config.json").read_text())["amp_cpu"] is False
     with pytest.raises(ConfigError, match="amp_cpu"):
         TrainConfig.from_dict({"amp_cpu": "yes"})
+
+
+def test_the_autocast_probe_chooses_bfloat16_only_when_faster_beyond_its_noise(data, tmp_path):
+    from qad.train.trainer import probe_cpu_autocast
+
+    trainer = Trainer(tiny_model(), _config(), data, tmp_path / "run", progress=False)
+    for bf16_cost, chosen in ((0.5, True), (0.97, False), (1.3, False)):
+        now = [0.0]
+
+        def step(batch, it, bf16_cost=bf16_cost, now=now):  # a step of 1 s in FP32, bf16_cost s under autocast
+            now[0] += bf16_cost if torch.is_autocast_enabled("cpu") else 1.0
+            return torch.zeros(()), {}
+
+        trainer.step_fn = step
+        probe = probe_cpu_autocast(trainer, clock=lambda now=now: now[0])
+        assert probe["bf16"] is chosen, (bf16_cost, probe)
+        assert probe["fp32_s"] == 1.0 and probe["bf16_s"] == bf16_cost and probe["repeats"] == 3
+
+
+def test_auto_cpu_autocast_on_a_bfloat16_cpu_probes_the_model_and_leaves_no_trace(data, tmp_path, monkeypatch):
+    import qad.train.trainer as trainer_module
+
+    monkeypatch.setattr(trainer_module, "cpu_has_bf16", lambda: True)
+    seed_everything(0)
+    probed = Trainer(tiny_model(), _config(iters=3, amp_cpu="auto"), data, tmp_path / "probed", progress=False)
+    probe = probed.amp_probe
+    assert probe is not None and probe["fp32_s"] > 0 and probe["bf16_s"] > 0 and probe["episodes"] == 3
+    assert probed.cfg.amp_cpu is probe["bf16"]
+    assert json.loads((tmp_path / "probed" / "train_config.json").read_text())["amp_cpu"] is probe["bf16"]
+    probed.train()
+    seed_everything(0)
+    plain = Trainer(tiny_model(), _config(iters=3, amp_cpu=probe["bf16"]), data, tmp_path / "plain", progress=False)
+    assert plain.amp_probe is None
+    plain.train()
+    for (name, a), (_, b) in zip(probed.model.state_dict().items(), plain.model.state_dict().items()):
+        assert torch.equal(a, b), name                        # the probe changed no weight, gradient or random state
 
 
 def test_a_fitted_schedule_refits_to_the_recent_pace_and_resumes(data, tmp_path):

@@ -97,6 +97,54 @@ def cpu_has_bf16() -> bool:
 
 StepFn = Callable[[list[Episode], int], tuple[torch.Tensor, dict]]
 
+AMP_PROBE_EPISODES = 4  # the batch of the precision probe (the first training episodes)
+AMP_PROBE_REPEATS = 3  # timed steps of each precision, after one warm-up of each
+AMP_PROBE_MARGIN = 0.05  # bfloat16 must be at least this much faster (or by the probe's spread, if larger)
+
+
+def probe_cpu_autocast(trainer: "Trainer", clock: Callable[[], float] = time.perf_counter) -> dict:
+    """Whether bfloat16 autocast pays off for this model on this CPU: its training step (forward and backward, no
+    update) on the first ``AMP_PROBE_EPISODES`` training episodes (at most a batch), timed in FP32 and under
+    autocast, alternating, ``AMP_PROBE_REPEATS`` times each after a warm-up of each. bfloat16 is chosen when its
+    median step beats FP32's by more than ``AMP_PROBE_MARGIN`` and the spread of either ((max - min) / median), so
+    it is never chosen when it is slower by more than the probe's noise. The weights, gradients and every random
+    state are left as found. Returns ``{"fp32_s", "bf16_s", "spread", "episodes", "repeats", "bf16"}`` (seconds a
+    step, medians)."""
+    episodes = trainer.train_eps[: min(AMP_PROBE_EPISODES, trainer.cfg.batch_size)]
+    states = (random.getstate(), np.random.get_state(), torch.get_rng_state(), trainer.gen.get_state())
+    was_training = trainer.model.training
+    trainer.model.train()
+    seconds: dict[bool, list[float]] = {False: [], True: []}
+    try:
+        for repeat in range(AMP_PROBE_REPEATS + 1):
+            for bf16 in (False, True) if repeat % 2 == 0 else (True, False):
+                autocast = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+                start = clock()
+                with autocast:
+                    loss, _ = trainer.step_fn(episodes, 0)
+                if torch.is_tensor(loss) and loss.requires_grad:
+                    loss.backward()
+                if repeat:
+                    seconds[bf16].append(clock() - start)
+                trainer.optimizer.zero_grad(set_to_none=True)
+    finally:
+        random.setstate(states[0])
+        np.random.set_state(states[1])
+        torch.set_rng_state(states[2])
+        trainer.gen.set_state(states[3])
+        trainer.model.train(was_training)
+    fp32_s, bf16_s = (float(np.median(seconds[k])) for k in (False, True))
+    spread = max((max(v) - min(v)) / max(float(np.median(v)), 1e-12) for v in seconds.values())
+    chosen = bf16_s < fp32_s * (1 - max(AMP_PROBE_MARGIN, spread))
+    return {
+        "fp32_s": round(fp32_s, 4),
+        "bf16_s": round(bf16_s, 4),
+        "spread": round(spread, 4),
+        "episodes": len(episodes),
+        "repeats": AMP_PROBE_REPEATS,
+        "bf16": bool(chosen),
+    }
+
 
 # The order of the model's parameters, which the optimizer's moments follow: 2 since the navigator's parts are
 # modules (qad.models.parts); a checkpoint of layout 1 (no "param_layout") holds moments in the old order.
@@ -141,8 +189,12 @@ class Trainer:
         progress: bool = True,
         extra_modules: dict[str, torch.nn.Module] | None = None,
     ):
-        if cfg.amp_cpu == "auto":  # decided once, here, and saved with the run so that a resume computes alike
+        # amp_cpu "auto" is decided once, here (by a probe of this model's step where the CPU computes bfloat16), and
+        # saved with the run, so that a resume computes alike
+        probe_amp = cfg.amp_cpu == "auto" and device == "cpu" and cpu_has_bf16() and not resume
+        if cfg.amp_cpu == "auto" and not probe_amp:
             cfg = dataclasses.replace(cfg, amp_cpu=device == "cpu" and cpu_has_bf16())
+        self.amp_probe: dict | None = None  # what the probe measured (run.json records it)
         self.model, self.cfg, self.data, self.device = model, cfg, data, device
         self.extra_modules = torch.nn.ModuleDict(extra_modules or {})
         if cfg.progress_weight and "progress" not in self.extra_modules:
@@ -184,6 +236,19 @@ class Trainer:
             for note in recover_checkpoints(self.out):
                 print(f"qad: note: {note}", file=sys.stderr, flush=True)
         barrier()
+        if probe_amp and self.world > 1:  # one decision for every process: the CPU's, as without a probe
+            cfg = self.cfg = dataclasses.replace(cfg, amp_cpu=True)
+        elif probe_amp:
+            self.amp_probe = probe_cpu_autocast(self)
+            cfg = self.cfg = dataclasses.replace(cfg, amp_cpu=self.amp_probe["bf16"])
+            probe = self.amp_probe
+            print(
+                f"qad: note: bfloat16 autocast {'on' if probe['bf16'] else 'off'}: a training step of this model takes "
+                f"{probe['bf16_s']:.3f} s under it against {probe['fp32_s']:.3f} s in FP32 (probe of "
+                f"{probe['episodes']} episodes, spread {probe['spread']:.0%})",
+                file=sys.stderr,
+                flush=True,
+            )
         if resume:
             self._resume()
         elif self.rank == 0:
