@@ -70,7 +70,8 @@ class TrainConfig:
     # of the budget buys at the recent pace (the learning rate ends at 0)
     seed: int = 0
     amp: bool = True  # bfloat16 autocast on CUDA
-    amp_cpu: bool | str = False  # bfloat16 autocast on CPU too; "auto": where the CPU computes bfloat16
+    amp_cpu: bool | str = False  # bfloat16 autocast on CPU too; "auto": where the CPU computes bfloat16 and a probe
+    # of the model's own training step finds it faster (``trainer.probe_cpu_autocast``; run.json records the probe)
     # natively (AVX512-BF16/AMX: ~1.7x faster; elsewhere ~2.5x slower)
     blind: bool = False  # blank every instruction (the instruction-blind control)
     train_splits: tuple[str, ...] = ("train",)  # episodes of every one join training: split names or annotation files
