@@ -19,6 +19,7 @@ is refused at 58 GiB. (The former measure, the resident peak in a fresh process,
 
 from __future__ import annotations
 
+import contextlib
 import random
 from pathlib import Path
 
@@ -30,6 +31,24 @@ from ..errors import ConfigError
 PROBE_SIZES = (4, 16)  # after a warm-up step on the first one (first calls allocate for good)
 PROBE_FROM = 32  # batches below this are not probed
 HEADROOM = 0.9  # the share of the available memory a run may plan to use
+
+
+@contextlib.contextmanager
+def random_states_kept(*generators: torch.Generator):
+    """Every random state a training step draws from (Python's, numpy's, torch's, CUDA's and ``generators``) as it
+    was on entry, restored on exit however the block ends: a probe step leaves no trace in the run."""
+    states = (random.getstate(), np.random.get_state(), torch.get_rng_state(), [g.get_state() for g in generators])
+    cuda_states = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
+    try:
+        yield
+    finally:
+        random.setstate(states[0])
+        np.random.set_state(states[1])
+        torch.set_rng_state(states[2])
+        for generator, state in zip(generators, states[3]):
+            generator.set_state(state)
+        if cuda_states is not None:
+            torch.cuda.set_rng_state_all(cuda_states)
 
 
 def available_bytes(device: str) -> int | None:
@@ -79,10 +98,8 @@ def check_batch_memory(trainer, batch_size: int) -> int | None:
     episodes = trainer.train_eps
     if batch_size < PROBE_FROM or len(episodes) < max(PROBE_SIZES):
         return None
-    states = (random.getstate(), np.random.get_state(), torch.get_rng_state(), trainer.gen.get_state())
-    cuda_states = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
     trainer.model.train()
-    try:
+    with random_states_kept(trainer.gen):
         params = [p for group in trainer.optimizer.param_groups for p in group["params"]]
         _probe(trainer.step_fn, episodes[: PROBE_SIZES[0]], trainer.device, params)  # warm-up: one-time allocations
         trainer.optimizer.zero_grad(set_to_none=True)
@@ -93,13 +110,6 @@ def check_batch_memory(trainer, batch_size: int) -> int | None:
             if peak is None:
                 return None
             peaks.append(peak)
-    finally:
-        random.setstate(states[0])
-        np.random.set_state(states[1])
-        torch.set_rng_state(states[2])
-        trainer.gen.set_state(states[3])
-        if cuda_states is not None:
-            torch.cuda.set_rng_state_all(cuda_states)
     # the counts do not depend on the process's history, so the slope between the probes is what an episode adds
     # (the larger probe's mean per episode, which also counts the step's fixed part, only if the slope is not > 0)
     slope = (peaks[1] - peaks[0]) / (PROBE_SIZES[1] - PROBE_SIZES[0])

@@ -43,7 +43,7 @@ from .checkpoint import STATE_KEYS, load_checkpoint, recover_checkpoints, save_c
 from .config import TrainConfig
 from .data import Data
 from .losses import NonFiniteStep, ProgressMonitor, finetune_rollouts, own_loss
-from .memory import check_batch_memory
+from .memory import check_batch_memory, random_states_kept
 from .optim import WeightAverage, make_optimizer
 from .tasks import get_task
 
@@ -111,11 +111,10 @@ def probe_cpu_autocast(trainer: "Trainer", clock: Callable[[], float] = time.per
     state are left as found. Returns ``{"fp32_s", "bf16_s", "spread", "episodes", "repeats", "bf16"}`` (seconds a
     step, medians)."""
     episodes = trainer.train_eps[: min(AMP_PROBE_EPISODES, trainer.cfg.batch_size)]
-    states = (random.getstate(), np.random.get_state(), torch.get_rng_state(), trainer.gen.get_state())
     was_training = trainer.model.training
     trainer.model.train()
     seconds: dict[bool, list[float]] = {False: [], True: []}
-    try:
+    with random_states_kept(trainer.gen):
         for repeat in range(AMP_PROBE_REPEATS + 1):
             for bf16 in (False, True) if repeat % 2 == 0 else (True, False):
                 autocast = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
@@ -127,12 +126,7 @@ def probe_cpu_autocast(trainer: "Trainer", clock: Callable[[], float] = time.per
                 if repeat:
                     seconds[bf16].append(clock() - start)
                 trainer.optimizer.zero_grad(set_to_none=True)
-    finally:
-        random.setstate(states[0])
-        np.random.set_state(states[1])
-        torch.set_rng_state(states[2])
-        trainer.gen.set_state(states[3])
-        trainer.model.train(was_training)
+    trainer.model.train(was_training)
     fp32_s, bf16_s = (float(np.median(seconds[k])) for k in (False, True))
     spread = max((max(v) - min(v)) / max(float(np.median(v)), 1e-12) for v in seconds.values())
     chosen = bf16_s < fp32_s * (1 - max(AMP_PROBE_MARGIN, spread))
