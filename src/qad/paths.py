@@ -32,6 +32,16 @@ def root_cache(data_root: str | os.PathLike) -> Path:
     return path
 
 
+def file_sha256(path: str | os.PathLike) -> str:
+    """The sha256 of a file's bytes (hex), read in blocks: the one digest of checkpoints, shipped weights and the
+    input files a run records."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write a file so that readers never see a partial one: a temporary file beside it, renamed over it. On any
     error (a directory in the way, a name too long, a full disk, an interrupt) the temporary file is removed and the

@@ -11,7 +11,6 @@ writes a new set from finished runs.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import platform
@@ -19,20 +18,12 @@ import shutil
 from pathlib import Path
 
 from .errors import ConfigError, DataError
-from .paths import atomic_write_text, read_json
+from .paths import atomic_write_text, file_sha256, read_json
 
 SHIPPED = Path(__file__).with_name("demo_weights")
 MANIFEST = "MANIFEST.json"
 MODELS = ("teacher", "student", "student-alone")
 MAX_BYTES = 25_000_000  # issue 27: at most 25 MB in the repository
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 DEMO_WORLD = ("full", 0)  # size and seed of the built-in world the demo trains on and evaluates on
@@ -81,7 +72,7 @@ def check(root: Path = SHIPPED) -> dict:
         path = root / name
         if not path.is_file():
             raise DataError(path, f"listed in {MANIFEST} but missing: run `qad demo --from-scratch`")
-        got = sha256(path)
+        got = file_sha256(path)
         if got != digest:
             raise DataError(
                 path,
@@ -222,7 +213,7 @@ def pack(runs: Path, dest: Path = SHIPPED, note: str = "") -> dict:
             "iterations": sum(r["iterations"] for r in recorded),
             "train_seconds": round(sum(r["train_seconds"] for r in recorded), 1),
         }
-    files = {str(p.relative_to(tmp)): sha256(p) for p in sorted(tmp.rglob("*")) if p.is_file()}
+    files = {str(p.relative_to(tmp)): file_sha256(p) for p in sorted(tmp.rglob("*")) if p.is_file()}
     size = sum((tmp / f).stat().st_size for f in files)
     if size > MAX_BYTES:
         shutil.rmtree(tmp)

@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from ..errors import ConfigError, DataError
-from ..paths import atomic_write_bytes, atomic_write_text
+from ..paths import atomic_write_bytes, atomic_write_text, file_sha256
 from .config import NavigatorConfig
 
 WEIGHTS_NAME = "model.safetensors"
@@ -16,16 +16,6 @@ CONFIG_NAME = "config.json"
 # A run checkpoint's JSON (qad.train.checkpoint): its "sha256" maps each file of the checkpoint to its digest
 # (checked on load; a checkpoint written before the digests has none and loads as before).
 DIGESTS_FILE = "trainer_state.json"
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def check_digests(directory: str | os.PathLike, names=(WEIGHTS_NAME, CONFIG_NAME)) -> None:
