@@ -32,8 +32,10 @@ def handler(args) -> int:
     from ..eval.baselines import run_baseline
     from ..eval.evaluator import write_predictions
     from ..train.rundir import check_not_input, check_out_file
+    from ..train.runs import require_device
     from ..train.tasks import get_task
 
+    require_device(args.device)  # model-free agents; a device that is not there is named, never taken silently
     root = resolve_data_root(args.data_root)
     check_not_input(args.out, roots=[root])  # never over the annotations it reads
     check_out_file(args.out)

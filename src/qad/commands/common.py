@@ -97,6 +97,17 @@ def seed_int(text: str) -> int:
     return value
 
 
+def device_name(text: str) -> str:
+    """A ``--device``: ``cpu``, ``cuda`` or ``cuda:N`` (before, ``--device banana`` was a torch traceback, or taken
+    without a word by a command that does not use it); whether that CUDA device is there is checked where a model is
+    placed on it (``train.runs.require_device``)."""
+    import re
+
+    if not re.fullmatch(r"cpu|cuda(:[0-9]{1,3})?", text):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected cpu, cuda or cuda:N")
+    return text
+
+
 def add_data_args(p: argparse.ArgumentParser, split: str | None = "val_unseen", dataset: bool = True) -> None:
     p.add_argument(
         "--data-root",
@@ -112,7 +123,7 @@ def add_data_args(p: argparse.ArgumentParser, split: str | None = "val_unseen", 
 
 def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=seed_int, default=0, help="random seed (default 0)")
-    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    p.add_argument("--device", type=device_name, default="cpu", help="cpu or cuda (default cpu)")
 
 
 def add_feature_args(p: argparse.ArgumentParser, several: bool = False) -> None:

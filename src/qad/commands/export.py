@@ -64,6 +64,11 @@ def handler(args) -> int:
     if not run.is_dir():
         raise ConfigError(f"--run {run}: not a directory")
     check_out_place(args.out)  # before the model is loaded: a file or an unwritable place fails first, in one line
+    top = _max_opset()
+    if args.opset is not None and top is not None and args.opset > top:  # before, a RuntimeError traceback
+        import torch
+
+        raise ConfigError(f"--opset {args.opset}: torch {torch.__version__} exports opsets 16 to {top}")
     if args.int8:
         check_out_place(default_int8_dir(Path(args.out)), flag="--int8's folder")
     source = checkpoint_dir(run, args.checkpoint)
@@ -73,3 +78,13 @@ def handler(args) -> int:
     if args.int8:
         print(f"quantised to {quantize_int8(out)}")
     return 0
+
+
+def _max_opset() -> int | None:
+    """The highest opset ``torch.onnx.export(dynamo=False)`` writes (None where this torch does not say)."""
+    try:
+        from torch.onnx import _constants
+    except ImportError:
+        return None
+    top = getattr(_constants, "ONNX_TORCHSCRIPT_EXPORTER_MAX_OPSET", None)
+    return top if isinstance(top, int) else None

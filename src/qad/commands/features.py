@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from ..errors import ConfigError
-from .common import add_data_args, int_between, positive_int, resolve_data_root
+from .common import add_data_args, device_name, int_between, positive_int, resolve_data_root
 
 MAX_WIDTH = 16384  # a feature width: wider than any image model's (1768 with DUET's logits); 10**9 asked for TiBs
 
@@ -121,7 +121,9 @@ def add_extract_parser(actions) -> None:
     )
     e.add_argument("--logits", action="store_true", help="append the classification logits (DUET's 768 + 1000 layout)")
     e.add_argument("--batch-size", type=positive_int, default=36, metavar="N", help="images per forward (36)")
-    e.add_argument("--device", default="cpu", help="cpu or cuda (default cpu): rendering and the model")
+    e.add_argument(
+        "--device", type=device_name, default="cpu", help="cpu or cuda (default cpu): rendering and the model"
+    )
     e.add_argument("--width", type=positive_int, default=640, help="view width in pixels (DUET's 640)")
     e.add_argument("--height", type=positive_int, default=480, help="view height in pixels (DUET's 480)")
     e.add_argument("--vfov", type=float, default=60.0, help="vertical field of view in degrees (DUET's 60)")

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import ConfigError
-from .common import add_data_args, add_feature_args, positive_int, seed_int
+from .common import add_data_args, add_feature_args, device_name, positive_int, seed_int
 
 RUN_RECORDS = ("run.json", "train_config.json", "log.jsonl", "teachers.json", "distill_config.json", "results.json")
 BACKEND_CHOICES = ("torch", "torchscript", "onnxruntime", "eager")
@@ -30,7 +30,7 @@ def register(sub) -> None:
         default=None,
         help="checkpoint folder inside the run (default best/, else last/)",
     )
-    q.add_argument("--device", default="cpu")
+    q.add_argument("--device", type=device_name, default="cpu", help="cpu or cuda (default cpu)")
     q.add_argument(
         "--sample",
         type=positive_int,

@@ -168,8 +168,8 @@ def _check_record(rec, n_all: int, seen: dict[str, int]) -> None:
         raise ValueError("pose must be a list of 16 finite numbers")
     if not isinstance(rec["image_id"], str) or not rec["image_id"]:
         raise ValueError(f"image_id must be a non-empty string, not {rec['image_id']!r}")
-    if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in rec["image_id"]):  # "b0\x00" printed as b0
-        raise ValueError(f"image_id holds a control character: {rec['image_id']!r}")
+    if not rec["image_id"].isprintable():  # "b0\x00" or "b2\u200b" (a zero-width space) printed as b0, b2
+        raise ValueError(f"image_id holds a control character or an invisible one: {ascii(rec['image_id'])}")
     for key in ("unobstructed", "visible"):
         flags = rec[key]
         if not isinstance(flags, list) or len(flags) != n_all:

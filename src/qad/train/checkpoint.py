@@ -36,8 +36,8 @@ from safetensors.torch import load as load_bytes
 from safetensors.torch import save as save_bytes
 
 from ..errors import DataError, RunFault
-from ..models.io import DIGESTS_FILE, check_digests, file_sha256
-from ..paths import link_or_copy, read_json
+from ..models.io import DIGESTS_FILE, check_digests
+from ..paths import file_sha256, link_or_copy, read_json
 
 STORE = ".ckpt"
 # the files whose sha256 a checkpoint's trainer_state.json records ("sha256"), checked whenever they are loaded
@@ -307,6 +307,41 @@ def save_checkpoint(
 
 
 STATE_KEYS = ("iter", "sampler", "scheduler", "rng")
+# why a run ended, as its trainer_state.json records it (trainer.FINISHED_BY, held equal by tests/test_reliability8.py:
+# the trainer imports this module, not the reverse)
+FINISHED_REASONS = ("iters", "time_budget", "plateau")
+
+
+def state_problem(state: dict) -> str | None:
+    """What is wrong with a trainer state's fields that a resume or a finished run's line reads back (``iter``,
+    ``best``, ``finished``, ``finished_by``), None when nothing: before, a ``best`` at iteration -1 was printed
+    "best at iter -1", a ``best`` of a string was a traceback, an ``iter`` of a million in a run of 2 was "1000000
+    iterations"."""
+    it = state["iter"]
+    if type(it) is not int or it < 0:  # before, iter -1 trained 3 iterations of 2 silently
+        return f"iter {it!r}: expected the count of iterations done, an integer >= 0"
+    recipe = state.get("train_config")
+    iters = recipe.get("iters") if isinstance(recipe, dict) else None
+    if type(iters) is int and it > iters:  # a fitted schedule ends before cfg.iters, never after
+        return f"iter {it}: more than the {iters} iterations its train_config runs"
+    best = state.get("best")
+    if best is not None:
+        ok = (
+            isinstance(best, dict)
+            and type(best.get("iter")) is int
+            and 0 <= best["iter"] <= it
+            and isinstance(best.get("score"), list)
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in best["score"])
+            and isinstance(best.get("metrics"), dict)
+        )
+        if not ok:
+            return f"best {best!r:.80}: expected null or {{iter, score, metrics}} of an iteration in [0, {it}]"
+    if "finished" in state and not isinstance(state["finished"], bool):
+        return f"finished {state['finished']!r}: expected true or false"
+    why = state.get("finished_by")
+    if why is not None and why not in FINISHED_REASONS:
+        return f"finished_by {why!r}: expected null or one of {', '.join(FINISHED_REASONS)}"
+    return None
 
 
 def load_checkpoint(path: str | os.PathLike, optimizer=None, restore_rng: bool = True) -> tuple[dict, dict]:
@@ -321,8 +356,9 @@ def load_checkpoint(path: str | os.PathLike, optimizer=None, restore_rng: bool =
     state = read_json(state_file)
     if not isinstance(state, dict) or any(k not in state for k in STATE_KEYS):
         raise DataError(state_file, f"not a trainer state (needs {', '.join(STATE_KEYS)})")
-    if type(state["iter"]) is not int or state["iter"] < 0:  # before, iter -1 trained 3 iterations of 2 silently
-        raise DataError(state_file, f"iter {state['iter']!r}: expected the count of iterations done, an integer >= 0")
+    problem = state_problem(state)
+    if problem:
+        raise DataError(state_file, problem)
     try:
         with open(tensor_file, "rb") as fh:
             tensors = load_bytes(fh.read())

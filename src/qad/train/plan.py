@@ -127,14 +127,18 @@ class ModelSource:
             return False
 
 
-_A_PATH = Rule(lambda v: v.isprintable(), "a path without control characters")
+_A_PATH = Rule(lambda v: v != "" and v.isprintable(), "a path without control characters")
+# what qad itself resolved before recording it: "" (read as "not recorded": the built-in world, the root's own
+# features) or a relative path (read from wherever the command runs) never passes for the run's own file
+_RESOLVED = Rule(lambda v: _A_PATH(v) and os.path.isabs(v), "an absolute path without control characters")
 # The fields of a run.json a run is read back from (resumed, predicted with), each typed: a damaged or hand-edited
 # record is one line naming its file and field, never a traceback nor a run that reads other files than it recorded.
 RECORD_FIELDS = {
-    **{name: (str | None, _A_PATH) for name in ("data_root", "config", "init", "view_features", "object_features")},
-    "view_feature_mix": (list[str] | None, each(_A_PATH)),
+    **{name: (str | None, _A_PATH) for name in ("config", "init")},
+    **{name: (str | None, _RESOLVED) for name in ("data_root", "view_features", "object_features")},
+    "view_feature_mix": (list[str] | None, each(_RESOLVED)),
     "stage": (str | None, None),
-    "feature_digests": (dict | None, None),
+    **{name: (dict | None, None) for name in ("feature_digests", "annotation_digests", "connectivity_digests")},
 }
 
 
@@ -410,6 +414,8 @@ def plan_distill(
     out = Path(out)
     options = dict(options or {})
     TrainConfig.from_dict(options, "distill options")
+    if resume:
+        student, finetune, pretrain = _stages_as_recorded(out, student, finetune, pretrain)
     source = ModelSource.fresh(student)
     encoder = _text_encoder(text_encoder, source)
     if data_root is None and resume:
@@ -433,6 +439,27 @@ def plan_distill(
         resume,
         warnings,
     )
+
+
+def _stages_as_recorded(out: Path, student, finetune: TrainConfig, pretrain: TrainConfig | None):
+    """A resumed distillation's student config and stage recipes as its started stages recorded them (a stage's
+    run.json ``config``, its train_config.json; pretraining skipped where fine-tuning started without its
+    checkpoint): before, ``--resume`` (which takes no such flag) planned them from the flags' defaults, so that a
+    distillation made with ``--pretrain-iters 0`` and its own ``--student-config`` started a pretraining stage of
+    ``student-small`` there. A stage not started yet takes ``finetune`` / ``pretrain`` as given."""
+    started = [name for name in ("pretrain", "finetune") if (out / name / "train_config.json").is_file()]
+    if not started:
+        return student, finetune, pretrain
+    info_file = out / started[0] / "run.json"
+    info = read_run_record(info_file) if info_file.is_file() else {}
+    student = info.get("config") or student
+    if "finetune" in started:
+        finetune = TrainConfig.load(out / "finetune" / "train_config.json")
+        if not (out / "pretrain" / "last").exists():  # fine-tuning starts once pretraining is done, or skipped
+            pretrain = None
+    if pretrain is not None and "pretrain" in started:
+        pretrain = TrainConfig.load(out / "pretrain" / "train_config.json")
+    return student, finetune, pretrain
 
 
 def _recorded_root(out: Path) -> str | None:

@@ -155,57 +155,101 @@ def used_feature_files(data) -> dict:
 
 
 FEATURE_ROLES = {"views": "--view-features", "objects": "--object-features", "mix": "--view-features (an augmentation)"}
+# run.json's digests of every file a run reads, by record: a resume reads the same bytes (``check_same_inputs``;
+# the root's graphs first, since the features built from a root change with them)
+DIGEST_RECORDS = ("connectivity_digests", "annotation_digests", "feature_digests")
+
+
+def file_digest(path) -> dict | None:
+    """One file as run.json records what a run read: ``{"file", "bytes", "sha256"}`` (None where there is none)."""
+    from ..paths import file_sha256
+
+    if path is None:
+        return None
+    path = Path(path).resolve()
+    return {"file": str(path), "bytes": path.stat().st_size, "sha256": file_sha256(path)}
 
 
 def feature_digests(views, objects=None, mix=()) -> dict:
     """run.json's ``feature_digests``: each feature file a run reads (``views``, ``objects``, an augmentation's
-    ``mix``) as ``{"file", "bytes", "sha256"}``, None where there is none; a resume reads the same bytes."""
-    from ..models.io import file_sha256
-
-    def one(path):
-        if path is None:
-            return None
-        path = Path(path).resolve()
-        return {"file": str(path), "bytes": path.stat().st_size, "sha256": file_sha256(path)}
-
-    return {"views": one(views), "objects": one(objects), "mix": [one(p) for p in mix]}
+    ``mix``) as ``file_digest`` records it, None where there is none; a resume reads the same bytes."""
+    return {"views": file_digest(views), "objects": file_digest(objects), "mix": [file_digest(p) for p in mix]}
 
 
-def check_same_features(plan: RunPlan, data) -> None:
-    """A resumed run reads the feature files it trained on: each recorded digest (run.json ``feature_digests``)
-    against the file ``data`` reads now (a moved file is fine, other bytes are not). ConfigError naming the file;
-    a run recorded before the digests is not checked, and says so on stderr."""
-    info = read_json(plan.out / "run.json")
-    recorded = info.get("feature_digests") if isinstance(info, dict) else None
-    if recorded is None:  # a run recorded before the digests: said, never passed over silently
+def input_digests(data, recipe: TrainConfig) -> dict:
+    """run.json's digests of the files a run reads (``DIGEST_RECORDS``): its feature files, each training and
+    validation entry's annotation file (by the entry as given), each scan's connectivity file (the scans of its
+    episodes)."""
+    from ..data.annotations import split_source
+
+    entries = dict.fromkeys(str(s) for s in [*recipe.train_splits, *recipe.val_splits])
+    scans = sorted({ep.scan for episodes in data.splits.values() for ep in episodes})
+    return {
+        "feature_digests": _digests_of(data),
+        "annotation_digests": {e: file_digest(split_source(data.root, recipe.dataset, e)) for e in entries},
+        "connectivity_digests": {s: file_digest(data.graphs.conn_dir / f"{s}_connectivity.json") for s in scans},
+    }
+
+
+def _flat_digests(name: str, record: dict) -> dict[str, Any]:
+    """A digest record by what each entry is of: ``views``, ``objects``, ``mix 0``... for the feature files, the
+    split entry or the scan for the others."""
+    if name != "feature_digests":
+        return dict(record)
+    flat = {"views": record.get("views"), "objects": record.get("objects")}
+    mix = record.get("mix")
+    if isinstance(mix, list):
+        flat.update({f"mix {i}": entry for i, entry in enumerate(mix)})
+    elif mix is not None:
+        flat["mix"] = mix  # damaged: refused as an entry
+    return flat
+
+
+def _what_and_remedy(name: str, key: str) -> tuple[str, str]:
+    if name == "feature_digests":
+        return "", f"pass that one with {FEATURE_ROLES[key.split()[0]]}"
+    if name == "annotation_digests":
+        return f"the annotation file of {key}, ", "put that file back"
+    return f"the connectivity file of scan {key}, ", "put that file back"
+
+
+def check_same_inputs(plan: RunPlan, data) -> None:
+    """A resumed run reads the files it trained on: each digest run.json records (``DIGEST_RECORDS``: its feature,
+    annotation and connectivity files) against the file ``data`` reads now (a moved feature file is fine, other
+    bytes are not). ConfigError naming the file; a damaged record a DataError naming run.json and the entry; a run
+    recorded before a kind of digest is not checked for it, and says so on stderr."""
+    info = read_run_record(plan.out / "run.json")
+    now = input_digests(data, plan.recipe)
+    missing = []
+    for name in DIGEST_RECORDS:
+        recorded = info.get(name)
+        if recorded is None:  # a run recorded before these digests: said, never passed over silently
+            missing.append(name.split("_")[0])
+            continue
+        was, given = _flat_digests(name, recorded), _flat_digests(name, now[name])
+        for key, entry in was.items():
+            if entry is not None and not _a_digest(entry):  # damaged: refused, never a check skipped
+                raise DataError(plan.out / "run.json", f"{name} {key}: not a digest record ({entry!r:.60})")
+        for key in dict.fromkeys([*was, *given]):
+            old, new = was.get(key), given.get(key)
+            if (old or {}).get("sha256") != (new or {}).get("sha256"):
+                what, remedy = _what_and_remedy(name, key)
+                raise ConfigError(
+                    f"--resume {plan.out}: {what}{_named(new)} is not the file this run trained on ({_named(old)}); "
+                    f"{remedy}, or start a new run in another --out"
+                )
+    if missing:
+        kinds = " or ".join([", ".join(missing[:-1]), missing[-1]] if len(missing) > 1 else missing)
         print(
-            f"qad: note: {plan.out}: its run.json records no feature digests (older qad); the feature files "
-            "cannot be checked against those it trained on",
+            f"qad: note: {plan.out}: its run.json records no {kinds} digests (older qad); those "
+            "files cannot be checked against the ones it trained on",
             file=sys.stderr,
             flush=True,
         )
-        return
-    now = _digests_of(data)
-    for role, flag in FEATURE_ROLES.items():
-        was, given = recorded.get(role), now[role]
-        entries = was if role == "mix" and isinstance(was, list) else [was]
-        if not all(e is None or _a_digest(e) for e in entries):  # damaged: refused, never a check skipped
-            raise DataError(plan.out / "run.json", f"feature_digests {role}: not a digest record ({was!r:.60})")
-        if role == "mix":
-            was = list(was or []) + [None] * (len(given) - len(was or []))
-            pairs = list(zip(was, given + [None] * (len(was) - len(given))))
-        else:
-            pairs = [(was, given)]
-        for old, new in pairs:
-            if (old or {}).get("sha256") != (new or {}).get("sha256"):
-                raise ConfigError(
-                    f"--resume {plan.out}: {_named(new)} is not the file this run trained on ({_named(old)}); "
-                    f"pass that one with {flag}, or start a new run in another --out"
-                )
 
 
 def _a_digest(entry) -> bool:
-    """``entry`` is what ``feature_digests`` writes for one file: ``{"file": str, "bytes": int, "sha256": str}``."""
+    """``entry`` is what ``file_digest`` writes for one file: ``{"file": str, "bytes": int, "sha256": str}``."""
     return (
         isinstance(entry, dict)
         and isinstance(entry.get("file"), str)
@@ -223,7 +267,7 @@ def _named(digest: dict | None) -> str:
 def write_run_info(plan: RunPlan, data=None, heading_rule: str | None = None) -> None:
     """A new run's run.json: its stage, data root, dataset, model config and init as the plan names them, the
     heading rule its episodes ran under (its model's), the feature files it read (``used_feature_files``; an
-    augmentation's mix), its warnings, the command, the time."""
+    augmentation's mix), the digests of the files it read (``input_digests``), its warnings, the command, the time."""
     mix: Any = getattr(data, "features", None) if data is not None else None
     mix = (
         {
@@ -243,7 +287,7 @@ def write_run_info(plan: RunPlan, data=None, heading_rule: str | None = None) ->
         **({"heading_rule": heading_rule} if heading_rule else {}),
         **(used_feature_files(data) if data is not None else {}),
         **mix,
-        **({"feature_digests": _digests_of(data)} if data is not None else {}),
+        **(input_digests(data, plan.recipe) if data is not None else {}),
         **({"warnings": list(plan.warnings)} if plan.warnings else {}),
         "command": " ".join(sys.argv),
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -330,8 +374,7 @@ def _run(plan: RunPlan, device: str, progress: bool, step_factory, modules_fn, m
         return _finished_before(plan)
     cfg = plan.recipe
     seed_everything(cfg.seed)
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError("--device cuda: no CUDA device is available")
+    require_device(device)
     model, data = _model_and_data(plan, device, progress, model)
     trainer = Trainer(
         model,
@@ -384,7 +427,7 @@ def _model_and_data(plan: RunPlan, device: str, progress: bool, model=None):
     if plan.features.mix:
         mix_features(data, plan.features.mix, cfg, img_dim)
     if plan.resume:
-        check_same_features(plan, data)
+        check_same_inputs(plan, data)
     if model is None:
         objects = data.objects.dim if data.objects is not None else 0
         model = build_model(plan.model, declared.replace(**changes), device, obj_feat_dim=objects)
@@ -446,9 +489,23 @@ def _run_line(result: RunResult, cfg) -> str:
     return msg
 
 
+def require_device(device: str) -> None:
+    """A ConfigError unless ``device`` is there: CUDA available (a CPU-only torch too), ``cuda:N`` among its
+    devices (before, `qad predict --device cuda` on a machine without one was an AssertionError traceback)."""
+    if not str(device).startswith("cuda"):
+        return
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if count == 0:
+        raise ConfigError(f"--device {device}: no CUDA device is available")
+    index = str(device).partition(":")[2]
+    if index and int(index) >= count:
+        raise ConfigError(f"--device {device}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+
+
 def load_run_model(run: str | Path, prefer: str | None = None, device: str = "cpu"):
     from ..models import Navigator
 
+    require_device(device)
     return Navigator.from_pretrained(checkpoint_dir(run, prefer)).to(device).eval()
 
 
@@ -463,12 +520,12 @@ def run_model_and_data(
     run = Path(run)
     info_file = run / "run.json"
     info = read_run_record(info_file) if info_file.exists() else {}  # a damaged one refused, never read as {}
+    cfg = TrainConfig.load(run / "train_config.json") if (run / "train_config.json").exists() else TrainConfig()
+    if model is None:  # before the data root: a folder that is not a run is refused before the world is built
+        model = load_run_model(run, checkpoint, device)
     data_root = (
         resolve_data_root(str(data_root)) if data_root else Path(info.get("data_root") or resolve_data_root(None))
     )
-    cfg = TrainConfig.load(run / "train_config.json") if (run / "train_config.json").exists() else TrainConfig()
-    if model is None:
-        model = load_run_model(run, checkpoint, device)
     files = FeatureFiles.of(view_features, object_features).over(FeatureFiles.recorded(info))
     mcfg = model.config
     data = load_data(
@@ -552,14 +609,17 @@ def stage_done(run: Path) -> bool:
     state = run / "last" / "trainer_state.json"
     if not state.exists():
         return False
+    from .checkpoint import state_problem
+
     data = read_json(state)
     try:
+        problem = state_problem(data)  # a damaged record is named, never read as finished (a stage skipped) or not
+        if problem:
+            raise DataError(state, problem)
         if "finished" in data:
-            return bool(data["finished"])
+            return data["finished"]
         return data["iter"] >= data["train_config"]["iters"]
     except (KeyError, TypeError) as exc:
-        from ..errors import DataError
-
         raise DataError(state, f"not a trainer state ({exc!r} missing)") from None
 
 
