@@ -524,3 +524,18 @@ def test_the_patience_flag_is_saved_and_a_resume_keeps_it(tiny_root, tmp_path):
     assert main(["train", *common, "--patience", "3"]) == 0
     assert json.loads((out / "train_config.json").read_text())["patience"] == 3
     assert main(["train", "--resume", "--patience", "3", "--out", str(out), "--no-progress"]) == 0  # the saved value
+
+
+def test_run_json_records_what_the_autocast_probe_measured(tiny_root, tmp_path, monkeypatch):
+    import qad.train.trainer as trainer_module
+    from qad.train.runs import train
+
+    measured = {"fp32_s": 0.2, "bf16_s": 0.1, "spread": 0.01, "episodes": 3, "repeats": 3, "bf16": True}
+    monkeypatch.setattr(trainer_module, "cpu_has_bf16", lambda: True)
+    monkeypatch.setattr(trainer_module, "probe_cpu_autocast", lambda trainer: dict(measured))
+    spec = tmp_path / "tiny.json"
+    spec.write_text(get_config("student", **TINY_MODEL).to_json())
+    out = tmp_path / "run"
+    train(out, _config(iters=1, amp_cpu="auto"), str(spec), tiny_root, progress=False)
+    assert json.loads((out / "run.json").read_text())["amp_probe"] == measured
+    assert json.loads((out / "train_config.json").read_text())["amp_cpu"] is True

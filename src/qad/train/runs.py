@@ -264,10 +264,11 @@ def _named(digest: dict | None) -> str:
     return f"{digest['file']} ({digest['bytes']} bytes, sha256 {digest['sha256'][:12]})"
 
 
-def write_run_info(plan: RunPlan, data=None, heading_rule: str | None = None) -> None:
+def write_run_info(plan: RunPlan, data=None, heading_rule: str | None = None, amp_probe: dict | None = None) -> None:
     """A new run's run.json: its stage, data root, dataset, model config and init as the plan names them, the
     heading rule its episodes ran under (its model's), the feature files it read (``used_feature_files``; an
-    augmentation's mix), the digests of the files it read (``input_digests``), its warnings, the command, the time."""
+    augmentation's mix), the digests of the files it read (``input_digests``), what the bfloat16 autocast probe
+    measured (``trainer.probe_cpu_autocast``, where it ran), its warnings, the command, the time."""
     mix: Any = getattr(data, "features", None) if data is not None else None
     mix = (
         {
@@ -288,6 +289,7 @@ def write_run_info(plan: RunPlan, data=None, heading_rule: str | None = None) ->
         **(used_feature_files(data) if data is not None else {}),
         **mix,
         **(input_digests(data, plan.recipe) if data is not None else {}),
+        **({"amp_probe": amp_probe} if amp_probe else {}),
         **({"warnings": list(plan.warnings)} if plan.warnings else {}),
         "command": " ".join(sys.argv),
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -389,7 +391,7 @@ def _run(plan: RunPlan, device: str, progress: bool, step_factory, modules_fn, m
     if step_factory is not None:
         trainer.step_fn = step_factory(trainer)
     if trainer.rank == 0 and not plan.resume:
-        write_run_info(plan, data, trainer.env.heading_rule)
+        write_run_info(plan, data, trainer.env.heading_rule, trainer.amp_probe)
     t0 = time.time()
     summary = trainer.train()
     result = RunResult(
