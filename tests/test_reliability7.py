@@ -159,7 +159,7 @@ def _a_resumable_run(tmp_path: Path, root: Path, **record) -> Path:
 @pytest.mark.parametrize("record, needle", [
     ({"data_root": 5}, "data_root 5: expected null or a string"),
     ({"view_features": 7}, "view_features 7: expected null or a string"),
-    ({"data_root": "/data\u0000root"}, "(a path without control characters)"),
+    ({"data_root": "/data\u0000root"}, "(an absolute path without control characters)"),
     ({"feature_digests": "x"}, 'feature_digests "x": expected null or dict'),
     ({"view_feature_mix": ["a.h5", 3]}, "view_feature_mix"),
 ])
