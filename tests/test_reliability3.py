@@ -84,6 +84,9 @@ def test_distill_again_with_another_teacher_or_iters_is_refused(trained, tmp_pat
               "--student-config", str(run.parent / "tiny.json"), "--no-progress",
               "--out", str(out)]
     assert main([*common, "--teacher", str(run), "--iters", "1"]) == 0
+    stages = json.loads((out / "distill_stages.json").read_text())         # what a --resume plans from
+    assert stages["finetune"]["iters"] == 1 and stages["pretrain"] is None
+    assert stages["student"] == str(run.parent / "tiny.json")
     capsys.readouterr()
     before = _snapshot(out)
     other = tmp_path / "other-teacher"

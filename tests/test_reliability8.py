@@ -281,3 +281,36 @@ def test_a_resumed_distillation_plans_its_stages_as_it_recorded_them(tiny_root, 
     shutil.rmtree(out / "finetune")
     plan = plan_distill(out, tmp_path / "teacher", "student-small", defaults, defaults, resume=True)
     assert plan.student.spec == str(mine) and plan.pretrain is not None and plan.pretrain.iters == 4
+
+
+def test_a_distillation_stopped_before_its_fine_tuning_resumes_into_the_recipe_it_planned(tiny_root, tmp_path,
+                                                                                          capsys):
+    """Before, a distillation killed in pretraining planned its fine-tuning on --resume from the flags' defaults (the
+    resume command takes none): its first command's recipe is recorded in distill_stages.json before any stage."""
+    from qad.models import get_config
+    from qad.train.config import TrainConfig
+    from qad.train.plan import DISTILL_STAGES, distill_stages_record, plan_distill
+
+    out, mine = tmp_path / "student", tmp_path / "tiny.json"
+    mine.write_text(get_config("student", **TINY).to_json())
+    finetune = TrainConfig(iters=7, lr=3e-4, val_every=2, batch_size=3, seed=5, patience=2, val_splits=("val_unseen",))
+    pretrain = TrainConfig(iters=2, batch_size=3, val_splits=("val_unseen",))
+    out.mkdir()
+    (out / DISTILL_STAGES).write_text(json.dumps(distill_stages_record(str(mine), finetune, pretrain)))
+    defaults = TrainConfig()
+    plan = plan_distill(out, tmp_path / "teacher", "student-small", defaults, defaults, data_root=tiny_root,
+                        resume=True)                                # killed before any stage had started
+    assert plan.student.spec == str(mine) and plan.finetune == finetune and plan.pretrain == pretrain
+    (out / "pretrain").mkdir()                                      # killed in pretraining
+    pretrain.save(out / "pretrain" / "train_config.json")
+    (out / "pretrain" / "run.json").write_text(json.dumps({"stage": "distill-pretrain", "data_root": str(tiny_root),
+                                                           "config": str(mine)}))
+    plan = plan_distill(out, tmp_path / "teacher", "student-small", defaults, defaults, resume=True)
+    assert plan.finetune == finetune and plan.pretrain == pretrain and capsys.readouterr().err == ""
+    (out / DISTILL_STAGES).unlink()                                 # one recorded before the stages were
+    plan = plan_distill(out, tmp_path / "teacher", "student-small", defaults, defaults, resume=True)
+    assert plan.finetune == defaults
+    assert "fine-tuning stage has not started and was not recorded" in capsys.readouterr().err
+    (out / DISTILL_STAGES).write_text(json.dumps({"student": "", "finetune": []}))
+    with pytest.raises(Exception, match="not a distillation's stages"):
+        plan_distill(out, tmp_path / "teacher", "student-small", defaults, defaults, resume=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -441,13 +442,56 @@ def plan_distill(
     )
 
 
+DISTILL_STAGES = "distill_stages.json"  # a distillation's planned stages, written before its first stage starts
+
+
+def distill_stages_record(student: str | None, finetune: TrainConfig, pretrain: TrainConfig | None) -> dict:
+    """What ``DISTILL_STAGES`` holds: the student's config as run.json names it, and both stages' recipes."""
+    return {
+        "student": student,
+        "pretrain": None if pretrain is None else pretrain.to_dict(),
+        "finetune": finetune.to_dict(),
+    }
+
+
+def _read_stages(path: Path) -> tuple[str | None, TrainConfig, TrainConfig | None]:
+    data = read_json(path)
+    shape_ok = (
+        isinstance(data, dict)
+        and isinstance(data.get("finetune"), dict)
+        and (data.get("pretrain") is None or isinstance(data.get("pretrain"), dict))
+        and (data.get("student") is None or (isinstance(data.get("student"), str) and data["student"] != ""))
+    )
+    if not shape_ok:
+        raise DataError(
+            path,
+            "not a distillation's stages: an object with student (a config name or null), pretrain (a "
+            "training config or null) and finetune (a training config)",
+        )
+    pretrain = None if data["pretrain"] is None else TrainConfig.from_dict(data["pretrain"], f"{path} (pretrain)")
+    return data.get("student"), TrainConfig.from_dict(data["finetune"], f"{path} (finetune)"), pretrain
+
+
 def _stages_as_recorded(out: Path, student, finetune: TrainConfig, pretrain: TrainConfig | None):
     """A resumed distillation's student config and stage recipes as its started stages recorded them (a stage's
     run.json ``config``, its train_config.json; pretraining skipped where fine-tuning started without its
     checkpoint): before, ``--resume`` (which takes no such flag) planned them from the flags' defaults, so that a
     distillation made with ``--pretrain-iters 0`` and its own ``--student-config`` started a pretraining stage of
-    ``student-small`` there. A stage not started yet takes ``finetune`` / ``pretrain`` as given."""
+    ``student-small`` there. A stage not started yet takes its recipe from ``DISTILL_STAGES`` (what the first
+    command planned), or, in a distillation recorded before that file, ``finetune`` / ``pretrain`` as given (with a
+    note on stderr when fine-tuning is planned so)."""
     started = [name for name in ("pretrain", "finetune") if (out / name / "train_config.json").is_file()]
+    planned = out / DISTILL_STAGES
+    if planned.is_file():
+        name, finetune, pretrain = _read_stages(planned)
+        student = name or student
+    elif started == ["pretrain"]:
+        print(
+            f"qad: note: {out}: its fine-tuning stage has not started and was not recorded (a distillation made before "
+            f"{DISTILL_STAGES}): it is planned from this command's flags",
+            file=sys.stderr,
+            flush=True,
+        )
     if not started:
         return student, finetune, pretrain
     info_file = out / started[0] / "run.json"

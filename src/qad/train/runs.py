@@ -19,11 +19,13 @@ from ..paths import atomic_write_text, link_or_copy, read_json
 from .config import TrainConfig
 from .plan import (
     DEFAULT_MODEL,
+    DISTILL_STAGES,
     DistillPlan,
     FeatureFiles,
     ModelSource,
     RunPlan,
     checkpoint_dir,
+    distill_stages_record,
     model_config,
     plan_distill,
     plan_run,
@@ -717,6 +719,8 @@ def _record_distillation(plan: DistillPlan) -> None:
             same_record(out / name / "train_config.json", cfg.to_dict(), f"distillation {name} stage", only=TRAINED)
     atomic_write_text(out / "distill_config.json", json.dumps(plan.options, indent=1))  # the options given
     atomic_write_text(out / "teachers.json", json.dumps(teachers, indent=1))
+    stages = distill_stages_record(plan.student.name, plan.finetune, plan.pretrain)  # what --resume plans from
+    atomic_write_text(out / DISTILL_STAGES, json.dumps(stages, indent=1))
 
 
 def _distill(plan: DistillPlan, device: str, progress: bool) -> DistillResult:
