@@ -171,3 +171,34 @@ def test_distillation_trains_the_student_and_leaves_the_teacher(tiny_root, tmp_p
         assert torch.equal(v, before[k]), k
     assert not teacher.training
     assert all(not p.requires_grad for p in teacher.parameters())
+
+
+def test_a_checkpoint_folder_teaches_as_its_run_does_and_a_run_without_best_is_refused(tiny_root, tmp_path):
+    """The shipped ``qad/demo_weights/teacher`` is a checkpoint folder, not a run: it teaches; a run's last/ never."""
+    import json
+    import shutil
+
+    from qad.errors import ConfigError
+    from qad.train.runs import distill_student, train
+
+    spec = tmp_path / "tiny.json"
+    spec.write_text(get_config("student", **TINY_RULED).to_json())
+    recipe = TrainConfig(iters=2, batch_size=3, lr=1e-3, warmup_iters=1, val_every=2, val_max_episodes=2,
+                         val_splits=("val_unseen",), log_every=1, train_alg="imitation", max_steps=5)
+    train(tmp_path / "teacher", recipe, str(spec), tiny_root, progress=False)
+    shutil.copytree(tmp_path / "teacher" / "best", tmp_path / "shipped")
+    out = tmp_path / "student"
+    distill_student(out, tmp_path / "shipped", str(spec), recipe, data_root=tiny_root, progress=False)
+    assert (out / "best" / "model.safetensors").is_file()
+    teachers = json.loads((out / "teachers.json").read_text())
+    assert teachers == {"pretrain": str((tmp_path / "shipped").absolute()),
+                        "finetune": str((tmp_path / "shipped").absolute())}
+    best = tmp_path / "teacher" / "best"             # a run with last/ only: no teacher
+    best.unlink() if best.is_symlink() else shutil.rmtree(best)
+    with pytest.raises(ConfigError, match="no best/ checkpoint"):
+        distill_student(tmp_path / "s2", tmp_path / "teacher", str(spec), recipe, data_root=tiny_root, progress=False)
+    assert not (tmp_path / "s2").exists()
+
+
+TINY_RULED = dict(hidden_size=32, num_heads=2, text_layers=1, pano_layers=1, nqg_layers=1, iqa_layers=1,
+                  num_local_queries=4, num_global_queries=4, text_init=False)

@@ -506,6 +506,15 @@ def require_device(device: str) -> None:
         raise ConfigError(f"--device {device}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
 
 
+def teacher_checkpoint(teacher: str | Path) -> Path:
+    """The checkpoint a distillation's teacher is: a run's ``best/`` (never its ``last/``), or ``teacher`` itself
+    when it is a checkpoint folder with no best/ (the shipped ``qad/demo_weights/teacher``, a downloaded one)."""
+    teacher = Path(teacher)
+    if (teacher / "model.safetensors").is_file() and not (teacher / "best" / "model.safetensors").is_file():
+        return teacher
+    return checkpoint_dir(teacher, "best")
+
+
 def load_run_model(run: str | Path, prefer: str | None = None, device: str = "cpu"):
     from ..models import Navigator
 
@@ -709,8 +718,8 @@ def _record_distillation(plan: DistillPlan) -> None:
 
     out, pre = plan.out, plan.pretrain_teacher
     teachers = {
-        "pretrain": str(checkpoint_dir(pre or plan.teacher, None if pre else "best").absolute()),
-        "finetune": str(checkpoint_dir(plan.teacher, "best").absolute()),
+        "pretrain": str((checkpoint_dir(pre) if pre else teacher_checkpoint(plan.teacher)).absolute()),
+        "finetune": str(teacher_checkpoint(plan.teacher).absolute()),
     }
     same_record(out / "teachers.json", teachers, "distillation")
     same_record(out / "distill_config.json", plan.options, "distillation")
@@ -730,7 +739,7 @@ def _distill(plan: DistillPlan, device: str, progress: bool) -> DistillResult:
     out = plan.out
     for note in recover_checkpoints(out):
         print(f"qad: note: {note}", file=sys.stderr, flush=True)
-    teacher = freeze(load_run_model(plan.teacher, "best", device))
+    teacher = freeze(load_run_model(teacher_checkpoint(plan.teacher), None, device))
     # the paper distils pretraining from the pretrained teacher and fine-tuning from the fine-tuned one
     pre_teacher = freeze(load_run_model(plan.pretrain_teacher, None, device)) if plan.pretrain_teacher else teacher
     if not plan.resume:
