@@ -191,7 +191,7 @@ def test_a_checkpoint_folder_teaches_as_its_run_does_and_a_run_without_best_is_r
     distill_student(out, tmp_path / "shipped", str(spec), recipe, data_root=tiny_root, progress=False)
     assert (out / "best" / "model.safetensors").is_file()
     teachers = json.loads((out / "teachers.json").read_text())
-    assert teachers == {"pretrain": str((tmp_path / "shipped").absolute()),
+    assert {k: teachers[k] for k in ("pretrain", "finetune")} == {"pretrain": str((tmp_path / "shipped").absolute()),
                         "finetune": str((tmp_path / "shipped").absolute())}
     best = tmp_path / "teacher" / "best"             # a run with last/ only: no teacher
     best.unlink() if best.is_symlink() else shutil.rmtree(best)

@@ -51,6 +51,41 @@ def ntd_loss(
     return per if active is None else per * active.to(per.dtype)
 
 
+def teacher_mismatch(teacher, student, branches, grounding: bool) -> str | None:
+    """Why the model config ``teacher`` cannot teach ``student`` (NavigatorConfigs) by NTD over ``branches`` and
+    policy KL on the student's data, or None: the teacher reads the student's features (the same widths), and NTD
+    pairs slot k of the teacher with slot k of the student (both have queries, as many of each branch)."""
+    if teacher.img_feat_dim != student.img_feat_dim:
+        return (
+            f"the teacher reads view features {teacher.img_feat_dim} wide and the student {student.img_feat_dim}: "
+            f"the teacher scores the student's states, so both read one width (give the student img_feat_dim "
+            f"{teacher.img_feat_dim})"
+        )
+    objects_t, objects_s = teacher.obj_feat_dim or teacher.img_feat_dim, student.obj_feat_dim or student.img_feat_dim
+    if grounding and objects_t != objects_s:
+        return (
+            f"the teacher reads object features {objects_t} wide and the student {objects_s}: both read one width "
+            f"(give the student obj_feat_dim {objects_t})"
+        )
+    for branch in branches:
+        for who, cfg in (("teacher", teacher), ("student", student)):
+            if cfg.interaction == "dense" or not cfg.use_nqg:
+                variant = "the dense variant" if cfg.interaction == "dense" else "use_nqg false"
+                return (
+                    f"NTD needs {branch} navigable queries from both teacher and student, and the {who} has none "
+                    f"({variant}): distil by policy KL alone (--no-ntd --pretrain-iters 0) or choose a {who} with "
+                    f"queries"
+                )
+        field = f"num_{branch}_queries"
+        if getattr(teacher, field) != getattr(student, field):
+            return (
+                f"NTD pairs each of the teacher's {getattr(teacher, field)} {branch} queries with the student's of "
+                f"the same index, and the student has {getattr(student, field)}: give the student {field} "
+                f"{getattr(teacher, field)}"
+            )
+    return None
+
+
 def policy_kl(
     teacher_logits: torch.Tensor,
     student_logits: torch.Tensor,

@@ -61,14 +61,24 @@ def checkpoint_dir(run: str | Path, prefer: str | None = None) -> Path:
             else (
                 "it is a checkpoint folder itself: name no checkpoint"
                 if (run / "model.safetensors").exists()
-                else "it has no checkpoint"
+                else _not_a_folder(run) or "it has no checkpoint"
             )
         )
         raise ConfigError(f"{run}: no {prefer}/ checkpoint ({prefer}/model.safetensors); {has}")
     found = run_checkpoint(run)
     if found != run or (run / "model.safetensors").exists():
         return found
-    raise ConfigError(f"{run}: no checkpoint (best/ or last/ with model.safetensors)")
+    why = _not_a_folder(run)
+    raise ConfigError(f"{run}: no checkpoint (best/ or last/ with model.safetensors){'; ' + why if why else ''}")
+
+
+def _not_a_folder(path: Path) -> str | None:
+    """Why ``path``, named as a run or a checkpoint folder, is none at all (missing, a file), or None."""
+    if path.is_dir():
+        return None
+    if path.exists():
+        return "it is a file, not a run or a checkpoint folder (name the folder that holds it)"
+    return "no such folder" if not path.is_symlink() else "a link to nothing"
 
 
 @dataclass(frozen=True)

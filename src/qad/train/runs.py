@@ -709,6 +709,47 @@ def _check_teachers(plan: DistillPlan, teachers) -> None:
                 f"the teacher's text encoder ({theirs}) and the student's ({mine}) differ: they must "
                 f"read the same token ids (give the student --text-encoder {theirs})"
             )
+    from .distill import teacher_mismatch
+
+    uses = [(plan.teacher, teachers[0], plan.finetune.ntd_branches if plan.finetune.use_ntd else ())]
+    if plan.pretrain is not None:  # pretraining always distils by NTD
+        uses.append((plan.pretrain_teacher or plan.teacher, teachers[-1], plan.pretrain.ntd_branches))
+    grounding = get_task(plan.finetune.dataset).grounding
+    for name, teacher, branches in uses:  # before any stage starts: refused then, nothing is left half-made
+        problem = teacher_mismatch(teacher.config, student, branches, grounding)
+        if problem:
+            raise ConfigError(f"--teacher {name}: {problem}")
+
+
+def _same_teachers(plan: DistillPlan) -> tuple[dict, bool]:
+    """The record of ``plan``'s teachers (their checkpoints and the sha256 of their weights), checked against
+    ``teachers.json`` where a distillation recorded one: another teacher, or the same one trained further since
+    (its best/ moved), is refused, never mixed into the student. Whether the record there predates the digests."""
+    from ..paths import file_sha256
+    from .rundir import same_record
+
+    fin = teacher_checkpoint(plan.teacher)
+    pre = checkpoint_dir(plan.pretrain_teacher) if plan.pretrain_teacher else fin
+    digests = {path: file_sha256(path / "model.safetensors") for path in {pre, fin}}
+    teachers: dict[str, Any] = {"pretrain": str(pre.absolute()), "finetune": str(fin.absolute())}
+    teachers["sha256"] = {"pretrain": digests[pre], "finetune": digests[fin]}
+    record = plan.out / "teachers.json"
+    saved = read_json(record) if record.is_file() else None
+    older = isinstance(saved, dict) and "sha256" not in saved
+    same_record(record, teachers, "distillation", ignore=("sha256",))
+    if isinstance(saved, dict) and not older:
+        recorded = saved["sha256"]
+        for stage in ("pretrain", "finetune"):
+            want = recorded.get(stage) if isinstance(recorded, dict) else None
+            if not isinstance(want, str):
+                raise DataError(record, f"sha256 records no digest of the {stage} teacher (a damaged record)")
+            if want != teachers["sha256"][stage]:
+                raise ConfigError(
+                    f"--teacher {teachers[stage]}: its weights are not those that taught this distillation's {stage} "
+                    f"stage (sha256 {teachers['sha256'][stage][:12]}, {record} records {want[:12]}): the teacher was "
+                    "trained further or replaced since; put that checkpoint back or choose another --out"
+                )
+    return teachers, older
 
 
 def _record_distillation(plan: DistillPlan) -> None:
@@ -716,18 +757,15 @@ def _record_distillation(plan: DistillPlan) -> None:
     settings is refused, never skipped with new records."""
     from .rundir import TRAINED, same_record
 
-    out, pre = plan.out, plan.pretrain_teacher
-    teachers = {
-        "pretrain": str((checkpoint_dir(pre) if pre else teacher_checkpoint(plan.teacher)).absolute()),
-        "finetune": str(teacher_checkpoint(plan.teacher).absolute()),
-    }
-    same_record(out / "teachers.json", teachers, "distillation")
+    out = plan.out
+    teachers, older = _same_teachers(plan)
     same_record(out / "distill_config.json", plan.options, "distillation")
     for name, cfg in (("pretrain", plan.pretrain), ("finetune", plan.finetune)):
         if cfg is not None:
             same_record(out / name / "train_config.json", cfg.to_dict(), f"distillation {name} stage", only=TRAINED)
     atomic_write_text(out / "distill_config.json", json.dumps(plan.options, indent=1))  # the options given
-    atomic_write_text(out / "teachers.json", json.dumps(teachers, indent=1))
+    if not older:  # an older record is kept as it was: the digests of today's teachers are not what taught it
+        atomic_write_text(out / "teachers.json", json.dumps(teachers, indent=1))
     stages = distill_stages_record(plan.student.name, plan.finetune, plan.pretrain)  # what --resume plans from
     atomic_write_text(out / DISTILL_STAGES, json.dumps(stages, indent=1))
 
@@ -747,6 +785,8 @@ def _distill(plan: DistillPlan, device: str, progress: bool) -> DistillResult:
     out.mkdir(parents=True, exist_ok=True)
     if not plan.resume:
         _record_distillation(plan)
+    else:
+        _same_teachers(plan)  # a resume goes on with the teachers that began it
     results = {}
     if plan.pretrain is not None and not stage_done(out / "pretrain"):
         results["pretrain"] = run(
