@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import shutil
+import stat
 import sys
 from pathlib import Path
 
@@ -104,6 +105,22 @@ def loads_json(text: str):
     return json.loads(text, parse_int=_json_int)
 
 
+WEIGHTS_MANIFEST = "MANIFEST.json"  # shipped weights' record: its "files" map <checkpoint>/<file> to their sha256
+
+
+def read_input_text(path: str | os.PathLike) -> str:
+    """The text of the input file ``path`` (UTF-8, a byte-order mark read past); a character or block device
+    (``/dev/zero``, ``/dev/urandom``, a disk) is refused as a DataError before it is read: it has no end, and was
+    read until memory ran out. OSError and UnicodeDecodeError as ``Path.read_text`` raises them."""
+    from .errors import DataError
+
+    path = Path(path)
+    with contextlib.suppress(OSError):  # a missing file: the read itself names it
+        if stat.S_ISCHR(path.stat().st_mode) or stat.S_ISBLK(path.stat().st_mode):
+            raise DataError(path, "is a device, not a file: name the file to read")
+    return path.read_text(encoding="utf-8-sig")
+
+
 def read_json(path: str | os.PathLike, missing: str = "file not found"):
     """The JSON in ``path``; any failure to read it is a one-line DataError naming the file (``missing`` when it
     does not exist): unreadable, not UTF-8, malformed, or nested too deeply to parse. A UTF-8 byte-order mark is
@@ -112,7 +129,7 @@ def read_json(path: str | os.PathLike, missing: str = "file not found"):
 
     path = Path(path)
     try:
-        return loads_json(path.read_text(encoding="utf-8-sig"))  # a byte-order mark (Windows editors) is skipped
+        return loads_json(read_input_text(path))  # a byte-order mark (Windows editors) is skipped
     except FileNotFoundError:
         raise DataError(path, missing) from None
     except IsADirectoryError:

@@ -18,10 +18,10 @@ import shutil
 from pathlib import Path
 
 from .errors import ConfigError, DataError
-from .paths import atomic_write_text, file_sha256, read_json
+from .paths import WEIGHTS_MANIFEST, atomic_write_text, file_sha256, read_json
 
 SHIPPED = Path(__file__).with_name("demo_weights")
-MANIFEST = "MANIFEST.json"
+MANIFEST = WEIGHTS_MANIFEST
 MODELS = ("teacher", "student", "student-alone")
 MAX_BYTES = 25_000_000  # issue 27: at most 25 MB in the repository
 

@@ -3,12 +3,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from ..errors import ConfigError
 from .common import add_data_args, add_feature_args, device_name, positive_int, seed_int
 
-RUN_RECORDS = ("run.json", "train_config.json", "log.jsonl", "teachers.json", "distill_config.json", "results.json")
 BACKEND_CHOICES = ("torch", "torchscript", "onnxruntime", "eager")
 
 
@@ -73,16 +70,11 @@ def backend_of(args) -> str:
 
 
 def run_predict(args) -> int:
-    from ..train.rundir import check_not_input
+    from ..train.rundir import check_not_run_input
     from ..train.runs import predict
 
     backend = backend_of(args)
-    run = Path(args.run)
-    check_not_input(
-        args.out,
-        inputs=[run / name for name in RUN_RECORDS],
-        roots=[run / "best", run / "last", args.data_root],
-    )
+    check_not_run_input(args.out, runs=[args.run], roots=[args.data_root])  # never over what it reads
     model = None
     if args.onnx:
         import torch

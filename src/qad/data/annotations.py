@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from ..errors import DataError
-from ..paths import loads_json, read_json
+from ..paths import loads_json, read_input_text, read_json
 from .graph import GraphStore
 
 DATASETS = ("r2r", "r4r", "reverie", "soon", "rxr")
@@ -56,7 +56,7 @@ class Episode:
 def read_jsonl(path: Path) -> list:
     out = []
     try:
-        lines = path.read_text(encoding="utf-8-sig").splitlines()
+        lines = read_input_text(path).splitlines()
     except FileNotFoundError:
         raise DataError(path, "file not found") from None
     except IsADirectoryError:

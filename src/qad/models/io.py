@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from ..errors import ConfigError, DataError
-from ..paths import atomic_write_bytes, atomic_write_text, file_sha256
+from ..paths import WEIGHTS_MANIFEST, atomic_write_bytes, atomic_write_text, file_sha256
 from .config import NavigatorConfig
 
 WEIGHTS_NAME = "model.safetensors"
@@ -18,20 +18,34 @@ CONFIG_NAME = "config.json"
 DIGESTS_FILE = "trainer_state.json"
 
 
-def check_digests(directory: str | os.PathLike, names=(WEIGHTS_NAME, CONFIG_NAME)) -> None:
-    """The files ``names`` of a run checkpoint are the bytes that were saved: each against the sha256 its
-    ``DIGESTS_FILE`` records (DataError naming the file). Nothing recorded (an older checkpoint, a folder that is
-    not a run checkpoint): nothing to check."""
-    directory = Path(directory)
-    record = directory / DIGESTS_FILE
-    if not record.is_file():
-        return
+def _recorded_digests(directory: Path) -> tuple[Path, object] | None:
+    """Where the sha256 of ``directory``'s files are recorded and what is recorded: a run checkpoint's
+    ``DIGESTS_FILE``, else the ``WEIGHTS_MANIFEST`` of the shipped set it belongs to; None for neither."""
     from ..paths import read_json
 
-    state = read_json(record)
-    if not isinstance(state, dict) or "sha256" not in state:
+    record = directory / DIGESTS_FILE
+    if record.is_file():
+        state = read_json(record)
+        return (record, state["sha256"]) if isinstance(state, dict) and "sha256" in state else None
+    manifest = directory.parent / WEIGHTS_MANIFEST
+    data = read_json(manifest) if manifest.is_file() else None
+    files = data.get("files") if isinstance(data, dict) else None
+    prefix = f"{directory.name}/"
+    if not isinstance(files, dict) or not any(isinstance(k, str) and k.startswith(prefix) for k in files):
+        return None
+    return manifest, {k[len(prefix) :]: v for k, v in files.items() if k.startswith(prefix)}
+
+
+def check_digests(directory: str | os.PathLike, names=(WEIGHTS_NAME, CONFIG_NAME)) -> None:
+    """The files ``names`` of a checkpoint are the bytes that were saved: each against the sha256 its
+    ``DIGESTS_FILE`` records, or the shipped set's ``WEIGHTS_MANIFEST`` (``qad/demo_weights/teacher`` as a teacher or a
+    run; DataError naming the file). Nothing recorded (an older checkpoint, a folder that is not a run checkpoint):
+    nothing to check."""
+    directory = Path(directory)
+    found = _recorded_digests(directory)
+    if found is None:
         return
-    digests = state["sha256"]
+    record, digests = found
     for name in names:
         want = digests.get(name) if isinstance(digests, dict) else None
         path = directory / name

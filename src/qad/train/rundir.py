@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from ..errors import ConfigError, RunFault, Terminated
+from ..paths import WEIGHTS_MANIFEST
 
 LOCK_NAME = ".lock"
 
@@ -38,6 +39,7 @@ def check_out_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise ConfigError(f"{flag} {path}: is a file, not a directory")
+    check_not_in_checkpoints(path, flag)  # a run folder in RUN/best/ went with best/ at the run's next save
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -88,18 +90,31 @@ def _json_keys(path: Path) -> set:
     return set(data) if isinstance(data, dict) else set()
 
 
+def _json_field(path: Path, key: str):
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return None
+    return data.get(key) if isinstance(data, dict) else None
+
+
 def output_kind(folder: str | os.PathLike) -> str | None:
     """The kind of qad output ``folder`` holds, read from its records (older folders too): ``distill``
-    (teachers.json), ``demo`` (its results.json, or its teacher run), ``export`` (onnx_export.json), ``train``
-    (train_config.json, a ``last``/``best`` checkpoint, or a run.json naming its stage), None for none of these
-    (a user's folder that merely holds an entry named ``best``)."""
+    (teachers.json), ``demo`` (its results.json, its ``demo-teacher`` run or its undistilled student's
+    predictions), ``weights`` (shipped weights: a MANIFEST.json of their files), ``export`` (onnx_export.json),
+    ``train`` (train_config.json, a ``last``/``best`` checkpoint, or a run.json naming its stage), None for none of
+    these (a user's folder that merely holds an entry named ``best``, or their own run named ``teacher``)."""
     folder = Path(folder)
     if (folder / "teachers.json").is_file() or (folder / "distill_config.json").is_file():
         return "distill"
-    if {"targets", "made"} <= _json_keys(folder / "results.json") or any(
-        (folder / name).is_file() for name in ("teacher/run.json", "preds/teacher.json")
+    if (
+        {"targets", "made"} <= _json_keys(folder / "results.json")
+        or (folder / "preds" / "student-alone.json").is_file()
+        or _json_field(folder / "teacher" / "run.json", "config") == "demo-teacher"
     ):
         return "demo"
+    if "files" in _json_keys(folder / WEIGHTS_MANIFEST):
+        return "weights"
     if (folder / "onnx_export.json").is_file():
         return "export"
     if (folder / "train_config.json").is_file() or any(_is_checkpoint(folder / name) for name in ("last", "best")):
@@ -161,7 +176,15 @@ def check_folder_not_input(out: str | os.PathLike, inputs=(), flag: str = "--out
 
 
 # The records of a run folder a command reads beside its checkpoints (never an output of another command).
-RUN_RECORDS = ("run.json", "train_config.json", "log.jsonl", "teachers.json", "distill_config.json", "results.json")
+RUN_RECORDS = (
+    "run.json",
+    "train_config.json",
+    "log.jsonl",
+    "teachers.json",
+    "distill_config.json",
+    "distill_stages.json",
+    "results.json",
+)
 
 
 def check_not_run_input(out: str | os.PathLike, runs=(), roots=(), flag: str = "--out") -> None:
@@ -179,16 +202,27 @@ def check_not_run_input(out: str | os.PathLike, runs=(), roots=(), flag: str = "
     check_not_input(out, inputs=inputs, roots=folders, flag=flag)
 
 
+def check_not_in_checkpoints(path: str | os.PathLike, flag: str = "--out") -> None:
+    """Refuse (ConfigError) an output file or folder inside a run's checkpoints (``RUN/best/x``, ``RUN/.ckpt/...``,
+    links resolved): qad replaces a checkpoint's folder whole at its next save, and what was written there with it;
+    or inside shipped weights (``qad/demo_weights``, its checkpoint folders: what ``--teacher`` and ``--run`` read)."""
+    for parent in Path(os.path.realpath(path)).parents:
+        if parent.name == ".ckpt" and output_kind(parent.parent) is not None:
+            raise ConfigError(
+                f"{flag} {path}: lies in {parent}, the checkpoints of the qad {output_kind(parent.parent)} output "
+                f"{parent.parent}, each replaced whole at its next save; choose another output"
+            )
+        if output_kind(parent) == "weights":
+            raise ConfigError(
+                f"{flag} {path}: lies in {parent}, shipped weights (read, never written); choose another output"
+            )
+
+
 def check_not_a_record(path: str | os.PathLike, flag: str = "--out") -> None:
     """Refuse (ConfigError) an output file that would replace a record of a qad output folder (its ``run.json``,
     ``results.json``...) or a file of a checkpoint: another command's output is never written over."""
     path = Path(path)
-    store = next((p for p in Path(os.path.realpath(path)).parents if p.name == ".ckpt"), None)
-    if store is not None and output_kind(store.parent) is not None:  # RUN/best/x.json: gone at best's next save
-        raise ConfigError(
-            f"{flag} {path}: lies in {store}, the checkpoints of the qad {output_kind(store.parent)} output "
-            f"{store.parent}, each replaced whole at its next save; choose another output"
-        )
+    check_not_in_checkpoints(path, flag)
     if not path.is_file():
         return
     folder = path.parent
@@ -239,6 +273,7 @@ def check_out_place(out: str | os.PathLike, flag: str = "--out") -> Path:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{flag} {out}: is a file, not a directory")
     if out.is_dir():
+        check_not_in_checkpoints(out, flag)
         _probe(out, flag, out)
         return out
     return check_out_file(out, flag)
