@@ -66,6 +66,11 @@ def each(rule: Rule) -> Rule:
     return Rule(lambda v: all(rule(x) for x in v), f"each {rule.expected}")
 
 
+def distinct() -> Rule:
+    """No element of a list/tuple given twice (a split validated twice, an NTD branch counted twice)."""
+    return Rule(lambda v: len(set(v)) == len(v), "each given once")
+
+
 def keys_in(*choices) -> Rule:
     return Rule(lambda v: set(v) <= set(choices), "keys among " + ", ".join(_show(c) for c in choices))
 

@@ -17,6 +17,7 @@ from ..schema import (
     between,
     check_dict,
     check_fields,
+    distinct,
     each,
     every,
     keys_in,
@@ -165,11 +166,11 @@ TRAIN_RULES = {
     "seed": between(0, 2**32 - 1),  # numpy's seed range
     "amp_cpu": one_of(True, False, "auto"),
     "train_splits": every(not_empty(), each(not_empty())),
-    "val_splits": each(Rule(is_split_name, SPLIT_NAME)),
+    "val_splits": every(each(Rule(is_split_name, SPLIT_NAME)), distinct()),
     "distill_alpha": between(0, 1),
     "distill_weight": at_least(0),
     "ntd_weighting": one_of(*NTD_WEIGHTINGS),
-    "ntd_branches": each(one_of(*NTD_BRANCHES)),
+    "ntd_branches": every(each(one_of(*NTD_BRANCHES)), distinct()),
     "distill_method": one_of(*DISTILL_METHODS),
     "teacher_cache": one_of(*TEACHER_CACHE_MODES),
     "pretrain_tasks": every(
