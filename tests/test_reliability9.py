@@ -281,3 +281,34 @@ def test_a_validation_split_or_an_ntd_branch_given_twice_is_refused(distilling, 
     assert main(distilling(out, _checkpoint(tmp_path / "teacher"), "--branches", "local", "local")) == 2
     _one_line(capsys, 'ntd_branches ["local", "local"]', "each given once")
     assert not out.exists()
+
+
+# ------------------------------------------------------------------ an ONNX export and the run it is said to be
+def test_predict_with_an_export_of_another_model_is_refused(tiny_root, tmp_path, capsys, monkeypatch):
+    """Before, ``qad predict --run RUN --onnx EXPORT`` drove whatever EXPORT held and reported its SR as RUN's: the
+    demo student's export under a tiny distillation's name scored 29.63 "for" it, with exit 0."""
+    monkeypatch.setenv("QAD_CACHE", str(tmp_path / "cache"))
+    one, other = _checkpoint(tmp_path / "one"), _checkpoint(tmp_path / "other")
+    export = tmp_path / "onnx"
+    assert main(["export", "onnx", "--run", str(one), "--out", str(export)]) == 0
+    meta = json.loads((export / "onnx_export.json").read_text())
+    assert meta["source_sha256"] == hashlib.sha256((one / "model.safetensors").read_bytes()).hexdigest()
+    capsys.readouterr()
+    preds = tmp_path / "p.json"
+
+    def predict(run: Path) -> int:
+        return main(["predict", "--run", str(run), "--onnx", str(export), "--data-root", str(tiny_root), "--split",
+                     "val_unseen", "--out", str(preds)])
+
+    assert predict(other) == 2
+    _one_line(capsys, f"--onnx {export}: an export of other weights", f"than {other}")
+    assert not preds.exists()
+    assert predict(one) == 0 and preds.is_file()
+    preds.unlink()
+    del meta["source_sha256"]                                           # an export made before the digest
+    (export / "onnx_export.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    assert predict(_checkpoint(tmp_path / "wide", hidden_size=64)) == 2
+    _one_line(capsys, "an export of another model config than")
+    assert predict(other) == 0
+    assert "records no digest of the weights it came from (older qad): not checked" in capsys.readouterr().err

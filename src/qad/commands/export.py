@@ -57,6 +57,7 @@ def handler(args) -> int:
     import onnxruntime  # noqa: F401
 
     from ..export.onnx import OPSET, default_int8_dir, export_onnx, quantize_int8
+    from ..paths import file_sha256
     from ..train.rundir import check_out_place
     from ..train.runs import checkpoint_dir, load_run_model
 
@@ -73,7 +74,8 @@ def handler(args) -> int:
         check_out_place(default_int8_dir(Path(args.out)), flag="--int8's folder")
     source = checkpoint_dir(run, args.checkpoint)
     model = load_run_model(run, args.checkpoint)
-    out = export_onnx(model, args.out, opset=args.opset or OPSET, source=str(source))
+    digest = file_sha256(source / "model.safetensors")  # what `qad predict --onnx` checks the export against
+    out = export_onnx(model, args.out, opset=args.opset or OPSET, source=str(source), source_sha256=digest)
     print(f"exported {source} to {out} (text.onnx, panorama.onnx, navigate.onnx, onnx_export.json)")
     if args.int8:
         print(f"quantised to {quantize_int8(out)}")

@@ -77,13 +77,19 @@ def run_predict(args) -> int:
     check_not_run_input(args.out, runs=[args.run], roots=[args.data_root])  # never over what it reads
     model = None
     if args.onnx:
+        import sys
+
         import torch
 
         from ..export.onnx import OnnxNavigator
         from ..train.rundir import check_out_file
+        from ..train.runs import checkpoint_dir
 
         check_out_file(args.out)  # before the export is read: a bad --out fails first, in one line
         model = OnnxNavigator(args.onnx, threads=torch.get_num_threads())
+        note = model.check_source(checkpoint_dir(args.run, args.checkpoint))  # never another model's predictions
+        if note:
+            print(f"qad: note: {note}", file=sys.stderr, flush=True)
     summary, preds = predict(
         args.run,
         args.split,

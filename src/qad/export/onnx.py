@@ -41,7 +41,7 @@ from ..errors import ConfigError, DataError
 from ..models.config import NavigatorConfig
 from ..models.navigator import Navigator, NavInputs, NavOutputs
 from ..models.protocol import make_protocol_inputs
-from ..paths import atomic_write_text
+from ..paths import atomic_write_text, file_sha256
 
 SIDECAR = "onnx_export.json"
 FORMAT = "qad-onnx"
@@ -236,11 +236,13 @@ def export_onnx(
     opset: int = OPSET,
     source: str | None = None,
     threads: int | None = None,
+    source_sha256: str | None = None,
 ) -> Path:
     """Write ``model``'s three graphs and the sidecar to the folder ``out_dir`` (atomically) and return it.
 
     The graphs are checked against PyTorch on inputs of other shapes (DataError beyond 1e-4).
-    ``source`` (e.g. the checkpoint folder) is recorded in the sidecar. The model is left as it was
+    ``source`` (e.g. the checkpoint folder) and ``source_sha256`` (its weights' digest, what
+    ``OnnxNavigator.check_source`` compares) are recorded in the sidecar. The model is left as it was
     (a model off the CPU is exported from a CPU copy).
     """
     if opset < 16:
@@ -267,6 +269,7 @@ def export_onnx(
             "opset": opset,
             "exporter": f"torch.onnx.export(dynamo=False) (TorchScript), torch {torch.__version__}",
             "source": source,
+            **({"source_sha256": source_sha256} if source_sha256 else {}),
             "config": cpu_model.config.to_dict(),
             "graphs": {},
         }
@@ -351,6 +354,24 @@ class OnnxNavigator:
         self.sessions = {g: _session(self.directory / graphs[g]["file"], threads) for g in GRAPHS}
         self.inputs = {g: tuple(i.name for i in s.get_inputs()) for g, s in self.sessions.items()}
         self.nav_outputs = tuple(graphs["navigate"]["outputs"])
+
+    def check_source(self, checkpoint: str | os.PathLike) -> str | None:
+        """That this export is of the weights in the checkpoint folder ``checkpoint`` (ConfigError otherwise: its
+        predictions would be reported as that run's); a note when it cannot be told (an export older than
+        ``source_sha256`` whose config is the checkpoint's), else None."""
+        checkpoint = Path(checkpoint)
+        want, where = self.meta.get("source_sha256"), f"--onnx {self.directory}"
+        if isinstance(want, str):
+            got = file_sha256(checkpoint / "model.safetensors")
+            if got != want:
+                raise ConfigError(
+                    f"{where}: an export of other weights ({self.meta.get('source')}, sha256 {want[:12]}) than "
+                    f"{checkpoint} (sha256 {got[:12]}): export this run (`qad export onnx --run`) or name its own"
+                )
+            return None
+        if NavigatorConfig.from_json_file(checkpoint / "config.json").to_dict() != self.config.to_dict():
+            raise ConfigError(f"{where}: an export of another model config than {checkpoint}'s: name its own run")
+        return f"{where}: records no digest of the weights it came from (older qad): not checked to be {checkpoint}'s"
 
     def parameters(self):
         yield torch.empty(0)
