@@ -312,3 +312,13 @@ def test_predict_with_an_export_of_another_model_is_refused(tiny_root, tmp_path,
     _one_line(capsys, "an export of another model config than")
     assert predict(other) == 0
     assert "records no digest of the weights it came from (older qad): not checked" in capsys.readouterr().err
+
+
+def test_a_run_folder_that_is_a_dangling_link_is_named_so(trained, tmp_path, capsys):
+    """Before: "cannot create the directory (File exists)", of a folder that does not exist."""
+    root, _ = trained
+    out = tmp_path / "run"
+    out.symlink_to(tmp_path / "gone")
+    assert main(_train_args(root, tmp_path, out)) == 2
+    _one_line(capsys, f"--out {out}: a link to {tmp_path / 'gone'}, which does not exist")
+    assert out.is_symlink() and not (tmp_path / "gone").exists()

@@ -40,6 +40,10 @@ def check_out_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
     if path.exists() and not path.is_dir():
         raise ConfigError(f"{flag} {path}: is a file, not a directory")
     check_not_in_checkpoints(path, flag)  # a run folder in RUN/best/ went with best/ at the run's next save
+    if path.is_symlink() and not path.exists():  # before, "cannot create the directory (File exists)"
+        raise ConfigError(
+            f"{flag} {path}: a link to {os.readlink(path)}, which does not exist: make it, or name another"
+        )
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
