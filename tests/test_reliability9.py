@@ -75,6 +75,17 @@ def test_a_teacher_that_cannot_teach_the_student_is_refused_before_any_stage(dis
     assert not out.exists()
 
 
+def test_two_teachers_of_other_heading_rules_are_named_together(distilling, tmp_path, capsys):
+    """Before, "the teacher learnt under the 'exact' heading rule ...: give the student heading_rule 'exact'", and
+    that student was then refused for the other teacher's 'simulator'."""
+    teacher, pre = _checkpoint(tmp_path / "teacher"), _checkpoint(tmp_path / "pre", heading_rule="exact")
+    out = tmp_path / "student"
+    assert main(distilling(out, teacher, "--pretrain-teacher", str(pre))) == 2
+    _one_line(capsys, f"--teacher {teacher} learnt under the 'simulator' heading rule and --pretrain-teacher {pre} "
+              "under 'exact'", "choose teachers of one heading rule")
+    assert not out.exists()
+
+
 def test_a_dense_teacher_still_teaches_by_policy_kl_alone(distilling, tmp_path):
     teacher = _checkpoint(tmp_path / "teacher", interaction="dense")
     out = tmp_path / "student"

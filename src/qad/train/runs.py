@@ -694,6 +694,13 @@ def _check_teachers(plan: DistillPlan, teachers) -> None:
     from ..data.text import resolve_encoder_dir
 
     student = plan.student.config()
+    rules = {teacher.config.heading_rule for teacher in teachers}
+    if len(rules) > 1:  # before, each half of the advice led to the other refusal
+        raise ConfigError(
+            f"--teacher {plan.teacher} learnt under the {teachers[0].config.heading_rule!r} heading rule and "
+            f"--pretrain-teacher {plan.pretrain_teacher} under {teachers[-1].config.heading_rule!r}: one student "
+            "follows both teachers' states; choose teachers of one heading rule"
+        )
     for teacher in teachers:
         if teacher.config.heading_rule != student.heading_rule:
             raise ConfigError(
