@@ -333,3 +333,16 @@ def test_a_run_folder_that_is_a_dangling_link_is_named_so(trained, tmp_path, cap
     assert main(_train_args(root, tmp_path, out)) == 2
     _one_line(capsys, f"--out {out}: a link to {tmp_path / 'gone'}, which does not exist")
     assert out.is_symlink() and not (tmp_path / "gone").exists()
+
+
+def test_viz_learning_names_the_run_that_logged_no_such_validation_before_any_line(trained, tmp_path, capsys):
+    """Before, ``--metric nope`` printed "a: best nope nan at iteration 2" and then refused; a run without that
+    validation was named "<curve>"."""
+    _, run = trained
+    out = tmp_path / "learning.png"
+    assert main(["viz", "learning", "--run", f"a={run}", "--metric", "nope", "--out", str(out)]) == 2
+    _one_line(capsys, f"--run a={run} (--metric): no validation logged nope")
+    assert main(["viz", "learning", "--run", f"a={run}", "--select", "nope", "--out", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert f"qad: error: --run a={run}: no validation logged nope" in captured.err and not captured.out
+    assert not out.exists()

@@ -186,7 +186,10 @@ def learning_handler(args) -> int:
     picture_format(args.out)
     check_out_file(args.out)
     curves = {label: learning_curve(run) for label, run in runs.items()}
-    tops = {label: plateau(curve, tuple(args.select), args.patience) for label, curve in curves.items()}
+    tops = {}
+    for label, curve in curves.items():  # every run checked before any line: a refusal prints no result
+        tops[label] = plateau(curve, tuple(args.select), args.patience, source=f"--run {label}={runs[label]}")
+        plateau(curve, (args.metric,), args.patience, source=f"--run {label}={runs[label]} (--metric)")
     for label, top in tops.items():
         state = "plateau" if top.reached else f"no plateau yet ({top.validations_after} validations after the best)"
         print(

@@ -128,12 +128,13 @@ def learning_curve(run: str | os.PathLike, prefix: str = "val_unseen/") -> list[
     return points
 
 
-def plateau(curve: list[CurvePoint], keys: tuple[str, ...], patience: int) -> Plateau:
+def plateau(curve: list[CurvePoint], keys: tuple[str, ...], patience: int, source: str = "<curve>") -> Plateau:
     """The best point of ``curve`` by ``keys`` (the first one that reached it, as ``best/`` keeps), and whether
-    ``patience`` validations followed without beating it: the trainer's stopping rule, applied after the fact."""
+    ``patience`` validations followed without beating it: the trainer's stopping rule, applied after the fact.
+    ``source``: the run the curve is of, named when it logged no validation of ``keys``."""
     scored = [p for p in curve if all(k in p.values for k in keys)]
     if not scored:
-        raise DataError("<curve>", f"no validation logged {', '.join(keys)}")
+        raise DataError(source, f"no validation logged {', '.join(keys)}")
     best = 0
     for i, p in enumerate(scored):
         if [p.values[k] for k in keys] > [scored[best].values[k] for k in keys]:
