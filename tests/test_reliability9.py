@@ -113,14 +113,28 @@ def test_a_resumed_distillation_refuses_another_teacher_or_one_trained_further(d
     _one_line(capsys, "teachers.json differs in finetune, pretrain")
     (teacher / "model.safetensors").write_bytes((other / "model.safetensors").read_bytes())   # trained further
     assert main(["distill", "--resume", "--out", str(part), "--teacher", str(teacher), "--no-progress"]) == 2
-    _one_line(capsys, f"--teacher {teacher}: its weights are not those that taught this distillation's pretrain",
-              "records " + record["sha256"]["pretrain"][:12])
+    _one_line(capsys, f"--teacher {teacher}: its weights are not those this distillation recorded for its finetune",
+              "records " + record["sha256"]["finetune"][:12])               # the stage still to run
     assert main(distilling(done, teacher)) == 2                         # a finished one re-entered: refused too
     _one_line(capsys, "its weights are not those")
     assert _snapshot(part) == before
     (teacher / "model.safetensors").write_bytes(weights)               # put back: it resumes
     assert main(["distill", "--resume", "--out", str(part), "--teacher", str(teacher), "--no-progress"]) == 0
     assert (part / "best" / "model.safetensors").is_file()
+
+
+def test_a_pretraining_teacher_that_moved_after_its_stage_finished_does_not_stop_the_fine_tuning(distilling,
+                                                                                                  tmp_path):
+    teacher, pre = _checkpoint(tmp_path / "teacher"), _checkpoint(tmp_path / "pre")
+    part = tmp_path / "part"
+    assert main(distilling(part, teacher, "--pretrain-teacher", str(pre))) == 0
+    for name in ("finetune", "best", ".ckpt", "run.json", "train_config.json"):   # stopped after pretraining
+        path = part / name
+        path.unlink() if path.is_symlink() or path.is_file() else shutil.rmtree(path)
+    (pre / "model.safetensors").write_bytes((teacher / "model.safetensors").read_bytes())  # trained on since
+    argv = ["distill", "--resume", "--out", str(part), "--teacher", str(teacher), "--pretrain-teacher", str(pre),
+            "--no-progress"]
+    assert main(argv) == 0 and (part / "best" / "model.safetensors").is_file()
 
 
 def test_a_distillation_recorded_before_the_teacher_digests_is_kept_as_it_was(distilling, tmp_path, capsys):

@@ -728,10 +728,11 @@ def _check_teachers(plan: DistillPlan, teachers) -> None:
             raise ConfigError(f"--teacher {name}: {problem}")
 
 
-def _same_teachers(plan: DistillPlan) -> tuple[dict, bool]:
+def _same_teachers(plan: DistillPlan, stages=("pretrain", "finetune")) -> tuple[dict, bool]:
     """The record of ``plan``'s teachers (their checkpoints and the sha256 of their weights), checked against
     ``teachers.json`` where a distillation recorded one: another teacher, or the same one trained further since
-    (its best/ moved), is refused, never mixed into the student. Whether the record there predates the digests."""
+    (its best/ moved) for one of ``stages``, is refused, never mixed into the student. Whether the record there
+    predates the digests."""
     from ..paths import file_sha256
     from .rundir import same_record
 
@@ -746,15 +747,15 @@ def _same_teachers(plan: DistillPlan) -> tuple[dict, bool]:
     same_record(record, teachers, "distillation", ignore=("sha256",))
     if isinstance(saved, dict) and not older:
         recorded = saved["sha256"]
-        for stage in ("pretrain", "finetune"):
+        for stage in stages:
             want = recorded.get(stage) if isinstance(recorded, dict) else None
             if not isinstance(want, str):
                 raise DataError(record, f"sha256 records no digest of the {stage} teacher (a damaged record)")
             if want != teachers["sha256"][stage]:
                 raise ConfigError(
-                    f"--teacher {teachers[stage]}: its weights are not those that taught this distillation's {stage} "
-                    f"stage (sha256 {teachers['sha256'][stage][:12]}, {record} records {want[:12]}): the teacher was "
-                    "trained further or replaced since; put that checkpoint back or choose another --out"
+                    f"--teacher {teachers[stage]}: its weights are not those this distillation recorded for its "
+                    f"{stage} stage (sha256 {teachers['sha256'][stage][:12]}, {record} records {want[:12]}): the "
+                    "teacher was trained further or replaced since; put that checkpoint back or choose another --out"
                 )
     return teachers, older
 
@@ -792,8 +793,8 @@ def _distill(plan: DistillPlan, device: str, progress: bool) -> DistillResult:
     out.mkdir(parents=True, exist_ok=True)
     if not plan.resume:
         _record_distillation(plan)
-    else:
-        _same_teachers(plan)  # a resume goes on with the teachers that began it
+    else:  # a resume goes on with the teachers that began the stages still to run
+        _same_teachers(plan, [name for name in ("pretrain", "finetune") if not stage_done(out / name)])
     results = {}
     if plan.pretrain is not None and not stage_done(out / "pretrain"):
         results["pretrain"] = run(
