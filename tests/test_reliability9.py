@@ -54,23 +54,26 @@ def distilling(tiny_root, tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------ a teacher that cannot teach its student
 @pytest.mark.parametrize(
-    "changes, needle",
+    "changes, needle, more",
     [
-        (dict(num_local_queries=8), "give the student num_local_queries 8"),
-        (dict(num_global_queries=2), "give the student num_global_queries 2"),
-        (dict(img_feat_dim=512), "view features 512 wide and the student 768"),
-        (dict(interaction="dense"), "the teacher has none (the dense variant)"),
-        (dict(use_nqg=False), "the teacher has none (use_nqg false)"),
+        (dict(num_local_queries=8), "give the student num_local_queries 8", ()),
+        (dict(num_global_queries=2), "give the student num_global_queries 2", ()),
+        (dict(img_feat_dim=512), "view features 512 wide and the student 768", ()),
+        (dict(obj_feat_dim=32), "object features 32 wide and the student 384", ("--dataset", "reverie")),
+        (dict(interaction="dense"), "the teacher has none (the dense variant)", ()),
+        (dict(use_nqg=False), "the teacher has none (use_nqg false)", ()),
     ],
 )
 def test_a_teacher_that_cannot_teach_the_student_is_refused_before_any_stage(distilling, tmp_path, capsys, changes,
-                                                                             needle):
+                                                                             needle, more):
     """Before, each was found inside the pretraining stage, its folder and records left behind: the query counts
     and the dense teacher as "use a QueryProjection or equal K" (no flag makes one) and "NTD needs ... queries", the
-    other feature width as a ValueError traceback from the panorama batch."""
+    other feature width as a ValueError traceback from the panorama batch. The student's widths are those it will
+    read (a fresh student takes the object file's), so a teacher trained on the same files passes
+    (``test_pipeline``'s SOON distillation)."""
     teacher = _checkpoint(tmp_path / "teacher", **changes)
     out = tmp_path / "student"
-    assert main(distilling(out, teacher)) == 2
+    assert main(distilling(out, teacher, *more)) == 2
     _one_line(capsys, f"--teacher {teacher}: ", needle)
     assert not out.exists()
 

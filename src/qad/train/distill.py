@@ -51,21 +51,21 @@ def ntd_loss(
     return per if active is None else per * active.to(per.dtype)
 
 
-def teacher_mismatch(teacher, student, branches, grounding: bool) -> str | None:
+def teacher_mismatch(teacher, student, branches, views: int, objects: int | None) -> str | None:
     """Why the model config ``teacher`` cannot teach ``student`` (NavigatorConfigs) by NTD over ``branches`` and
-    policy KL on the student's data, or None: the teacher reads the student's features (the same widths), and NTD
+    policy KL on the student's data, or None: the teacher reads the student's features (``views`` and ``objects``
+    wide, the widths the student's model will read; ``objects`` None: no object features to compare), and NTD
     pairs slot k of the teacher with slot k of the student (both have queries, as many of each branch)."""
-    if teacher.img_feat_dim != student.img_feat_dim:
+    if teacher.img_feat_dim != views:
         return (
-            f"the teacher reads view features {teacher.img_feat_dim} wide and the student {student.img_feat_dim}: "
-            f"the teacher scores the student's states, so both read one width (give the student img_feat_dim "
+            f"the teacher reads view features {teacher.img_feat_dim} wide and the student {views}: the teacher "
+            f"scores the student's states, so both read one width (give the student img_feat_dim "
             f"{teacher.img_feat_dim})"
         )
-    objects_t, objects_s = teacher.obj_feat_dim or teacher.img_feat_dim, student.obj_feat_dim or student.img_feat_dim
-    if grounding and objects_t != objects_s:
+    if objects is not None and (teacher.obj_feat_dim or teacher.img_feat_dim) != objects:
         return (
-            f"the teacher reads object features {objects_t} wide and the student {objects_s}: both read one width "
-            f"(give the student obj_feat_dim {objects_t})"
+            f"the teacher reads object features {teacher.obj_feat_dim or teacher.img_feat_dim} wide and the student "
+            f"{objects}: both read one width (give the student obj_feat_dim {teacher.obj_feat_dim or views})"
         )
     for branch in branches:
         for who, cfg in (("teacher", teacher), ("student", student)):

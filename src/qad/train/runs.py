@@ -716,14 +716,20 @@ def _check_teachers(plan: DistillPlan, teachers) -> None:
                 f"the teacher's text encoder ({theirs}) and the student's ({mine}) differ: they must "
                 f"read the same token ids (give the student --text-encoder {theirs})"
             )
+    from ..data.feature_builder import resolve_features
+    from ..data.features import first_width
     from .distill import teacher_mismatch
 
     uses = [(plan.teacher, teachers[0], plan.finetune.ntd_branches if plan.finetune.use_ntd else ())]
     if plan.pretrain is not None:  # pretraining always distils by NTD
         uses.append((plan.pretrain_teacher or plan.teacher, teachers[-1], plan.pretrain.ntd_branches))
     grounding = get_task(plan.finetune.dataset).grounding
+    paths = resolve_features(plan.data_root, plan.features.views, plan.features.objects, progress=False)
+    views, objects, _ = feature_widths(plan.student, student, paths, grounding)  # what the student will read
+    if objects is None and grounding and paths.objects is not None:
+        objects = first_width(paths.objects, True)  # a fresh student reads the object file's width
     for name, teacher, branches in uses:  # before any stage starts: refused then, nothing is left half-made
-        problem = teacher_mismatch(teacher.config, student, branches, grounding)
+        problem = teacher_mismatch(teacher.config, student, branches, views, objects if grounding else None)
         if problem:
             raise ConfigError(f"--teacher {name}: {problem}")
 
