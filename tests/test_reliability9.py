@@ -363,3 +363,22 @@ def test_viz_learning_names_the_run_that_logged_no_such_validation_before_any_li
     captured = capsys.readouterr()
     assert f"qad: error: --run a={run}: no validation logged nope" in captured.err and not captured.out
     assert not out.exists()
+
+
+@pytest.mark.parametrize("argv", [
+    ["evaluate", "--preds", "p.json", "--out", ""],                    # before: nothing written, exit 0
+    ["baseline", "--agent", "stop", "--out", ""],                      # before: "--out .: holds ..."
+    ["train", "--out", ""],                                            # before: "--out .: is a folder that ..."
+    ["distill", "--teacher", "", "--out", "s"],                        # before: ".: no best/ checkpoint"
+    ["train", "--config", "", "--out", "r"],
+    ["train", "--view-features", "", "--out", "r"],
+])
+def test_an_empty_name_for_a_file_or_folder_is_refused(tmp_path, capsys, monkeypatch, argv):
+    """``--out "$OUT"`` with OUT unset: an empty name was read as ``.`` or as no --out at all."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        main([*argv, "--data-root", str(tmp_path / "nowhere")])       # no world built, whatever happens
+    assert exit_.value.code == 2
+    flag = next(a for a, b in zip(argv, argv[1:]) if b == "")
+    _one_line(capsys, f"argument {flag}: an empty name")
+    assert list(tmp_path.iterdir()) == []

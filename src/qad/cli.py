@@ -16,10 +16,29 @@ import sys
 
 from .errors import QadError, Terminated
 
+# Flags that name a file or folder: by metavar (DIR, FILE, JSON, RUN_DIR...) or by name where the metavar says none.
+_PATH_METAVAR = re.compile(r"DIR|FILE|JSON|RUN|PATH")
+_PATH_FLAGS = {"out", "data_root", "run", "teacher", "pretrain_teacher", "view_features", "object_features", "weights"}
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line and exit 2, as argparse does, but without the usage dump
         self.exit(2, f"qad: error: {one_line(message)} (see `{self.prog} --help`)\n")
+
+    def parse_known_args(self, args=None, namespace=None):
+        """argparse's, then an empty name for a file or folder refused (``--out ""``: an unset shell variable;
+        before, read as ``.``, or as no --out at all, so nothing was written and the exit was 0)."""
+        namespace, rest = super().parse_known_args(args, namespace)
+        for action in self._actions:
+            names = isinstance(action.metavar, str) and _PATH_METAVAR.search(action.metavar)
+            if not action.option_strings or not (names or action.dest in _PATH_FLAGS):
+                continue
+            value = getattr(namespace, action.dest, None)
+            if value == "" or (isinstance(value, list) and "" in value):
+                self.error(
+                    f"argument {action.option_strings[0]}: an empty name (an unset variable?): name the file or folder"
+                )
+        return namespace, rest
 
 
 def build_parser() -> argparse.ArgumentParser:
