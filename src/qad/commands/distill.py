@@ -17,7 +17,12 @@ def register(sub) -> None:
     )
     add_train_args(p, default_iters=2000)
     p.set_defaults(config=None)  # the student's model is --student-config; --config is refused
-    p.add_argument("--teacher", required=True, metavar="RUN_DIR", help="trained teacher: a run (its best/ is used) or a checkpoint folder (e.g. qad/demo_weights/teacher)")
+    p.add_argument(
+        "--teacher",
+        required=True,
+        metavar="RUN_DIR",
+        help="trained teacher: a run (its best/ is used) or a checkpoint folder (e.g. qad/demo_weights/teacher)",
+    )
     p.add_argument(
         "--pretrain-teacher",
         default=None,
