@@ -113,6 +113,24 @@ def test_a_teacher_continued_from_another_run_ships_its_whole_lineage(runs, tiny
         (p.iter, p.seconds, p.values) for p in learning_curve(first)] and [p.iter for p in shipped_curve] == [2, 4]
 
 
+def test_a_run_started_from_a_relative_init_keeps_its_lineage_read_from_elsewhere(runs, tiny_root, tmp_path,
+                                                                                   monkeypatch, capsys):
+    """run.json records ``--init`` absolute: before, ``--init teacher`` was recorded as given, and ``qad viz
+    learning`` run from another folder lost the source's curve (a note, its own iterations only)."""
+    from qad.cli import main
+    from qad.train.curves import lineage
+
+    monkeypatch.chdir(runs)
+    assert main(["train", "--init", "teacher", "--data-root", str(tiny_root), "--iters", "2", "--batch-size", "2",
+                 "--val-every", "2", "--val-max-episodes", "2", "--no-progress", "--out", "more"]) == 0
+    assert json.loads((runs / "more" / "run.json").read_text())["init"] == str(runs / "teacher")
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    logs = [log for log, _ in lineage(runs / "more")]
+    assert logs == [runs / "teacher" / "log.jsonl", runs / "more" / "log.jsonl"]
+    assert "note" not in capsys.readouterr().err
+
+
 def test_check_refuses_a_changed_a_missing_file_and_another_world(runs, tmp_path, monkeypatch):
     dest = tmp_path / "weights"
     shipped.pack(runs, dest)

@@ -304,7 +304,9 @@ def _model_source(model, init) -> ModelSource:
                 f"--init {init} brings that run's model config, and --config {model} "
                 f"differs from it ({', '.join(differ)}): drop --config"
             )
-    return ModelSource(spec=str(model) if isinstance(model, Path) else model, init=str(init), checkpoint=checkpoint)
+    # recorded absolute: run.json's init is read back (``qad viz learning``'s lineage) from wherever that command runs
+    init = str(Path(init).absolute())
+    return ModelSource(spec=str(model) if isinstance(model, Path) else model, init=init, checkpoint=checkpoint)
 
 
 def init_config_differences(init, named) -> list[str]:
@@ -393,7 +395,7 @@ class DistillPlan:
         assert recipe is not None, "a skipped stage has no plan"
         if name == "finetune" and self.pretrain is not None:
             pre = self.out / "pretrain"
-            model = ModelSource(spec=self.student.spec, init=str(pre), checkpoint=checkpoint_dir(pre))
+            model = ModelSource(spec=self.student.spec, init=str(pre.absolute()), checkpoint=checkpoint_dir(pre))
             return RunPlan(out, recipe, model, self.data_root, self.features, None, stage, self.warnings)
         encoder = self.text_encoder
         return RunPlan(out, recipe, self.student, self.data_root, self.features, encoder, stage, self.warnings)
