@@ -146,7 +146,9 @@ def test_a_distillation_recorded_before_the_teacher_digests_is_kept_as_it_was(di
     assert main(distilling(out, teacher)) == 0
     older = {"pretrain": str(teacher.absolute()), "finetune": str(teacher.absolute())}
     (out / "teachers.json").write_text(json.dumps(older))
+    capsys.readouterr()
     assert main(distilling(out, teacher)) == 0                         # the same settings: its own output
+    assert "predates the teachers' weight digests" in capsys.readouterr().err   # said, never a silent pass
     assert json.loads((out / "teachers.json").read_text()) == older     # not given today's digests as its own
     assert main(distilling(out, _checkpoint(tmp_path / "other"))) == 2
     _one_line(capsys, "teachers.json differs in finetune")

@@ -750,6 +750,13 @@ def _same_teachers(plan: DistillPlan, stages=("pretrain", "finetune")) -> tuple[
     record = plan.out / "teachers.json"
     saved = read_json(record) if record.is_file() else None
     older = isinstance(saved, dict) and "sha256" not in saved
+    if older:  # never a silent pass: the check below cannot be made for a record without digests
+        print(
+            f"qad: note: {record} predates the teachers' weight digests: the teachers' weights are not checked "
+            "against those that began this distillation",
+            file=sys.stderr,
+            flush=True,
+        )
     same_record(record, teachers, "distillation", ignore=("sha256",))
     if isinstance(saved, dict) and not older:
         recorded = saved["sha256"]
