@@ -113,7 +113,7 @@ def test_a_resumed_distillation_refuses_another_teacher_or_one_trained_further(d
         path.unlink() if path.is_symlink() or path.is_file() else shutil.rmtree(path)
     before = _snapshot(part)
     assert main(["distill", "--resume", "--out", str(part), "--teacher", str(other), "--no-progress"]) == 2
-    _one_line(capsys, "teachers.json differs in finetune, pretrain")
+    _one_line(capsys, f"--teacher {other}: is not the teacher this distillation recorded", str(teacher.absolute()))
     (teacher / "model.safetensors").write_bytes((other / "model.safetensors").read_bytes())   # trained further
     assert main(["distill", "--resume", "--out", str(part), "--teacher", str(teacher), "--no-progress"]) == 2
     _one_line(capsys, f"--teacher {teacher}: its weights are not those this distillation recorded for its finetune",

@@ -30,6 +30,11 @@ class _Parser(argparse.ArgumentParser):
         before, read as ``.``, or as no --out at all, so nothing was written and the exit was 0)."""
         namespace, rest = super().parse_known_args(args, namespace)
         for action in self._actions:
+            value = getattr(namespace, action.dest, None)
+            values = value if isinstance(value, (list, tuple)) else [value]
+            if any(isinstance(v, str) and "\x00" in v for v in values):  # from Python (main([...])), never a shell
+                flag = action.option_strings[0] if action.option_strings else action.dest
+                self.error(f"argument {flag}: {value!r} holds a NUL byte (\\x00), which no command line can pass")
             names = isinstance(action.metavar, str) and _PATH_METAVAR.search(action.metavar)
             if not action.option_strings or not (names or action.dest in _PATH_FLAGS):
                 continue
@@ -77,6 +82,14 @@ def main(argv=None) -> int:
     except Terminated:
         print("qad: terminated (SIGTERM)", file=sys.stderr)
         return 143
+    except ValueError as exc:  # a NUL byte in a name read from a record (a JSON "\\u0000"): the OS takes none
+        if "null byte" not in str(exc) and "null character" not in str(exc):
+            raise
+        print(
+            f"qad: error: a file or folder name read holds a NUL byte (\\x00), which no name can: {exc}",
+            file=sys.stderr,
+        )
+        return 2
     except (OSError, ModuleNotFoundError, MemoryError, RuntimeError) as exc:  # what no qad check names: one line
         if isinstance(exc, RuntimeError) and not MACHINE_LIMITS.search(str(exc)):
             raise

@@ -19,9 +19,10 @@ def register(sub) -> None:
     p.set_defaults(config=None)  # the student's model is --student-config; --config is refused
     p.add_argument(
         "--teacher",
-        required=True,
+        default=None,
         metavar="RUN_DIR",
-        help="trained teacher: a run (its best/ is used) or a checkpoint folder (e.g. qad/demo_weights/teacher)",
+        help="trained teacher: a run (its best/ is used) or a checkpoint folder (e.g. qad/demo_weights/teacher); "
+        "required, except with --resume (the teacher the run recorded)",
     )
     p.add_argument(
         "--pretrain-teacher",

@@ -433,6 +433,10 @@ def plan_distill(
     encoder = _text_encoder(text_encoder, source)
     if data_root is None and resume:
         data_root = _recorded_root(out)
+    if resume:
+        teacher, pretrain_teacher = _resumed_teachers(out, teacher, pretrain_teacher)
+    elif teacher is None:
+        raise ConfigError("qad distill needs --teacher RUN_DIR (a trained teacher run or checkpoint folder)")
     root = resolve_data_root(None if data_root is None else str(data_root))
     if pretrain is not None:
         check_splits(pretrain, root, train_on_val)
@@ -516,6 +520,53 @@ def _stages_as_recorded(out: Path, student, finetune: TrainConfig, pretrain: Tra
     if pretrain is not None and "pretrain" in started:
         pretrain = TrainConfig.load(out / "pretrain" / "train_config.json")
     return student, finetune, pretrain
+
+
+def recorded_teachers(out: Path) -> tuple[Path, Path | None]:
+    """The teachers a distillation in ``out`` recorded in its ``teachers.json``: the fine-tuning teacher's
+    checkpoint and the pretraining teacher's (None: the same one)."""
+    record = out / "teachers.json"
+    if not record.is_file():
+        raise ConfigError(
+            f"--resume {out}: no teachers.json there (not a distillation that started, or one recorded before "
+            "it); name its --teacher"
+        )
+    saved = read_json(record)
+    paths = {}
+    for stage in ("finetune", "pretrain"):
+        value = saved.get(stage) if isinstance(saved, dict) else None
+        if not isinstance(value, str) or not value or "\x00" in value:
+            raise DataError(record, f"{stage} names no teacher checkpoint (a damaged record)", record=stage)
+        paths[stage] = Path(value)
+    pre = None if paths["pretrain"] == paths["finetune"] else paths["pretrain"]
+    return paths["finetune"], pre
+
+
+def _resumed_teachers(out: Path, teacher, pretrain_teacher) -> tuple[Path, Path | None]:
+    """A resumed distillation's teachers: those its ``teachers.json`` records where no --teacher (or
+    --pretrain-teacher) is given; one given that is not the recorded one is refused, naming both."""
+    from .runs import teacher_checkpoint
+
+    if not (out / "teachers.json").is_file() and teacher is not None:
+        return Path(teacher), None if pretrain_teacher is None else Path(pretrain_teacher)
+    fin, pre = recorded_teachers(out)
+    given = (
+        ("--teacher", teacher, fin, teacher_checkpoint),
+        ("--pretrain-teacher", pretrain_teacher, pre or fin, checkpoint_dir),
+    )
+    for flag, value, recorded, resolve in given:
+        if value is None:
+            continue
+        try:
+            same = resolve(value).absolute() == recorded.absolute()
+        except (ConfigError, DataError):
+            same = False
+        if not same:
+            raise ConfigError(
+                f"{flag} {value}: is not the teacher this distillation recorded ({out / 'teachers.json'} names "
+                f"{recorded}); drop {flag} to resume with the recorded one"
+            )
+    return fin, pre
 
 
 def _recorded_root(out: Path) -> str | None:

@@ -272,6 +272,13 @@ def episode_record_from_runs(
     from ..train.distill import load_query_projection
     from ..train.runs import checkpoint_dir, load_run_model
 
+    if data is None:  # an unknown episode is refused before either model is loaded (seconds each)
+        from ..data.annotations import load_episode_file
+        from ..train.data import is_split_file
+
+        source = Path(split) if is_split_file(split) else annotation_file(data_root, dataset, split)
+        if instr_id not in {e.instr_id for e in load_episode_file(source, dataset, data_root)}:
+            raise DataError(source, "no such episode in this split", record=instr_id)
     model = load_run_model(run)
     student = load_run_model(student_run) if student_run is not None else None
     projection = load_query_projection(checkpoint_dir(student_run)) if student_run is not None else None
