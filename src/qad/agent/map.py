@@ -30,16 +30,26 @@ def relative_positions(graph: ScanGraph, cur: int, nodes, heading: float, elevat
     nodes = np.asarray(nodes, dtype=np.int64)
     if nodes.size == 0:
         return np.zeros((0, 7), dtype=np.float32)
-    delta = graph.positions[nodes] - graph.positions[cur]
-    h, e = heading_elevation(delta)
-    same = np.linalg.norm(delta, axis=-1) < 1e-6
+    h, e, same, scaled = _geometry_from(graph, cur)
+    h, e, same = h[nodes], e[nodes], same[nodes]
     h = np.where(same, heading, h)
     e = np.where(same, elevation, e)
-    ang = angle_feature(h - heading, e - elevation)
-    euclid = np.linalg.norm(delta, axis=-1) / MAX_DIST
-    gdist = graph.dist[cur, nodes] / MAX_DIST
-    hops = graph.hops[cur, nodes] / MAX_HOPS
-    return np.concatenate([ang, np.stack([euclid, gdist, hops], -1).astype(np.float32)], axis=-1)
+    return np.concatenate([angle_feature(h - heading, e - elevation), scaled[nodes]], axis=-1)
+
+
+def _geometry_from(graph: ScanGraph, cur: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What ``relative_positions`` reads of node ``cur`` to every node of ``graph``, computed once per (graph,
+    node): absolute heading and elevation ``[N]``, same-position flags ``[N]`` and ``[N, 3]`` float32 of euclidean
+    distance / 30, graph distance / 30, hops / 10."""
+    cache = graph.__dict__.setdefault("_geometry_from", {})
+    rows = cache.get(cur)
+    if rows is None:
+        delta = graph.positions - graph.positions[cur]
+        h, e = heading_elevation(delta)
+        norm = np.linalg.norm(delta, axis=-1)
+        scaled = np.stack([norm / MAX_DIST, graph.dist[cur] / MAX_DIST, graph.hops[cur] / MAX_HOPS], -1)
+        rows = cache[cur] = (h, e, norm < 1e-6, scaled.astype(np.float32))
+    return rows
 
 
 @dataclass

@@ -130,7 +130,10 @@ class _Track:
 def _check_finite(probs: torch.Tensor, active: list[bool], env: NavEnv) -> None:
     """DataError naming the first active episode whose action distribution is not finite (NaN/inf logits: features
     or weights the model cannot use, e.g. a feature of 1e38)."""
-    bad = (~torch.isfinite(probs).all(-1)).tolist()
+    finite = torch.isfinite(probs).all(-1)
+    if bool(finite.all()):
+        return
+    bad = (~finite).tolist()
     for b, a in enumerate(env.agents):
         if active[b] and bad[b]:
             from ..errors import DataError

@@ -62,7 +62,9 @@ def angle_feature(rel_heading, rel_elevation, repeat: int = 1) -> np.ndarray:
     h = np.asarray(rel_heading, dtype=np.float64)
     e = np.asarray(rel_elevation, dtype=np.float64)
     feat = np.stack([np.sin(h), np.cos(h), np.sin(e), np.cos(e)], axis=-1)
-    return np.tile(feat, (1,) * (feat.ndim - 1) + (repeat,)).astype(np.float32)
+    if repeat != 1:
+        feat = np.tile(feat, (1,) * (feat.ndim - 1) + (repeat,))
+    return feat.astype(np.float32)
 
 
 def view_angle_features(agent_heading: float, agent_elevation: float = 0.0) -> np.ndarray:

@@ -330,7 +330,10 @@ def _session(path: Path, threads: int | None):
 
 
 def _numpy(t: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().cpu().numpy())
+    if t.requires_grad or t.device.type != "cpu":
+        t = t.detach().cpu()
+    a = t.numpy()
+    return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
 
 class OnnxNavigator:
