@@ -2,6 +2,7 @@
 for the stages a second run reuses, and a closing summary naming files that exist."""
 
 import re
+import statistics
 from pathlib import Path
 
 import pytest
@@ -61,9 +62,14 @@ def test_demo_prints_its_stages_estimates_times_and_what_to_open(tiny_root, tmp_
     share = re.search(r"without the word table\): ([\d.]+)%", summary)
     params = {name: models[name]["params_no_embed"] for name in ("student", "teacher")}
     assert float(share[1]) == round(100 * params["student"] / params["teacher"], 1)
-    one = results["models_1_thread"]
-    speed = re.search(r"one thread\): ([\d.]+)x at one thread", summary)
-    assert float(speed[1]) == round(one["student"]["steps_per_s"] / one["teacher"]["steps_per_s"], 1)
+    one, episode = results["models_1_thread"], results["rollout_speed"]["ratio"]
+    speed = re.search(r"one thread\): ([\d.]+)x \(spread ([\d.]+)% over 3 passes\); the benchmark step: "
+                      r"([\d.]+)x at one thread", summary)
+    assert float(speed[1]) == round(episode["median"], 1) and float(speed[2]) == round(100 * episode["spread"], 1)
+    assert float(speed[3]) == round(one["student"]["steps_per_s"] / one["teacher"]["steps_per_s"], 1)
+    passes = {r["model"]: r["steps_per_s_repeats"] for r in results["rollout_speed"]["rows"]}   # real episodes
+    assert episode["repeats"] == pytest.approx([s / t for s, t in zip(passes["student"], passes["teacher"])])
+    assert len(episode["repeats"]) == 3 and episode["median"] == statistics.median(episode["repeats"])
 
     # the predictions re-scored and re-rolled apart from the demo: the same SR, the same route per episode
     from qad.eval.evaluator import evaluate, load_predictions

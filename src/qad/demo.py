@@ -72,6 +72,7 @@ VAL_EVERY = {"teacher": 150, "student": 400, "undistilled": 400}  # iterations b
 # checkpoint on; enough to tell a 3-SR difference (a --data-root demo evaluates on its val_unseen).
 EVAL_SPLIT, EVAL_BATCH = "test", 32
 SLOT_EPISODES = 64  # episodes whose decisions measure the slots' diversity
+SPEED_EPISODES, SPEED_REPEATS = 20, 3  # the speed target: real episodes (qad bench rollout), interleaved passes
 PATIENCE = 3  # validations without gain after the best that make a plateau (the curves' stars)
 TARGETS = {
     "teacher_lead": 8.0,
@@ -291,12 +292,14 @@ def targets(results: dict) -> list[dict]:
     )
     one = one_s["steps_per_s"] / one_t["steps_per_s"]
     many = s["steps_per_s"] / t["steps_per_s"]
+    episode = results["rollout_speed"]["ratio"]
     add(
-        "student steps/s >= 5x the teacher's (batch 1, FP32, one thread)",
-        one,
+        "student steps/s >= 5x the teacher's (real episodes, batch 1, FP32, one thread)",
+        episode["median"],
         TARGETS["student_speedup"],
-        f"{one:.1f}x at one thread"
-        + (f"; {many:.1f}x at {results['threads']} threads" if results["threads"] > 1 else ""),
+        f"{episode['median']:.1f}x (spread {100 * episode['spread']:.1f}% over {len(episode['repeats'])} passes); "
+        f"the benchmark step: {one:.1f}x at one thread"
+        + (f", {many:.1f}x at {results['threads']} threads" if results["threads"] > 1 else ""),
     )
     return rows
 
@@ -384,9 +387,10 @@ def slot_diversity_of(models: Models, data, split: str, n_episodes: int = SLOT_E
     return out
 
 
-def _efficiency(models: Models, stages: Stages, paces: dict, progress) -> tuple[dict, dict, dict]:
-    """Params, GFLOPs and steps/s of the teacher and the students at this machine's threads and at one:
-    ``(configs, at N threads, at one thread)``."""
+def _efficiency(models: Models, stages: Stages, ev: "DemoEvaluation", progress) -> tuple[dict, dict, dict, dict]:
+    """Params, GFLOPs and steps/s of the teacher and the students at this machine's threads and at one, and the
+    real-episode speed of the teacher and the distilled student: ``(configs, at N threads, at one thread,
+    rollout_speed)``."""
     from .eval.efficiency import benchmark
 
     configs = {name: _config_of(models.checkpoints[name]) for name in ("teacher", "student", "student-alone")}
@@ -394,12 +398,15 @@ def _efficiency(models: Models, stages: Stages, paces: dict, progress) -> tuple[
         del configs["student-alone"]  # the same architecture: the student's numbers are its numbers
     repeats, warmup = 20, 5
     steps = 2 * (warmup + repeats + math.ceil(repeats / 5)) + 2  # both thread counts; then GFLOPs
+    paces = ev.paces
     guess = steps * sum(paces.values()) / 10  # a batch step of the evaluation: some 10 of batch 1
+    # and the real episodes: some 6 decisions each, (1 + SPEED_REPEATS) passes of the student and the teacher
+    guess += 6 * SPEED_EPISODES * (1 + SPEED_REPEATS) * (paces["student"] + paces["teacher"]) / 10
     threads = torch.get_num_threads()
     stages.start(
         "efficiency",
         f"Params, GFLOPs and steps/s of both, at {f'{threads} threads and at ' if threads > 1 else ''}one "
-        f"({warmup} + {repeats} steps each)",
+        f"({warmup} + {repeats} steps each), and {SPEED_EPISODES} real episodes of the student and the teacher",
         guess,
         "from the evaluation's pace",
     )
@@ -407,13 +414,38 @@ def _efficiency(models: Models, stages: Stages, paces: dict, progress) -> tuple[
     try:
         eff = benchmark(list(configs), threads=threads, repeats=repeats, warmup=warmup, configs=configs)
         one = benchmark(list(configs), threads=1, repeats=repeats, warmup=warmup, configs=configs, clock="cpu")
+        speed = rollout_speed(models, ev.data, ev.split)
     finally:
         torch.set_num_threads(threads)
         timer.close()
     for measured in (eff["models"], one["models"]):
         measured.setdefault("student-alone", measured["student"])
     stages.done()
-    return configs, eff, one
+    return configs, eff, one, speed
+
+
+def rollout_speed(models: Models, data, split: str) -> dict:
+    """Real-episode steps/s of the distilled student and the teacher (``qad bench rollout``: the inference engine's
+    ``torch`` backend, batch 1, one thread, CPU clock, the two in strict alternation over ``SPEED_EPISODES`` episodes
+    of ``split``, ``SPEED_REPEATS`` passes): ``{"protocol", "rows", "ratio"}``, ``ratio`` the student's over the
+    teacher's (median over the passes, its spread and the passes' values)."""
+    from .eval.rollout_bench import bench_rollout
+    from .train.runs import load_run_model
+
+    threads = torch.get_num_threads()
+    nets = {name: load_run_model(models.checkpoints[name]) for name in ("student", "teacher")}
+    try:
+        measured = bench_rollout(
+            nets, data, split, ("torch",), repeats=SPEED_REPEATS, episodes=SPEED_EPISODES, threads=1, clock="cpu"
+        )
+    finally:
+        torch.set_num_threads(threads)
+    ratio = next(r for r in measured["ratios"] if r["ratio"] == "torch: student / teacher")
+    rows = [
+        {k: r[k] for k in ("model", "steps_per_s", "steps_per_s_repeats", "spread", "phase_ms")}
+        for r in measured["rows"]
+    ]
+    return {"protocol": measured["protocol"], "rows": rows, "ratio": ratio}
 
 
 def _evaluate_and_report(
@@ -422,7 +454,7 @@ def _evaluate_and_report(
     from .eval.evaluator import write_predictions
 
     ev = _evaluate(root, models, stages, seed, progress, split)
-    configs, eff, one = _efficiency(models, stages, ev.paces, progress)
+    configs, eff, one, speed = _efficiency(models, stages, ev, progress)
     stages.start("report", "figures, episode pages, report.md and report.html", 10, "a few pictures")
     (out / "preds").mkdir(exist_ok=True)
     for e in ev.evals:
@@ -432,6 +464,7 @@ def _evaluate_and_report(
         "num_episodes": len(ev.data.splits[split]),
         "models": eff["models"],
         "models_1_thread": one["models"],
+        "rollout_speed": speed,
         "threads": torch.get_num_threads(),
         "results": {e.name: e.summary for e in ev.evals},
         "comparisons": {
@@ -515,6 +548,7 @@ LABELS = {"student": "student (distilled)", "student-alone": "student without th
 def _report_tables(ev: DemoEvaluation, results: dict, eff: dict, one: dict, plateaus: dict) -> dict[str, list]:
     """The report's tables as rows: results, plateaus, targets, slots."""
     threads = results["threads"]
+    episode = {r["model"]: r["steps_per_s"] for r in results["rollout_speed"]["rows"]}
     table = []
     for e in ev.evals:
         m, m1 = eff["models"].get(e.name), one["models"].get(e.name)
@@ -526,6 +560,7 @@ def _report_tables(ev: DemoEvaluation, results: dict, eff: dict, one: dict, plat
                 "gflops": round(m["gflops"], 2) if m else "",
                 f"steps_per_s ({threads} thr.)": round(m["steps_per_s"], 1) if m else "",
                 "steps_per_s (1 thr.)": round(m1["steps_per_s"], 1) if m1 else "",
+                "real-episode steps_per_s (1 thr.)": round(episode[e.name], 1) if e.name in episode else "",
             }
         )
     plateau_rows = [
