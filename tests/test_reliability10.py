@@ -102,3 +102,75 @@ def test_a_nul_byte_in_an_argument_is_one_line(tmp_path, capsys, monkeypatch, ar
     assert refused.value.code == 2
     _one_line(capsys, f"argument {flag}: ", "holds a NUL byte")
     assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------ the tenth hostile round
+def _baseline(root: Path, out: Path, *more: str) -> Path:
+    assert main(["baseline", "--agent", "shortest", "--data-root", str(root), "--out", str(out), *more]) == 0
+    return out
+
+
+def test_a_one_way_link_in_a_connectivity_file_is_refused_naming_the_record(tiny_root, tmp_path, capsys):
+    """Before, a record listing another as unobstructed while that one did not list it back (a hand edit of one
+    side) joined the two anyway: every distance through the new edge changed, scores silently. The release's
+    links all go both ways (the 82 scans of /work/shared/data: 38212 links, none one-way)."""
+    conn = tiny_root / "connectivity" / "scanA_connectivity.json"
+    records = json.loads(conn.read_text())
+    records[0]["unobstructed"][3] = True                                # a0 -> a3, a3 does not link back
+    conn.write_text(json.dumps(records))
+    out = tmp_path / "preds.json"
+    argv = ["baseline", "--agent", "shortest", "--data-root", str(tiny_root), "--split", "train", "--out", str(out)]
+    assert main(argv) == 2
+    _one_line(capsys, f"{conn} [a0]: malformed viewpoint record: unobstructed links it to a3, whose record does "
+                      "not link back")
+    assert not out.exists()
+    records[3]["unobstructed"][0] = True                                # both ways: a real edge, read
+    conn.write_text(json.dumps(records))
+    _baseline(tiny_root, out, "--split", "train")
+
+
+def test_a_key_given_twice_in_a_json_object_is_refused(tiny_root, tmp_path, capsys):
+    """Before, ``{"hidden_size": 384, "hidden_size": 96}`` trained a 96-wide model (json keeps the last key
+    silently); a predictions entry giving ``trajectory`` twice was scored on the second."""
+    config = tmp_path / "model.json"
+    config.write_text('{"hidden_size": 96, "num_heads": 2, "hidden_size": 64}')
+    out = tmp_path / "run"
+    argv = ["train", "--data-root", str(tiny_root), "--config", str(config), "--iters", "2", "--no-progress",
+            "--out", str(out)]
+    assert main(argv) == 2
+    _one_line(capsys, f"{config}: malformed JSON: the key 'hidden_size' appears twice in one object")
+    assert not out.exists()
+    preds = _baseline(tiny_root, tmp_path / "preds.json")
+    entries = json.loads(preds.read_text())
+    text = json.dumps(entries)
+    first = json.dumps(entries[0])
+    twice = first[:-1] + ', "trajectory": ' + json.dumps(entries[0]["trajectory"][:1]) + "}"
+    preds.write_text(text.replace(first, twice, 1))
+    assert main(["evaluate", "--data-root", str(tiny_root), "--preds", str(preds)]) == 2
+    _one_line(capsys, f"{preds}: malformed JSON: the key 'trajectory' appears twice")
+
+
+def test_a_device_named_as_config_is_a_file_not_an_unknown_preset(tiny_root, tmp_path, capsys):
+    out = tmp_path / "run"
+    for spec, needle in (("/dev/null", "/dev/null: is a device, not a file"),
+                         (str(tmp_path), f"{tmp_path}: is a directory, not a JSON file")):
+        argv = ["train", "--data-root", str(tiny_root), "--config", spec, "--iters", "2", "--no-progress", "--out",
+                str(out)]
+        assert main(argv) == 2
+        line = _one_line(capsys, needle)
+        assert "unknown preset" not in line and not out.exists()
+
+
+def test_evaluate_refuses_an_against_file_before_printing_any_score(tiny_root, tmp_path, capsys):
+    """Before, the --preds table was printed (stdout), then --against was refused with exit 2."""
+    preds = _baseline(tiny_root, tmp_path / "preds.json")
+    part = tmp_path / "part.json"
+    part.write_text(json.dumps(json.loads(preds.read_text())[:1]))
+    capsys.readouterr()
+    out = tmp_path / "scores.json"
+    argv = ["evaluate", "--data-root", str(tiny_root), "--preds", str(preds), "--against", str(part), "--out", str(out)]
+    assert main(argv) == 2
+    assert capsys.readouterr().out == ""
+    assert main(argv) == 2
+    _one_line(capsys, f"{part} [", "no prediction for")
+    assert not out.exists()

@@ -100,9 +100,30 @@ def _json_int(text: str) -> int | float:
     return float("-inf") if text.startswith("-") else float("inf")
 
 
+class DuplicateKeyError(json.JSONDecodeError):
+    """An object of the JSON gives one key twice: ``json.loads`` keeps the last silently (a config edited at its
+    first ``hidden_size`` trained with the second). A JSONDecodeError, so every reader names its file."""
+
+    def __init__(self, key: str):
+        super().__init__(f"the key {key!r} appears twice in one object (which value is meant?)", "", 0)
+        self.key = key
+
+    def __str__(self) -> str:
+        return self.msg
+
+
+def _unique_keys(pairs: list) -> dict:
+    data = dict(pairs)
+    if len(data) != len(pairs):
+        seen: set = set()
+        raise DuplicateKeyError(next(k for k, _ in pairs if k in seen or seen.add(k)))
+    return data
+
+
 def loads_json(text: str):
-    """``json.loads`` as qad's readers use it: integers beyond a float's range read as infinities."""
-    return json.loads(text, parse_int=_json_int)
+    """``json.loads`` as qad's readers use it: integers beyond a float's range read as infinities; a key given
+    twice in one object refused (``DuplicateKeyError``), never the last one kept silently."""
+    return json.loads(text, parse_int=_json_int, object_pairs_hook=_unique_keys)
 
 
 WEIGHTS_MANIFEST = "MANIFEST.json"  # shipped weights' record: its "files" map <checkpoint>/<file> to their sha256

@@ -109,15 +109,16 @@ def handler(args) -> int:
     episodes = load_episodes(root, args.dataset, args.split, graphs)
     require_goals(episodes, annotation_file(root, args.dataset, args.split), args.split)
     result = evaluate(graphs, episodes, predictions, only_present=args.only_present, protocol=args.protocol)
+    # the second file scored before any line: one it cannot score is refused before the first's table is printed
+    other = None if against is None else evaluate(graphs, episodes, against, args.only_present, args.protocol)
     for line in result["warnings"]:
         print(f"qad: warning: {line}", file=sys.stderr)
     print(f"{args.dataset} {args.split}: {result['summary']['num_episodes']} episodes, {args.protocol} protocol")
     print(format_table(result["summary"]))
     print(format_outcomes(result["outcomes"]))
-    if against is not None:
+    if other is not None:
         from ..eval.compare import format_comparison, paired_comparison, path_groups
 
-        other = evaluate(graphs, episodes, against, only_present=args.only_present, protocol=args.protocol)
         result["against"] = {
             "preds": args.against,
             "summary": other["summary"],

@@ -231,6 +231,16 @@ def parse_connectivity(path: str | os.PathLike, scan: str | None = None):
             positions.append([float(pose[3]), float(pose[7]), float(pose[11])])
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
     edges, visible = _links(records, keep)
+    links = set(edges)
+    one_way = next(((i, j) for i, j in edges if (j, i) not in links), None)
+    if one_way is not None:  # the release's links go both ways; one edited on one side joined the two anyway
+        i, j = one_way
+        raise DataError(
+            path,
+            f"malformed viewpoint record: unobstructed links it to {viewpoints[j]}, whose record does not link back "
+            "(a connectivity file's links go both ways)",
+            record=viewpoints[i],
+        )
     for i, j in edges:  # poses of 1e300: each finite, their distance not (before: "goal is unreachable")
         with np.errstate(over="ignore", invalid="ignore"):
             length = float(np.linalg.norm(pos[i] - pos[j]))

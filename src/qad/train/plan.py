@@ -39,7 +39,9 @@ def model_config(spec):
 
 
 def _is_file(spec: str) -> bool:
-    return spec.endswith(".json") or Path(spec).is_file()
+    """Whether a ``--config`` names a file rather than a preset: a .json name, a path (``/dev/null``, a folder:
+    before, "unknown preset '/dev/null'") or anything that exists."""
+    return spec.endswith(".json") or "/" in spec or os.sep in spec or os.path.lexists(spec)
 
 
 def checkpoint_dir(run: str | Path, prefer: str | None = None) -> Path:
