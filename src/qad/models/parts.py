@@ -161,12 +161,14 @@ class NavigableQueryGenerator(QueryGenerator):
         """Branch tokens ``local [B,1+V,d]``, ``glob [B,N,d]`` (and masks) -> ``q_local [B,K_L,d]``,
         ``q_global [B,K_G,d]``, the slots ``[B,K_L+K_G,d]`` and their all-True mask ``[B,K_L+K_G]``."""
         batch = local.shape[0]
-        q_local = self.local_queries.expand(batch, -1, -1)
+        # the slots enter as [1,K,d] and broadcast against the tokens: the first block's norm and query projection
+        # of the learned slots are then constants (folded by graph runtimes), the values unchanged
+        q_local = self.local_queries[None]
         local_bias = key_bias(local_mask)
         for layer in self.local_layers:
             q_local, probs = layer(q_local, local_bias, local)
             record(attn, "nqg_local", probs)
-        q_global = self.global_queries.expand(batch, -1, -1)
+        q_global = self.global_queries[None]
         global_bias = key_bias(global_mask)
         if self.slot_dist_scale is not None:
             cur_dist = current_distances(x.gmap_dists, x.gmap_step_ids)[:, None, None, :]  # [B,1,1,N]
@@ -174,7 +176,8 @@ class NavigableQueryGenerator(QueryGenerator):
         for layer in self.global_layers:
             q_global, probs = layer(q_global, global_bias, glob)
             record(attn, "nqg_global", probs)
-        q_local, q_global = self.local_norm(q_local), self.global_norm(q_global)
+        q_local = self.local_norm(q_local).expand(batch, -1, -1)  # a view where the blocks already broadcast
+        q_global = self.global_norm(q_global).expand(batch, -1, -1)
         slots = torch.cat([q_local, q_global], dim=1)
         return q_local, q_global, slots, torch.ones(slots.shape[:2], dtype=torch.bool, device=slots.device)
 
