@@ -10,9 +10,16 @@ from pathlib import Path
 
 import pytest
 
+import test_reliability3
 from qad.cli import main
 from test_reliability3 import _one_line, _snapshot
 from test_reliability9 import _checkpoint, distilling  # noqa: F401  (a fixture)
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """``test_reliability3``'s tiny finished train run (its folder)."""
+    return test_reliability3.trained.__wrapped__(tmp_path_factory)[1]
 
 
 # ------------------------------------------------------------------ the ninth pass's open items
@@ -174,3 +181,15 @@ def test_evaluate_refuses_an_against_file_before_printing_any_score(tiny_root, t
     assert main(argv) == 2
     _one_line(capsys, f"{part} [", "no prediction for")
     assert not out.exists()
+
+
+def test_distill_resume_of_a_train_run_or_of_nothing_names_what_it_is(trained_run, tmp_path, capsys):
+    """The tenth round's one failure of the new record reading: ``distill --resume --out TRAIN_RUN`` said "no
+    teachers.json there ... name its --teacher" (naming one then led to the other kind's refusal)."""
+    before = _snapshot(trained_run)
+    (tmp_path / "file").write_text("x")
+    for out, needle in ((trained_run, "holds a qad train output, not a distillation to continue"),
+                        (tmp_path / "nowhere", "no such folder"), (tmp_path / "file", "is not a folder")):
+        assert main(["distill", "--resume", "--out", str(out), "--no-progress"]) == 2
+        _one_line(capsys, f"--resume {out}: {needle}")
+    assert _snapshot(trained_run) == before and not (tmp_path / "nowhere").exists()

@@ -527,7 +527,15 @@ def _stages_as_recorded(out: Path, student, finetune: TrainConfig, pretrain: Tra
 def recorded_teachers(out: Path) -> tuple[Path, Path | None]:
     """The teachers a distillation in ``out`` recorded in its ``teachers.json``: the fine-tuning teacher's
     checkpoint and the pretraining teacher's (None: the same one)."""
+    from .rundir import output_kind
+
     record = out / "teachers.json"
+    if not out.is_dir():
+        what = "is not a folder" if os.path.lexists(out) else "no such folder"
+        raise ConfigError(f"--resume {out}: {what} (name the distillation's run folder to continue)")
+    kind = output_kind(out)
+    if kind not in (None, "distill"):
+        raise ConfigError(f"--resume {out}: holds a qad {kind} output, not a distillation to continue")
     if not record.is_file():
         raise ConfigError(
             f"--resume {out}: no teachers.json there (not a distillation that started, or one recorded before "
