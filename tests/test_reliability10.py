@@ -193,3 +193,15 @@ def test_distill_resume_of_a_train_run_or_of_nothing_names_what_it_is(trained_ru
         assert main(["distill", "--resume", "--out", str(out), "--no-progress"]) == 2
         _one_line(capsys, f"--resume {out}: {needle}")
     assert _snapshot(trained_run) == before and not (tmp_path / "nowhere").exists()
+
+
+def test_a_huge_record_id_is_shortened_in_the_error_line(tiny_root, tmp_path, capsys):
+    """Before, a predictions entry with a 10-MB instr_id was refused in a 10-MB line (the id echoed whole)."""
+    preds = _baseline(tiny_root, tmp_path / "preds.json")
+    entries = json.loads(preds.read_text())
+    entries[0]["instr_id"] = "x" * 100_000
+    preds.write_text(json.dumps(entries))
+    capsys.readouterr()
+    assert main(["evaluate", "--data-root", str(tiny_root), "--preds", str(preds)]) == 2
+    line = _one_line(capsys, f"{preds} [xxx", "... (100000 characters)]", "not an episode of this split")
+    assert len(line) < 400

@@ -19,8 +19,15 @@ class DataError(QadError):
     def __init__(self, path, message: str, record: str | None = None):
         self.path = str(path)
         self.record = record
-        where = self.path if record is None else f"{self.path} [{record}]"
+        where = self.path if record is None else f"{self.path} [{shown(record)}]"
         super().__init__(f"{where}: {message}")
+
+
+def shown(text, limit: int = 200) -> str:
+    """``text`` as an error line quotes it: at most ``limit`` characters, the rest counted (a 10-MB instr_id in a
+    predictions file was echoed whole, a 10-MB "one line")."""
+    text = str(text)
+    return text if len(text) <= limit else f"{text[: limit - 40]}... ({len(text)} characters)"
 
 
 class ConfigError(QadError):
