@@ -205,3 +205,26 @@ def test_a_huge_record_id_is_shortened_in_the_error_line(tiny_root, tmp_path, ca
     assert main(["evaluate", "--data-root", str(tiny_root), "--preds", str(preds)]) == 2
     line = _one_line(capsys, f"{preds} [xxx", "... (100000 characters)]", "not an episode of this split")
     assert len(line) < 400
+
+
+def test_a_nul_byte_in_a_record_is_refused_naming_the_file(tiny_root, tmp_path, capsys, distilling):  # noqa: F811
+    """A JSON ``"\\u0000"`` in a name a record gives: before, a train config's ``train_splits`` entry reached
+    os.stat's ValueError (a traceback); a teachers.json naming one is a damaged record."""
+    config = tmp_path / "recipe.json"
+    config.write_text(json.dumps({"train_splits": ["x\x00.json"]}))
+    out = tmp_path / "run"
+    argv = ["train", "--data-root", str(tiny_root), "--train-config", str(config), "--iters", "2", "--no-progress",
+            "--out", str(out)]
+    assert main(argv) == 2
+    _one_line(capsys, f"{config}: train_splits", "a name without control characters")
+    assert not out.exists()
+    teacher = _checkpoint(tmp_path / "teacher")
+    done = tmp_path / "done"
+    assert main(distilling(done, teacher)) == 0
+    part = tmp_path / "part"
+    _stopped_after_pretraining(done, part)
+    (part / "teachers.json").write_text(json.dumps({"pretrain": "/a\x00b", "finetune": "/a\x00b"}))
+    before = _snapshot(part)
+    assert main(["distill", "--resume", "--out", str(part), "--no-progress"]) == 2
+    _one_line(capsys, "teachers.json [finetune]: finetune names no teacher checkpoint (a damaged record)")
+    assert _snapshot(part) == before

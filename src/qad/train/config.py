@@ -165,7 +165,10 @@ TRAIN_RULES = {
     "time_budget_s": above(0),
     "seed": between(0, 2**32 - 1),  # numpy's seed range
     "amp_cpu": one_of(True, False, "auto"),
-    "train_splits": every(not_empty(), each(not_empty())),
+    # a name with a NUL byte (JSON "\u0000") reached os.stat's ValueError: refused here, naming the file
+    "train_splits": every(
+        not_empty(), each(Rule(lambda s: s != "" and s.isprintable(), "a name without control characters"))
+    ),
     "val_splits": every(each(Rule(is_split_name, SPLIT_NAME)), distinct()),
     "distill_alpha": between(0, 1),
     "distill_weight": at_least(0),
