@@ -228,3 +228,15 @@ def test_a_nul_byte_in_a_record_is_refused_naming_the_file(tiny_root, tmp_path, 
     assert main(["distill", "--resume", "--out", str(part), "--no-progress"]) == 2
     _one_line(capsys, "teachers.json [finetune]: finetune names no teacher checkpoint (a damaged record)")
     assert _snapshot(part) == before
+
+
+def test_predict_with_an_onnx_file_instead_of_an_export_folder_says_so(trained_run, tiny_root, tmp_path, capsys):
+    """Before: "FILE/onnx_export.json: Not a directory" (the OS's words for the sidecar looked up under a file)."""
+    graph = tmp_path / "navigate.onnx"
+    graph.write_bytes(b"not a folder")
+    out = tmp_path / "preds.json"
+    argv = ["predict", "--run", str(trained_run), "--data-root", str(tiny_root), "--onnx", str(graph),
+            "--out", str(out)]
+    assert main(argv) == 2
+    line = _one_line(capsys, f"{graph}: a file, not a qad ONNX export folder")
+    assert "Not a directory" not in line and not out.exists() and graph.read_bytes() == b"not a folder"

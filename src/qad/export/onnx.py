@@ -297,6 +297,8 @@ def export_onnx(
 def read_sidecar(directory: str | os.PathLike) -> dict:
     """The sidecar of an export folder (or the sidecar file itself); DataError if missing or malformed."""
     path = Path(directory)
+    if path.name != SIDECAR and path.exists() and not path.is_dir():
+        raise DataError(path, f"a file, not a qad ONNX export folder (one holding {SIDECAR}; see `qad export onnx`)")
     path = path if path.name == SIDECAR else path / SIDECAR
     try:
         meta = json.loads(path.read_text(encoding="utf-8"))
