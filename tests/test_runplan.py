@@ -96,7 +96,7 @@ def test_a_plan_from_a_run_folder_written_before_the_plan_existed(tiny_root, tmp
     assert plan.recipe == saved and plan.stage == "pretrain" and plan.data_root == tiny_root.resolve()
     assert plan.model.name == "teacher-small" and plan.features == FeatureFiles(views, None, ())
     moved = tmp_path / "moved.h5"
-    assert RunPlan.from_run(run_dir, FeatureFiles.of(moved), "train").features.views == moved
+    assert RunPlan.from_run(run_dir, FeatureFiles.of(moved), "pretrain").features.views == moved
     # a resume conflict is a difference from the saved plan; the saved values themselves are none
     asked = {"lr": 0.1, "batch_size": 2, "seed": 0, "model": "teacher-small", "data_root": str(tiny_root),
              "train_splits": ["train"], "pretrain_tasks": {"mlm": 1.0}}

@@ -197,6 +197,16 @@ class FeatureFiles:
         return FeatureFiles(views, self.objects or recorded.objects, self.mix if self.views else recorded.mix)
 
 
+def _resumed_by(out: Path, stage: str, asked: str) -> str:
+    """Why the run in ``out`` of the recorded ``stage`` is not resumed as ``asked``, and what continues it."""
+    if stage in ("distill", "distill-pretrain"):
+        return (
+            f"a stage of the distillation {out.parent} (run.json: stage {stage!r}), not a {asked} run: its teacher "
+            f"trains it; continue it with qad distill --resume --out {out.parent}"
+        )
+    return f"a qad {stage} run (run.json: stage {stage!r}), not a {asked} one; continue it with qad {stage} --resume"
+
+
 @dataclass(frozen=True)
 class RunPlan:
     """One training stage resolved: its folder ``out``, its ``recipe`` (a resumed run's saved one), its ``model``
@@ -233,6 +243,11 @@ class RunPlan:
                 f"--resume {out}: the data root it trained on, {info['data_root']}, is not a folder (moved or "
                 "removed?); put it back there to resume, or start a new run in another --out"
             )
+        recorded = info.get("stage")
+        if stage is not None and recorded is not None and recorded != stage:
+            # before, `qad train --resume` of a distillation's stage went on without its teacher, and `qad pretrain
+            # --resume` of a train run with the pretraining losses (refused only by luck, by the optimizer's groups)
+            raise ConfigError(f"--resume {out}: {_resumed_by(out, recorded, stage)}")
         model = ModelSource(spec=info.get("config"), init=info.get("init"), checkpoint=out / "last", resume=True)
         return cls(
             out,

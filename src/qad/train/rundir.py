@@ -210,7 +210,17 @@ def check_not_in_checkpoints(path: str | os.PathLike, flag: str = "--out") -> No
     """Refuse (ConfigError) an output file or folder inside a run's checkpoints (``RUN/best/x``, ``RUN/.ckpt/...``,
     links resolved): qad replaces a checkpoint's folder whole at its next save, and what was written there with it;
     or inside shipped weights (``qad/demo_weights``, its checkpoint folders: what ``--teacher`` and ``--run`` read)."""
-    for parent in Path(os.path.realpath(path)).parents:
+    real = Path(os.path.realpath(path))
+    for parent in (real, *real.parents):
+        if parent.name in ("best", "last") and output_kind(parent.parent) in ("train", "distill"):
+            # a run without that checkpoint yet (a pretraining run has no best/): a folder made there is adopted
+            # into .ckpt/ at the run's next start or save, then removed with what was written in it
+            raise ConfigError(
+                f"{flag} {path}: lies in {parent}, a checkpoint of the qad {output_kind(parent.parent)} output "
+                f"{parent.parent}, replaced whole at its next save; choose another output"
+            )
+        if parent == real:
+            continue
         if parent.name == ".ckpt" and output_kind(parent.parent) is not None:
             raise ConfigError(
                 f"{flag} {path}: lies in {parent}, the checkpoints of the qad {output_kind(parent.parent)} output "

@@ -1,0 +1,81 @@
+"""Reliability, eleventh pass: the eleventh hostile round's failures, one test per class (what survives on disk and
+the one line printed)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+import test_reliability3
+from qad.cli import main
+from test_reliability3 import TINY, _one_line, _snapshot
+from test_reliability9 import _checkpoint, distilling  # noqa: F401  (a fixture)
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """``test_reliability3``'s tiny finished train run (its folder)."""
+    return test_reliability3.trained.__wrapped__(tmp_path_factory)[1]
+
+
+def _pretrained(root: Path, tmp: Path) -> Path:
+    """A tiny finished pretraining run: ``last/`` and no ``best/`` (a pretraining run validates nothing)."""
+    from qad.models import get_config
+
+    cfg = tmp / "tiny.json"
+    cfg.write_text(get_config("student", **TINY).to_json())
+    run = tmp / "pre"
+    argv = ["pretrain", "--data-root", str(root), "--config", str(cfg), "--iters", "2", "--batch-size", "3",
+            "--val-every", "0", "--no-progress", "--out", str(run)]
+    assert main(argv) == 0
+    assert (run / "last").is_symlink() and not (run / "best").exists()
+    return run
+
+
+def test_an_output_in_a_checkpoint_a_run_has_not_made_yet_is_refused(tiny_root, tmp_path, capsys):
+    """Before, ``qad baseline --out PRE/best/mine.json`` of a pretraining run (no best/ there) wrote a real best/
+    folder with exit 0, and the run's next start (``qad pretrain --resume``) adopted it into .ckpt/ as an
+    interrupted save and removed it, the user's predictions with it ("removed .ckpt/best.2 (an interrupted save)")."""
+    run = _pretrained(tiny_root, tmp_path)
+    before = _snapshot(run)
+    for argv, out in (
+        (["baseline", "--agent", "stop", "--data-root", str(tiny_root)], run / "best" / "mine.json"),
+        (["viz", "curves", "--log", str(run / "log.jsonl")], run / "best" / "curves.png"),
+        (["features", "build", "--data-root", str(tiny_root)], run / "best"),
+    ):
+        assert main([*argv, "--out", str(out)]) == 2
+        _one_line(capsys, f"--out {out}: lies in {run / 'best'}, a checkpoint of the qad train output {run}",
+                  "replaced whole at its next save")
+        assert _snapshot(run) == before and not (run / "best").exists()
+    mine = tmp_path / "mine"                                            # a user's folder, not a run: written
+    assert main(["baseline", "--agent", "stop", "--data-root", str(tiny_root), "--out", str(mine / "best" / "p.json")
+                 ]) == 0
+    assert (mine / "best" / "p.json").is_file()
+
+
+def test_a_resume_by_the_command_of_another_stage_is_refused(trained_run, distilling, tmp_path, capsys):  # noqa: F811
+    """Before, ``qad train --resume --out DISTILL/finetune`` went on with a distillation's fine-tuning stage without
+    its teacher (no NTD nor KL loss in its log, exit 0), and ``qad pretrain --resume`` of a train run trained it with
+    the pretraining losses (refused only by luck, by the optimizer's parameter groups, in a line about them)."""
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run, symlinks=True)
+    before = _snapshot(run)
+    assert main(["pretrain", "--resume", "--out", str(run), "--no-progress"]) == 2
+    _one_line(capsys, f"--resume {run}: a qad train run (run.json: stage 'train'), not a pretrain one",
+              "continue it with qad train --resume")
+    assert _snapshot(run) == before
+    done = tmp_path / "done"
+    assert main(distilling(done, _checkpoint(tmp_path / "teacher"))) == 0
+    state = done / "finetune" / "last" / "trainer_state.json"        # as a kill leaves it: not finished
+    state.write_text(json.dumps(dict(json.loads(state.read_text()), finished=False)))
+    before = _snapshot(done)
+    for command, stage in (("train", "finetune"), ("pretrain", "pretrain"), ("train", "pretrain")):
+        assert main([command, "--resume", "--out", str(done / stage), "--no-progress"]) == 2
+        _one_line(capsys, f"--resume {done / stage}: a stage of the distillation {done}",
+                  f"not a {command} run", f"continue it with qad distill --resume --out {done}")
+        assert _snapshot(done) == before
+    assert main(["train", "--resume", "--out", str(run), "--no-progress"]) == 0  # its own command: as before
+
