@@ -79,3 +79,13 @@ def test_a_resume_by_the_command_of_another_stage_is_refused(trained_run, distil
         assert _snapshot(done) == before
     assert main(["train", "--resume", "--out", str(run), "--no-progress"]) == 0  # its own command: as before
 
+
+def test_demo_weights_that_are_a_file_are_named_so(tmp_path, capsys):
+    """Before, ``qad demo --weights FILE`` said "FILE/MANIFEST.json: cannot read: [Errno 20] Not a directory" (the
+    tenth round's ONNX-folder message, in the demo)."""
+    weights = tmp_path / "weights.tar"
+    weights.write_bytes(b"not a folder")
+    out = tmp_path / "demo"
+    assert main(["demo", "--weights", str(weights), "--out", str(out), "--no-progress"]) == 2
+    line = _one_line(capsys, f"{weights}: a file, not a folder of shipped weights (one holding MANIFEST.json")
+    assert "Not a directory" not in line and not out.exists() and weights.read_bytes() == b"not a folder"

@@ -65,6 +65,8 @@ def check(root: Path = SHIPPED) -> dict:
     """The manifest of the weights in ``root`` once every file it lists matches its sha256 and the world is the
     one this qad builds; a DataError naming the file otherwise."""
     root = Path(root)
+    if root.exists() and not root.is_dir():  # before, "FILE/MANIFEST.json: cannot read: Not a directory"
+        raise DataError(root, f"a file, not a folder of shipped weights (one holding {MANIFEST}; see qad demo --help)")
     manifest = read_json(root / MANIFEST, missing="no shipped demo weights (run `qad demo --from-scratch`)")
     if not isinstance(manifest, dict) or not isinstance(manifest.get("files"), dict):
         raise DataError(root / MANIFEST, "not a shipped-weights manifest (no files)")
