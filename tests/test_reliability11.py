@@ -89,3 +89,34 @@ def test_demo_weights_that_are_a_file_are_named_so(tmp_path, capsys):
     assert main(["demo", "--weights", str(weights), "--out", str(out), "--no-progress"]) == 2
     line = _one_line(capsys, f"{weights}: a file, not a folder of shipped weights (one holding MANIFEST.json")
     assert "Not a directory" not in line and not out.exists() and weights.read_bytes() == b"not a folder"
+
+
+def test_a_value_of_megabytes_quoted_in_an_error_is_shortened(tiny_root, tmp_path, capsys):
+    """The tenth round shortened a long record id; a long value quoted in the message itself was still echoed
+    whole: a 1-MB viewpoint id in a predictions step, a heading of a million numbers in an annotation record, a
+    1-MB unknown key in a train config were each one "line" of megabytes."""
+    preds = tmp_path / "preds.json"
+    assert main(["baseline", "--agent", "shortest", "--data-root", str(tiny_root), "--out", str(preds)]) == 0
+    entries = json.loads(preds.read_text())
+    entries[0]["trajectory"].append(["v" * 1_000_000, 0.0, 0.0])
+    preds.write_text(json.dumps(entries))
+    out = tmp_path / "scores.json"
+    capsys.readouterr()
+    assert main(["evaluate", "--data-root", str(tiny_root), "--preds", str(preds), "--out", str(out)]) == 2
+    line = _one_line(capsys, f"{preds} [", "viewpoint vvv", "... (1000000 characters) is not in scan scanB")
+    assert len(line) < 500 and not out.exists()
+    split = tiny_root / "R2R" / "R2R_val_unseen.json"
+    records = json.loads(split.read_text())
+    records[0]["heading"] = [0.0] * 1_000_000
+    split.write_text(json.dumps(records))
+    entries[0]["trajectory"].pop()
+    preds.write_text(json.dumps(entries))
+    assert main(["evaluate", "--data-root", str(tiny_root), "--preds", str(preds), "--out", str(out)]) == 2
+    line = _one_line(capsys, f"{split} [", "field heading must be a finite number", "characters left out) ... ")
+    assert len(line) < 10_100 and line.endswith(", 0.0]") and not out.exists()
+    recipe = tmp_path / "recipe.json"
+    recipe.write_text(json.dumps({"z" * 1_000_000: 1}))
+    run = tmp_path / "run"
+    assert main(["train", "--data-root", str(tiny_root), "--train-config", str(recipe), "--out", str(run)]) == 2
+    line = _one_line(capsys, f"{recipe}: unknown field(s) zzz", "... (1000000 characters)")
+    assert len(line) < 1500 and not run.exists()

@@ -14,7 +14,7 @@ import pkgutil
 import re
 import sys
 
-from .errors import QadError, Terminated
+from .errors import QadError, Terminated, bounded
 
 # Flags that name a file or folder: by metavar (DIR, FILE, JSON, RUN_DIR...) or by name where the metavar says none.
 _PATH_METAVAR = re.compile(r"DIR|FILE|JSON|RUN|PATH")
@@ -103,8 +103,9 @@ def main(argv=None) -> int:
 
 def one_line(message: str) -> str:
     """``message`` as one line: a newline or other control character in a name it quotes (an ``--out`` typed with
-    one) is shown escaped, as Python writes it in a string (``\\n``), never as a second line."""
-    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in message)
+    one) is shown escaped, as Python writes it in a string (``\\n``), never as a second line; a value of megabytes
+    it quotes is shortened (``errors.bounded``)."""
+    return bounded("".join(c if c.isprintable() else repr(c)[1:-1] for c in message))
 
 
 # RuntimeErrors of the machine, not of qad: a link loop (Python < 3.13; 3.13 raises an OSError), an allocation that

@@ -30,6 +30,26 @@ def shown(text, limit: int = 200) -> str:
     return text if len(text) <= limit else f"{text[: limit - 40]}... ({len(text)} characters)"
 
 
+# no path the OS takes is longer (PATH_MAX 4096): a longer word in an error line is a value quoted from a record
+WORD_LIMIT = 4200
+LINE_LIMIT = 10_000
+
+
+def bounded(message: str) -> str:
+    """``message`` as the error line prints it: a word (no blank in it) longer than any path shortened as ``shown``
+    does, and a line still longer than ``LINE_LIMIT`` cut in its middle, the characters left out counted (before, a
+    1-MB viewpoint id, a heading of a million numbers or a 1-MB unknown config key was quoted whole: one
+    "line" of megabytes)."""
+    if len(message) <= LINE_LIMIT:
+        return message
+    words = message.split(" ")
+    message = " ".join(shown(w) if len(w) > WORD_LIMIT else w for w in words)
+    if len(message) <= LINE_LIMIT:
+        return message
+    head, tail = LINE_LIMIT * 6 // 10, LINE_LIMIT // 5
+    return f"{message[:head]} ... ({len(message) - head - tail} characters left out) ... {message[-tail:]}"
+
+
 class ConfigError(QadError):
     """A bad configuration, preset name or command-line combination."""
 
