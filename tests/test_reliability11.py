@@ -120,3 +120,43 @@ def test_a_value_of_megabytes_quoted_in_an_error_is_shortened(tiny_root, tmp_pat
     assert main(["train", "--data-root", str(tiny_root), "--train-config", str(recipe), "--out", str(run)]) == 2
     line = _one_line(capsys, f"{recipe}: unknown field(s) zzz", "... (1000000 characters)")
     assert len(line) < 1500 and not run.exists()
+
+
+def test_a_graph_file_of_another_export_is_refused(tiny_root, tmp_path, capsys, monkeypatch):
+    """Before, an export folder whose navigate.onnx was another graph (text.onnx copied over it) was loaded and
+    failed inside the rollout (a KeyError traceback), and one whose navigate.onnx came from another run's export
+    of the same architecture drove the run's predictions with another model's weights, exit 0: the sidecar's
+    source_sha256 named the run, the graph files were not checked."""
+    monkeypatch.setenv("QAD_CACHE", str(tmp_path / "cache"))
+    one, other = _checkpoint(tmp_path / "one"), _checkpoint(tmp_path / "other")
+    export, theirs = tmp_path / "onnx", tmp_path / "theirs"
+    assert main(["export", "onnx", "--run", str(one), "--out", str(export)]) == 0
+    assert main(["export", "onnx", "--run", str(other), "--out", str(theirs), "--int8"]) == 0
+    meta = json.loads((export / "onnx_export.json").read_text())
+    assert all(len(meta["graphs"][g]["sha256"]) == 64 for g in ("text", "panorama", "navigate"))
+    preds = tmp_path / "p.json"
+
+    def predict(folder: Path) -> int:
+        capsys.readouterr()
+        return main(["predict", "--run", str(one), "--onnx", str(folder), "--data-root", str(tiny_root), "--out",
+                     str(preds)])
+
+    navigate = (export / "navigate.onnx").read_bytes()
+    for source in (theirs / "navigate.onnx", export / "text.onnx"):
+        (export / "navigate.onnx").write_bytes(source.read_bytes())
+        assert predict(export) == 2
+        _one_line(capsys, f"{export / 'navigate.onnx'}: changed since it was exported", "onnx_export.json records")
+        assert not preds.exists()
+    (export / "navigate.onnx").write_bytes((export / "text.onnx").read_bytes())
+    for graph in meta["graphs"].values():                               # an export made before the digests
+        del graph["sha256"]
+    (export / "onnx_export.json").write_text(json.dumps(meta))
+    assert predict(export) == 2
+    _one_line(capsys, f"{export / 'navigate.onnx'}: a graph of inputs txt_ids, txt_mask, not the navigate graph")
+    (export / "navigate.onnx").write_bytes(navigate)
+    assert predict(export) == 0 and preds.is_file()                    # the export as it was made: read
+    preds.unlink()
+    theirs_int8 = tmp_path / "theirs_int8"
+    assert main(["predict", "--run", str(other), "--onnx", str(theirs_int8), "--data-root", str(tiny_root), "--out",
+                 str(preds)]) == 0                                      # an int8 export's digests are its own
+

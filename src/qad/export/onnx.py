@@ -281,6 +281,7 @@ def export_onnx(
                 "inputs": used,
                 "outputs": list(outputs),
                 "dynamic_axes": _dynamic_axes([*used, *outputs]),
+                "sha256": file_sha256(tmp / f"{name}.onnx"),  # checked where it is loaded (OnnxNavigator)
             }
         atomic_write_text(tmp / SIDECAR, json.dumps(meta, indent=1) + "\n")
         meta["max_abs_diff"] = _check_export(cpu_model, tmp, threads)
@@ -338,6 +339,21 @@ def _numpy(t: torch.Tensor) -> np.ndarray:
     return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
 
+def _check_graph_digest(path: Path, want) -> None:
+    """A graph file of an export has the sha256 its sidecar records (an export older than the digests has none)."""
+    if want is None or not path.is_file():
+        return  # no digest recorded, or no file: _session names it
+    if not isinstance(want, str):
+        raise DataError(path.parent / SIDECAR, f"the sha256 of {path.name} is not a digest (a damaged record)")
+    got = file_sha256(path)
+    if got != want:
+        raise DataError(
+            path,
+            f"changed since it was exported (sha256 {got[:12]}, {SIDECAR} records {want[:12]}): a graph of another "
+            "export, or a damaged one, is not loaded; export the run again",
+        )
+
+
 class OnnxNavigator:
     """onnxruntime (CPUExecutionProvider) sessions of an export folder behind ``Navigator``'s interface.
 
@@ -356,8 +372,17 @@ class OnnxNavigator:
         self.config = NavigatorConfig.from_dict(self.meta["config"], source=str(self.directory / SIDECAR))
         self.precision = self.meta["precision"]
         graphs = self.meta["graphs"]
+        for g in GRAPHS:  # before, a graph file of another export was loaded (a swapped one: a KeyError traceback)
+            _check_graph_digest(self.directory / graphs[g]["file"], graphs[g].get("sha256"))
         self.sessions = {g: _session(self.directory / graphs[g]["file"], threads) for g in GRAPHS}
         self.inputs = {g: tuple(i.name for i in s.get_inputs()) for g, s in self.sessions.items()}
+        for g in GRAPHS:  # an export older than the digests: the graph's inputs are at least the recorded ones
+            if set(self.inputs[g]) != set(graphs[g].get("inputs", self.inputs[g])):
+                raise DataError(
+                    self.directory / graphs[g]["file"],
+                    f"a graph of inputs {', '.join(self.inputs[g])}, not the {g} graph {SIDECAR} records: a file of "
+                    "another graph or export",
+                )
         self.nav_outputs = tuple(graphs["navigate"]["outputs"])
 
     def check_source(self, checkpoint: str | os.PathLike) -> str | None:
@@ -445,11 +470,14 @@ def quantize_int8(onnx_dir: str | os.PathLike, out_dir: str | os.PathLike | None
     tmp = _tmp_dir(out)
     try:
         with _root_log_level(logging.ERROR):
+            graphs = {g: dict(spec) for g, spec in meta["graphs"].items()}
             for graph in GRAPHS:
-                name = meta["graphs"][graph]["file"]
+                name = graphs[graph]["file"]
                 quantize_dynamic(str(src / name), str(tmp / name), weight_type=QuantType.QInt8)
+                graphs[graph]["sha256"] = file_sha256(tmp / name)
         meta = dict(
             meta,
+            graphs=graphs,
             precision="int8",
             source_fp32=str(src.resolve()),
             quantization="onnxruntime.quantization.quantize_dynamic(weight_type=QInt8), per tensor",
