@@ -160,3 +160,14 @@ def test_a_graph_file_of_another_export_is_refused(tiny_root, tmp_path, capsys, 
     assert main(["predict", "--run", str(other), "--onnx", str(theirs_int8), "--data-root", str(tiny_root), "--out",
                  str(preds)]) == 0                                      # an int8 export's digests are its own
 
+
+def test_predict_refuses_a_backend_typed_beside_onnx(trained_run, tiny_root, tmp_path, capsys):
+    """Before, ``qad predict --onnx EXPORT --backend torch`` (the default's value, typed) ran the export and not the
+    PyTorch checkpoint the flag asked for, exit 0; any other --backend beside --onnx was refused already."""
+    out = tmp_path / "p.json"
+    argv = ["predict", "--run", str(trained_run), "--data-root", str(tiny_root), "--onnx", str(tmp_path / "none"),
+            "--out", str(out)]
+    assert main([*argv, "--backend", "torch"]) == 2
+    _one_line(capsys, "--onnx runs that export as it is: leave out --backend torch")
+    assert not out.exists()
+    assert main([*argv[:5], "--out", str(out)]) == 0 and out.is_file()  # no --onnx nor --backend: torch

@@ -40,7 +40,7 @@ def register(sub) -> None:
     q.add_argument(
         "--backend",
         choices=BACKEND_CHOICES,
-        default="torch",
+        default=None,  # torch; None tells a --backend torch typed beside --onnx from none typed
         help="torch: the checkpoint in PyTorch (default); torchscript: frozen traced graphs; onnxruntime: the "
         "checkpoint exported to ONNX (a temporary folder) in onnxruntime, CPU; eager: the training loop's "
         "rollouts (agent.rollout, the reference the others are held to)",
@@ -62,11 +62,12 @@ def register(sub) -> None:
 
 def backend_of(args) -> str:
     """The engine backend the flags name (``onnxruntime-int8`` for ``--backend onnxruntime --int8``)."""
-    if args.int8 and args.backend != "onnxruntime":
-        raise ConfigError(f"--int8 quantises the ONNX export: give it with --backend onnxruntime, not {args.backend}")
-    if args.onnx and args.backend != "torch":
+    backend = args.backend or "torch"
+    if args.int8 and backend != "onnxruntime":
+        raise ConfigError(f"--int8 quantises the ONNX export: give it with --backend onnxruntime, not {backend}")
+    if args.onnx and args.backend is not None:  # before, --backend torch beside --onnx ran the export, not torch
         raise ConfigError(f"--onnx runs that export as it is: leave out --backend {args.backend}")
-    return "onnxruntime-int8" if args.int8 else args.backend
+    return "onnxruntime-int8" if args.int8 else backend
 
 
 def run_predict(args) -> int:
