@@ -171,3 +171,22 @@ def test_predict_refuses_a_backend_typed_beside_onnx(trained_run, tiny_root, tmp
     _one_line(capsys, "--onnx runs that export as it is: leave out --backend torch")
     assert not out.exists()
     assert main([*argv[:5], "--out", str(out)]) == 0 and out.is_file()  # no --onnx nor --backend: torch
+
+
+def test_a_finished_distillation_resumed_is_left_as_it_is(distilling, tmp_path, capsys):  # noqa: F811
+    """Before, ``qad distill --resume`` of a finished distillation printed nothing, published best/ again (a new
+    .ckpt version) and copied its fine-tuning stage's run.json over the distillation's: one emptied to ``{}`` by
+    hand replaced the good record, exit 0. A distillation killed after fine-tuning, before best/, still gets it."""
+    done = tmp_path / "done"
+    assert main(distilling(done, _checkpoint(tmp_path / "teacher"))) == 0
+    (done / "finetune" / "run.json").write_text("{}")
+    before = _snapshot(done)
+    capsys.readouterr()
+    assert main(["distill", "--resume", "--out", str(done), "--no-progress"]) == 0
+    assert capsys.readouterr().out.strip() == f"distill: both stages finished before: nothing to train; run in {done}"
+    assert _snapshot(done) == before and json.loads((done / "run.json").read_text())["stage"] == "distill"
+    (done / "best").unlink()
+    shutil.rmtree(done / ".ckpt")
+    assert main(["distill", "--resume", "--out", str(done), "--no-progress"]) == 0
+    student = done / "finetune" / "last" / "model.safetensors"          # no validation: its last/ is the student
+    assert (done / "best" / "model.safetensors").read_bytes() == student.read_bytes()

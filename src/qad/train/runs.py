@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, DataError
-from ..paths import atomic_write_text, link_or_copy, read_json
+from ..paths import atomic_write_text, file_sha256, link_or_copy, read_json
 from .config import TrainConfig
 from .plan import (
     DEFAULT_MODEL,
@@ -825,8 +825,19 @@ def _distill(plan: DistillPlan, device: str, progress: bool) -> DistillResult:
             step_factory=distill_step_factory(teacher),
             modules_fn=lambda m: projection_for(m, teacher),
         )
+    if not results and _published(out, out / "finetune"):
+        # before, a resume of a finished distillation printed nothing and published best/ again, copying the
+        # stage's run.json over the distillation's as it was then (a damaged one with exit 0)
+        print(f"distill: both stages finished before: nothing to train; run in {out}", flush=True)
+        return DistillResult(out, results, out / "best")
     _publish_student(out, out / "finetune")
     return DistillResult(out, results, out / "best")
+
+
+def _published(out: Path, fin: Path) -> bool:
+    """Whether the distillation's ``best/`` already holds the fine-tuned student's weights (its sha256)."""
+    mine = out / "best" / "model.safetensors"
+    return mine.is_file() and file_sha256(mine) == file_sha256(checkpoint_dir(fin) / "model.safetensors")
 
 
 def _publish_student(out: Path, fin: Path) -> None:
