@@ -154,7 +154,8 @@ def test_a_graph_file_of_another_export_is_refused(tiny_root, tmp_path, capsys, 
     assert predict(export) == 2
     _one_line(capsys, f"{export / 'navigate.onnx'}: a graph of inputs txt_ids, txt_mask, not the navigate graph")
     (export / "navigate.onnx").write_bytes(navigate)
-    assert predict(export) == 0 and preds.is_file()                    # the export as it was made: read
+    assert predict(export) == 0 and preds.is_file()                    # read, with a note that it is unchecked
+    assert "records no digest of its graph files (older qad): not checked" in capsys.readouterr().err
     preds.unlink()
     theirs_int8 = tmp_path / "theirs_int8"
     assert main(["predict", "--run", str(other), "--onnx", str(theirs_int8), "--data-root", str(tiny_root), "--out",

@@ -398,6 +398,8 @@ class OnnxNavigator:
                     f"{where}: an export of other weights ({self.meta.get('source')}, sha256 {want[:12]}) than "
                     f"{checkpoint} (sha256 {got[:12]}): export this run (`qad export onnx --run`) or name its own"
                 )
+            if any("sha256" not in self.meta["graphs"][g] for g in GRAPHS):  # a graph of another export is read
+                return f"{where}: records no digest of its graph files (older qad): not checked to be its own"
             return None
         if NavigatorConfig.from_json_file(checkpoint / "config.json").to_dict() != self.config.to_dict():
             raise ConfigError(f"{where}: an export of another model config than {checkpoint}'s: name its own run")
