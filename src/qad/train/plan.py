@@ -567,11 +567,18 @@ def recorded_teachers(out: Path) -> tuple[Path, Path | None]:
     return paths["finetune"], pre
 
 
+def teacher_checkpoint(teacher: str | Path) -> Path:
+    """The checkpoint a distillation's teacher is: a run's ``best/`` (never its ``last/``), or ``teacher`` itself
+    when it is a checkpoint folder with no best/ (the shipped ``qad/demo_weights/teacher``, a downloaded one)."""
+    teacher = Path(teacher)
+    if (teacher / "model.safetensors").is_file() and not (teacher / "best" / "model.safetensors").is_file():
+        return teacher
+    return checkpoint_dir(teacher, "best")
+
+
 def _resumed_teachers(out: Path, teacher, pretrain_teacher) -> tuple[Path, Path | None]:
     """A resumed distillation's teachers: those its ``teachers.json`` records where no --teacher (or
     --pretrain-teacher) is given; one given that is not the recorded one is refused, naming both."""
-    from .runs import teacher_checkpoint
-
     if not (out / "teachers.json").is_file() and teacher is not None:
         return Path(teacher), None if pretrain_teacher is None else Path(pretrain_teacher)
     fin, pre = recorded_teachers(out)

@@ -30,6 +30,7 @@ from .plan import (
     plan_distill,
     plan_run,
     read_run_record,
+    teacher_checkpoint,
 )
 from .tasks import get_task
 
@@ -504,15 +505,6 @@ def require_device(device: str) -> None:
     index = str(device).partition(":")[2]
     if index and int(index) >= count:
         raise ConfigError(f"--device {device}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
-
-
-def teacher_checkpoint(teacher: str | Path) -> Path:
-    """The checkpoint a distillation's teacher is: a run's ``best/`` (never its ``last/``), or ``teacher`` itself
-    when it is a checkpoint folder with no best/ (the shipped ``qad/demo_weights/teacher``, a downloaded one)."""
-    teacher = Path(teacher)
-    if (teacher / "model.safetensors").is_file() and not (teacher / "best" / "model.safetensors").is_file():
-        return teacher
-    return checkpoint_dir(teacher, "best")
 
 
 def load_run_model(run: str | Path, prefer: str | None = None, device: str = "cpu"):
