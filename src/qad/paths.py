@@ -79,6 +79,44 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         raise
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` runs on this machine (one of another user's counts as running)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    return True
+
+
+def remove_dead_temporaries(path: str | os.PathLike, marker: str = "tmp") -> list[Path]:
+    """Remove the temporaries ``.NAME.<marker>PID`` beside ``path`` that a killed process left (SIGKILL runs no
+    cleanup): only those whose PID no longer runs, this process's own included; a live one's is left alone.
+    Returns what was removed."""
+    path = Path(path)
+    prefix = f".{path.name}.{marker}"
+    removed = []
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        tail = entry.name[len(prefix) :] if entry.name.startswith(prefix) else ""
+        if not tail.isdigit() or tail.startswith("0") or entry.is_symlink():
+            continue
+        pid = int(tail)
+        if pid != os.getpid() and pid_alive(pid):
+            continue
+        with contextlib.suppress(OSError):
+            if entry.is_dir():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+            removed.append(entry)
+    return removed
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 

@@ -41,7 +41,7 @@ from ..errors import ConfigError, DataError
 from ..models.config import NavigatorConfig
 from ..models.navigator import Navigator, NavInputs, NavOutputs
 from ..models.protocol import make_protocol_inputs
-from ..paths import atomic_write_text, file_sha256
+from ..paths import atomic_write_text, file_sha256, remove_dead_temporaries
 
 SIDECAR = "onnx_export.json"
 FORMAT = "qad-onnx"
@@ -223,9 +223,8 @@ def _replace_dir(tmp: Path, out: Path) -> None:
 def _tmp_dir(out: Path) -> Path:
     """A fresh sibling folder of ``out`` to write into (checked first, so that no work is wasted)."""
     _check_target(out)
+    remove_dead_temporaries(out)  # a killed export's .NAME.tmpPID (SIGKILL runs no cleanup), this process's own too
     tmp = out.parent / f".{out.name}.tmp{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     return tmp
 
