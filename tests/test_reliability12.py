@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 from qad.cli import main
+from test_reliability3 import _one_line, _snapshot
 from test_reliability9 import _checkpoint
 
 
@@ -35,3 +36,33 @@ def test_a_killed_exports_temporary_folder_is_removed_by_the_next_export(tmp_pat
     assert live.is_dir() and all((f / "navigate.onnx").read_bytes() == b"half a graph" for f in (live, *mine))
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".onnx.tmp")) == [
         ".onnx.tmp", ".onnx.tmp1", ".onnx.tmpold"]
+
+
+def test_an_output_over_a_runs_lock_is_refused(tiny_root, tmp_path, capsys):
+    """Before, ``qad baseline --out RUN/.lock`` wrote its predictions as the run's lock with exit 0: over a live
+    run's lock it let a second run in, and the next run took the file over as a stale lock and removed it."""
+    from test_reliability11 import _pretrained
+
+    run = _pretrained(tiny_root, tmp_path)
+    before = _snapshot(run)
+    assert main(["baseline", "--agent", "stop", "--data-root", str(tiny_root), "--out", str(run / ".lock")]) == 2
+    _one_line(capsys, f"--out {run / '.lock'}: is the lock of the qad train output {run}; choose another output")
+    assert _snapshot(run) == before and not (run / ".lock").exists()
+
+
+def test_an_output_inside_an_onnx_export_is_refused(tiny_root, tmp_path, capsys, monkeypatch):
+    """Before, ``qad bench efficiency --out EXPORT/onnx_export.json`` replaced the export's sidecar (the export no
+    longer loaded) and ``qad viz trajectory --out EXPORT/x.png`` wrote a picture that the next export into that place
+    removed with the folder, both with exit 0."""
+    monkeypatch.setenv("QAD_CACHE", str(tmp_path / "cache"))
+    export = tmp_path / "onnx"
+    assert main(["export", "onnx", "--run", str(_checkpoint(tmp_path / "run")), "--out", str(export)]) == 0
+    (tmp_path / "log.jsonl").write_text('{"iter": 1, "loss": 1.0}\n{"iter": 2, "loss": 0.5}\n')
+    before = _snapshot(export)
+    for argv, out in (
+        (["baseline", "--agent", "stop", "--data-root", str(tiny_root)], export / "onnx_export.json"),
+        (["viz", "curves", "--log", str(tmp_path / "log.jsonl")], export / "curves.png"),
+    ):
+        assert main([*argv, "--out", str(out)]) == 2
+        _one_line(capsys, f"--out {out}: lies in {export}, a qad ONNX export, replaced whole at its next export")
+        assert _snapshot(export) == before

@@ -230,6 +230,11 @@ def check_not_in_checkpoints(path: str | os.PathLike, flag: str = "--out") -> No
             raise ConfigError(
                 f"{flag} {path}: lies in {parent}, shipped weights (read, never written); choose another output"
             )
+        if output_kind(parent) == "export":  # the next export into that place replaces the folder whole
+            raise ConfigError(
+                f"{flag} {path}: lies in {parent}, a qad ONNX export, replaced whole at its next export; "
+                "choose another output"
+            )
 
 
 def check_not_a_record(path: str | os.PathLike, flag: str = "--out") -> None:
@@ -237,6 +242,11 @@ def check_not_a_record(path: str | os.PathLike, flag: str = "--out") -> None:
     ``results.json``...) or a file of a checkpoint: another command's output is never written over."""
     path = Path(path)
     check_not_in_checkpoints(path, flag)
+    lock_of = output_kind(path.parent) if path.name == LOCK_NAME else None
+    if lock_of is not None:  # a file there is a lock to the next run (taken over and removed), a live run's lost
+        raise ConfigError(
+            f"{flag} {path}: is the lock of the qad {lock_of} output {path.parent}; choose another output"
+        )
     if not path.is_file():
         return
     folder = path.parent
