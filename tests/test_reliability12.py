@@ -66,3 +66,36 @@ def test_an_output_inside_an_onnx_export_is_refused(tiny_root, tmp_path, capsys,
         assert main([*argv, "--out", str(out)]) == 2
         _one_line(capsys, f"--out {out}: lies in {export}, a qad ONNX export, replaced whole at its next export")
         assert _snapshot(export) == before
+
+
+def test_an_onnx_sidecar_that_lies_about_its_config_or_repeats_a_key_is_refused(tiny_root, tmp_path, capsys,
+                                                                                  monkeypatch):
+    """Before, an export whose onnx_export.json config was edited (hidden_size 32 made 64, the graphs' and the
+    weights' digests still right) was loaded and failed in the rollout (a RuntimeError traceback of tensor
+    shapes), and a sidecar giving a key twice was read keeping the last; ``predict --onnx EXPORT --int8`` said to
+    give --int8 with --backend onnxruntime, which --onnx refuses in turn."""
+    import json
+
+    monkeypatch.setenv("QAD_CACHE", str(tmp_path / "cache"))
+    run, export, preds = _checkpoint(tmp_path / "run"), tmp_path / "onnx", tmp_path / "preds.json"
+    assert main(["export", "onnx", "--run", str(run), "--out", str(export)]) == 0
+    sidecar = export / "onnx_export.json"
+    good = sidecar.read_text()
+
+    def predict(*more):
+        return main(["predict", "--onnx", str(export), "--run", str(run), "--data-root", str(tiny_root),
+                     "--sample", "2", "--out", str(preds), *more])
+
+    meta = json.loads(good)
+    meta["config"]["hidden_size"] *= 2
+    sidecar.write_text(json.dumps(meta))
+    assert predict() == 2
+    _one_line(capsys, f"--onnx {export}: an export of another model config than {run}'s")
+    sidecar.write_text(good.replace('"opset"', '"opset": 16, "opset"', 1))
+    assert predict() == 2
+    _one_line(capsys, f"{sidecar}: not valid JSON", "'opset' appears twice")
+    sidecar.write_text(good)
+    assert predict("--int8") == 2
+    _one_line(capsys, "--onnx runs that export as it is: leave out --int8")
+    assert not preds.exists() and sidecar.read_text() == good
+    assert predict() == 0 and preds.is_file()

@@ -63,6 +63,11 @@ def register(sub) -> None:
 def backend_of(args) -> str:
     """The engine backend the flags name (``onnxruntime-int8`` for ``--backend onnxruntime --int8``)."""
     backend = args.backend or "torch"
+    if args.onnx and args.int8:  # before: "give it with --backend onnxruntime", which --onnx refuses in turn
+        raise ConfigError(
+            "--onnx runs that export as it is: leave out --int8 (`qad export onnx --int8` writes the quantised copy "
+            "as its own folder, EXPORT_int8: name that one)"
+        )
     if args.int8 and backend != "onnxruntime":
         raise ConfigError(f"--int8 quantises the ONNX export: give it with --backend onnxruntime, not {backend}")
     if args.onnx and args.backend is not None:  # before, --backend torch beside --onnx ran the export, not torch

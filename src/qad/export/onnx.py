@@ -41,7 +41,7 @@ from ..errors import ConfigError, DataError
 from ..models.config import NavigatorConfig
 from ..models.navigator import Navigator, NavInputs, NavOutputs
 from ..models.protocol import make_protocol_inputs
-from ..paths import atomic_write_text, file_sha256, remove_dead_temporaries
+from ..paths import atomic_write_text, file_sha256, loads_json, remove_dead_temporaries
 
 SIDECAR = "onnx_export.json"
 FORMAT = "qad-onnx"
@@ -301,7 +301,7 @@ def read_sidecar(directory: str | os.PathLike) -> dict:
         raise DataError(path, f"a file, not a qad ONNX export folder (one holding {SIDECAR}; see `qad export onnx`)")
     path = path if path.name == SIDECAR else path / SIDECAR
     try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
+        meta = loads_json(path.read_text(encoding="utf-8"))  # a key given twice is refused, not the last kept
     except FileNotFoundError:
         raise DataError(path, "not found: not a qad ONNX export folder (see `qad export onnx`)") from None
     except json.JSONDecodeError as exc:
@@ -390,6 +390,9 @@ class OnnxNavigator:
         ``source_sha256`` whose config is the checkpoint's), else None."""
         checkpoint = Path(checkpoint)
         want, where = self.meta.get("source_sha256"), f"--onnx {self.directory}"
+        if NavigatorConfig.from_json_file(checkpoint / "config.json").to_dict() != self.config.to_dict():
+            # the weights' digest may match while the sidecar's config was edited: its graphs then fail mid-rollout
+            raise ConfigError(f"{where}: an export of another model config than {checkpoint}'s: name its own run")
         if isinstance(want, str):
             got = file_sha256(checkpoint / "model.safetensors")
             if got != want:
@@ -400,8 +403,6 @@ class OnnxNavigator:
             if any("sha256" not in self.meta["graphs"][g] for g in GRAPHS):  # a graph of another export is read
                 return f"{where}: records no digest of its graph files (older qad): not checked to be its own"
             return None
-        if NavigatorConfig.from_json_file(checkpoint / "config.json").to_dict() != self.config.to_dict():
-            raise ConfigError(f"{where}: an export of another model config than {checkpoint}'s: name its own run")
         return f"{where}: records no digest of the weights it came from (older qad): not checked to be {checkpoint}'s"
 
     def parameters(self):
