@@ -99,3 +99,23 @@ def test_an_onnx_sidecar_that_lies_about_its_config_or_repeats_a_key_is_refused(
     _one_line(capsys, "--onnx runs that export as it is: leave out --int8")
     assert not preds.exists() and sidecar.read_text() == good
     assert predict() == 0 and preds.is_file()
+
+
+def test_evaluate_against_a_file_of_other_episodes_is_refused_before_any_table(tiny_root, tmp_path, capsys):
+    """Before, ``qad evaluate --only-present --preds A --against B`` with B holding half of A's episodes printed A's
+    table, then failed in the comparison with 'paired comparison: 270 against 135 episodes' (no file named)."""
+    import json
+
+    full, half = tmp_path / "full.json", tmp_path / "half.json"
+    assert main(["baseline", "--agent", "shortest", "--data-root", str(tiny_root), "--out", str(full)]) == 0
+    preds = json.loads(full.read_text())
+    half.write_text(json.dumps(preds[: len(preds) // 2]))
+    capsys.readouterr()
+    argv = ["evaluate", "--data-root", str(tiny_root), "--only-present", "--preds", str(full), "--against", str(half)]
+    assert main(argv) == 2
+    line = _one_line(capsys, f"--against {half}: scores {len(preds) // 2} episodes and --preds {full} {len(preds)}",
+                     "a paired comparison needs the same episodes in both")
+    assert json.loads(half.read_text()) == preds[: len(preds) // 2] and line
+    assert main(["evaluate", "--data-root", str(tiny_root), "--only-present", "--preds", str(full), "--against",
+                 str(half), "--out", str(tmp_path / "r.json")]) == 2
+    assert capsys.readouterr().out == "" and not (tmp_path / "r.json").exists()   # no table printed before it

@@ -111,6 +111,14 @@ def handler(args) -> int:
     result = evaluate(graphs, episodes, predictions, only_present=args.only_present, protocol=args.protocol)
     # the second file scored before any line: one it cannot score is refused before the first's table is printed
     other = None if against is None else evaluate(graphs, episodes, against, args.only_present, args.protocol)
+    if other is not None:  # before, a mismatch was refused by the comparison, after the first file's table
+        ids, theirs = ([e["instr_id"] for e in r["per_episode"]] for r in (result, other))
+        if set(ids) != set(theirs):
+            raise ConfigError(
+                f"--against {args.against}: scores {len(theirs)} episodes and --preds {args.preds} {len(ids)}, "
+                f"{len(set(ids) ^ set(theirs))} of them in one file only (--only-present scores what each holds): "
+                "a paired comparison needs the same episodes in both"
+            )
     for line in result["warnings"]:
         print(f"qad: warning: {line}", file=sys.stderr)
     print(f"{args.dataset} {args.split}: {result['summary']['num_episodes']} episodes, {args.protocol} protocol")
