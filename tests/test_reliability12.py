@@ -119,3 +119,21 @@ def test_evaluate_against_a_file_of_other_episodes_is_refused_before_any_table(t
     assert main(["evaluate", "--data-root", str(tiny_root), "--only-present", "--preds", str(full), "--against",
                  str(half), "--out", str(tmp_path / "r.json")]) == 2
     assert capsys.readouterr().out == "" and not (tmp_path / "r.json").exists()   # no table printed before it
+
+
+def test_an_output_over_a_demos_report_is_refused(tiny_root, tmp_path, capsys):
+    """Before, ``qad baseline --out DEMO/report.html`` replaced a demo's report with its predictions, exit 0 (only
+    the demo's results.json, its records and its episode pages were refused)."""
+    import json
+
+    demo = tmp_path / "demo"
+    demo.mkdir()
+    (demo / "results.json").write_text(json.dumps({"targets": [], "made": "2026-12-25"}))
+    for name in ("report.html", "report.md"):
+        (demo / name).write_text("<html>the demo's report</html>")
+    before = _snapshot(demo)
+    for name in ("report.html", "report.md"):
+        out = demo / name
+        assert main(["baseline", "--agent", "stop", "--data-root", str(tiny_root), "--out", str(out)]) == 2
+        _one_line(capsys, f"--out {out}: is a file of the qad demo output {demo}; choose another output")
+    assert _snapshot(demo) == before

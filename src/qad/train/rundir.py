@@ -253,6 +253,8 @@ def check_not_a_record(path: str | os.PathLike, flag: str = "--out") -> None:
     kind = output_kind(folder) if path.name in RUN_RECORDS else None
     if kind is not None:
         raise ConfigError(f"{flag} {path}: is a record of the qad {kind} output {folder}; choose another output")
+    if kind is None and output_kind(folder) == "demo":  # its report.html, report.md: every file at its top is its own
+        raise ConfigError(f"{flag} {path}: is a file of the qad demo output {folder}; choose another output")
     if (folder / "trainer_state.json").is_file() or (folder / "model.safetensors").is_file():
         raise ConfigError(f"{flag} {path}: is a file of the checkpoint {folder}; choose another output")
     outer = output_kind(folder.parent) if folder.parent != folder else None
