@@ -96,7 +96,7 @@ def remove_dead_temporaries(path: str | os.PathLike, marker: str = "tmp") -> lis
     Returns what was removed."""
     path = Path(path)
     prefix = f".{path.name}.{marker}"
-    removed = []
+    removed: list[Path] = []
     try:
         entries = list(path.parent.iterdir())
     except OSError:
@@ -154,7 +154,10 @@ def _unique_keys(pairs: list) -> dict:
     data = dict(pairs)
     if len(data) != len(pairs):
         seen: set = set()
-        raise DuplicateKeyError(next(k for k, _ in pairs if k in seen or seen.add(k)))
+        for key, _ in pairs:
+            if key in seen:
+                raise DuplicateKeyError(key)
+            seen.add(key)
     return data
 
 
