@@ -48,6 +48,8 @@ from types import SimpleNamespace
 
 import torch
 
+from qad.commands.common import nonnegative_int, positive_int
+
 ROOT = Path(__file__).resolve().parents[1]
 DUET = "DUET (official code)"
 
@@ -202,25 +204,11 @@ def markdown(rows: dict, reference: str) -> str:
     return "\n".join(lines)
 
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text}: at least 1")
-    return value
-
-
-def _nonnegative(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text}: at least 0")
-    return value
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--duet", required=True, metavar="MIRROR", help="bare git mirror of cshizhe/VLN-DUET")
-    parser.add_argument("--rounds", type=_positive, default=30, help="timed rounds (default 30)")
-    parser.add_argument("--warmup", type=_nonnegative, default=5, help="untimed rounds first (default 5)")
+    parser.add_argument("--rounds", type=positive_int, default=30, help="timed rounds (default 30)")
+    parser.add_argument("--warmup", type=nonnegative_int, default=5, help="untimed rounds first (default 5)")
     parser.add_argument("--out", metavar="JSON", default=None, help="also write the results (and every time) as JSON")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
