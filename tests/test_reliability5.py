@@ -244,7 +244,8 @@ def test_a_file_output_never_replaces_a_record_of_a_qad_output(tiny_root, tmp_pa
     target = demo / "results.json" if victim.endswith("demo") else run / victim
     before = _snapshot(tmp_path)
     assert main(["baseline", "--agent", "stop", "--data-root", str(tiny_root), "--out", str(target)]) == 2
-    _one_line(capsys, f"--out {target}", "of the checkpoint" if "best" in victim else "is a record of the qad")
+    needle = "a checkpoint of the qad train output" if "best" in victim else "is a record of the qad"
+    _one_line(capsys, f"--out {target}", needle)
     assert _snapshot(tmp_path) == before
     beside = run / "stop.json"  # a new file beside the records is still fine
     assert main(["baseline", "--agent", "stop", "--data-root", str(tiny_root), "--out", str(beside)]) == 0
